@@ -1,0 +1,20 @@
+"""companion: gyro drift compensation from six external accelerometers, as a MAVLink companion.
+
+Conventions (stated once here; every module follows them):
+
+* Body frame FRD: x forward, y right, z down.  Navigation frame NED: x north, y east, z down.
+* Quaternions are Hamilton products, scalar first ``(w, x, y, z)``.  ``q_nb`` rotates a body
+  vector into NED: ``v_n = q_nb ⊗ v_b ⊗ q_nb*`` (the order of MAVLink ATTITUDE_QUATERNION q1..q4).
+* SI units inside the program: rad, rad/s, m/s², s, m.  Conversion to mG, mrad/s, ms or µs happens
+  only at the MAVLink boundary (``companion.mavlink.messages``).
+* Names carry frame and unit where they matter: ``omega_b_rad_s``, ``position_b_m``, ``q_nb``,
+  ``t_us``.
+* Noise is given as densities (rad/s/√Hz, m/s²/√Hz); the per-sample standard deviation at sample
+  rate ``fs`` is ``density * sqrt(fs)``.
+* Specific force ``f`` is what an accelerometer measures: ``f = a - g`` (at rest in NED,
+  ``f_n = (0, 0, -9.81)``).
+* Earth rate (7.3e-5 rad/s) is below the bias resolution of MEMS gyros and is neglected
+  throughout: the navigation frame is treated as inertial.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,467 @@
+"""YAML configuration → frozen, validated dataclasses.
+
+Every error names the key it is about (``filter.sample_rate_hz: must be > 0, got -5``).  Only the
+sections ``array``, ``sensors`` and ``filter`` are needed; every other section has defaults.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from companion.errors import ConfigError
+
+METHODS = ("ekf", "paper", "off")
+GYRO_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+ACCEL_MESSAGES = ("ACCEL_ARRAY", "HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+
+
+# --------------------------------------------------------------------------------------------
+# Dataclasses
+
+
+@dataclass(frozen=True, slots=True)
+class Accelerometer:
+    """One single-axis accelerometer: where it is and what it senses (body FRD)."""
+
+    name: str
+    position_b_m: tuple[float, float, float]
+    axis_b: tuple[float, float, float]  # unit vector (normalised at load)
+
+
+@dataclass(frozen=True, slots=True)
+class ArrayConfig:
+    accelerometers: tuple[Accelerometer, ...]
+
+    @property
+    def positions_b_m(self) -> np.ndarray:
+        """(m, 3) positions from the reference point O, body FRD, m."""
+        return np.array([a.position_b_m for a in self.accelerometers], dtype=float)
+
+    @property
+    def axes_b(self) -> np.ndarray:
+        """(m, 3) unit sensing axes, body FRD."""
+        return np.array([a.axis_b for a in self.accelerometers], dtype=float)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.accelerometers)
+
+
+@dataclass(frozen=True, slots=True)
+class GyroModel:
+    noise_density_rad_s_rthz: float
+    bias_sigma_rad_s: float
+    markov_sigma_rad_s: float
+    markov_tau_s: float
+    # Simulation-only imperfections (ignored by the filter).
+    quantisation_rad_s: float = 0.0
+    saturation_rad_s: float = math.inf
+
+
+@dataclass(frozen=True, slots=True)
+class AccelModel:
+    noise_density_m_s2_rthz: float
+    bias_sigma_m_s2: float
+    markov_sigma_m_s2: float
+    markov_tau_s: float
+    # Simulation-only imperfections (ignored by the filter).
+    scale_factor_sigma: float = 0.0
+    misalignment_sigma_rad: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class SensorsConfig:
+    gyro: GyroModel
+    accel: AccelModel
+
+
+@dataclass(frozen=True, slots=True)
+class FilterConfig:
+    method: str = "ekf"
+    sample_rate_hz: float = 5000.0
+    # Length of one batched update (DESIGN §4): the filter linearises once per window.
+    window_s: float = 0.02
+    # Half width of the centred least-squares derivative of the gyro used for ω̇ (zero phase).
+    derivative_half_window_s: float = 0.025
+    # Windows whose NIS exceeds this chi-square quantile are rejected (outlier gate).
+    nis_gate_probability: float = 0.999999
+    # Alignment at rest: average the gyro over this long to seed the bias.
+    align_s: float = 2.0
+    # `paper` method: the rate at which its constant measurement noise is evaluated.
+    paper_nominal_rate_rad_s: float = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class LinkConfig:
+    url: str = "udpin:0.0.0.0:14550"
+    baud: int = 921600
+    system_id: int = 1
+    component_id: int = 191
+    signing_key_hex: str | None = None  # 64 hex characters = 32-byte MAVLink 2 signing key
+    tlog: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class GyroSource:
+    message: str = "HIGHRES_IMU"
+    system_id: int = 1
+    component_id: int = 1
+    imu_id: int = 0  # HIGHRES_IMU `id` / RAW_IMU `id` extension
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelSource:
+    """One accelerometer channel read from one axis of a standard IMU message."""
+
+    message: str
+    imu_id: int
+    field: str  # xacc | yacc | zacc
+
+
+@dataclass(frozen=True, slots=True)
+class AccelSource:
+    message: str = "ACCEL_ARRAY"
+    system_id: int = 1
+    component_id: int | None = None  # None = any component
+    channels: tuple[ChannelSource, ...] = ()  # only for standard IMU messages
+
+
+@dataclass(frozen=True, slots=True)
+class InputsConfig:
+    gyro: GyroSource = field(default_factory=GyroSource)
+    accel: AccelSource = field(default_factory=AccelSource)
+
+
+@dataclass(frozen=True, slots=True)
+class OutputsConfig:
+    rate_hz: float = 50.0
+    attitude_quaternion: bool = True
+    attitude: bool = True
+    highres_imu: bool = True
+    highres_imu_id: int = 9
+    drift_estimate: bool = True
+    drift_estimate_rate_hz: float = 10.0
+    odometry: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class ServiceConfig:
+    tick_hz: float = 200.0
+    # A stream silent for this long makes the service degraded (then failed after 10x).
+    stale_timeout_s: float = 0.5
+    state_file: str | None = None
+    state_save_interval_s: float = 10.0
+
+
+@dataclass(frozen=True, slots=True)
+class Config:
+    array: ArrayConfig
+    sensors: SensorsConfig
+    filter: FilterConfig
+    link: LinkConfig = field(default_factory=LinkConfig)
+    inputs: InputsConfig = field(default_factory=InputsConfig)
+    outputs: OutputsConfig = field(default_factory=OutputsConfig)
+    service: ServiceConfig = field(default_factory=ServiceConfig)
+
+    def with_method(self, method: str) -> Config:
+        if method not in METHODS:
+            raise ConfigError(f"filter.method: must be one of {', '.join(METHODS)}, got {method!r}")
+        return replace(self, filter=replace(self.filter, method=method))
+
+
+# --------------------------------------------------------------------------------------------
+# Parsing helpers: each takes the key path so its error names it.
+
+
+def _mapping(value: Any, key: str) -> Mapping[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{key}: must be a mapping, got {type(value).__name__}")
+    return value
+
+
+def _number(value: Any, key: str, *, minimum: float | None = None, strict: bool = False,
+            allow_inf: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(f"{key}: must be a number, got {value!r}")
+    number = float(value)
+    if math.isnan(number) or (math.isinf(number) and not allow_inf):
+        raise ConfigError(f"{key}: must be finite, got {value!r}")
+    if minimum is not None:
+        if strict and not number > minimum:
+            raise ConfigError(f"{key}: must be > {minimum:g}, got {value!r}")
+        if not strict and number < minimum:
+            raise ConfigError(f"{key}: must be >= {minimum:g}, got {value!r}")
+    return number
+
+
+def _integer(value: Any, key: str, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise ConfigError(f"{key}: must be an integer, got {value!r}")
+    if not lo <= value <= hi:
+        raise ConfigError(f"{key}: must be in [{lo}, {hi}], got {value}")
+    return value
+
+
+def _boolean(value: Any, key: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{key}: must be true or false, got {value!r}")
+    return value
+
+
+def _choice(value: Any, key: str, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ConfigError(f"{key}: must be one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def _vector3(value: Any, key: str) -> tuple[float, float, float]:
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise ConfigError(f"{key}: must be a list of 3 numbers, got {value!r}")
+    x, y, z = (_number(v, f"{key}[{i}]") for i, v in enumerate(value))
+    return (x, y, z)
+
+
+def _unknown_keys(section: Mapping[str, Any], key: str, allowed: set[str]) -> None:
+    unknown = sorted(set(section) - allowed)
+    if unknown:
+        raise ConfigError(f"{key}.{unknown[0]}: unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+def _require(section: Mapping[str, Any], key: str, name: str) -> Any:
+    if name not in section:
+        raise ConfigError(f"{key}.{name}: required key is missing" if key else f"{name}: required key is missing")
+    return section[name]
+
+
+def _dataclass_fields(cls: type) -> set[str]:
+    return {f.name for f in fields(cls)}
+
+
+def _scalar_section(cls: type, raw: Any, key: str, base: Any = None) -> Any:
+    """Build a dataclass of scalar fields from a mapping, type-checking each against the default."""
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, _dataclass_fields(cls))
+    obj = base if base is not None else cls()
+    values: dict[str, Any] = {}
+    for f in fields(cls):
+        if f.name not in section:
+            continue
+        current = getattr(obj, f.name)
+        value = section[f.name]
+        sub = f"{key}.{f.name}"
+        if isinstance(current, bool):
+            values[f.name] = _boolean(value, sub)
+        elif isinstance(current, int) and not isinstance(current, bool):
+            values[f.name] = _integer(value, sub, 0, 2**31)
+        elif isinstance(current, float):
+            values[f.name] = _number(value, sub, minimum=0.0, strict=True)
+        elif current is None or isinstance(current, str):
+            if value is not None and not isinstance(value, str | int):
+                raise ConfigError(f"{sub}: must be a string, got {value!r}")
+            values[f.name] = None if value is None else value
+        else:  # pragma: no cover - only scalar dataclasses use this helper
+            raise ConfigError(f"{sub}: unsupported")
+    return replace(obj, **values)
+
+
+# --------------------------------------------------------------------------------------------
+# Sections
+
+
+def parse_array(raw: Any, key: str = "array") -> ArrayConfig:
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, {"accelerometers"})
+    items = _require(section, key, "accelerometers")
+    if not isinstance(items, list) or not items:
+        raise ConfigError(f"{key}.accelerometers: must be a non-empty list")
+    if len(items) > 12:
+        raise ConfigError(f"{key}.accelerometers: at most 12 channels (ACCEL_ARRAY), got {len(items)}")
+    accels = []
+    names: set[str] = set()
+    for i, item in enumerate(items):
+        sub = f"{key}.accelerometers[{i}]"
+        entry = _mapping(item, sub)
+        _unknown_keys(entry, sub, {"name", "position_b_m", "axis_b"})
+        name = str(entry.get("name", f"ch{i}"))
+        if name in names:
+            raise ConfigError(f"{sub}.name: duplicate name {name!r}")
+        names.add(name)
+        position = _vector3(_require(entry, sub, "position_b_m"), f"{sub}.position_b_m")
+        axis = np.array(_vector3(_require(entry, sub, "axis_b"), f"{sub}.axis_b"))
+        norm = float(np.linalg.norm(axis))
+        if norm < 1e-9:
+            raise ConfigError(f"{sub}.axis_b: must not be the zero vector")
+        unit = axis / norm
+        accels.append(Accelerometer(name, position, (float(unit[0]), float(unit[1]), float(unit[2]))))
+    return ArrayConfig(tuple(accels))
+
+
+def parse_gyro_model(raw: Any, key: str) -> GyroModel:
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, _dataclass_fields(GyroModel))
+    req = ("noise_density_rad_s_rthz", "bias_sigma_rad_s", "markov_sigma_rad_s", "markov_tau_s")
+    values = {name: _number(_require(section, key, name), f"{key}.{name}", minimum=0.0) for name in req}
+    if values["markov_tau_s"] <= 0:
+        raise ConfigError(f"{key}.markov_tau_s: must be > 0, got {values['markov_tau_s']}")
+    if values["noise_density_rad_s_rthz"] <= 0:
+        raise ConfigError(f"{key}.noise_density_rad_s_rthz: must be > 0")
+    quant = _number(section.get("quantisation_rad_s", 0.0), f"{key}.quantisation_rad_s", minimum=0.0)
+    sat = _number(section.get("saturation_rad_s", math.inf), f"{key}.saturation_rad_s",
+                  minimum=0.0, strict=True, allow_inf=True)
+    return GyroModel(quantisation_rad_s=quant, saturation_rad_s=sat, **values)
+
+
+def parse_accel_model(raw: Any, key: str) -> AccelModel:
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, _dataclass_fields(AccelModel))
+    req = ("noise_density_m_s2_rthz", "bias_sigma_m_s2", "markov_sigma_m_s2", "markov_tau_s")
+    values = {name: _number(_require(section, key, name), f"{key}.{name}", minimum=0.0) for name in req}
+    if values["markov_tau_s"] <= 0:
+        raise ConfigError(f"{key}.markov_tau_s: must be > 0, got {values['markov_tau_s']}")
+    if values["noise_density_m_s2_rthz"] <= 0:
+        raise ConfigError(f"{key}.noise_density_m_s2_rthz: must be > 0")
+    sf = _number(section.get("scale_factor_sigma", 0.0), f"{key}.scale_factor_sigma", minimum=0.0)
+    mis = _number(section.get("misalignment_sigma_rad", 0.0), f"{key}.misalignment_sigma_rad", minimum=0.0)
+    return AccelModel(scale_factor_sigma=sf, misalignment_sigma_rad=mis, **values)
+
+
+def parse_sensors(raw: Any, key: str = "sensors") -> SensorsConfig:
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, {"gyro", "accel"})
+    gyro = parse_gyro_model(_require(section, key, "gyro"), f"{key}.gyro")
+    accel = parse_accel_model(_require(section, key, "accel"), f"{key}.accel")
+    return SensorsConfig(gyro, accel)
+
+
+def parse_filter(raw: Any, key: str = "filter") -> FilterConfig:
+    section = dict(_mapping(raw, key))
+    method = _choice(section.pop("method", "ekf"), f"{key}.method", METHODS)
+    cfg = _scalar_section(FilterConfig, section, key)
+    if cfg.nis_gate_probability >= 1.0:
+        raise ConfigError(f"{key}.nis_gate_probability: must be < 1, got {cfg.nis_gate_probability}")
+    if cfg.window_s * cfg.sample_rate_hz < 1:
+        raise ConfigError(f"{key}.window_s: shorter than one sample at {cfg.sample_rate_hz:g} Hz")
+    return replace(cfg, method=method)
+
+
+def parse_link(raw: Any, key: str = "link") -> LinkConfig:
+    cfg: LinkConfig = _scalar_section(LinkConfig, raw, key)
+    _integer(cfg.system_id, f"{key}.system_id", 1, 255)
+    _integer(cfg.component_id, f"{key}.component_id", 1, 255)
+    if cfg.signing_key_hex is not None:
+        text = str(cfg.signing_key_hex)
+        if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
+            raise ConfigError(f"{key}.signing_key_hex: must be 64 hexadecimal characters (32 bytes)")
+    return cfg
+
+
+def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, {"gyro", "accel"})
+    gsec = dict(_mapping(section.get("gyro"), f"{key}.gyro"))
+    gmsg = _choice(gsec.pop("message", "HIGHRES_IMU"), f"{key}.gyro.message", GYRO_MESSAGES)
+    gyro = replace(_scalar_section(GyroSource, gsec, f"{key}.gyro"), message=gmsg)
+    _integer(gyro.system_id, f"{key}.gyro.system_id", 1, 255)
+
+    asec = dict(_mapping(section.get("accel"), f"{key}.accel"))
+    amsg = _choice(asec.pop("message", "ACCEL_ARRAY"), f"{key}.accel.message", ACCEL_MESSAGES)
+    comp = asec.pop("component_id", None)
+    comp_id = None if comp is None else _integer(comp, f"{key}.accel.component_id", 0, 255)
+    raw_channels = asec.pop("channels", None)
+    base = _scalar_section(AccelSource, asec, f"{key}.accel")
+    channels: list[ChannelSource] = []
+    if raw_channels is not None:
+        if not isinstance(raw_channels, list):
+            raise ConfigError(f"{key}.accel.channels: must be a list")
+        for i, item in enumerate(raw_channels):
+            sub = f"{key}.accel.channels[{i}]"
+            entry = _mapping(item, sub)
+            _unknown_keys(entry, sub, {"message", "imu_id", "field"})
+            msg = _choice(entry.get("message", amsg), f"{sub}.message", GYRO_MESSAGES)
+            imu = _integer(entry.get("imu_id", i + 1), f"{sub}.imu_id", 0, 255)
+            fld = _choice(entry.get("field", "xacc"), f"{sub}.field", ("xacc", "yacc", "zacc"))
+            channels.append(ChannelSource(msg, imu, fld))
+    if amsg != "ACCEL_ARRAY" and not channels:
+        raise ConfigError(f"{key}.accel.channels: required when accel.message is {amsg}")
+    accel = replace(base, message=amsg, component_id=comp_id, channels=tuple(channels))
+    return InputsConfig(gyro, accel)
+
+
+def parse_outputs(raw: Any, key: str = "outputs") -> OutputsConfig:
+    cfg: OutputsConfig = _scalar_section(OutputsConfig, raw, key)
+    return cfg
+
+
+def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
+    cfg: ServiceConfig = _scalar_section(ServiceConfig, raw, key)
+    return cfg
+
+
+SECTIONS = {"array", "sensors", "filter", "link", "inputs", "outputs", "service"}
+
+
+def parse_config(raw: Any) -> Config:
+    """Validate a parsed YAML document and run the layout check (DESIGN §3)."""
+    from companion.estimator.geometry import check_layout  # local: geometry imports nothing of ours
+
+    top = _mapping(raw, "config")
+    unknown = sorted(set(top) - SECTIONS)
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown section (allowed: {', '.join(sorted(SECTIONS))})")
+    array = parse_array(_require(top, "", "array"))
+    sensors = parse_sensors(_require(top, "", "sensors"))
+    filt = parse_filter(_require(top, "", "filter"))
+    inputs = parse_inputs(top.get("inputs"))
+    if inputs.accel.channels and len(inputs.accel.channels) != len(array.accelerometers):
+        raise ConfigError(
+            f"inputs.accel.channels: {len(inputs.accel.channels)} channels for "
+            f"{len(array.accelerometers)} accelerometers in array.accelerometers")
+    cfg = Config(
+        array=array, sensors=sensors, filter=filt, link=parse_link(top.get("link")), inputs=inputs,
+        outputs=parse_outputs(top.get("outputs")), service=parse_service(top.get("service")))
+    check_layout(array.positions_b_m, array.axes_b, method=filt.method)
+    return cfg
+
+
+def read_yaml(path: str | Path) -> Any:
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(f"{p}: file not found") from None
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{p}:{where} not valid YAML ({getattr(exc, 'problem', exc)})") from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a config file; raises ConfigError naming the file and the key."""
+    try:
+        return parse_config(read_yaml(path))
+    except ConfigError as exc:
+        msg = str(exc)
+        if msg.startswith(str(path)):
+            raise
+        raise type(exc)(f"{path}: {msg}") from None
+
+
+DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "config" / "default.yaml"
+
+
+def default_config_path() -> Path:
+    """config/default.yaml beside the package (source checkout or editable install)."""
+    return DEFAULT_CONFIG

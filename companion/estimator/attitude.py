@@ -1,0 +1,124 @@
+"""Strapdown attitude from corrected rates, one rotation vector per window (DESIGN §4).
+
+For the M rate samples of a window, with increments α_k = (ω_k − b) dt (the sample taken as the
+midpoint of its interval), the rotation vector of the whole window is, to third order,
+
+    φ = Σ α_k + ½ Σ_{j<k} α_j × α_k + (1/12) Σ α_{k−1} × α_k
+
+(inter-sample non-commutativity plus the two-sample coning term within each interval).  Both sums
+are bilinear in α, so with α_k = a_k − β (β = b dt) they split into parts computed once per window,
+vectorised over all windows, and a cheap part in β applied when the bias of the window is known:
+
+    φ(β) = s − M β + ½ (X + u × β) + (1/12)(Y + v × β)
+
+Then q ← q ⊗ exp(φ), renormalised.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.estimator import quaternion as quat
+
+Array = NDArray[np.float64]
+
+
+class WindowIncrements(NamedTuple):
+    """Bias-independent parts of each window's rotation vector, (W, 3) each."""
+
+    s: Array  # Σ a_k
+    X: Array  # Σ_{j<k} a_j × a_k
+    u: Array  # Σ_k (2k − M + 1) a_k   (coefficient of β in the inter-sample sum)
+    Y: Array  # Σ a_{k−1} × a_k
+    v: Array  # Σ_{k≥1} a_k − Σ_{k≤M−2} a_k = a_{M−1} − a_0
+    samples: int  # M
+
+
+def _cross(p: Array, q: Array) -> Array:
+    """p × q over the last axis (np.cross is several times slower on large stacks)."""
+    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
+    out[..., 0] = p[..., 1] * q[..., 2] - p[..., 2] * q[..., 1]
+    out[..., 1] = p[..., 2] * q[..., 0] - p[..., 0] * q[..., 2]
+    out[..., 2] = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+    return out
+
+
+def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> WindowIncrements:
+    """Split (W·M, 3) raw rates into per-window sums (the rates are not yet bias-corrected)."""
+    M = samples_per_window
+    a = np.asarray(omega_b_rad_s, dtype=float).reshape(-1, M, 3) * dt_s
+    s = a.sum(axis=1)
+    before = np.cumsum(a, axis=1) - a  # Σ_{j<k} a_j for each k
+    X = _cross(before, a).sum(axis=1)
+    k = np.arange(M, dtype=float)
+    # Σ_{j<k} (a_j×β + β×a_k) ... collected: −Σ_j (M−1−j) a_j × β − β × Σ_k k a_k = (Σ (2k−M+1) a_k) × β
+    u = np.einsum("k,wka->wa", 2.0 * k - M + 1.0, a)
+    Y = _cross(a[:, :-1], a[:, 1:]).sum(axis=1)
+    v = a[:, -1] - a[:, 0]
+    return WindowIncrements(s, X, u, Y, v, M)
+
+
+def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s: float) -> Array:
+    """Rotation vector (rad, body) of window `index` with rates corrected by the bias."""
+    beta = np.asarray(bias_b_rad_s, dtype=float) * dt_s
+    return np.asarray(
+        inc.s[index] - inc.samples * beta
+        + 0.5 * (inc.X[index] + np.cross(inc.u[index], beta))
+        + (inc.Y[index] + np.cross(inc.v[index], beta)) / 12.0,
+        dtype=float,
+    )
+
+
+def window_rotation_fast(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s: float) -> Array:
+    """`window_rotation` with the cross products written out (np.cross costs ~17 µs a call)."""
+    bx, by, bz = (float(v) * dt_s for v in bias_b_rad_s)
+    ux, uy, uz = inc.u[index]
+    vx, vy, vz = inc.v[index]
+    M = inc.samples
+    cu = (uy * bz - uz * by, uz * bx - ux * bz, ux * by - uy * bx)
+    cv = (vy * bz - vz * by, vz * bx - vx * bz, vx * by - vy * bx)
+    s, X, Y = inc.s[index], inc.X[index], inc.Y[index]
+    return np.array((s[0] - M * bx + 0.5 * (X[0] + cu[0]) + (Y[0] + cv[0]) / 12.0,
+                     s[1] - M * by + 0.5 * (X[1] + cu[1]) + (Y[1] + cv[1]) / 12.0,
+                     s[2] - M * bz + 0.5 * (X[2] + cu[2]) + (Y[2] + cv[2]) / 12.0))
+
+
+def all_window_rotations(inc: WindowIncrements, bias_b_rad_s: Array, dt_s: float) -> Array:
+    """Rotation vectors (W, 3) for per-window biases (W, 3): the vectorised form of the above."""
+    beta = np.asarray(bias_b_rad_s, dtype=float) * dt_s
+    return np.asarray(
+        inc.s - inc.samples * beta + 0.5 * (inc.X + _cross(inc.u, beta))
+        + (inc.Y + _cross(inc.v, beta)) / 12.0,
+        dtype=float,
+    )
+
+
+def propagate(q_nb: Array, rotation_vector_b: Array) -> Array:
+    """q ⊗ exp(φ), renormalised."""
+    return quat.normalise(quat.multiply(q_nb, quat.from_rotation_vector(rotation_vector_b)))
+
+
+def integrate_rates(q0_nb: Array, omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> Array:
+    """Attitude at each window end from uncorrected rates (used by `off` and for tests)."""
+    inc = window_increments(omega_b_rad_s, dt_s, samples_per_window)
+    phi = all_window_rotations(inc, np.zeros((inc.s.shape[0], 3)), dt_s)
+    out = np.empty((phi.shape[0], 4))
+    q = np.asarray(q0_nb, dtype=float)
+    for i in range(phi.shape[0]):
+        q = propagate(q, phi[i])
+        out[i] = q
+    return out
+
+
+def gravity_alignment(specific_force_b_m_s2: Array) -> Array:
+    """q_nb from the mean specific force at rest: roll and pitch from gravity, yaw 0.
+
+    At rest f_b = −C_bn g_n, so f_b = −g (−sin θ, sin φ cos θ, cos φ cos θ).
+    """
+    f = np.mean(np.atleast_2d(np.asarray(specific_force_b_m_s2, dtype=float)), axis=0)
+    roll = np.arctan2(-f[1], -f[2])
+    pitch = np.arctan2(f[0], np.hypot(f[1], f[2]))
+    return np.asarray(quat.from_euler(roll, pitch, 0.0), dtype=float)

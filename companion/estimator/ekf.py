@@ -1,0 +1,273 @@
+"""The `ekf` method: quadratic measurement model, batched per window (DESIGN §4).
+
+No square roots.  The force-free combinations y = P a are predicted from the gyro:
+
+    ω̂ = ω_g − (ε_c + ε_r)
+    h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇_c,j + ∇_r,j
+    H = [0, −J, −J, I, I],  J = 2 S ω̂
+
+The −tr(S_j R_g) term removes the mean of the gyro noise's own square (E[wᵀ S w] = tr(S R_g)),
+and R = σ_a² I + J R_g Jᵀ + σ_ω̇² c cᵀ carries the gyro noise that enters through ω̂ and ω̇.
+
+Batching: within a window of M samples the filter linearises once.  All per-sample work reduces to
+moment sums of ω̂ and of the residual r (vectorised over every window of a chunk); from them the
+information Λ = Σ Hᵀ R⁻¹ H, η = Σ Hᵀ R⁻¹ r and q = Σ rᵀ R⁻¹ r follow exactly, with R evaluated once
+per window from the window's mean of J Jᵀ (R changes with ω only through the ~1 % gyro term).  A
+chunk is linearised at its start ẑ₀; within it the residuals move with the state as
+r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop applies exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import lapack
+from scipy.stats import chi2
+
+from companion.estimator import attitude as att
+from companion.estimator import quaternion as quat
+from companion.estimator.geometry import ArrayModel
+from companion.estimator.models import StateLayout, ekf_discrete
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class EkfParams:
+    model: ArrayModel
+    layout: StateLayout
+    dt_s: float
+    samples_per_window: int
+    Phi0: Array  # window transition for C_nb = I
+    Qd0: Array
+    accel_var: float  # per-sample variance of each y row, (m/s²)²
+    gyro_var: float  # per-sample gyro variance per axis, (rad/s)²
+    omega_dot_var: float  # variance of the centred-slope ω̇ per axis, (rad/s²)²
+    noise_square_mean: Array  # (k,) tr(S_j R_g), m/s²
+    nis_gate: float  # reject a window whose NIS exceeds this (dof = M·k)
+    T: Array  # reduction z = T x
+    S_flat: Array  # (k, 9): S[j, a, b] at column 3a + b
+    SS_flat: Array  # (9, k·k): Σ_a S[j, a, b] S[l, a, c] at row 3b + c, column k·j + l
+    R_const: Array  # (k, k): σ_a² I + σ_ω̇² c cᵀ (when ω̇ is used)
+
+    @property
+    def window_s(self) -> float:
+        return self.dt_s * self.samples_per_window
+
+
+def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window: int,
+                gyro_density: float, gyro_markov_sigma: float, gyro_tau_s: float,
+                accel_density: float, accel_markov_sigma: float, accel_tau_s: float,
+                omega_dot_var_factor: float, nis_gate_probability: float,
+                use_omega_dot: bool) -> EkfParams:
+    layout = StateLayout(model.rows)
+    dt = 1.0 / sample_rate_hz
+    Phi0, Qd0 = ekf_discrete(layout, dt * samples_per_window, gyro_density=gyro_density,
+                             gyro_markov_sigma=gyro_markov_sigma, gyro_tau_s=gyro_tau_s,
+                             accel_markov_sigma=accel_markov_sigma, accel_tau_s=accel_tau_s)
+    gyro_var = gyro_density**2 * sample_rate_hz
+    trace_S = np.trace(model.S, axis1=1, axis2=2)
+    k = model.rows
+    S_flat = model.S.reshape(k, 9)
+    SS_flat = np.einsum("jab,lac->bcjl", model.S, model.S).reshape(9, k * k)
+    omega_dot_var = gyro_var * omega_dot_var_factor
+    R_const = accel_density**2 * sample_rate_hz * np.eye(k)
+    if use_omega_dot:
+        R_const = R_const + omega_dot_var * (model.c @ model.c.T)
+    return EkfParams(
+        model=model, layout=layout, dt_s=dt, samples_per_window=samples_per_window, Phi0=Phi0,
+        Qd0=Qd0, accel_var=accel_density**2 * sample_rate_hz, gyro_var=gyro_var,
+        omega_dot_var=omega_dot_var,
+        noise_square_mean=np.asarray(trace_S * gyro_var, dtype=float),
+        nis_gate=float(chi2.ppf(nis_gate_probability, samples_per_window * model.rows)),
+        T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const)
+
+
+@dataclass(frozen=True, slots=True)
+class EkfState:
+    x: Array  # (n,) see StateLayout
+    P: Array  # (n, n)
+    q_nb: Array  # (4,) nominal attitude at the end of the last processed window
+
+
+def initial_state(params: EkfParams, q0_nb: Array, *, gyro_bias_sigma: float, gyro_markov_sigma: float,
+                  accel_bias_sigma: float, accel_markov_sigma: float,
+                  attitude_sigma_rad: float = 1e-4) -> EkfState:
+    L = params.layout
+    var = np.zeros(L.size)
+    var[L.ATT] = attitude_sigma_rad**2
+    var[L.GYRO_BIAS_CONST] = gyro_bias_sigma**2
+    var[L.GYRO_BIAS_MARKOV] = gyro_markov_sigma**2
+    # P has orthonormal rows, so independent channel biases of variance σ² stay σ² I per row.
+    var[L.ACCEL_BIAS_CONST] = accel_bias_sigma**2
+    var[L.ACCEL_BIAS_MARKOV] = accel_markov_sigma**2
+    return EkfState(np.zeros(L.size), np.diag(var), quat.normalise(np.asarray(q0_nb, dtype=float)))
+
+
+def seed_gyro_bias(state: EkfState, params: EkfParams, mean_gyro_rad_s: Array, mean_var: float) -> EkfState:
+    """Alignment at rest: the mean gyro is ε_c + ε_r (+ noise of variance `mean_var`)."""
+    L = params.layout
+    x = state.x.copy()
+    P = state.P.copy()
+    s_r = P[L.GYRO_BIAS_MARKOV, L.GYRO_BIAS_MARKOV].copy()
+    x[L.GYRO_BIAS_CONST] = mean_gyro_rad_s
+    x[L.GYRO_BIAS_MARKOV] = 0.0
+    for blk in (L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV):
+        P[blk, :] = 0.0
+        P[:, blk] = 0.0
+    # ε_c = m − ε_r: the sum is known to `mean_var`, the split is not.
+    P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_CONST] = s_r + mean_var * np.eye(3)
+    P[L.GYRO_BIAS_MARKOV, L.GYRO_BIAS_MARKOV] = s_r
+    P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV] = -s_r
+    P[L.GYRO_BIAS_MARKOV, L.GYRO_BIAS_CONST] = -s_r
+    return EkfState(x, P, state.q_nb)
+
+
+class WindowInformation(NamedTuple):
+    """Per-window information at the chunk's linearisation point z0, (W, …) each."""
+
+    Lam: Array  # (W, d, d)
+    eta: Array  # (W, d)
+    q: Array  # (W,)
+    z0: Array  # (d,)
+
+
+def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
+               omega_dot_rad_s2: Array | None) -> WindowInformation:
+    """Information of every window in a chunk of W·M samples, linearised at z0 = [b, ∇].
+
+    gyro_rad_s (W·M, 3); accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
+    omega_dot_rad_s2 (W·M, 3) or None when the layout has no ω̇ leak.
+
+    Only moments of the samples are formed (one batched matmul); Λ, η and q follow exactly from
+    them because J = 2 S ω̂ is linear in ω̂ and R is constant within the window.
+    """
+    model = params.model
+    M, k = params.samples_per_window, model.rows
+    d = 3 + k
+    w = np.asarray(gyro_rad_s, dtype=float) - z0[:3]  # ω̂ (N, 3)
+    n = w.shape[0]
+    nw = n // M
+    # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇
+    ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
+    F = np.empty((n, d))
+    F[:, :3] = w
+    F[:, 3:] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[3:])
+    if omega_dot_rad_s2 is not None:
+        F[:, 3:] -= omega_dot_rad_s2 @ model.c.T
+    Fw = F.reshape(nw, M, d)
+    mom = np.matmul(Fw.transpose(0, 2, 1), Fw)  # Σ [ω̂; r][ω̂; r]ᵀ (W, d, d)
+    tot = Fw.sum(axis=1)  # Σ [ω̂; r] (W, d)
+    m2 = mom[:, :3, :3]
+    cr = mom[:, :3, 3:]  # Σ ω̂ rᵀ (W, 3, k)
+    rr = mom[:, 3:, 3:]
+    m1 = tot[:, :3]
+    rs = tot[:, 3:]
+
+    # R = σ_a² I + σ_g² mean(J Jᵀ) + σ_ω̇² c cᵀ, mean(J Jᵀ) = (4/M) Σ_bc m2_bc S_b S_cᵀ
+    R = (4.0 * params.gyro_var / M) * (m2.reshape(nw, 9) @ params.SS_flat).reshape(nw, k, k)
+    R += params.R_const
+    Wm = np.linalg.inv(R)  # (W, k, k)
+
+    # SW[w, a, b, l] = Σ_j S[j, a, b] W[j, l]  (so that Jᵀ W = 2 Σ_b ω̂_b SW[:, :, b, :])
+    SW = (params.S_flat.T @ Wm).reshape(nw, 3, 3, k)
+    # Y[w, a, b, d, c] = Σ_l SW[w, a, b, l] S[l, d, c]
+    Y = (SW.reshape(nw, 9, k) @ params.S_flat).reshape(nw, 3, 3, 3, 3)
+    Lam = np.empty((nw, d, d))
+    Lam[:, :3, :3] = 4.0 * np.einsum("wbc,wabdc->wad", m2, Y)
+    JtW = 2.0 * np.einsum("wb,wabl->wal", m1, SW)  # Σ Jᵀ W (W, 3, k)
+    Lam[:, :3, 3:] = -JtW
+    Lam[:, 3:, :3] = -JtW.transpose(0, 2, 1)
+    Lam[:, 3:, 3:] = M * Wm
+    eta = np.empty((nw, d))
+    eta[:, :3] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
+    eta[:, 3:] = np.einsum("wjl,wl->wj", Wm, rs)
+    q = np.einsum("wjl,wjl->w", Wm, rr)
+    return WindowInformation(Lam, eta, q, np.asarray(z0, dtype=float).copy())
+
+
+class WindowOutputs(NamedTuple):
+    q_nb: Array  # (W, 4) attitude at each window end
+    gyro_bias_rad_s: Array  # (W, 3) ε_c + ε_r after the window's update
+    gyro_bias_std_rad_s: Array  # (W, 3)
+    accel_bias_m_s2: Array  # (W, k) ∇_c + ∇_r
+    nis: Array  # (W,) NIS / dof of the window (1 on average when consistent)
+    accepted: Array  # (W,) bool: passed the NIS gate
+    bias_cov: Array  # (W, 3, 3) covariance of ε_c + ε_r
+
+
+def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
+                inc: att.WindowIncrements) -> tuple[EkfState, WindowOutputs]:
+    """Sequential part: per window propagate attitude and covariance, update, reset δθ.
+
+    This loop is the filter's only per-window Python; it works on 15×15 matrices and uses the
+    structure of Φ and Q_d (only the attitude rows change with C_nb, see models.rotate_model).
+    """
+    L = params.layout
+    k = params.model.rows
+    d = 3 + k
+    nw = info.eta.shape[0]
+    dof = params.samples_per_window * k
+    out_q = np.empty((nw, 4))
+    out_b = np.empty((nw, 3))
+    out_a = np.empty((nw, k))
+    out_nis = np.empty(nw)
+    out_ok = np.empty(nw, dtype=bool)
+    out_cov = np.empty((nw, 3, 3))
+    x, P = state.x.copy(), state.P
+    q = tuple(float(v) for v in state.q_nb)
+    decay = np.diag(params.Phi0).copy()
+    Phi = params.Phi0.copy()
+    Qd = params.Qd0.copy()
+    phi_ab = params.Phi0[0:3, 3:]  # attitude rows of Φ for C = I (the attitude block is I)
+    q_ab = params.Qd0[0:3, 3:]
+    dt = params.dt_s
+    z0 = info.z0
+    eye_d = np.eye(d)
+    for i in range(nw):
+        bias = x[3:6] + x[6:9]
+        phi = att.window_rotation_fast(inc, i, bias, dt)
+        # Covariance over the window at the mid-window attitude.
+        q_mid = quat.propagate_tuple(q, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
+        q = quat.propagate_tuple(q, phi[0], phi[1], phi[2])
+        C = quat.dcm_tuple(q_mid)
+        Phi[0:3, 3:] = C @ phi_ab
+        cq = C @ q_ab
+        Qd[0:3, 3:] = cq
+        Qd[3:, 0:3] = cq.T
+        x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
+        P = Phi @ P @ Phi.T + Qd
+        # z = T x and P Tᵀ by slicing (T sums the constant and Markov parts).
+        dz = np.concatenate((x[3:6] + x[6:9], x[9:9 + k] + x[9 + k:])) - z0
+        PT = np.concatenate((P[:, 3:6] + P[:, 6:9], P[:, 9:9 + k] + P[:, 9 + k:]), axis=1)
+        Pzz = np.concatenate((PT[3:6] + PT[6:9], PT[9:9 + k] + PT[9 + k:]), axis=0)
+        Lam = info.Lam[i]
+        Ldz = Lam @ dz
+        eta = info.eta[i] - Ldz
+        qres = float(info.q[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
+        A = eye_d + Lam @ Pzz
+        # G = PT A⁻¹ (Woodbury form of the stacked update; see kalman.correct_information)
+        Gt = lapack.dgesv(A.T, PT.T)[2]
+        nis = qres - float(eta @ (Pzz @ lapack.dgesv(A, eta)[2]))
+        accepted = nis <= params.nis_gate
+        if accepted:
+            x = x + Gt.T @ eta
+            P = P - Gt.T @ (Lam @ PT.T)
+            P = 0.5 * (P + P.T)
+            # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
+            q = quat.correct_tuple(q, x[0], x[1], x[2])
+            x[0:3] = 0.0
+        Pb = P[3:6, 3:6] + P[3:6, 6:9] + P[6:9, 3:6] + P[6:9, 6:9]
+        out_q[i] = q
+        out_b[i] = x[3:6] + x[6:9]
+        out_a[i] = x[9:9 + k] + x[9 + k:]
+        out_nis[i] = nis / dof
+        out_ok[i] = accepted
+        out_cov[i] = Pb
+    assert L.ATT == slice(0, 3) and L.GYRO_BIAS_CONST == slice(3, 6)  # the slicing above relies on it
+    out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
+    return (EkfState(x, P, np.asarray(q, dtype=float)),
+            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov))

@@ -1,0 +1,89 @@
+"""Thin wrapper over filterpy's Kalman primitives, plus the batched information update.
+
+The rest of the estimator calls only these functions, so filterpy stays replaceable.  All are pure:
+``(x, P, …) -> (x, P, …)`` on numpy arrays.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from filterpy.common import van_loan_discretization
+from filterpy.kalman import predict as _fp_predict
+from filterpy.kalman import update as _fp_update
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class Correction(NamedTuple):
+    x: Array
+    P: Array
+    innovation: Array
+    nis: float
+
+
+def predict(x: Array, P: Array, Phi: Array, Q: Array) -> tuple[Array, Array]:
+    """x ← Φx, P ← ΦPΦᵀ + Q (filterpy)."""
+    x_new, P_new = _fp_predict(x, P, F=Phi, Q=Q)
+    return np.asarray(x_new, dtype=float), symmetrise(np.asarray(P_new, dtype=float))
+
+
+def correct(x: Array, P: Array, z: Array, H: Array, R: Array) -> Correction:
+    """Linear update in Joseph form (filterpy); returns the innovation and its NIS."""
+    x_new, P_new, innovation, _, S, _ = _fp_update(x, P, z, R, H, return_all=True)
+    innovation = np.atleast_1d(np.asarray(innovation, dtype=float))
+    nis = float(innovation @ np.linalg.solve(np.atleast_2d(S), innovation))
+    return Correction(np.asarray(x_new, dtype=float), symmetrise(np.asarray(P_new, dtype=float)),
+                      innovation, nis)
+
+
+def innovation_nis(P: Array, z: Array, Hx: Array, H: Array, R: Array) -> float:
+    """NIS of a linear(ised) measurement before it is applied (for gating)."""
+    innovation = np.atleast_1d(z - Hx)
+    S = H @ P @ H.T + R
+    return float(innovation @ np.linalg.solve(S, innovation))
+
+
+class InformationCorrection(NamedTuple):
+    x: Array
+    P: Array
+    nis: float
+
+
+def correct_information(x: Array, P: Array, T: Array, Lam: Array, eta: Array,
+                        weighted_sq_residual: float) -> InformationCorrection:
+    """One update from accumulated information on the reduced state z = T x.
+
+    The window's measurements r_k = y_k − h(x̂) ≈ H_k (z − ẑ) + v_k with H_k acting on z only
+    contribute Λ = Σ H_kᵀ R_k⁻¹ H_k, η = Σ H_kᵀ R_k⁻¹ r_k and q = Σ r_kᵀ R_k⁻¹ r_k.  This is
+    algebraically the stacked Kalman update (Woodbury), without inverting Λ (which is singular
+    when the array carries no information, e.g. at rest):
+
+        G  = P Tᵀ (I + Λ T P Tᵀ)⁻¹,   x⁺ = x + G η,   P⁺ = P − G Λ T P
+        NIS = q − ηᵀ T P Tᵀ (I + Λ T P Tᵀ)⁻¹ η    (stacked innovation, dof = Σ dim r_k)
+    """
+    PT = P @ T.T
+    Pzz = T @ PT
+    A = np.eye(Lam.shape[0]) + Lam @ Pzz
+    # G = PT A⁻¹  ⇔  Aᵀ Gᵀ = PTᵀ
+    G = np.linalg.solve(A.T, PT.T).T
+    x_new = x + G @ eta
+    P_new = symmetrise(P - G @ (Lam @ PT.T))
+    nis = float(weighted_sq_residual - eta @ (Pzz @ np.linalg.solve(A, eta)))
+    return InformationCorrection(x_new, P_new, nis)
+
+
+def symmetrise(P: Array) -> Array:
+    return np.asarray(0.5 * (P + P.T), dtype=float)
+
+
+def discretise(F: Array, G: Array, spectral_density: Array, dt: float) -> tuple[Array, Array]:
+    """Exact Φ = expm(F dt) and Q_d = ∫ Φ G Qc Gᵀ Φᵀ by Van Loan (filterpy).
+
+    ``spectral_density`` is the diagonal of Qc, one entry per column of G (units² · s).
+    """
+    L = G * np.sqrt(np.asarray(spectral_density, dtype=float))[None, :]
+    Phi, Qd = van_loan_discretization(F, L, dt)
+    return np.asarray(Phi, dtype=float), symmetrise(np.asarray(Qd, dtype=float))

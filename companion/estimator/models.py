@@ -1,0 +1,154 @@
+"""Continuous-time error models and their exact discretisation (DESIGN §4).
+
+Gyro:  ω_g = ω + ε_c + ε_r + w_g,   ε̇_c = 0,   ε̇_r = −ε_r/τ_g + w_r
+Accel: per force-free row j,  ∇_j = ∇_c,j + ∇_r,j,  ∇̇_c = 0,  ∇̇_r = −∇_r/τ_a + w_a
+
+A first-order Gauss–Markov process with stationary σ and time constant τ has driving-noise
+spectral density 2σ²/τ.  Φ = expm(F T) and Q_d come from Van Loan; the seed's truncated series for
+Φ and Γ (its section 2.3) are kept to show, in a test, that they agree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.estimator.kalman import discretise
+
+Array = NDArray[np.float64]
+
+
+def markov_density(sigma: float, tau_s: float) -> float:
+    """Spectral density (units²·s) of the white noise driving a Gauss–Markov process."""
+    return 2.0 * sigma * sigma / tau_s
+
+
+@dataclass(frozen=True, slots=True)
+class StateLayout:
+    """Named slices of the `ekf` state vector (never magic indices)."""
+
+    rows: int  # number of force-free accelerometer combinations k
+
+    ATT = slice(0, 3)  # δθ_n: attitude error, NED, rad (q_true = exp(δθ_n) ⊗ q̂)
+    GYRO_BIAS_CONST = slice(3, 6)  # ε_c, rad/s, body FRD
+    GYRO_BIAS_MARKOV = slice(6, 9)  # ε_r, rad/s, body FRD
+
+    @property
+    def ACCEL_BIAS_CONST(self) -> slice:  # ∇_c per row of P, m/s²
+        return slice(9, 9 + self.rows)
+
+    @property
+    def ACCEL_BIAS_MARKOV(self) -> slice:  # ∇_r per row of P, m/s²
+        return slice(9 + self.rows, 9 + 2 * self.rows)
+
+    @property
+    def size(self) -> int:
+        return 9 + 2 * self.rows
+
+    def reduction(self) -> Array:
+        """T with z = T x = [ε_c + ε_r, ∇_c + ∇_r]: the part of the state the array sees."""
+        T = np.zeros((3 + self.rows, self.size))
+        T[0:3, self.GYRO_BIAS_CONST] = np.eye(3)
+        T[0:3, self.GYRO_BIAS_MARKOV] = np.eye(3)
+        T[3:, self.ACCEL_BIAS_CONST] = np.eye(self.rows)
+        T[3:, self.ACCEL_BIAS_MARKOV] = np.eye(self.rows)
+        return T
+
+    def gyro_bias_total(self) -> Array:
+        """(3, n) selector of ε_c + ε_r."""
+        return self.reduction()[0:3]
+
+
+def ekf_continuous(layout: StateLayout, *, gyro_density: float, gyro_markov_sigma: float,
+                   gyro_tau_s: float, accel_markov_sigma: float, accel_tau_s: float,
+                   ) -> tuple[Array, Array, Array]:
+    """F, G, spectral densities of the `ekf` state with C_nb = I (rotate with `rotate_model`).
+
+    δθ̇_n = −C_nb (δε_c + δε_r + w_g): the attitude error grows with the bias error, which is how
+    the cross-covariance carries every bias correction back into the attitude.
+    """
+    n, k = layout.size, layout.rows
+    F = np.zeros((n, n))
+    F[layout.ATT, layout.GYRO_BIAS_CONST] = -np.eye(3)
+    F[layout.ATT, layout.GYRO_BIAS_MARKOV] = -np.eye(3)
+    F[layout.GYRO_BIAS_MARKOV, layout.GYRO_BIAS_MARKOV] = -np.eye(3) / gyro_tau_s
+    F[layout.ACCEL_BIAS_MARKOV, layout.ACCEL_BIAS_MARKOV] = -np.eye(k) / accel_tau_s
+    G = np.eye(n)
+    q = np.zeros(n)
+    q[layout.ATT] = gyro_density**2  # angle random walk (rad²/s)
+    q[layout.GYRO_BIAS_MARKOV] = markov_density(gyro_markov_sigma, gyro_tau_s)
+    q[layout.ACCEL_BIAS_MARKOV] = markov_density(accel_markov_sigma, accel_tau_s)
+    return F, G, q
+
+
+def ekf_discrete(layout: StateLayout, dt: float, **noise: float) -> tuple[Array, Array]:
+    """Φ and Q_d over dt for C_nb = I (exact, Van Loan)."""
+    F, G, q = ekf_continuous(layout, **noise)
+    return discretise(F, G, q, dt)
+
+
+def rotate_model(layout: StateLayout, Phi0: Array, Qd0: Array, C_nb: Array) -> tuple[Array, Array]:
+    """Φ and Q_d for attitude C_nb from those for C_nb = I.
+
+    With B = blkdiag(C_nb, I): F(C) = B F(I) Bᵀ, and the isotropic angle random walk is invariant,
+    so expm(F(C) T) = B expm(F(I) T) Bᵀ and Q_d(C) = B Q_d(I) Bᵀ exactly (for C constant over T).
+    Only the attitude rows and columns change.
+    """
+    a = layout.ATT
+    Phi = Phi0.copy()
+    Phi[a, :] = C_nb @ Phi0[a, :]
+    Phi[:, a] = Phi[:, a] @ C_nb.T
+    Qd = Qd0.copy()
+    Qd[a, :] = C_nb @ Qd0[a, :]
+    Qd[:, a] = Qd[:, a] @ C_nb.T
+    return Phi, Qd
+
+
+# --------------------------------------------------------------------------------------------
+# The seed's 9-state model (paper method).
+
+
+@dataclass(frozen=True, slots=True)
+class PaperLayout:
+    """State of the seed's filter, eq. (12) (which lists 10 entries by a typo; there are 9)."""
+
+    GYRO_BIAS_CONST = slice(0, 3)  # ε_c, rad/s
+    GYRO_BIAS_MARKOV = slice(3, 6)  # ε_r, rad/s
+    RATE_ERROR_MARKOV = slice(6, 9)  # ∇_r read as the accelerometer-derived rate error, rad/s
+    size = 9
+
+
+def paper_continuous(*, gyro_markov_sigma: float, gyro_tau_s: float, rate_error_sigma: float,
+                     accel_tau_s: float) -> tuple[Array, Array, Array]:
+    L = PaperLayout
+    F = np.zeros((9, 9))
+    F[L.GYRO_BIAS_MARKOV, L.GYRO_BIAS_MARKOV] = -np.eye(3) / gyro_tau_s
+    F[L.RATE_ERROR_MARKOV, L.RATE_ERROR_MARKOV] = -np.eye(3) / accel_tau_s
+    G = np.eye(9)
+    q = np.zeros(9)
+    q[L.GYRO_BIAS_MARKOV] = markov_density(gyro_markov_sigma, gyro_tau_s)
+    q[L.RATE_ERROR_MARKOV] = markov_density(rate_error_sigma, accel_tau_s)
+    return F, G, q
+
+
+def seed_transition(F: Array, T: float, terms: int = 8) -> Array:
+    """Seed §2.3: Φ = Σ_{n≥0} (F T)ⁿ / n!, truncated."""
+    out = np.eye(F.shape[0])
+    term = np.eye(F.shape[0])
+    for i in range(1, terms):
+        term = term @ (F * T) / i
+        out = out + term
+    return out
+
+
+def seed_noise_gain(F: Array, G: Array, T: float, terms: int = 8) -> Array:
+    """Seed §2.3: Γ = {Σ_{n≥1} (F T)^{n−1} / n!} G T, truncated."""
+    acc = np.zeros_like(F)
+    power = np.eye(F.shape[0])
+    for i in range(1, terms + 1):
+        acc = acc + power / math.factorial(i)
+        power = power @ (F * T)
+    return np.asarray(acc @ G * T, dtype=float)

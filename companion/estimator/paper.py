@@ -1,0 +1,137 @@
+"""The `paper` method: the seed's filter (its eq. 9–16), made consistent.
+
+Per sample the rates' squares are solved from the three radial pair differences,
+
+    s_k = −Δa_k / (2 L_k) = |ω|² − ω_k²,      ω_k² = ½ (s_x + s_y + s_z) − s_k
+
+(the seed's eq. (9) swaps ω_y and ω_z and drops signs; this is the form its physics gives: see
+DESIGN §3), a negative radicand is clamped to 0 and counted, the sign comes from the gyro, and
+z = ω_g − ω_acc = ε_c + ε_r − ∇_r + noise with H = [I I −I] (seed eq. 14–15).  A linear Kalman
+filter (filterpy, Joseph form) runs on it.  Because H and R are constant, the M samples of a window
+are exactly one measurement: their mean, with noise R / M.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.estimator import attitude as att
+from companion.estimator.geometry import RadialPair
+from companion.estimator.kalman import correct, discretise, predict
+from companion.estimator.models import PaperLayout, paper_continuous
+
+Array = NDArray[np.float64]
+
+H_PAPER = np.hstack((np.eye(3), np.eye(3), -np.eye(3)))
+
+
+@dataclass(frozen=True, slots=True)
+class PaperParams:
+    pairs: tuple[RadialPair, RadialPair, RadialPair]  # along body x, y, z
+    signs: Array  # (3,) sign of each pair's sensing axis along its baseline
+    dt_s: float
+    samples_per_window: int
+    Phi: Array
+    Qd: Array
+    R: Array  # per-sample measurement noise (3, 3), rad²/s²
+
+
+def rate_square_variance(pairs: tuple[RadialPair, RadialPair, RadialPair], accel_var: float) -> Array:
+    """Var(ω_k²) per axis from white accelerometer noise: s_i has variance 2σ²/(2L_i)²."""
+    var_s = np.array([2.0 * accel_var / (2.0 * p.half_baseline_m) ** 2 for p in pairs])
+    # ω_k² = ½ Σ s − s_k: coefficient ½ on the other two, −½ on its own.
+    return np.asarray(0.25 * np.full(3, var_s.sum()), dtype=float)
+
+
+def make_params(pairs: tuple[RadialPair, RadialPair, RadialPair], axes_b: Array, *, sample_rate_hz: float,
+                samples_per_window: int, gyro_density: float, gyro_markov_sigma: float,
+                gyro_tau_s: float, accel_density: float, accel_bias_sigma: float,
+                accel_markov_sigma: float, accel_tau_s: float, nominal_rate_rad_s: float) -> PaperParams:
+    """Parameters of the seed's filter; its accelerometer state is a rate error in rad/s.
+
+    The accelerometer errors reach ω_acc through ω_k = √(ω_k²): δω ≈ δ(ω²) / (2ω).  The seed gives no
+    noise figures, so they are evaluated at `nominal_rate_rad_s`.  Its single Gauss–Markov ∇_r must
+    stand for the turn-on bias too, so its σ combines both (the weakness DESIGN §4 names).
+    """
+    axes = np.asarray(axes_b, dtype=float)
+    signs = np.array([np.sign(axes[p.plus, p.axis]) for p in pairs])
+    accel_var = accel_density**2 * sample_rate_hz
+    rate_var = rate_square_variance(pairs, accel_var) / (2.0 * nominal_rate_rad_s) ** 2
+    R = np.diag(rate_var + gyro_density**2 * sample_rate_hz)
+    bias_var_sq = rate_square_variance(pairs, accel_bias_sigma**2 + accel_markov_sigma**2)
+    rate_error_sigma = float(np.sqrt(bias_var_sq[0]) / (2.0 * nominal_rate_rad_s))
+    F, G, q = paper_continuous(gyro_markov_sigma=gyro_markov_sigma, gyro_tau_s=gyro_tau_s,
+                               rate_error_sigma=rate_error_sigma, accel_tau_s=accel_tau_s)
+    dt = 1.0 / sample_rate_hz
+    Phi, Qd = discretise(F, G, q, dt * samples_per_window)
+    return PaperParams(pairs, signs, dt, samples_per_window, Phi, Qd, R)
+
+
+def initial_covariance(*, gyro_bias_sigma: float, gyro_markov_sigma: float, params: PaperParams) -> Array:
+    L = PaperLayout
+    var = np.zeros(9)
+    var[L.GYRO_BIAS_CONST] = gyro_bias_sigma**2
+    var[L.GYRO_BIAS_MARKOV] = gyro_markov_sigma**2
+    # Stationary variance of the rate-error state: Qd ≈ (1 − e^{−2T/τ}) σ².
+    decay = params.Phi[L.RATE_ERROR_MARKOV, L.RATE_ERROR_MARKOV].diagonal()
+    var[L.RATE_ERROR_MARKOV] = params.Qd[L.RATE_ERROR_MARKOV, L.RATE_ERROR_MARKOV].diagonal() / (1 - decay**2)
+    return np.diag(var)
+
+
+class RateSolution(NamedTuple):
+    omega_abs_rad_s: Array  # (n, 3) |ω_k| from the array
+    clamped: int  # samples × axes whose radicand was negative
+
+
+def rates_from_pairs(params: PaperParams, accel_m_s2: Array) -> RateSolution:
+    """|ω_k| per sample from the three pair differences (seed eq. 9, corrected)."""
+    a = np.asarray(accel_m_s2, dtype=float)
+    s = np.empty((a.shape[0], 3))
+    for k, pair in enumerate(params.pairs):
+        s[:, k] = -params.signs[k] * (a[:, pair.plus] - a[:, pair.minus]) / (2.0 * pair.half_baseline_m)
+    sq = 0.5 * s.sum(axis=1, keepdims=True) - s
+    negative = sq < 0.0
+    return RateSolution(np.sqrt(np.where(negative, 0.0, sq)), int(negative.sum()))
+
+
+class PaperOutputs(NamedTuple):
+    q_nb: Array  # (W, 4)
+    gyro_bias_rad_s: Array  # (W, 3)
+    gyro_bias_std_rad_s: Array  # (W, 3)
+    rate_error_rad_s: Array  # (W, 3)
+    nis: Array  # (W,) NIS / 3
+    bias_cov: Array  # (W, 3, 3)
+
+
+def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, gyro_rad_s: Array,
+                omega_abs_rad_s: Array, inc: att.WindowIncrements
+                ) -> tuple[Array, Array, Array, PaperOutputs]:
+    """Filter W windows of M samples: one Joseph-form update per window on the mean z."""
+    L = PaperLayout
+    M = params.samples_per_window
+    z = gyro_rad_s - np.where(gyro_rad_s < 0.0, -omega_abs_rad_s, omega_abs_rad_s)
+    zw = z.reshape(-1, M, 3).mean(axis=1)
+    R = params.R / M
+    nw = zw.shape[0]
+    Tb = np.hstack((np.eye(3), np.eye(3), np.zeros((3, 3))))
+    out = PaperOutputs(np.empty((nw, 4)), np.empty((nw, 3)), np.empty((nw, 3)), np.empty((nw, 3)),
+                       np.empty(nw), np.empty((nw, 3, 3)))
+    q = q_nb
+    for i in range(nw):
+        bias = x[L.GYRO_BIAS_CONST] + x[L.GYRO_BIAS_MARKOV]
+        q = att.propagate(q, att.window_rotation(inc, i, bias, params.dt_s))
+        x, P = predict(x, P, params.Phi, params.Qd)
+        upd = correct(x, P, zw[i], H_PAPER, R)
+        x, P = upd.x, upd.P
+        cov = Tb @ P @ Tb.T
+        out.q_nb[i] = q
+        out.gyro_bias_rad_s[i] = Tb @ x
+        out.gyro_bias_std_rad_s[i] = np.sqrt(np.diag(cov))
+        out.rate_error_rad_s[i] = x[L.RATE_ERROR_MARKOV]
+        out.nis[i] = upd.nis / 3.0
+        out.bias_cov[i] = cov
+    return x, P, q, out

@@ -1,0 +1,92 @@
+"""The per-sample EKF with the same model as `ekf`: the obvious implementation, kept as the
+reference the batched filter is tested against (and the baseline of the speed benchmark).
+
+Every sample: strapdown step, Φ/Q_d over one sample, linearise h at the current estimate,
+Joseph-form update (filterpy), reset δθ.  Slow by design — one Python iteration per sample.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.estimator import quaternion as quat
+from companion.estimator.ekf import EkfState
+from companion.estimator.geometry import ArrayModel
+from companion.estimator.kalman import correct, predict
+from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
+
+Array = NDArray[np.float64]
+
+
+class ReferenceOutputs(NamedTuple):
+    gyro_bias_rad_s: Array  # (n, 3) after each sample's update
+    gyro_bias_std_rad_s: Array  # (n, 3)
+    q_nb: Array  # (n, 4)
+
+
+def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Array,
+                omega_dot_rad_s2: Array | None, gyro_var: float) -> tuple[Array, Array]:
+    """h(x) (k,) and H (k, n) for one sample."""
+    k = model.rows
+    b = x[layout.GYRO_BIAS_CONST] + x[layout.GYRO_BIAS_MARKOV]
+    w = gyro_rad_s - b
+    h = model.predict(w) - np.trace(model.S, axis1=1, axis2=2) * gyro_var
+    if omega_dot_rad_s2 is not None:
+        h = h + model.c @ omega_dot_rad_s2
+    h = h + x[layout.ACCEL_BIAS_CONST] + x[layout.ACCEL_BIAS_MARKOV]
+    J = model.jacobian(w)
+    H = np.zeros((k, layout.size))
+    H[:, layout.GYRO_BIAS_CONST] = -J
+    H[:, layout.GYRO_BIAS_MARKOV] = -J
+    H[:, layout.ACCEL_BIAS_CONST] = np.eye(k)
+    H[:, layout.ACCEL_BIAS_MARKOV] = np.eye(k)
+    return h, H
+
+
+def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_m_s2: Array,
+                   omega_dot_rad_s2: Array | None, *, sample_rate_hz: float, gyro_density: float,
+                   gyro_markov_sigma: float, gyro_tau_s: float, accel_density: float,
+                   accel_markov_sigma: float, accel_tau_s: float, omega_dot_var: float = 0.0
+                   ) -> ReferenceOutputs:
+    layout = StateLayout(model.rows)
+    dt = 1.0 / sample_rate_hz
+    Phi0, Qd0 = ekf_discrete(layout, dt, gyro_density=gyro_density, gyro_markov_sigma=gyro_markov_sigma,
+                             gyro_tau_s=gyro_tau_s, accel_markov_sigma=accel_markov_sigma,
+                             accel_tau_s=accel_tau_s)
+    gyro_var = gyro_density**2 * sample_rate_hz
+    accel_var = accel_density**2 * sample_rate_hz
+    y_all = accel_m_s2 @ model.P.T
+    n = gyro_rad_s.shape[0]
+    out_b = np.empty((n, 3))
+    out_s = np.empty((n, 3))
+    out_q = np.empty((n, 4))
+    x, P, q = state.x.copy(), state.P.copy(), state.q_nb.copy()
+    Tb = layout.gyro_bias_total()
+    k = model.rows
+    decay = np.diag(Phi0).copy()
+    for i in range(n):
+        b = Tb @ x
+        q = quat.normalise(quat.multiply(q, quat.from_rotation_vector((gyro_rad_s[i] - b) * dt)))
+        Phi, Qd = rotate_model(layout, Phi0, Qd0, quat.to_dcm(q))
+        # The nominal attitude already used the estimated bias, so δθ's mean stays 0: only the
+        # Gauss–Markov means decay (Φ's off-diagonal attitude rows act on the error, not the mean).
+        _, P = predict(x, P, Phi, Qd)
+        x = decay * x
+        wdot = None if omega_dot_rad_s2 is None else omega_dot_rad_s2[i]
+        h, H = measurement(model, layout, x, gyro_rad_s[i], wdot, gyro_var)
+        J = -H[:, layout.GYRO_BIAS_CONST]
+        R = accel_var * np.eye(k) + gyro_var * (J @ J.T)
+        if omega_dot_rad_s2 is not None:
+            R = R + omega_dot_var * (model.c @ model.c.T)
+        # filterpy forms z − H x; pass z so that the residual is the nonlinear y − h(x).
+        upd = correct(x, P, y_all[i] - h + H @ x, H, R)
+        x, P = upd.x, upd.P
+        q = quat.normalise(quat.multiply(quat.from_rotation_vector(x[layout.ATT]), q))
+        x[layout.ATT] = 0.0
+        out_b[i] = Tb @ x
+        out_s[i] = np.sqrt(np.diag(Tb @ P @ Tb.T))
+        out_q[i] = q
+    return ReferenceOutputs(out_b, out_s, out_q)

@@ -1,0 +1,314 @@
+"""A MAVLink connection that parses and packs with our dialect, per connection.
+
+``open_link`` lets ``pymavlink.mavutil.mavlink_connection`` open the transport (every connection
+string users know: ``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, a serial device with ``baud``,
+...) and then replaces the connection's ``mav`` with an instance of our generated dialect's
+``MAVLink`` class.  Nothing here calls ``mavutil.set_dialect``.  Two details of mavutil need care:
+
+* Importing mavutil reads ``MAVLINK_DIALECT``/``MAVLINK20`` and loads that dialect as its global
+  (a bogus value makes the import fail).  ``_import_mavutil`` imports it with both pinned, then
+  restores the environment, so the user's environment cannot affect us.  It happens on the first
+  ``open_link``, not when ``companion`` is imported.
+* On the first received byte 0xFD mavutil's ``auto_mavlink_version`` would switch its global
+  dialect to MAVLink 2 and replace ``mav`` with one of that dialect; we mark the connection as
+  already MAVLink 2 so it never does.
+
+Receiving bypasses mavutil's ``recv_msg``/``recv_match`` (and their per-message bookkeeping of
+vehicle state we do not use): bytes come from the transport's ``recv`` and go straight into our
+``mav.parse_char``.  Measured on ACCEL_ARRAY in batches of 100: ~110k msg/s against ~97k for a
+``recv_msg`` loop and ~87k for ``recv_match(blocking=False)`` (parsing only; pymavlink's decode
+dominates all three).
+
+Signing (MAVLink 2): with a key, every packet we send is signed and only correctly signed packets
+are accepted; pymavlink turns the others (unsigned, wrong key, replayed timestamp) into BAD_DATA,
+which ``recv_all`` drops and counts in ``Link.bad_packets``.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import socket
+import struct
+import sys
+import time
+from types import ModuleType, TracebackType
+from typing import Any
+
+from companion.errors import LinkError
+from companion.mavlink.dialect import companion as dialect
+from companion.mavlink.messages import MessageError
+from companion.mavlink.tlog import TlogWriter
+
+# MAVLink 2 signing timestamps count 10 µs units since 2015-01-01T00:00:00Z (mavlink.io signing).
+_SIGNING_EPOCH_UNIX_S = 1420070400
+_SIGNING_KEY_BYTES = 32
+# Bytes asked of a stream transport per read (UDP returns one datagram whatever is asked).
+_READ_SIZE = 4096
+# mavutil reads the two low timestamp bits of a tlog record as a link number; ours is link 0.
+_TLOG_LINK_BITS = 3
+_NETWORK_PREFIXES = ("udpin:", "udpout:", "udpbcast:", "udp:", "tcp:", "tcpin:", "uds:", "unix:",
+                     "mcast:", "ws:", "wss:", "wsserver:")
+# mavlink_connection() would open these as log files (or run executables), not as links.
+_LOG_SUFFIXES = (".tlog", ".bin", ".px4log", ".log", ".mavlink", ".raw", ".elf")
+
+
+def _import_mavutil() -> ModuleType:
+    """pymavlink.mavutil, imported (once) independently of MAVLINK_DIALECT and MAVLINK20."""
+    module: ModuleType | None = sys.modules.get("pymavlink.mavutil")
+    if module is not None:
+        return module
+    saved = {name: os.environ.get(name) for name in ("MAVLINK_DIALECT", "MAVLINK20")}
+    # mavutil's import-time global dialect only serves its own bookkeeping once we replace
+    # `mav`; pin a small one that always exists instead of whatever the environment names.
+    os.environ["MAVLINK_DIALECT"] = "common"
+    os.environ["MAVLINK20"] = "1"
+    try:
+        from pymavlink import mavutil
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+    imported: ModuleType = mavutil
+    return imported
+
+
+def _one_line(exc: BaseException) -> str:
+    text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    return " ".join(str(text).split())
+
+
+def _udp_address(url: str, input: bool) -> tuple[str, int, bool] | None:
+    """(host, port, is_server) of a UDP URL as mavutil reads it, or None for other transports."""
+    if url.startswith("udpin:"):
+        spec, server = url[len("udpin:"):], True
+    elif url.startswith(("udpout:", "udpbcast:")):
+        spec, server = url.split(":", 1)[1], False
+    elif url.startswith("udp:"):
+        spec, server = url[len("udp:"):], input
+    elif ":" in url and not url.startswith(_NETWORK_PREFIXES):
+        spec, server = url, input  # bare host:port is a UDP link in mavutil
+    else:
+        return None
+    host, sep, port = spec.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise LinkError(f"{url}: expected host:port")
+    if int(port) > 65535:
+        raise LinkError(f"{url}: port must be 0-65535")
+    return host, int(port), server
+
+
+def _check_url(url: str, input: bool) -> None:
+    if not url or url != url.strip():
+        raise LinkError(f"{url!r}: not a MAVLink connection string")
+    lower = url.lower()
+    if lower.startswith("csv:") or lower.endswith(_LOG_SUFFIXES) or os.path.isfile(url):
+        raise LinkError(f"{url}: is a file, not a link (replay logs with the replay command)")
+    address = _udp_address(url, input)
+    if address is None:
+        return
+    host, port, server = address
+    if not server:
+        # mavutil resolves the destination on the first send and drops send errors silently.
+        try:
+            socket.gethostbyname(host)
+        except OSError as exc:
+            raise LinkError(f"{url}: cannot resolve {host} ({_one_line(exc)})") from None
+        return
+    if port == 0:
+        return
+    # mavutil binds UDP servers with SO_REUSEADDR, with which Linux lets a second socket bind
+    # the same port and silently steal its packets.  A probe bind without it fails instead.
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        probe.bind((host, port))
+    except OSError as exc:
+        raise LinkError(f"{url}: cannot bind {host}:{port} ({_one_line(exc)})") from None
+    finally:
+        probe.close()
+
+
+def signing_timestamp_now() -> int:
+    """The MAVLink 2 signing timestamp of the current time (10 µs units since 2015-01-01)."""
+    return max(0, int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000))
+
+
+def _now_tlog_us() -> int:
+    return (time.time_ns() // 1000) & ~_TLOG_LINK_BITS
+
+
+class Link:
+    """One open MAVLink connection.  Not thread safe; use from one thread."""
+
+    def __init__(self, conn: Any, mav: Any, url: str, tlog: TlogWriter | None = None) -> None:
+        self._conn = conn
+        self._mav = mav
+        self._tlog = tlog
+        self._pending = False  # recv_all stopped at max_messages: parsed data may be waiting
+        self._closed = False
+        # mavutil's tcpin: never notices a client hanging up (see _drop_tcp_client).
+        self._tcp_server = type(conn).__name__ == "mavtcpin"
+        self.url = url
+        self.packets_received = 0
+        self.packets_sent = 0
+        self.bad_packets = 0  # BAD_DATA: corrupt bytes, and rejected signatures when signing
+
+    @property
+    def mav(self) -> Any:
+        """Our dialect's MAVLink instance (to build messages: ``messages.encode_*(link.mav, ...)``)."""
+        return self._mav
+
+    @property
+    def signing(self) -> bool:
+        return self._mav.signing.secret_key is not None
+
+    def recv_all(self, max_messages: int) -> list[Any]:
+        """Every message received so far, up to ``max_messages``; never blocks."""
+        if max_messages < 1:
+            raise ValueError(f"max_messages must be >= 1, got {max_messages}")
+        mav, conn, tlog = self._mav, self._conn, self._tlog
+        out: list[Any] = []
+        try:
+            while len(out) < max_messages:
+                # A packet may be left in the buffer by the last read (stream transports, or a
+                # datagram carrying several packets).  Skip the empty parse when there is
+                # none: it cost a fifth of the drain time for one-packet datagrams.
+                msg = mav.parse_char(b"") if mav.buf_len() else None
+                if msg is None:
+                    data = conn.recv(_READ_SIZE)
+                    if not data:
+                        if self._tcp_server and isinstance(data, bytes):
+                            self._drop_tcp_client()
+                        break
+                    msg = mav.parse_char(data)
+                    if msg is None:
+                        continue
+                if msg.get_type() == "BAD_DATA":
+                    self.bad_packets += 1
+                    continue
+                out.append(msg)
+                if tlog is not None:
+                    tlog.write(_now_tlog_us(), msg.get_msgbuf())
+        except OSError as exc:
+            raise LinkError(f"{self.url}: receive failed ({_one_line(exc)})") from None
+        self.packets_received += len(out)
+        self._pending = len(out) >= max_messages
+        return out
+
+    def _drop_tcp_client(self) -> None:
+        """After a tcpin: client hung up, go back to accepting the next one.
+
+        mavtcpin.recv returns "" (str) when no data is waiting but b"" (bytes) at end of stream,
+        and then keeps its dead socket: select() would report it readable forever.  Do what its
+        own error path does: close it and listen again.
+        """
+        conn = self._conn
+        if conn.port is not None:
+            conn.port.close()
+            conn.port = None
+            conn.fd = conn.listen.fileno()
+
+    def send(self, msg: Any) -> None:
+        """Pack ``msg`` with our mav (MAVLink 2, signed if configured), send and log it."""
+        signing = self._mav.signing
+        if signing.sign_outgoing:
+            # pymavlink only adds 1 per packet; the spec wants the stamp to follow real time,
+            # or after a while a peer seeing our stream anew rejects it as > 1 min old.
+            signing.timestamp = max(signing.timestamp, signing_timestamp_now())
+        try:
+            self._mav.send(msg)
+        except struct.error as exc:
+            raise MessageError(f"cannot pack {msg.get_type()}: {exc}") from None
+        except OSError as exc:
+            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+        self.packets_sent += 1
+        if self._tlog is not None:
+            self._tlog.write(_now_tlog_us(), msg.get_msgbuf())
+
+    def fileno(self) -> int:
+        """The descriptor to select() on (it changes once a tcpin: client connects)."""
+        fd = self._conn.fd
+        if fd is None:
+            raise LinkError(f"{self.url}: this connection has no selectable descriptor")
+        return int(fd)
+
+    def wait_readable(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for something to read; False on timeout (then recv_all is empty)."""
+        if self._pending:
+            return True
+        fd = self._conn.fd
+        if fd is None:
+            # Not selectable (serial without a descriptor): poll at a short interval.
+            time.sleep(min(max(timeout_s, 0.0), 0.005))
+            return True
+        try:
+            ready, _, _ = select.select([fd], [], [], max(timeout_s, 0.0))
+        except (OSError, ValueError) as exc:
+            raise LinkError(f"{self.url}: select failed ({_one_line(exc)})") from None
+        return bool(ready)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._conn.close()
+        except OSError:
+            pass  # closing a dead port: nothing left to release
+        finally:
+            if self._tlog is not None:
+                self._tlog.close()
+
+    def __enter__(self) -> Link:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
+              tlog_path: str | None = None, input: bool = True) -> Link:
+    """Open a pymavlink connection string as a Link of our dialect; failures raise LinkError.
+
+    ``input`` only matters for ``udp:`` and bare ``host:port`` (True: listen, False: send to).
+    A ``tcp:`` client tries to connect once.
+    """
+    if not 1 <= system_id <= 255 or not 0 <= component_id <= 255:
+        raise LinkError(f"{url}: system_id must be 1..255 and component_id 0..255")
+    if signing_key is not None and len(signing_key) != _SIGNING_KEY_BYTES:
+        raise LinkError(f"{url}: signing key must be {_SIGNING_KEY_BYTES} bytes, got {len(signing_key)}")
+    _check_url(url, input)
+    mavutil = _import_mavutil()
+    try:
+        conn = mavutil.mavlink_connection(
+            url, baud=baud, source_system=system_id, source_component=component_id, input=input,
+            # Reopen a serial port / reconnect a TCP client that drops while running.
+            autoreconnect=True, retries=1)
+    except (OSError, ValueError, OverflowError, ImportError) as exc:
+        # OSError covers sockets, name resolution and serial.SerialException; ImportError an
+        # optional transport package (websockets) that is not installed.
+        raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
+
+    mav = dialect.MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True  # corrupt bytes become BAD_DATA instead of exceptions
+    conn.mav = mav
+    conn.first_byte = False
+    conn.WIRE_PROTOCOL_VERSION = dialect.WIRE_PROTOCOL_VERSION  # "2.0": always pack MAVLink 2
+    if signing_key is not None:
+        mav.signing.secret_key = bytes(signing_key)
+        mav.signing.link_id = 0
+        mav.signing.timestamp = signing_timestamp_now()
+        mav.signing.sign_outgoing = True
+        mav.signing.allow_unsigned_callback = None  # reject every unsigned packet
+
+    tlog = None
+    if tlog_path is not None:
+        try:
+            tlog = TlogWriter(tlog_path)
+        except LinkError:
+            conn.close()
+            raise
+    return Link(conn, mav, url, tlog)

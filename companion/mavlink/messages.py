@@ -1,0 +1,403 @@
+"""The MAVLink boundary: pymavlink message objects ↔ frozen SI dataclasses.
+
+This is the only module that reads or builds pymavlink message objects, and the only place where
+MAVLink units (mG, mrad/s, ms, µs, Euler angles) are converted to and from SI.  Every vector is in
+the body frame FRD and every quaternion is ``q_nb`` scalar first (see ``companion``).
+
+Decoding: ``decode(msg)`` returns an ``ImuSample``, ``AccelArrayBatch``, ``AttitudeSample`` or
+``DriftEstimate``, or None for messages the companion does not use (and BAD_DATA).  A message of
+a known type with impossible content raises ``MessageError``.
+
+Encoding: ``encode_*(mav, ...)`` return the message object; send it with ``Link.send``.  ``mav``
+is any ``MAVLink`` instance of our generated dialect (``Link.mav`` or ``dialect.MAVLink(None)``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from companion.errors import CompanionError
+from companion.mavlink.dialect import companion as dialect
+
+Vector3 = tuple[float, float, float]
+Quaternion = tuple[float, float, float, float]
+
+# 1 mG (milli standard gravity) in m/s², as used by RAW_IMU (ArduPilot) and SCALED_IMU*.
+MG_TO_M_S2 = 0.001 * 9.80665
+# 1 mrad/s in rad/s.
+MRAD_S_TO_RAD_S = 0.001
+
+ACCEL_ARRAY_MAX_CHANNELS = 12
+ACCEL_ARRAY_CAPACITY = 60  # length of ACCEL_ARRAY.accel
+
+METHOD_CODES = {"ekf": dialect.COMPANION_METHOD_EKF, "paper": dialect.COMPANION_METHOD_PAPER,
+                "off": dialect.COMPANION_METHOD_OFF}
+HEALTH_CODES = {"ok": dialect.COMPANION_HEALTH_OK, "aligning": dialect.COMPANION_HEALTH_ALIGNING,
+                "degraded": dialect.COMPANION_HEALTH_DEGRADED, "failed": dialect.COMPANION_HEALTH_FAILED}
+# HEARTBEAT.system_status for each COMPANION_HEALTH value.
+HEALTH_TO_MAV_STATE = {
+    dialect.COMPANION_HEALTH_OK: dialect.MAV_STATE_ACTIVE,
+    dialect.COMPANION_HEALTH_ALIGNING: dialect.MAV_STATE_CALIBRATING,
+    dialect.COMPANION_HEALTH_DEGRADED: dialect.MAV_STATE_CRITICAL,
+    dialect.COMPANION_HEALTH_FAILED: dialect.MAV_STATE_EMERGENCY,
+}
+
+_HIGHRES_GYRO_ACCEL_UPDATED = (
+    dialect.HIGHRES_IMU_UPDATED_XACC | dialect.HIGHRES_IMU_UPDATED_YACC
+    | dialect.HIGHRES_IMU_UPDATED_ZACC | dialect.HIGHRES_IMU_UPDATED_XGYRO
+    | dialect.HIGHRES_IMU_UPDATED_YGYRO | dialect.HIGHRES_IMU_UPDATED_ZGYRO)
+# SCALED_IMU2/3 carry the instance in their name; the others in an `id` extension field.
+_SCALED_IMU_INSTANCE = {"SCALED_IMU2": 1, "SCALED_IMU3": 2}
+_UINT32_WRAP = 2**32
+
+
+class MessageError(CompanionError):
+    """A MAVLink message is malformed or a value cannot be encoded."""
+
+
+# --------------------------------------------------------------------------------------------
+# Decoded samples (SI units)
+
+
+@dataclass(frozen=True, slots=True)
+class ImuSample:
+    """One 3-axis gyro + accelerometer sample of a standard IMU message."""
+
+    t_us: int  # sender's sensor time
+    system_id: int
+    component_id: int
+    imu_id: int  # instance: HIGHRES_IMU/RAW_IMU `id`, SCALED_IMU2 → 1, SCALED_IMU3 → 2
+    omega_b_rad_s: Vector3
+    accel_b_m_s2: Vector3  # specific force
+    message: str = "HIGHRES_IMU"  # source message type, for matching the configured input
+
+
+@dataclass(frozen=True, slots=True)
+class AccelArrayBatch:
+    """One ACCEL_ARRAY: ``samples_m_s2[s][c]`` is channel c at ``t_us + s*sample_interval_us``."""
+
+    t_us: int
+    sample_interval_us: int
+    system_id: int
+    component_id: int
+    samples_m_s2: tuple[tuple[float, ...], ...]  # shape (count, channels)
+
+    @property
+    def count(self) -> int:
+        return len(self.samples_m_s2)
+
+    @property
+    def channels(self) -> int:
+        return len(self.samples_m_s2[0])
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeSample:
+    t_us: int
+    q_nb: Quaternion  # unit, scalar first
+    system_id: int = 0
+    component_id: int = 0
+
+
+@dataclass(frozen=True, slots=True)
+class DriftEstimate:
+    """A GYRO_DRIFT_ESTIMATE (what the companion publishes), decoded."""
+
+    t_us: int
+    system_id: int
+    component_id: int
+    gyro_bias_rad_s: Vector3
+    gyro_bias_std_rad_s: Vector3
+    accel_bias_m_s2: Vector3
+    nis: float
+    method: int  # COMPANION_METHOD
+    health: int  # COMPANION_HEALTH
+
+
+Decoded = ImuSample | AccelArrayBatch | AttitudeSample | DriftEstimate
+
+
+# --------------------------------------------------------------------------------------------
+# Attitude conversions (ZYX Euler = yaw, pitch, roll applied in that order, NED → body)
+
+
+def euler_to_q_nb(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Quaternion:
+    """q_nb = q_z(yaw) ⊗ q_y(pitch) ⊗ q_x(roll), scalar first."""
+    cr, sr = math.cos(roll_rad / 2), math.sin(roll_rad / 2)
+    cp, sp = math.cos(pitch_rad / 2), math.sin(pitch_rad / 2)
+    cy, sy = math.cos(yaw_rad / 2), math.sin(yaw_rad / 2)
+    return (cr * cp * cy + sr * sp * sy,
+            sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy)
+
+
+def q_nb_to_euler(q_nb: Sequence[float]) -> Vector3:
+    """(roll, pitch, yaw) in rad of a unit q_nb; pitch in [-π/2, π/2], roll and yaw in [-π, π]."""
+    w, x, y, z = q_nb
+    # Clamp: rounding can push |sin(pitch)| a hair above 1 at ±90°.
+    sin_pitch = max(-1.0, min(1.0, 2 * (w * y - z * x)))
+    if abs(sin_pitch) > 1 - 1e-10:
+        # Gimbal lock: only yaw ∓ roll is defined (both atan2 below would read 0/0); put it
+        # all in yaw.  At +90° yaw - roll = -2·atan2(x, w), at -90° yaw + roll = 2·atan2(x, w).
+        yaw = math.remainder(-math.copysign(2.0, sin_pitch) * math.atan2(x, w), 2 * math.pi)
+        return (0.0, math.copysign(math.pi / 2, sin_pitch), yaw)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(sin_pitch)
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return (roll, pitch, yaw)
+
+
+def _unit_quaternion(q: Sequence[float], what: str) -> Quaternion:
+    if len(q) != 4:
+        raise MessageError(f"{what}: quaternion must have 4 elements, got {len(q)}")
+    norm = math.sqrt(sum(float(c) * float(c) for c in q))
+    if not math.isfinite(norm) or norm < 1e-6:
+        raise MessageError(f"{what}: invalid quaternion {tuple(q)}")
+    w, x, y, z = (float(c) / norm for c in q)
+    return (w, x, y, z)
+
+
+def _vector3(v: Sequence[float], what: str) -> Vector3:
+    if len(v) != 3:
+        raise MessageError(f"{what}: must have 3 elements, got {len(v)}")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _time_usec(t_us: int) -> int:
+    t = int(t_us)
+    if not 0 <= t < 2**64:
+        raise MessageError(f"time must be a uint64 of µs, got {t_us}")
+    return t
+
+
+def _time_boot_ms(t_us: int) -> int:
+    # time_boot_ms is uint32 ms and wraps after 49.7 days by definition.
+    return (_time_usec(t_us) // 1000) % _UINT32_WRAP
+
+
+# --------------------------------------------------------------------------------------------
+# Decoding
+
+
+def _has_field(msg: Any, name: str) -> bool:
+    # Not getattr(): the message class has an `id` class attribute (the message id) that a
+    # missing `id` extension field would silently fall back to.
+    return name in msg.get_fieldnames()
+
+
+def _imu(msg: Any, t_us: int, imu_id: int, gyro_scale: float, accel_scale: float) -> ImuSample:
+    return ImuSample(
+        t_us=t_us, system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(), imu_id=imu_id,
+        omega_b_rad_s=(msg.xgyro * gyro_scale, msg.ygyro * gyro_scale, msg.zgyro * gyro_scale),
+        accel_b_m_s2=(msg.xacc * accel_scale, msg.yacc * accel_scale, msg.zacc * accel_scale),
+        message=msg.get_type())
+
+
+def _decode_highres_imu(msg: Any) -> ImuSample:
+    imu_id = int(msg.id) if _has_field(msg, "id") else 0
+    return _imu(msg, int(msg.time_usec), imu_id, 1.0, 1.0)
+
+
+def _decode_raw_imu(msg: Any) -> ImuSample:
+    imu_id = int(msg.id) if _has_field(msg, "id") else 0
+    return _imu(msg, int(msg.time_usec), imu_id, MRAD_S_TO_RAD_S, MG_TO_M_S2)
+
+
+def _decode_scaled_imu(msg: Any) -> ImuSample:
+    name = msg.get_type()
+    if name in _SCALED_IMU_INSTANCE:
+        imu_id = _SCALED_IMU_INSTANCE[name]
+    else:
+        imu_id = int(msg.id) if _has_field(msg, "id") else 0
+    return _imu(msg, int(msg.time_boot_ms) * 1000, imu_id, MRAD_S_TO_RAD_S, MG_TO_M_S2)
+
+
+def _decode_accel_array(msg: Any) -> AccelArrayBatch:
+    channels, count = int(msg.channels), int(msg.count)
+    where = f"ACCEL_ARRAY from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
+    if not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS:
+        raise MessageError(f"{where}: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}")
+    if count < 1:
+        raise MessageError(f"{where}: count must be >= 1, got {count}")
+    if channels * count > ACCEL_ARRAY_CAPACITY:
+        raise MessageError(
+            f"{where}: channels*count must be <= {ACCEL_ARRAY_CAPACITY}, got {channels}*{count}")
+    flat = msg.accel
+    samples = tuple(tuple(float(a) for a in flat[s * channels:(s + 1) * channels]) for s in range(count))
+    return AccelArrayBatch(t_us=int(msg.time_usec), sample_interval_us=int(msg.sample_interval_us),
+                           system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
+                           samples_m_s2=samples)
+
+
+def _decode_attitude(msg: Any) -> AttitudeSample:
+    q = euler_to_q_nb(msg.roll, msg.pitch, msg.yaw)
+    return AttitudeSample(int(msg.time_boot_ms) * 1000, _unit_quaternion(q, "ATTITUDE"),
+                          msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _decode_attitude_quaternion(msg: Any) -> AttitudeSample:
+    # q1..q4 is the vehicle attitude itself (w, x, y, z).  repr_offset_q is only a display
+    # rotation (e.g. tailsitters in forward flight) and must not be applied to it.
+    q = _unit_quaternion((msg.q1, msg.q2, msg.q3, msg.q4), "ATTITUDE_QUATERNION")
+    return AttitudeSample(int(msg.time_boot_ms) * 1000, q, msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _decode_drift_estimate(msg: Any) -> DriftEstimate:
+    return DriftEstimate(
+        t_us=int(msg.time_usec), system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
+        gyro_bias_rad_s=_vector3(msg.gyro_bias, "gyro_bias"),
+        gyro_bias_std_rad_s=_vector3(msg.gyro_bias_std, "gyro_bias_std"),
+        accel_bias_m_s2=_vector3(msg.accel_bias, "accel_bias"), nis=float(msg.nis),
+        method=int(msg.method), health=int(msg.health))
+
+
+_DECODERS: dict[str, Callable[[Any], Decoded]] = {
+    "HIGHRES_IMU": _decode_highres_imu,
+    "RAW_IMU": _decode_raw_imu,
+    "SCALED_IMU": _decode_scaled_imu,
+    "SCALED_IMU2": _decode_scaled_imu,
+    "SCALED_IMU3": _decode_scaled_imu,
+    "ACCEL_ARRAY": _decode_accel_array,
+    "ATTITUDE": _decode_attitude,
+    "ATTITUDE_QUATERNION": _decode_attitude_quaternion,
+    "GYRO_DRIFT_ESTIMATE": _decode_drift_estimate,
+}
+
+
+def decode(msg: Any) -> Decoded | None:
+    """The SI sample in a pymavlink message, or None for a type we do not use (BAD_DATA too)."""
+    decoder = _DECODERS.get(msg.get_type())
+    return None if decoder is None else decoder(msg)
+
+
+# --------------------------------------------------------------------------------------------
+# Encoding (each returns the message object; Link.send packs it)
+
+
+def encode_attitude_quaternion(mav: Any, t_us: int, q_nb: Sequence[float],
+                               omega_b_rad_s: Sequence[float]) -> Any:
+    w, x, y, z = _unit_quaternion(q_nb, "q_nb")
+    p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    # repr_offset_q all zero = "not supported": there is no display offset to report.
+    return mav.attitude_quaternion_encode(_time_boot_ms(t_us), w, x, y, z, p, q, r, (0.0, 0.0, 0.0, 0.0))
+
+
+def encode_attitude(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Any:
+    roll, pitch, yaw = q_nb_to_euler(_unit_quaternion(q_nb, "q_nb"))
+    p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    return mav.attitude_encode(_time_boot_ms(t_us), roll, pitch, yaw, p, q, r)
+
+
+def encode_highres_imu(mav: Any, t_us: int, omega_b_rad_s: Sequence[float], accel_b_m_s2: Sequence[float],
+                       imu_id: int) -> Any:
+    """HIGHRES_IMU with gyro and accel only: the other fields are NaN and flagged not updated."""
+    gx, gy, gz = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    ax, ay, az = _vector3(accel_b_m_s2, "accel_b_m_s2")
+    if not 0 <= imu_id <= 255:
+        raise MessageError(f"imu_id must be in 0..255, got {imu_id}")
+    nan = math.nan
+    return mav.highres_imu_encode(_time_usec(t_us), ax, ay, az, gx, gy, gz, nan, nan, nan, nan, nan, nan, nan,
+                                  _HIGHRES_GYRO_ACCEL_UPDATED, imu_id)
+
+
+def encode_drift_estimate(mav: Any, t_us: int, gyro_bias: Sequence[float], gyro_bias_std: Sequence[float],
+                          accel_bias: Sequence[float], nis: float, method: int, health: int) -> Any:
+    """GYRO_DRIFT_ESTIMATE: biases in rad/s (body FRD) and m/s²; method/health as in the enums."""
+    if method not in METHOD_CODES.values():
+        raise MessageError(f"method must be one of {sorted(METHOD_CODES.values())}, got {method}")
+    if health not in HEALTH_CODES.values():
+        raise MessageError(f"health must be one of {sorted(HEALTH_CODES.values())}, got {health}")
+    return mav.gyro_drift_estimate_encode(
+        _time_usec(t_us), _vector3(gyro_bias, "gyro_bias"), _vector3(gyro_bias_std, "gyro_bias_std"),
+        _vector3(accel_bias, "accel_bias"), float(nis), method, health)
+
+
+def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float],
+                    quality: int, reset_counter: int = 0) -> Any:
+    """ODOMETRY carrying attitude and body rates only: position, velocity and covariances unknown.
+
+    ``quality`` is the MAVLink percentage: -1 failed, 0 unknown, 1 worst .. 100 best.
+    """
+    if not -1 <= quality <= 100:
+        raise MessageError(f"quality must be in -1..100, got {quality}")
+    q = _unit_quaternion(q_nb, "q_nb")
+    p, qr, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    nan = math.nan
+    # NaN in the first covariance element means "unknown"; the rest are NaN too for clarity.
+    unknown_cov = [nan] * 21
+    return mav.odometry_encode(_time_usec(t_us), dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_FRAME_BODY_FRD,
+                               nan, nan, nan, q, nan, nan, nan, p, qr, r, unknown_cov, unknown_cov,
+                               reset_counter % 256, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN, quality)
+
+
+def encode_heartbeat(mav: Any, state: int) -> Any:
+    """HEARTBEAT of an onboard controller; ``state`` is a COMPANION_HEALTH value."""
+    if state not in HEALTH_TO_MAV_STATE:
+        raise MessageError(f"state must be a COMPANION_HEALTH value {sorted(HEALTH_TO_MAV_STATE)}, "
+                           f"got {state}")
+    return mav.heartbeat_encode(dialect.MAV_TYPE_ONBOARD_CONTROLLER, dialect.MAV_AUTOPILOT_INVALID,
+                                0, 0, HEALTH_TO_MAV_STATE[state])
+
+
+def encode_statustext(mav: Any, severity: int, text: str) -> Any:
+    """STATUSTEXT; the text is cut to the field's 50 bytes (UTF-8, never mid-character)."""
+    if not 0 <= severity <= dialect.MAV_SEVERITY_DEBUG:
+        raise MessageError(f"severity must be a MAV_SEVERITY (0..7), got {severity}")
+    data = text.encode("utf-8")[:50].decode("utf-8", errors="ignore").encode("utf-8")
+    return mav.statustext_encode(severity, data)
+
+
+def encode_sys_status(mav: Any, *, gyro_ok: bool, accel_ok: bool, estimate_ok: bool, load_fraction: float,
+                      drop_rate_fraction: float = 0.0, errors_comm: int = 0) -> Any:
+    """SYS_STATUS: gyro input, accelerometer array and our estimate (AHRS bit) as sensors.
+
+    ``load_fraction`` is the main loop's busy fraction (0..1), ``drop_rate_fraction`` the share
+    of packets lost on the link (0..1).  No battery is measured.
+    """
+    sensors = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+               | dialect.MAV_SYS_STATUS_AHRS)
+    health = ((dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO if gyro_ok else 0)
+              | (dialect.MAV_SYS_STATUS_SENSOR_3D_ACCEL if accel_ok else 0)
+              | (dialect.MAV_SYS_STATUS_AHRS if estimate_ok else 0))
+    load_dpercent = round(min(max(load_fraction, 0.0), 1.0) * 1000)  # field unit: 0.1 %
+    drop_cpercent = round(min(max(drop_rate_fraction, 0.0), 1.0) * 10000)  # field unit: 0.01 %
+    # voltage UINT16_MAX, current -1 and remaining -1 mean "not measured".
+    return mav.sys_status_encode(sensors, sensors, health, load_dpercent, 65535, -1, -1, drop_cpercent,
+                                 min(max(errors_comm, 0), 65535), 0, 0, 0, 0)
+
+
+def encode_param_value(mav: Any, name: str, value: float, index: int, count: int) -> Any:
+    """PARAM_VALUE of a REAL32 parameter (name: at most 16 ASCII characters)."""
+    try:
+        param_id = name.encode("ascii")
+    except UnicodeEncodeError:
+        raise MessageError(f"parameter name must be ASCII, got {name!r}") from None
+    if not 1 <= len(param_id) <= 16:
+        raise MessageError(f"parameter name must have 1..16 characters, got {name!r}")
+    return mav.param_value_encode(param_id, float(value), dialect.MAV_PARAM_TYPE_REAL32, count, index)
+
+
+def encode_accel_array(mav: Any, t_us: int, interval_us: int, samples: Sequence[Sequence[float]]) -> Any:
+    """ACCEL_ARRAY from ``samples[s][c]`` (shape (count, channels)), laid out sample-major."""
+    count = len(samples)
+    if count < 1:
+        raise MessageError("ACCEL_ARRAY: need at least one sample")
+    channels = len(samples[0])
+    if not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS:
+        raise MessageError(f"ACCEL_ARRAY: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}")
+    if channels * count > ACCEL_ARRAY_CAPACITY:
+        raise MessageError(
+            f"ACCEL_ARRAY: channels*count must be <= {ACCEL_ARRAY_CAPACITY}, got {channels}*{count}")
+    if not 0 <= interval_us <= 65535:
+        raise MessageError(f"ACCEL_ARRAY: sample interval must fit uint16 µs, got {interval_us}")
+    flat: list[float] = []
+    for s, row in enumerate(samples):
+        if len(row) != channels:
+            raise MessageError(f"ACCEL_ARRAY: sample {s} has {len(row)} channels, expected {channels}")
+        flat.extend(float(a) for a in row)
+    flat.extend([0.0] * (ACCEL_ARRAY_CAPACITY - len(flat)))
+    return mav.accel_array_encode(_time_usec(t_us), int(interval_us), channels, count, flat)

@@ -1,0 +1,94 @@
+"""Scenario files (config/scenarios/*.yaml): what the simulator plays and the sensors' truth.
+
+    profile: paper            # paper | level | static | aggressive
+    duration_s: 600
+    sample_rate_hz: 5000
+    start: flight             # flight (attitude from the flight controller, no rest) | rest
+    rest_s: 0                 # seconds at rest before the profile starts (start: rest needs > align_s)
+    config: null              # filter config for this scenario, relative to this file
+    truth:                    # what the sensors really are (default: what the config says)
+      array: {accelerometers: [...]}
+      sensors: {gyro: {...}, accel: {...}}
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from companion.config import (
+    ArrayConfig,
+    SensorsConfig,
+    _mapping,
+    _number,
+    _unknown_keys,
+    parse_array,
+    parse_sensors,
+    read_yaml,
+)
+from companion.errors import ConfigError
+from companion.sim.truth import PROFILES
+
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    name: str
+    profile: str
+    duration_s: float
+    sample_rate_hz: float
+    start: str
+    rest_s: float
+    config_path: Path | None
+    truth_array: ArrayConfig | None
+    truth_sensors: SensorsConfig | None
+
+
+def scenario_path(name_or_path: str) -> Path:
+    p = Path(name_or_path)
+    if p.suffix in (".yaml", ".yml") or p.exists():
+        return p
+    return SCENARIO_DIR / f"{name_or_path}.yaml"
+
+
+def available_scenarios() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.yaml"))
+
+
+def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
+    top = _mapping(raw, "scenario")
+    _unknown_keys(top, "scenario", {"profile", "duration_s", "sample_rate_hz", "start", "rest_s", "config",
+                                    "truth", "description"})
+    profile = top.get("profile", "paper")
+    if profile not in PROFILES:
+        raise ConfigError(f"profile: must be one of {', '.join(PROFILES)}, got {profile!r}")
+    duration = _number(top.get("duration_s", 600.0), "duration_s", minimum=0.0, strict=True)
+    rate = _number(top.get("sample_rate_hz", 5000.0), "sample_rate_hz", minimum=0.0, strict=True)
+    start = top.get("start", "flight")
+    if start not in ("flight", "rest"):
+        raise ConfigError(f"start: must be flight or rest, got {start!r}")
+    rest = _number(top.get("rest_s", 0.0), "rest_s", minimum=0.0)
+    if start == "rest" and rest <= 0:
+        raise ConfigError("rest_s: start: rest needs a rest period > 0")
+    if rest >= duration:
+        raise ConfigError(f"rest_s: must be shorter than duration_s ({duration:g})")
+    cfg = top.get("config")
+    config_path = None if cfg is None else (base_dir / str(cfg)).resolve()
+    truth = _mapping(top.get("truth"), "truth")
+    _unknown_keys(truth, "truth", {"array", "sensors"})
+    array = parse_array(truth["array"], "truth.array") if "array" in truth else None
+    sensors = parse_sensors(truth["sensors"], "truth.sensors") if "sensors" in truth else None
+    return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors)
+
+
+def load_scenario(name_or_path: str) -> Scenario:
+    path = scenario_path(name_or_path)
+    if not path.exists():
+        raise ConfigError(f"scenario {name_or_path!r}: no such file {path} "
+                          f"(available: {', '.join(available_scenarios())})")
+    try:
+        return parse_scenario(read_yaml(path), path.stem, path.parent)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
