@@ -122,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--config", help="filter config (default: the scenario's, else config/default.yaml)")
     r.add_argument("--method", choices=("ekf", "paper", "off"), help="override filter.method")
     r.add_argument("--seed", type=int, default=1, help="simulation seed (scenario only)")
+    r.add_argument("--duration", type=float, help="shorten the scenario to this many seconds")
     r.add_argument("--output", help="write the estimate at each filter update to this .npz")
     r.add_argument("--rest", action="store_true",
                    help="input starts at rest: seed the bias from the mean gyro over filter.align_s")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -11,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config, default_config_path, load_config
-from companion.errors import InputDataError
+from companion.errors import ConfigError, InputDataError
 from companion.npzstream import NpzStream
 from companion.replay import write_estimate
 from companion.pipeline import (
@@ -44,6 +45,10 @@ def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, 
     from companion.sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
+    if args.duration is not None:
+        if not args.duration > scenario.rest_s:
+            raise ConfigError(f"--duration: must be longer than the scenario's rest ({scenario.rest_s:g} s)")
+        scenario = dataclasses.replace(scenario, duration_s=float(args.duration))
     cfg = scenario_config(scenario, args.config, args.method)
     summary, run, win = replay_scenario(scenario, cfg, args.seed, progress)
     if args.output:

@@ -54,15 +54,17 @@ def make_params(pairs: tuple[RadialPair, RadialPair, RadialPair], axes_b: Array,
     """Parameters of the seed's filter; its accelerometer state is a rate error in rad/s.
 
     The accelerometer errors reach ω_acc through ω_k = √(ω_k²): δω ≈ δ(ω²) / (2ω).  The seed gives no
-    noise figures, so they are evaluated at `nominal_rate_rad_s`.  Its single Gauss–Markov ∇_r must
-    stand for the turn-on bias too, so its σ combines both (the weakness DESIGN §4 names).
+    noise figures, so they are evaluated at `nominal_rate_rad_s`.  Its ∇_r is the accelerometers'
+    first-order Markov drift (seed eq. 11) and nothing else: the turn-on bias is not in its model
+    (the weakness DESIGN §4 names), so `accel_bias_sigma` does not enter.
     """
     axes = np.asarray(axes_b, dtype=float)
     signs = np.array([np.sign(axes[p.plus, p.axis]) for p in pairs])
     accel_var = accel_density**2 * sample_rate_hz
     rate_var = rate_square_variance(pairs, accel_var) / (2.0 * nominal_rate_rad_s) ** 2
     R = np.diag(rate_var + gyro_density**2 * sample_rate_hz)
-    bias_var_sq = rate_square_variance(pairs, accel_bias_sigma**2 + accel_markov_sigma**2)
+    del accel_bias_sigma  # not part of the seed's model, see above
+    bias_var_sq = rate_square_variance(pairs, accel_markov_sigma**2)
     rate_error_sigma = float(np.sqrt(bias_var_sq[0]) / (2.0 * nominal_rate_rad_s))
     F, G, q = paper_continuous(gyro_markov_sigma=gyro_markov_sigma, gyro_tau_s=gyro_tau_s,
                                rate_error_sigma=rate_error_sigma, accel_tau_s=accel_tau_s)

@@ -1,0 +1,103 @@
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from companion.config import Config, load_config
+from companion.estimator import ekf, reference
+from companion.estimator.derivative import centred_slope, slope_variance_factor
+from companion.estimator.stream import DriftFilter
+from companion.pipeline import build_filter, filter_settings
+from companion.sim.sensors import simulate
+from companion.sim.truth import make_truth
+from tests.conftest import ROOT
+
+
+def short_run(cfg: Config, fs: float, seconds: float, seed: int) -> tuple[DriftFilter, np.ndarray, np.ndarray,
+                                                                            np.ndarray]:
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=fs))
+    rng = np.random.default_rng(seed)
+    truth = make_truth("paper", seconds, fs, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    return build_filter(cfg, truth.q_nb[0]), meas.gyro_rad_s, meas.accel_m_s2, truth.q_nb
+
+
+@pytest.mark.parametrize("layout", ["default.yaml", "layouts/misaligned.yaml"])
+def test_batched_update_agrees_with_per_sample_ekf(layout: str) -> None:
+    """Same data, same model: window-batched information vs one Joseph update per sample."""
+    cfg = load_config(ROOT / "config" / layout)
+    fs = 1000.0
+    flt, gyro, accel, _ = short_run(cfg, fs, 12.0, seed=3)
+    state0 = flt.ekf_state
+    win = flt.push(gyro, accel)
+    s = filter_settings(dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=fs)))
+    K = flt.K
+    n = flt.samples_filtered
+    wdot = None
+    if K:
+        padded = np.vstack((np.repeat(gyro[:1], K, axis=0), gyro[:n + K]))
+        wdot = centred_slope(padded, K, 1 / fs)
+    ref = reference.run_per_sample(
+        flt.model, state0, gyro[:n], accel[:n], wdot, sample_rate_hz=fs, gyro_density=s.gyro_density,
+        gyro_markov_sigma=s.gyro_markov_sigma, gyro_tau_s=s.gyro_tau_s, accel_density=s.accel_density,
+        accel_markov_sigma=s.accel_markov_sigma, accel_tau_s=s.accel_tau_s,
+        omega_dot_var=s.gyro_density**2 * fs * slope_variance_factor(K, 1 / fs) if K else 0.0)
+    idx = win.end_sample - 1
+    z = (win.gyro_bias_rad_s - ref.gyro_bias_rad_s[idx]) / ref.gyro_bias_std_rad_s[idx]
+    assert np.max(np.abs(z)) < 0.1
+    np.testing.assert_allclose(win.gyro_bias_std_rad_s, ref.gyro_bias_std_rad_s[idx], rtol=0.01)
+    # the bias really was learned (not a vacuous agreement)
+    assert np.all(win.gyro_bias_std_rad_s[-1] < 0.2 * s.gyro_bias_sigma)
+
+
+def test_accumulate_equals_per_sample_sums(default_cfg: Config) -> None:
+    flt, gyro, accel, _ = short_run(default_cfg, 1000.0, 0.2, seed=5)
+    p = flt.ekf_params
+    M, k = p.samples_per_window, p.model.rows
+    z0 = np.r_[0.01, -0.02, 0.005, 0.03, -0.01, 0.02]
+    y = accel @ p.model.P.T
+    nw = gyro.shape[0] // M
+    info = ekf.accumulate(p, z0, gyro[:nw * M], y[:nw * M], None)
+    for w in (0, nw - 1):
+        sl = slice(w * M, (w + 1) * M)
+        om = gyro[sl] - z0[:3]
+        J = p.model.jacobian(om)
+        r = y[sl] - p.model.predict(om) + p.noise_square_mean - z0[3:]
+        R = p.accel_var * np.eye(k) + p.gyro_var * np.mean(J @ J.transpose(0, 2, 1), axis=0)
+        W = np.linalg.inv(R)
+        H = np.concatenate((-J, np.broadcast_to(np.eye(k), (M, k, k))), axis=2)
+        np.testing.assert_allclose(info.Lam[w], sum(h.T @ W @ h for h in H), rtol=1e-9)
+        np.testing.assert_allclose(info.eta[w], sum(h.T @ W @ ri for h, ri in zip(H, r, strict=True)),
+                                   rtol=1e-9, atol=1e-12)
+        assert info.q[w] == pytest.approx(sum(ri @ W @ ri for ri in r), rel=1e-9)
+
+
+def test_static_vehicle_does_not_invent_a_bias(default_cfg: Config) -> None:
+    """At rest J → 0: the array says almost nothing; the bias must stay within 3σ of truth."""
+    fs = 1000.0
+    cfg = dataclasses.replace(default_cfg, filter=dataclasses.replace(default_cfg.filter, sample_rate_hz=fs))
+    rng = np.random.default_rng(8)
+    truth = make_truth("static", 120.0, fs, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    flt = build_filter(cfg, truth.q_nb[0])
+    win = flt.push(meas.gyro_rad_s, meas.accel_m_s2)
+    true_b = meas.sensor_truth.gyro_bias_rad_s[win.end_sample - 1]
+    z = (win.gyro_bias_rad_s - true_b) / win.gyro_bias_std_rad_s
+    assert np.max(np.abs(z)) < 3.0
+    # and it knows it has learned little: σ stays near its prior
+    assert np.all(win.gyro_bias_std_rad_s[-1] > 0.3 * cfg.sensors.gyro.bias_sigma_rad_s)
+
+
+def test_pushing_in_pieces_equals_one_push(default_cfg: Config) -> None:
+    cfg = load_config(ROOT / "config" / "layouts" / "misaligned.yaml")
+    a, gyro, accel, q = short_run(cfg, 1000.0, 3.0, seed=2)
+    whole = a.push(gyro, accel)
+    b = DriftFilter(a.settings, a.model, None, q[0])
+    parts = [b.push(gyro[i:i + 37], accel[i:i + 37]) for i in range(0, gyro.shape[0], 37)]
+    bias = np.concatenate([p.gyro_bias_rad_s for p in parts])
+    # Chunks of different lengths linearise at different points; the estimates differ only
+    # far below their uncertainty.
+    assert bias.shape == whole.gyro_bias_rad_s.shape
+    assert np.max(np.abs(bias - whole.gyro_bias_rad_s) / whole.gyro_bias_std_rad_s) < 0.05

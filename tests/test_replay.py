@@ -1,0 +1,82 @@
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.npzstream import NpzStream
+from companion.sim.sensors import simulate
+from companion.sim.truth import make_truth
+from tests.conftest import ROOT
+
+
+def companion(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, cwd=ROOT)
+
+
+def test_scenario_replay_json() -> None:
+    out = companion("replay", "--scenario", "paper", "--duration", "20", "--method", "ekf", "--seed", "1",
+                    "--json")
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    final = res["attitude_error_deg"]["final"]
+    assert set(final) == {"roll", "pitch", "yaw", "angle"}
+    assert len(res["bias_error_rad_s"]["final"]) == 3
+    for key in ("nees_mean", "nis_mean", "samples", "wall_s"):
+        assert key in res
+    assert res["samples"] == 20 * 5000
+    assert final["angle"] < 5.0  # 20 s of the paper profile; the 600 s figures are in the README
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, np.ndarray]:
+    from companion.config import load_config
+
+    cfg = load_config(ROOT / "config" / "default.yaml")
+    rng = np.random.default_rng(4)
+    truth = make_truth("paper", 15.0, 5000.0, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    path = tmp_path_factory.mktemp("rec") / "data.npz"
+    np.savez_compressed(path, t_s=truth.t_s, gyro_rad_s=meas.gyro_rad_s, accel_m_s2=meas.accel_m_s2,
+                        q0_nb=truth.q_nb[0])
+    return path, meas.sensor_truth.gyro_bias_rad_s[-1]
+
+
+def test_npz_replay_writes_estimate(recorded: tuple[Path, np.ndarray], tmp_path: Path) -> None:
+    path, true_bias = recorded
+    est = tmp_path / "est.npz"
+    out = companion("replay", "--input", str(path), "--config", "config/default.yaml", "--method", "ekf",
+                    "--output", str(est), "--json")
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["samples"] == 75_000
+    with np.load(est) as e:
+        n = e["t_s"].shape[0]
+        assert e["q_nb"].shape == (n, 4) and e["rate_rad_s"].shape == (n, 3) and e["bias_rad_s"].shape == (n, 3)
+        np.testing.assert_allclose(np.linalg.norm(e["q_nb"], axis=1), 1.0, atol=1e-12)
+        assert np.all(np.diff(e["t_s"]) > 0)
+        err = np.abs(e["bias_rad_s"][-1] - true_bias)
+        assert np.all(err < 3 * e["bias_std_rad_s"][-1])
+
+
+def test_bad_inputs_exit_2_with_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, t_s=np.arange(10) / 5000, gyro_rad_s=np.zeros((10, 3)), accel_m_s2=np.zeros((10, 5)))
+    for args in (["--input", str(bad)], ["--input", str(tmp_path / "missing.npz")],
+                 ["--scenario", "no_such_scenario"]):
+        out = companion("replay", *args, "--json")
+        assert out.returncode == 2, (args, out.stderr)
+        assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr, out.stderr
+    assert "accel_m_s2 must have shape (10, 6)" in companion("replay", "--input", str(bad)).stderr
+
+
+def test_npz_stream_chunks_equal_whole(recorded: tuple[Path, np.ndarray]) -> None:
+    path, _ = recorded
+    with NpzStream(path) as s, np.load(path) as whole:
+        parts = np.concatenate(list(s.chunks("accel_m_s2", 7777)))
+        np.testing.assert_array_equal(parts, whole["accel_m_s2"])
