@@ -87,7 +87,7 @@ class FilterConfig:
     method: str = "ekf"
     sample_rate_hz: float = 5000.0
     # Length of one batched update (DESIGN §4): the filter linearises once per window.
-    window_s: float = 0.02
+    window_s: float = 0.05
     # Half width of the centred least-squares derivative of the gyro used for ω̇ (zero phase).
     derivative_half_window_s: float = 0.025
     # Windows whose NIS exceeds this chi-square quantile are rejected (outlier gate).

@@ -25,7 +25,7 @@ sensors:
 filter:
   method: ekf            # ekf | paper | off (raw gyro, no compensation)
   sample_rate_hz: 5000
-  window_s: 0.02
+  window_s: 0.05
   derivative_half_window_s: 0.025
   nis_gate_probability: 0.999999
   align_s: 2.0

@@ -6,7 +6,9 @@ the body frame FRD and every quaternion is ``q_nb`` scalar first (see ``companio
 
 Decoding: ``decode(msg)`` returns an ``ImuSample``, ``AccelArrayBatch``, ``AttitudeSample`` or
 ``DriftEstimate``, or None for messages the companion does not use (and BAD_DATA).  A message of
-a known type with impossible content raises ``MessageError``.
+a known type with impossible content raises ``MessageError``.  ``decode_control(msg)`` does the
+same for the link-management messages (HEARTBEAT, SYS_STATUS, STATUSTEXT and the PARAM protocol),
+which are not sensor inputs; ``message_name``/``message_source`` give any message's type and sender.
 
 Encoding: ``encode_*(mav, ...)`` return the message object; send it with ``Link.send``.  ``mav``
 is any ``MAVLink`` instance of our generated dialect (``Link.mav`` or ``dialect.MAVLink(None)``).
@@ -118,6 +120,76 @@ class DriftEstimate:
 
 
 Decoded = ImuSample | AccelArrayBatch | AttitudeSample | DriftEstimate
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    system_id: int
+    component_id: int
+    mav_type: int
+    autopilot: int
+    system_status: int  # MAV_STATE
+
+
+@dataclass(frozen=True, slots=True)
+class SysStatus:
+    system_id: int
+    component_id: int
+    load_fraction: float  # 0..1
+    drop_rate_fraction: float  # 0..1
+    errors_comm: int
+    errors_count: tuple[int, int, int, int]  # errors_count1..4 (autopilot specific)
+    sensors_health: int  # MAV_SYS_STATUS_SENSOR bitmask
+
+
+@dataclass(frozen=True, slots=True)
+class StatusText:
+    system_id: int
+    component_id: int
+    severity: int  # MAV_SEVERITY
+    text: str
+
+
+@dataclass(frozen=True, slots=True)
+class ParamValue:
+    system_id: int
+    component_id: int
+    name: str
+    value: float
+    index: int
+    count: int
+
+
+@dataclass(frozen=True, slots=True)
+class ParamRequestList:
+    system_id: int  # sender
+    component_id: int
+    target_system: int
+    target_component: int
+
+
+@dataclass(frozen=True, slots=True)
+class ParamRequestRead:
+    system_id: int
+    component_id: int
+    target_system: int
+    target_component: int
+    name: str  # used when index is -1
+    index: int
+
+
+@dataclass(frozen=True, slots=True)
+class ParamSet:
+    system_id: int
+    component_id: int
+    target_system: int
+    target_component: int
+    name: str
+    value: float  # the REAL32 value as sent
+    param_type: int  # MAV_PARAM_TYPE the sender claims
+
+
+Control = Heartbeat | SysStatus | StatusText | ParamValue | ParamRequestList | ParamRequestRead | ParamSet
 
 
 # --------------------------------------------------------------------------------------------
@@ -274,6 +346,80 @@ def decode(msg: Any) -> Decoded | None:
     return None if decoder is None else decoder(msg)
 
 
+def message_name(msg: Any) -> str:
+    """The message type name (``"HEARTBEAT"``, ``"ACCEL_ARRAY"``, ``"BAD_DATA"``, ...)."""
+    name: str = msg.get_type()
+    return name
+
+
+def message_source(msg: Any) -> tuple[int, int]:
+    """(system id, component id) of the sender."""
+    return int(msg.get_srcSystem()), int(msg.get_srcComponent())
+
+
+def _text(value: Any) -> str:
+    # pymavlink gives char[] fields as str with the NUL padding stripped (bytes on some paths).
+    if isinstance(value, bytes | bytearray):
+        return bytes(value).split(b"\0", 1)[0].decode("utf-8", errors="replace")
+    return str(value).split("\0", 1)[0]
+
+
+def _decode_heartbeat(msg: Any) -> Heartbeat:
+    return Heartbeat(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.type), int(msg.autopilot),
+                     int(msg.system_status))
+
+
+def _decode_sys_status(msg: Any) -> SysStatus:
+    # load is in 0.1 %, drop_rate_comm in 0.01 %.
+    return SysStatus(msg.get_srcSystem(), msg.get_srcComponent(), msg.load / 1000.0,
+                     msg.drop_rate_comm / 10000.0, int(msg.errors_comm),
+                     (int(msg.errors_count1), int(msg.errors_count2), int(msg.errors_count3),
+                      int(msg.errors_count4)),
+                     int(msg.onboard_control_sensors_health))
+
+
+def _decode_statustext(msg: Any) -> StatusText:
+    return StatusText(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.severity), _text(msg.text))
+
+
+def _decode_param_value(msg: Any) -> ParamValue:
+    return ParamValue(msg.get_srcSystem(), msg.get_srcComponent(), _text(msg.param_id),
+                      float(msg.param_value), int(msg.param_index), int(msg.param_count))
+
+
+def _decode_param_request_list(msg: Any) -> ParamRequestList:
+    return ParamRequestList(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.target_system),
+                            int(msg.target_component))
+
+
+def _decode_param_request_read(msg: Any) -> ParamRequestRead:
+    return ParamRequestRead(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.target_system),
+                            int(msg.target_component), _text(msg.param_id), int(msg.param_index))
+
+
+def _decode_param_set(msg: Any) -> ParamSet:
+    return ParamSet(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.target_system),
+                    int(msg.target_component), _text(msg.param_id), float(msg.param_value),
+                    int(msg.param_type))
+
+
+_CONTROL_DECODERS: dict[str, Callable[[Any], Control]] = {
+    "HEARTBEAT": _decode_heartbeat,
+    "SYS_STATUS": _decode_sys_status,
+    "STATUSTEXT": _decode_statustext,
+    "PARAM_VALUE": _decode_param_value,
+    "PARAM_REQUEST_LIST": _decode_param_request_list,
+    "PARAM_REQUEST_READ": _decode_param_request_read,
+    "PARAM_SET": _decode_param_set,
+}
+
+
+def decode_control(msg: Any) -> Control | None:
+    """The link-management content of a message (heartbeat, status, PARAM protocol), else None."""
+    decoder = _CONTROL_DECODERS.get(msg.get_type())
+    return None if decoder is None else decoder(msg)
+
+
 # --------------------------------------------------------------------------------------------
 # Encoding (each returns the message object; Link.send packs it)
 
@@ -352,12 +498,17 @@ def encode_statustext(mav: Any, severity: int, text: str) -> Any:
 
 
 def encode_sys_status(mav: Any, *, gyro_ok: bool, accel_ok: bool, estimate_ok: bool, load_fraction: float,
-                      drop_rate_fraction: float = 0.0, errors_comm: int = 0) -> Any:
+                      drop_rate_fraction: float = 0.0, errors_comm: int = 0,
+                      errors_count: Sequence[int] = (0, 0, 0, 0)) -> Any:
     """SYS_STATUS: gyro input, accelerometer array and our estimate (AHRS bit) as sensors.
 
     ``load_fraction`` is the main loop's busy fraction (0..1), ``drop_rate_fraction`` the share
-    of packets lost on the link (0..1).  No battery is measured.
+    of packets lost on the link (0..1), ``errors_count`` the four autopilot-specific counters
+    (each saturates at 65535).  No battery is measured.
     """
+    if len(errors_count) != 4:
+        raise MessageError(f"errors_count must have 4 elements, got {len(errors_count)}")
+    e1, e2, e3, e4 = (min(max(int(e), 0), 65535) for e in errors_count)
     sensors = (dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO | dialect.MAV_SYS_STATUS_SENSOR_3D_ACCEL
                | dialect.MAV_SYS_STATUS_AHRS)
     health = ((dialect.MAV_SYS_STATUS_SENSOR_3D_GYRO if gyro_ok else 0)
@@ -367,7 +518,7 @@ def encode_sys_status(mav: Any, *, gyro_ok: bool, accel_ok: bool, estimate_ok: b
     drop_cpercent = round(min(max(drop_rate_fraction, 0.0), 1.0) * 10000)  # field unit: 0.01 %
     # voltage UINT16_MAX, current -1 and remaining -1 mean "not measured".
     return mav.sys_status_encode(sensors, sensors, health, load_dpercent, 65535, -1, -1, drop_cpercent,
-                                 min(max(errors_comm, 0), 65535), 0, 0, 0, 0)
+                                 min(max(errors_comm, 0), 65535), e1, e2, e3, e4)
 
 
 def encode_param_value(mav: Any, name: str, value: float, index: int, count: int) -> Any:
@@ -379,6 +530,34 @@ def encode_param_value(mav: Any, name: str, value: float, index: int, count: int
     if not 1 <= len(param_id) <= 16:
         raise MessageError(f"parameter name must have 1..16 characters, got {name!r}")
     return mav.param_value_encode(param_id, float(value), dialect.MAV_PARAM_TYPE_REAL32, count, index)
+
+
+def _param_id(name: str) -> bytes:
+    try:
+        param_id = name.encode("ascii")
+    except UnicodeEncodeError:
+        raise MessageError(f"parameter name must be ASCII, got {name!r}") from None
+    if len(param_id) > 16:
+        raise MessageError(f"parameter name must have at most 16 characters, got {name!r}")
+    return param_id
+
+
+def encode_param_request_list(mav: Any, target_system: int, target_component: int) -> Any:
+    return mav.param_request_list_encode(target_system, target_component)
+
+
+def encode_param_request_read(mav: Any, target_system: int, target_component: int, name: str = "",
+                              index: int = -1) -> Any:
+    """Read one parameter by ``name`` (``index`` -1) or by ``index``."""
+    return mav.param_request_read_encode(target_system, target_component, _param_id(name), index)
+
+
+def encode_param_set(mav: Any, target_system: int, target_component: int, name: str, value: float) -> Any:
+    """PARAM_SET of a REAL32 parameter."""
+    if not name:
+        raise MessageError("parameter name must not be empty")
+    return mav.param_set_encode(target_system, target_component, _param_id(name), float(value),
+                                dialect.MAV_PARAM_TYPE_REAL32)
 
 
 def encode_accel_array(mav: Any, t_us: int, interval_us: int, samples: Sequence[Sequence[float]]) -> Any:
