@@ -5,14 +5,12 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config, default_config_path, load_config
-from companion.errors import InputDataError
 from companion.estimator.stream import Windows
 from companion.pipeline import (
     Alignment,
@@ -141,17 +139,3 @@ def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progre
     summary["wall_s"] = wall
     summary["simulate_wall_s"] = t_sim
     return summary, run, win
-
-
-def write_estimate(path: str | Path, t_s: Array, win: Windows, gyro_at_end: Array) -> None:
-    """Write the estimate at each filter update: t_s, q_nb, rate_rad_s (corrected), bias_rad_s."""
-    try:
-        _save(path, t_s, win, gyro_at_end)
-    except OSError as exc:
-        raise InputDataError(f"{path}: cannot write ({exc.strerror})") from None
-
-
-def _save(path: str | Path, t_s: Array, win: Windows, gyro_at_end: Array) -> None:
-    np.savez(path, t_s=t_s, q_nb=win.q_nb, rate_rad_s=gyro_at_end - win.gyro_bias_rad_s,
-             bias_rad_s=win.gyro_bias_rad_s, bias_std_rad_s=win.gyro_bias_std_rad_s, nis=win.nis,
-             accel_bias=win.accel_bias)

@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 from companion.config import Config, default_config_path, load_config
 from companion.errors import ConfigError, InputDataError
 from companion.npzstream import NpzStream
-from companion.replay import write_estimate
+from companion.estimate_io import write_estimate
 from companion.pipeline import (
     align_at_rest,
     array_specific_force,
@@ -112,8 +112,19 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         "final_gyro_bias_rad_s": [float(v) for v in win.gyro_bias_rad_s[-1]],
         "final_gyro_bias_std_rad_s": [float(v) for v in win.gyro_bias_std_rad_s[-1]],
         "nis_mean": float(np.mean(finite)) if finite.size else None,
-        "output": output, "wall_s": time.perf_counter() - t_start,
+        "output": output, "wall_s": time.perf_counter() - t_start, "peak_rss_mb": peak_rss_mb(),
     }
+
+
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory (VmHWM), MB; None where /proc is unavailable."""
+    try:
+        for line in open("/proc/self/status", encoding="ascii"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
 
 
 def _sample_chunks(npz: NpzStream, path: str, skip: int, progress: Progress | None,

@@ -62,3 +62,16 @@ def test_rotated_model_is_exact() -> None:
     Phi_x, Qd_x = discretise(F, G, q, T)
     np.testing.assert_allclose(Phi, Phi_x, atol=1e-14)
     np.testing.assert_allclose(Qd, Qd_x, atol=1e-20)
+
+
+def test_van_loan_matches_filterpy() -> None:
+    from filterpy.common import van_loan_discretization
+
+    from companion.estimator.kalman import discretise
+
+    layout = StateLayout(3)
+    F, G, q = ekf_continuous(layout, **NOISE)
+    Phi, Qd = discretise(F, G, q, 0.05)
+    Phi_f, Qd_f = van_loan_discretization(F, G * np.sqrt(q)[None, :], 0.05)
+    np.testing.assert_allclose(Phi, Phi_f, atol=1e-15)
+    np.testing.assert_allclose(Qd, 0.5 * (Qd_f + Qd_f.T), atol=1e-22)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.signal import oaconvolve
 
 Array = NDArray[np.float64]
 
@@ -29,6 +28,8 @@ def slope_variance_factor(half_width: int, dt_s: float) -> float:
 
 def centred_slope(x: Array, half_width: int, dt_s: float) -> Array:
     """Slope at samples K … n−K−1 of x (n, d): returns (n − 2K, d)."""
+    from scipy.signal import oaconvolve  # only layouts with an ω̇ leak need it
+
     kernel = slope_kernel(half_width, dt_s)
     # Convolution flips the kernel; correlate by flipping it back.
     return np.asarray(oaconvolve(np.asarray(x, dtype=float), kernel[::-1, None], mode="valid", axes=0),

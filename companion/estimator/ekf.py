@@ -25,7 +25,7 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import lapack
-from scipy.stats import chi2
+from scipy.special import gammaincinv
 
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
@@ -82,7 +82,8 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         Qd0=Qd0, accel_var=accel_density**2 * sample_rate_hz, gyro_var=gyro_var,
         omega_dot_var=omega_dot_var,
         noise_square_mean=np.asarray(trace_S * gyro_var, dtype=float),
-        nis_gate=float(chi2.ppf(nis_gate_probability, samples_per_window * model.rows)),
+        # χ² quantile: chi2.ppf(p, ν) = 2 · gammaincinv(ν/2, p) (scipy.stats costs 0.5 s to import)
+        nis_gate=float(2.0 * gammaincinv(0.5 * samples_per_window * model.rows, nis_gate_probability)),
         T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const)
 
 

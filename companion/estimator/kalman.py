@@ -1,7 +1,9 @@
 """Thin wrapper over filterpy's Kalman primitives, plus the batched information update.
 
 The rest of the estimator calls only these functions, so filterpy stays replaceable.  All are pure:
-``(x, P, …) -> (x, P, …)`` on numpy arrays.
+``(x, P, …) -> (x, P, …)`` on numpy arrays.  filterpy is imported on first use: it pulls in
+scipy.stats, about 0.45 s of start-up that the batched `ekf` replay (which needs only `discretise`
+and `correct_information`) does not pay.
 """
 
 from __future__ import annotations
@@ -9,10 +11,8 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from filterpy.common import van_loan_discretization
-from filterpy.kalman import predict as _fp_predict
-from filterpy.kalman import update as _fp_update
 from numpy.typing import NDArray
+from scipy.linalg import expm
 
 Array = NDArray[np.float64]
 
@@ -26,12 +26,16 @@ class Correction(NamedTuple):
 
 def predict(x: Array, P: Array, Phi: Array, Q: Array) -> tuple[Array, Array]:
     """x ← Φx, P ← ΦPΦᵀ + Q (filterpy)."""
+    from filterpy.kalman import predict as _fp_predict
+
     x_new, P_new = _fp_predict(x, P, F=Phi, Q=Q)
     return np.asarray(x_new, dtype=float), symmetrise(np.asarray(P_new, dtype=float))
 
 
 def correct(x: Array, P: Array, z: Array, H: Array, R: Array) -> Correction:
     """Linear update in Joseph form (filterpy); returns the innovation and its NIS."""
+    from filterpy.kalman import update as _fp_update
+
     x_new, P_new, innovation, _, S, _ = _fp_update(x, P, z, R, H, return_all=True)
     innovation = np.atleast_1d(np.asarray(innovation, dtype=float))
     nis = float(innovation @ np.linalg.solve(np.atleast_2d(S), innovation))
@@ -80,10 +84,19 @@ def symmetrise(P: Array) -> Array:
 
 
 def discretise(F: Array, G: Array, spectral_density: Array, dt: float) -> tuple[Array, Array]:
-    """Exact Φ = expm(F dt) and Q_d = ∫ Φ G Qc Gᵀ Φᵀ by Van Loan (filterpy).
+    """Exact Φ = expm(F dt) and Q_d = ∫₀^dt Φ(s) G Qc Gᵀ Φ(s)ᵀ ds by Van Loan's method.
 
-    ``spectral_density`` is the diagonal of Qc, one entry per column of G (units² · s).
+    ``spectral_density`` is the diagonal of Qc, one entry per column of G (units² · s).  The same
+    construction as filterpy's ``van_loan_discretization`` (a test checks they agree), written
+    here so the batched filter does not import filterpy at start-up.
     """
+    n = F.shape[0]
     L = G * np.sqrt(np.asarray(spectral_density, dtype=float))[None, :]
-    Phi, Qd = van_loan_discretization(F, L, dt)
+    A = np.zeros((2 * n, 2 * n))
+    A[:n, :n] = -F * dt
+    A[:n, n:] = L @ L.T * dt
+    A[n:, n:] = F.T * dt
+    B = expm(A)
+    Phi = B[n:, n:].T
+    Qd = Phi @ B[:n, n:]
     return np.asarray(Phi, dtype=float), symmetrise(np.asarray(Qd, dtype=float))

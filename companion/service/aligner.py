@@ -1,0 +1,283 @@
+"""Put the gyro and accelerometer streams on the filter's sample grid, by timestamp.
+
+The grid is the accelerometer sample times (the array runs at ``filter.sample_rate_hz``, e.g.
+5 kHz); the gyro (e.g. 1 kHz, its samples stamped at the centre of their averaging period) is
+linearly interpolated to each grid time.  A grid sample is complete, and leaves the aligner, once
+gyro samples bracket it (one at or before it, one at or after it), so the grid lags the newest
+gyro sample by at most one gyro period.
+
+Irregularities, all counted in ``AlignerCounters``:
+
+* a gap in the accelerometer times (lost ACCEL_ARRAY messages) of up to ``max_gap_us`` is
+  filled on the grid: the gyro is interpolated as usual and the accelerometer values are bridged
+  linearly; those samples are flagged ``filled`` (the caller decides whether the filter may use
+  them) and counted as dropped;
+* a longer gap, or accelerometer times off the grid (a board reset), is a discontinuity: the
+  next block starts with ``restart`` set and the caller must re-align;
+* samples arriving after their grid time was emitted are late (dropped); repeats of a time
+  already seen are duplicates (dropped); out-of-order batches still waiting for their gyro
+  bracket are simply sorted into place;
+* missing gyro samples (time steps above 1.5 gyro periods) are counted as gyro drops; the
+  interpolation bridges them.
+
+Everything is vectorised per call; the per-sample path has no Python loop (gaps and
+discontinuities are handled per gap, and they are rare).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+# A gyro step above this many nominal periods counts as missing samples.
+_GYRO_GAP_FACTOR = 1.5
+# Smoothing of the gyro period estimate (per chunk median), so jitter does not move it.
+_GYRO_PERIOD_SMOOTHING = 0.1
+# Without a gyro bracket, accelerometer samples are kept this long (µs) before being discarded.
+_MAX_PENDING_US = 2_000_000
+# Without accelerometer samples, gyro samples are kept this long (µs).
+_MAX_GYRO_HISTORY_US = 2_000_000
+
+
+class GridBlock(NamedTuple):
+    """Consecutive grid samples: uniform spacing, no discontinuity inside."""
+
+    t_us: IntArray  # (n,) sensor time of each sample
+    gyro_rad_s: Array  # (n, 3) gyro interpolated to t_us
+    accel_m_s2: Array  # (n, m)
+    filled: BoolArray  # (n,) True where the accelerometer value bridges a gap
+    restart: bool  # True: not continuous with the previous block (or the first block)
+
+
+@dataclass(slots=True)
+class AlignerCounters:
+    gyro_samples_in: int = 0
+    accel_samples_in: int = 0
+    grid_samples: int = 0  # emitted, filled ones included
+    accel_dropped: int = 0  # grid positions without an accelerometer sample (gaps)
+    gyro_dropped: int = 0  # gyro samples missing from the gyro time series
+    late: int = 0  # arrived after their grid time had been emitted
+    duplicates: int = 0  # a time stamp seen before
+    skipped: int = 0  # could not be bracketed by the gyro (start-up, no gyro, buffer overflow)
+    discontinuities: int = 0  # gaps too long to fill, or times off the grid
+
+    def as_dict(self) -> dict[str, int]:
+        return {f.name: int(getattr(self, f.name)) for f in fields(self)}
+
+
+def _strictly_increasing(t: IntArray) -> bool:
+    return t.shape[0] < 2 or bool(np.all(t[1:] > t[:-1]))
+
+
+def _sorted_unique(t: IntArray, values: Array) -> tuple[IntArray, Array, int]:
+    """Sort by time (stable) and keep the first of equal times; returns the number removed."""
+    if _strictly_increasing(t):
+        return t, values, 0
+    order = np.argsort(t, kind="stable")
+    t, values = t[order], values[order]
+    keep = np.ones(t.shape[0], dtype=bool)
+    keep[1:] = t[1:] != t[:-1]
+    removed = int(t.shape[0] - np.count_nonzero(keep))
+    return t[keep], values[keep], removed
+
+
+class StreamAligner:
+    """Gyro and accelerometer samples in (any chunking, any order), grid blocks out."""
+
+    def __init__(self, channels: int, interval_us: int, *, max_gap_us: int) -> None:
+        if interval_us < 1:
+            raise ValueError(f"interval_us must be >= 1, got {interval_us}")
+        self.channels = channels
+        self.interval_us = int(interval_us)
+        self.max_gap_us = int(max_gap_us)
+        self.counters = AlignerCounters()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget all buffered samples and the grid phase (the next block is a restart)."""
+        self._g_t = np.empty(0, dtype=np.int64)
+        self._g_w = np.empty((0, 3))
+        self._g_period_us: float | None = None
+        self._p_t = np.empty(0, dtype=np.int64)
+        self._p_a = np.empty((0, self.channels))
+        self._last_t: int | None = None  # newest emitted grid time
+        self._last_a: Array | None = None
+
+    # -----------------------------------------------------------------------------------------
+
+    @property
+    def newest_gyro_t_us(self) -> int | None:
+        return int(self._g_t[-1]) if self._g_t.size else None
+
+    @property
+    def pending_accel(self) -> int:
+        return int(self._p_t.shape[0])
+
+    def add_gyro(self, t_us: IntArray, omega_rad_s: Array) -> None:
+        t = np.asarray(t_us, dtype=np.int64).reshape(-1)
+        if t.size == 0:
+            return
+        w = np.asarray(omega_rad_s, dtype=float).reshape(t.shape[0], 3)
+        self.counters.gyro_samples_in += int(t.shape[0])
+        t, w, dup = _sorted_unique(t, w)
+        self.counters.duplicates += dup
+        if self._g_t.size:
+            last = int(self._g_t[-1])
+            old = t <= last
+            if old.any():
+                seen = np.isin(t[old], self._g_t)
+                self.counters.duplicates += int(np.count_nonzero(seen))
+                self.counters.late += int(np.count_nonzero(~seen))
+                t, w = t[~old], w[~old]
+                if t.size == 0:
+                    return
+            steps = np.diff(np.concatenate(([last], t)))
+        else:
+            steps = np.diff(t)
+        self._update_gyro_period(steps)
+        if self._g_period_us is not None and steps.size:
+            gaps = steps[steps > _GYRO_GAP_FACTOR * self._g_period_us]
+            if gaps.size:
+                self.counters.gyro_dropped += int(np.sum(np.round(gaps / self._g_period_us) - 1))
+        self._g_t = np.concatenate((self._g_t, t))
+        self._g_w = np.concatenate((self._g_w, w))
+        if self._last_t is None and self._g_t[-1] - self._g_t[0] > _MAX_GYRO_HISTORY_US:
+            keep = self._g_t >= self._g_t[-1] - _MAX_GYRO_HISTORY_US
+            self._g_t, self._g_w = self._g_t[keep], self._g_w[keep]
+
+    def _update_gyro_period(self, steps: IntArray) -> None:
+        if steps.size < 3:
+            return
+        median = float(np.median(steps))
+        if median <= 0:
+            return
+        if self._g_period_us is None:
+            self._g_period_us = median
+        else:
+            self._g_period_us += _GYRO_PERIOD_SMOOTHING * (median - self._g_period_us)
+
+    def add_accel(self, t_us: IntArray, accel_m_s2: Array) -> None:
+        t = np.asarray(t_us, dtype=np.int64).reshape(-1)
+        if t.size == 0:
+            return
+        a = np.asarray(accel_m_s2, dtype=float).reshape(t.shape[0], self.channels)
+        self.counters.accel_samples_in += int(t.shape[0])
+        if self._last_t is not None:
+            old = t <= self._last_t
+            if old.any():
+                on_grid = (self._last_t - t[old]) % self.interval_us == 0
+                self.counters.duplicates += int(np.count_nonzero(on_grid))
+                self.counters.late += int(np.count_nonzero(~on_grid))
+                t, a = t[~old], a[~old]
+        if t.size == 0:
+            return
+        if self._p_t.size:
+            t = np.concatenate((self._p_t, t))
+            a = np.concatenate((self._p_a, a))
+        t, a, dup = _sorted_unique(t, a)
+        self.counters.duplicates += dup
+        if t[-1] - t[0] > _MAX_PENDING_US and (self._g_t.size == 0 or t[0] > self._g_t[-1]):
+            # No gyro to bracket these: keep the newest only (the stream waits for the gyro).
+            keep = t >= t[-1] - _MAX_PENDING_US
+            self.counters.skipped += int(np.count_nonzero(~keep))
+            t, a = t[keep], a[keep]
+        self._p_t, self._p_a = t, a
+
+    # -----------------------------------------------------------------------------------------
+
+    def take(self) -> list[GridBlock]:
+        """Every grid sample that became complete, as blocks of consecutive samples."""
+        if self._g_t.size == 0 or self._p_t.size == 0:
+            return []
+        g_first, g_last = int(self._g_t[0]), int(self._g_t[-1])
+        if self._last_t is None:
+            early = self._p_t < g_first
+            if early.any():
+                # Before the first gyro sample: nothing to interpolate from (start-up).
+                self.counters.skipped += int(np.count_nonzero(early))
+                self._p_t, self._p_a = self._p_t[~early], self._p_a[~early]
+        ready = int(np.searchsorted(self._p_t, g_last, side="right"))
+        if ready == 0:
+            return []
+        t, a = self._p_t[:ready], self._p_a[:ready]
+        self._p_t, self._p_a = self._p_t[ready:], self._p_a[ready:]
+        blocks = [self._interpolate(*part) for part in self._split(t, a)]
+        self._last_t = int(t[-1])
+        self._last_a = a[-1].copy()
+        # Keep the gyro from the last sample at or before the newest grid time (the next bracket).
+        i0 = max(0, int(np.searchsorted(self._g_t, self._last_t, side="right")) - 1)
+        self._g_t, self._g_w = self._g_t[i0:], self._g_w[i0:]
+        for b in blocks:
+            self.counters.grid_samples += int(b.t_us.shape[0])
+        return blocks
+
+    def _split(self, t: IntArray, a: Array) -> list[tuple[IntArray, Array, BoolArray, bool]]:
+        """Cut at discontinuities and fill the short gaps."""
+        step = self.interval_us
+        if self._last_t is None:
+            prev_t, prev_a, restart = int(t[0]) - step, a[0], True
+        else:
+            assert self._last_a is not None
+            prev_t, prev_a, restart = self._last_t, self._last_a, False
+        d = np.diff(np.concatenate(([prev_t], t)))
+        irregular = np.flatnonzero(d != step)
+        if irregular.size == 0:
+            return [(t, a, np.zeros(t.shape[0], dtype=bool), restart)]
+        parts: list[tuple[IntArray, Array, BoolArray, bool]] = []
+        cur_t: list[IntArray] = []
+        cur_a: list[Array] = []
+        cur_f: list[BoolArray] = []
+        start = 0
+
+        def flush(is_restart: bool) -> None:
+            if cur_t:
+                parts.append((np.concatenate(cur_t), np.concatenate(cur_a), np.concatenate(cur_f), is_restart))
+            cur_t.clear()
+            cur_a.clear()
+            cur_f.clear()
+
+        block_restart = restart
+        for i in irregular:
+            i = int(i)
+            if i > start:
+                cur_t.append(t[start:i])
+                cur_a.append(a[start:i])
+                cur_f.append(np.zeros(i - start, dtype=bool))
+            before_t = int(t[i - 1]) if i > 0 else prev_t
+            before_a = a[i - 1] if i > 0 else prev_a
+            gap = int(t[i]) - before_t
+            missing = round(gap / step) - 1
+            if gap % step != 0 or gap > self.max_gap_us:
+                self.counters.discontinuities += 1
+                self.counters.accel_dropped += max(0, missing)
+                flush(block_restart)
+                block_restart = True
+            else:
+                k = np.arange(1, missing + 1, dtype=np.int64)
+                frac = (k / (missing + 1))[:, None]
+                cur_t.append(before_t + k * step)
+                cur_a.append(before_a[None, :] + frac * (a[i] - before_a)[None, :])
+                cur_f.append(np.ones(missing, dtype=bool))
+                self.counters.accel_dropped += missing
+            start = i
+        cur_t.append(t[start:])
+        cur_a.append(a[start:])
+        cur_f.append(np.zeros(t.shape[0] - start, dtype=bool))
+        flush(block_restart)
+        return parts
+
+    def _interpolate(self, t: IntArray, a: Array, filled: BoolArray, restart: bool) -> GridBlock:
+        # µs as float64 are exact up to 2**53 µs (285 years), so np.interp loses nothing.
+        tf = t.astype(np.float64)
+        gt = self._g_t.astype(np.float64)
+        g = np.empty((t.shape[0], 3))
+        for axis in range(3):
+            g[:, axis] = np.interp(tf, gt, self._g_w[:, axis])
+        return GridBlock(t, g, a, filled, restart)

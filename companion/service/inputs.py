@@ -1,0 +1,196 @@
+"""Pick the configured input streams out of the decoded messages and batch them per tick.
+
+``InputRouter.route`` takes one decoded message (cheap: it appends to lists); ``collect`` turns
+everything routed since the last call into numpy arrays, so the aligner and the filter see one
+batch per tick instead of one call per sample.
+
+Sources (``inputs`` section of the config):
+
+* gyro: one standard IMU message type, from one system/component, one IMU instance;
+* accelerometers: ACCEL_ARRAY from one system (optionally one component), or, for stock
+  hardware, one axis of a standard IMU message per channel (``inputs.accel.channels``); the
+  channels of one sample must carry the same time stamp, and a sample is complete when every
+  channel has arrived;
+* the flight controller's attitude (ATTITUDE / ATTITUDE_QUATERNION) from the gyro's
+  system/component, for the initial alignment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import Config
+from companion.mavlink.messages import AccelArrayBatch, AttitudeSample, Decoded, ImuSample
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+# ACCEL_ARRAY.sample_interval_us may differ from 1e6/filter.sample_rate_hz by its rounding to µs.
+_INTERVAL_TOLERANCE_US = 0.5
+# Stock-hardware channels: incomplete samples older than this behind the newest complete one
+# are given up (µs); they become a gap on the grid.
+_CHANNEL_HORIZON_US = 50_000
+_FIELDS = {"xacc": 0, "yacc": 1, "zacc": 2}
+
+
+@dataclass(frozen=True, slots=True)
+class TickInputs:
+    """What arrived during one tick, as arrays in SI units."""
+
+    gyro_t_us: IntArray  # (n,)
+    gyro_rad_s: Array  # (n, 3)
+    fc_accel_m_s2: Array  # (n, 3) the gyro message's own accelerometer (for gravity alignment)
+    accel_t_us: IntArray  # (k,)
+    accel_m_s2: Array  # (k, m)
+    attitudes: list[AttitudeSample]
+
+
+@dataclass(slots=True)
+class RouterCounters:
+    gyro_messages: int = 0
+    accel_messages: int = 0
+    attitude_messages: int = 0
+    rejected_batches: int = 0  # ACCEL_ARRAY whose channel count or sample interval is wrong
+    rejected_reasons: list[str] = field(default_factory=list)  # first few, for STATUSTEXT
+
+
+class ChannelCombiner:
+    """Stock hardware: assemble samples from one axis of one IMU message per channel."""
+
+    def __init__(self, channels: int) -> None:
+        self.channels = channels
+        self._rows: dict[int, Array] = {}
+        self._have: dict[int, int] = {}
+        self._newest_complete: int | None = None
+        self.incomplete_dropped = 0
+
+    def add(self, channel: int, t_us: int, value: float) -> None:
+        if self._newest_complete is not None and t_us <= self._newest_complete:
+            return  # late for a sample already completed or given up
+        row = self._rows.get(t_us)
+        if row is None:
+            row = np.full(self.channels, np.nan)
+            self._rows[t_us] = row
+            self._have[t_us] = 0
+        if np.isnan(row[channel]):
+            self._have[t_us] += 1
+        row[channel] = value
+
+    def take(self) -> tuple[IntArray, Array]:
+        complete = sorted(t for t, n in self._have.items() if n == self.channels)
+        if complete:
+            self._newest_complete = complete[-1]
+        horizon = None if self._newest_complete is None else self._newest_complete - _CHANNEL_HORIZON_US
+        for t in [t for t in self._rows if horizon is not None and t < horizon and self._have[t] < self.channels]:
+            del self._rows[t], self._have[t]
+            self.incomplete_dropped += 1
+        rows = [self._rows.pop(t) for t in complete]
+        for t in complete:
+            del self._have[t]
+        if not rows:
+            return np.empty(0, dtype=np.int64), np.empty((0, self.channels))
+        return np.asarray(complete, dtype=np.int64), np.vstack(rows)
+
+
+class InputRouter:
+    """Decoded messages in, per-tick arrays of the configured streams out."""
+
+    def __init__(self, cfg: Config) -> None:
+        self.cfg = cfg
+        gyro = cfg.inputs.gyro
+        self._gyro_key = (gyro.message, gyro.system_id, gyro.component_id, gyro.imu_id)
+        self._fc = (gyro.system_id, gyro.component_id)
+        accel = cfg.inputs.accel
+        self._accel_system = accel.system_id
+        self._accel_component = accel.component_id
+        self.channels = len(cfg.array.accelerometers)
+        self.interval_us = 1e6 / cfg.filter.sample_rate_hz
+        self._array_mode = accel.message == "ACCEL_ARRAY"
+        # (message, imu id) -> [(channel, axis)] for stock-hardware channels.
+        self._channel_map: dict[tuple[str, int], list[tuple[int, int]]] = {}
+        for i, ch in enumerate(accel.channels):
+            self._channel_map.setdefault((ch.message, ch.imu_id), []).append((i, _FIELDS[ch.field]))
+        self._combiner = None if self._array_mode else ChannelCombiner(self.channels)
+        self.counters = RouterCounters()
+        self.last_gyro_s: float | None = None  # monotonic arrival of the newest gyro sample
+        self.last_accel_s: float | None = None
+        self._clear()
+
+    def _clear(self) -> None:
+        self._g_t: list[int] = []
+        self._g_w: list[tuple[float, float, float]] = []
+        self._g_f: list[tuple[float, float, float]] = []
+        self._b_t0: list[int] = []
+        self._b_dt: list[int] = []
+        self._b_n: list[int] = []
+        self._b_rows: list[tuple[float, ...]] = []
+        self._att: list[AttitudeSample] = []
+
+    def route(self, item: Decoded, now_s: float) -> None:
+        """File one decoded message under its stream (or ignore it)."""
+        if isinstance(item, ImuSample):
+            if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
+                self._g_t.append(item.t_us)
+                self._g_w.append(item.omega_b_rad_s)
+                self._g_f.append(item.accel_b_m_s2)
+                self.counters.gyro_messages += 1
+                self.last_gyro_s = now_s
+            if self._combiner is not None and item.system_id == self._accel_system and (
+                    self._accel_component is None or item.component_id == self._accel_component):
+                targets = self._channel_map.get((item.message, item.imu_id))
+                if targets:
+                    for channel, axis in targets:
+                        self._combiner.add(channel, item.t_us, item.accel_b_m_s2[axis])
+                    self.counters.accel_messages += 1
+                    self.last_accel_s = now_s
+        elif isinstance(item, AccelArrayBatch):
+            if not self._array_mode or item.system_id != self._accel_system or (
+                    self._accel_component is not None and item.component_id != self._accel_component):
+                return
+            if item.channels != self.channels:
+                self._reject(f"ACCEL_ARRAY has {item.channels} channels, config {self.channels}")
+                return
+            if abs(item.sample_interval_us - self.interval_us) > _INTERVAL_TOLERANCE_US:
+                self._reject(f"ACCEL_ARRAY interval {item.sample_interval_us} us, "
+                             f"config {self.interval_us:g} us")
+                return
+            self._b_t0.append(item.t_us)
+            self._b_dt.append(item.sample_interval_us)
+            self._b_n.append(item.count)
+            self._b_rows.extend(item.samples_m_s2)
+            self.counters.accel_messages += 1
+            self.last_accel_s = now_s
+        elif isinstance(item, AttitudeSample):
+            if (item.system_id, item.component_id) == self._fc:
+                self._att.append(item)
+                self.counters.attitude_messages += 1
+
+    def _reject(self, reason: str) -> None:
+        self.counters.rejected_batches += 1
+        if len(self.counters.rejected_reasons) < 8:
+            self.counters.rejected_reasons.append(reason)
+
+    def collect(self) -> TickInputs:
+        """Everything routed since the last call, as arrays (empty arrays when nothing came)."""
+        m = self.channels
+        g_t = np.asarray(self._g_t, dtype=np.int64)
+        g_w = np.asarray(self._g_w, dtype=float).reshape(-1, 3)
+        g_f = np.asarray(self._g_f, dtype=float).reshape(-1, 3)
+        if self._combiner is not None:
+            a_t, a = self._combiner.take()
+        elif self._b_n:
+            counts = np.asarray(self._b_n, dtype=np.int64)
+            first = np.repeat(np.asarray(self._b_t0, dtype=np.int64), counts)
+            step = np.repeat(np.asarray(self._b_dt, dtype=np.int64), counts)
+            offsets = np.repeat(np.cumsum(counts) - counts, counts)
+            index = np.arange(int(counts.sum()), dtype=np.int64) - offsets
+            a_t = first + index * step
+            a = np.asarray(self._b_rows, dtype=float).reshape(-1, m)
+        else:
+            a_t, a = np.empty(0, dtype=np.int64), np.empty((0, m))
+        out = TickInputs(g_t, g_w, g_f, a_t, a, self._att)
+        self._clear()
+        return out
