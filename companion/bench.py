@@ -62,7 +62,7 @@ def write_replay_file(path: Path, duration_s: float, seed: int, repeat: int = 1)
     n = gyro.shape[0]
     t = np.arange(n) / sc.sample_rate_hz
     np.savez(path, t_s=t, gyro_rad_s=gyro, accel_m_s2=accel, q0_nb=run.truth.q_nb[0])
-    return n
+    return int(n)
 
 
 def timed_process(args: list[str]) -> tuple[float, float, float, str]:

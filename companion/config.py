@@ -158,6 +158,13 @@ class ServiceConfig:
     stale_timeout_s: float = 0.5
     state_file: str | None = None
     state_save_interval_s: float = 10.0
+    # This many NIS-gate rejections in a row (one per filter window) make the service degraded.
+    max_rejections: int = 25
+    # DEGRADED returns to RUNNING after this long without a degrading condition.
+    recover_s: float = 1.0
+    # Accelerometer gaps up to this long are bridged for the filter; longer ones are crossed on
+    # the gyro alone (the filter is restarted after them, keeping its estimate).
+    max_gap_fill_s: float = 0.02
 
 
 @dataclass(frozen=True, slots=True)
@@ -345,7 +352,7 @@ def parse_sensors(raw: Any, key: str = "sensors") -> SensorsConfig:
 def parse_filter(raw: Any, key: str = "filter") -> FilterConfig:
     section = dict(_mapping(raw, key))
     method = _choice(section.pop("method", "ekf"), f"{key}.method", METHODS)
-    cfg = _scalar_section(FilterConfig, section, key)
+    cfg: FilterConfig = _scalar_section(FilterConfig, section, key)
     if cfg.nis_gate_probability >= 1.0:
         raise ConfigError(f"{key}.nis_gate_probability: must be < 1, got {cfg.nis_gate_probability}")
     if cfg.window_s * cfg.sample_rate_hz < 1:

@@ -11,7 +11,9 @@ from numpy.typing import NDArray
 from companion.config import Config
 from companion.estimator import attitude as att
 from companion.estimator.geometry import ArrayModel, array_model, radial_pairs
+from companion.errors import InputDataError
 from companion.estimator.stream import DriftFilter, FilterSettings, Windows
+from companion.estimator.stream import concat_windows as _concat
 
 Array = NDArray[np.float64]
 
@@ -85,10 +87,10 @@ def run_chunks(flt: DriftFilter, chunks: Iterable[tuple[Array, Array]]) -> Itera
 
 
 def concat_windows(parts: list[Windows]) -> Windows:
+    """All windows of a run; an input shorter than one window is a user error."""
     if not parts:
-        raise ValueError("no complete window: the input is shorter than one filter window")
-    return Windows(*(np.concatenate([getattr(p, f) for p in parts]) for f in Windows._fields[:-1]),
-                   clamped=sum(p.clamped for p in parts))
+        raise InputDataError("no complete filter window: the input is shorter than one window")
+    return _concat(parts, 0)
 
 
 def array_chunks(gyro: Array, accel: Array, chunk: int) -> Iterator[tuple[Array, Array]]:

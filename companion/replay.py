@@ -62,7 +62,7 @@ def scenario_alignment(run: SimulatedRun, cfg: Config) -> Alignment:
     if run.scenario.start == "flight":
         # The flight controller's ATTITUDE gives the initial attitude; no rest period.
         return in_flight(run.truth.q_nb[0])
-    n = int(round(min(cfg.filter.align_s, run.scenario.rest_s) * run.scenario.sample_rate_hz))
+    n = round(min(cfg.filter.align_s, run.scenario.rest_s) * run.scenario.sample_rate_hz)
     return align_at_rest(cfg, run.meas.gyro_rad_s[:n], run.meas.fc_accel_m_s2[:n])
 
 

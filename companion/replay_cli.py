@@ -13,8 +13,8 @@ from numpy.typing import NDArray
 
 from companion.config import Config, default_config_path, load_config
 from companion.errors import ConfigError, InputDataError
-from companion.npzstream import NpzStream
 from companion.estimate_io import write_estimate
+from companion.npzstream import NpzStream
 from companion.pipeline import (
     align_at_rest,
     array_specific_force,
@@ -37,7 +37,8 @@ def main(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
         return replay_npz(args.input, args.config, args.method, args.output, args.rest, progress)
     from companion.tlog_replay import replay_tlog
 
-    return replay_tlog(args.tlog, args.config, args.method, args.output, progress)
+    result: dict[str, Any] = replay_tlog(args.tlog, args.config, args.method, args.output, progress)
+    return result
 
 
 def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
@@ -52,8 +53,8 @@ def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, 
     cfg = scenario_config(scenario, args.config, args.method)
     summary, run, win = replay_scenario(scenario, cfg, args.seed, progress)
     if args.output:
-        start = 0 if scenario.start == "flight" else int(round(min(cfg.filter.align_s, scenario.rest_s)
-                                                               * scenario.sample_rate_hz))
+        start = 0 if scenario.start == "flight" else round(min(cfg.filter.align_s, scenario.rest_s)
+                                                               * scenario.sample_rate_hz)
         idx = np.minimum(start + win.end_sample, run.truth.t_s.shape[0] - 1)
         write_estimate(args.output, run.truth.t_s[idx], win, win.gyro_end_rad_s)
         summary["output"] = args.output
@@ -79,7 +80,7 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
             if abs(fs - cfg.filter.sample_rate_hz) > 1e-3 * cfg.filter.sample_rate_hz:
                 raise InputDataError(f"{path}: samples are at {fs:.6g} Hz but filter.sample_rate_hz is "
                                      f"{cfg.filter.sample_rate_hz:g}; resample or change the config")
-        n_align = min(n, int(round(cfg.filter.align_s * cfg.filter.sample_rate_hz)))
+        n_align = min(n, round(cfg.filter.align_s * cfg.filter.sample_rate_hz))
         head_g = next(npz.chunks("gyro_rad_s", max(1, n_align)))
         head_a = next(npz.chunks("accel_m_s2", max(1, n_align)))
         q0 = npz.read("q0_nb").reshape(4) if "q0_nb" in npz.members else None
@@ -119,9 +120,10 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
 def peak_rss_mb() -> float | None:
     """This process's peak resident memory (VmHWM), MB; None where /proc is unavailable."""
     try:
-        for line in open("/proc/self/status", encoding="ascii"):
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
     except OSError:
         return None
     return None

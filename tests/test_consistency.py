@@ -33,7 +33,7 @@ def monte_carlo() -> tuple[np.ndarray, np.ndarray]:
         idx = np.minimum(win.end_sample, run.truth.t_s.shape[0] - 1)
         err = win.gyro_bias_rad_s - run.meas.sensor_truth.gyro_bias_rad_s[idx]
         e = nees(err, win.bias_cov)
-        step = int(round(CHECKPOINT_S * sc.sample_rate_hz / (win.end_sample[1] - win.end_sample[0])))
+        step = round(CHECKPOINT_S * sc.sample_rate_hz / (win.end_sample[1] - win.end_sample[0]))
         rows.append(e[step - 1::step])
         nis.append(summary["nis_mean"])
     return np.array(rows), np.array(nis)

@@ -25,7 +25,7 @@ def random_problem(seed: int, n: int = 8, d: int = 4, m: int = 5, k: int = 2) ->
 @given(st.integers(0, 10_000))
 def test_information_update_equals_stacked_joseph_update(seed: int) -> None:
     P, x, T, Hs, Rs, rs = random_problem(seed)
-    m, k, d = Hs.shape
+    m, k, _ = Hs.shape
     Lam = sum(H.T @ np.linalg.inv(R) @ H for H, R in zip(Hs, Rs, strict=True))
     eta = sum(H.T @ np.linalg.inv(R) @ r for H, R, r in zip(Hs, Rs, rs, strict=True))
     q = float(sum(r @ np.linalg.inv(R) @ r for R, r in zip(Rs, rs, strict=True)))

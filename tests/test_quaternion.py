@@ -49,7 +49,11 @@ def test_dcm_is_orthonormal_and_matches_rotate(q: np.ndarray) -> None:
 @given(st.floats(-3.1, 3.1), st.floats(-1.5, 1.5), st.floats(-3.1, 3.1))
 def test_euler_round_trip(roll: float, pitch: float, yaw: float) -> None:
     q = quat.from_euler(roll, pitch, yaw)
-    np.testing.assert_allclose(quat.from_euler(*quat.to_euler(q)), quat.normalise(q), atol=1e-7)
+    back = quat.from_euler(*quat.to_euler(q))
+    # Compare rotations: near ±90 deg pitch roll and yaw trade off, the rotation does not.
+    assert quat.error_angle_rad(back, q) < 1e-7
+    if abs(pitch) < 1.4:
+        np.testing.assert_allclose(quat.to_euler(q), [roll, pitch, yaw], atol=1e-9)
 
 
 @settings(max_examples=50)

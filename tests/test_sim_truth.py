@@ -180,11 +180,12 @@ def _stats(profile: str, seed: int) -> tuple[Truth, np.ndarray, np.ndarray, np.n
 @pytest.mark.parametrize("seed", range(4))
 def test_paper_profile_manoeuvres_on_every_axis(seed: int) -> None:
     tr, rms, roll, pitch, heading = _stats("paper", seed)
-    assert np.all((rms > 0.05) & (rms < 0.4)), rms
+    # "a few tenths of a rad/s on every axis" (rms 0.3–0.7, peaks below 1.6 rad/s)
+    assert np.all((rms > 0.3) & (rms < 0.75)), rms
     peak = np.abs(tr.omega_b_rad_s).max(axis=0)
-    assert np.all((peak > 0.15) & (peak < 1.0)), peak
-    assert np.radians(15) < np.abs(roll).max() < np.radians(36)
-    assert np.radians(8) < np.abs(pitch).max() < np.radians(22)
+    assert np.all((peak > 0.6) & (peak < 1.6)), peak
+    assert np.radians(30) < np.abs(roll).max() < np.radians(55)
+    assert np.radians(17) < np.abs(pitch).max() < np.radians(36)
     assert np.ptp(heading) > np.radians(180)  # heading keeps turning through large angles
     # continuous manoeuvring from t = 0: already turning within the first ten seconds
     assert np.abs(tr.omega_b_rad_s[:500]).max() > 0.05

@@ -219,7 +219,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     out_ok = np.empty(nw, dtype=bool)
     out_cov = np.empty((nw, 3, 3))
     x, P = state.x.copy(), state.P
-    q = tuple(float(v) for v in state.q_nb)
+    q: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]), float(state.q_nb[3]))
     decay = np.diag(params.Phi0).copy()
     Phi = params.Phi0.copy()
     Qd = params.Qd0.copy()
@@ -268,7 +268,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         out_nis[i] = nis / dof
         out_ok[i] = accepted
         out_cov[i] = Pb
-    assert L.ATT == slice(0, 3) and L.GYRO_BIAS_CONST == slice(3, 6)  # the slicing above relies on it
+    assert slice(0, 3) == L.ATT and slice(3, 6) == L.GYRO_BIAS_CONST  # the slicing above relies on it
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
     return (EkfState(x, P, np.asarray(q, dtype=float)),
             WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov))

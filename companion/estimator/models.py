@@ -37,11 +37,11 @@ class StateLayout:
     GYRO_BIAS_MARKOV = slice(6, 9)  # ε_r, rad/s, body FRD
 
     @property
-    def ACCEL_BIAS_CONST(self) -> slice:  # ∇_c per row of P, m/s²
+    def ACCEL_BIAS_CONST(self) -> slice:  # noqa: N802 - named like the other state slices  # ∇_c per row of P, m/s²
         return slice(9, 9 + self.rows)
 
     @property
-    def ACCEL_BIAS_MARKOV(self) -> slice:  # ∇_r per row of P, m/s²
+    def ACCEL_BIAS_MARKOV(self) -> slice:  # noqa: N802  # ∇_r per row of P, m/s²
         return slice(9 + self.rows, 9 + 2 * self.rows)
 
     @property

@@ -42,7 +42,7 @@ def normalise(q: Array) -> Array:
     """Unit quaternion with non-negative scalar part (q and -q are the same rotation)."""
     q = np.asarray(q, dtype=float)
     out = q / np.linalg.norm(q, axis=-1, keepdims=True)
-    return np.where(out[..., :1] < 0.0, -out, out)
+    return np.asarray(np.where(out[..., :1] < 0.0, -out, out), dtype=float)
 
 
 def from_rotation_vector(phi: Array) -> Array:
@@ -85,7 +85,7 @@ def to_dcm(q: Array) -> Array:
 
 def rotate(q: Array, v: Array) -> Array:
     """Rotate body vector(s) v into NED by q_nb."""
-    return np.einsum("...ij,...j->...i", to_dcm(q), np.asarray(v, dtype=float))
+    return np.asarray(np.einsum("...ij,...j->...i", to_dcm(q), np.asarray(v, dtype=float)), dtype=float)
 
 
 def from_euler(roll_rad: Array | float, pitch_rad: Array | float, yaw_rad: Array | float) -> Array:
@@ -108,7 +108,9 @@ def to_euler(q: Array) -> Array:
     """ZYX Euler angles (…, 3) = (roll, pitch, yaw) in rad from q_nb."""
     w, x, y, z = np.moveaxis(normalise(q), -1, 0)
     roll = np.arctan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2 * (w * y - z * x), -1.0, 1.0))
+    # atan2 keeps full precision near ±90 deg, where arcsin loses half the digits.
+    s = np.clip(2 * (w * y - z * x), -1.0, 1.0)
+    pitch = np.arctan2(s, np.sqrt(np.maximum(0.0, 1.0 - s * s)))
     yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
     return np.stack((roll, pitch, yaw), axis=-1)
 
@@ -125,7 +127,7 @@ def skew(v: Array) -> Array:
 def error_angle_rad(q_a: Array, q_b: Array) -> Array:
     """Angle (rad) of the rotation taking q_b to q_a."""
     d = multiply(q_a, conjugate(q_b))
-    return np.linalg.norm(to_rotation_vector(d), axis=-1)
+    return np.asarray(np.linalg.norm(to_rotation_vector(d), axis=-1), dtype=float)
 
 
 # --------------------------------------------------------------------------------------------

@@ -72,13 +72,14 @@ def _empty_windows(k: int) -> Windows:
                    np.empty((0, 3)), 0)
 
 
-def _concat(parts: list[Windows], k: int) -> Windows:
+def concat_windows(parts: list[Windows], k: int) -> Windows:
+    """One Windows from consecutive pushes (k: accelerometer rows, for the empty case)."""
     if not parts:
         return _empty_windows(k)
     if len(parts) == 1:
         return parts[0]
-    return Windows(*(np.concatenate([getattr(p, f) for p in parts]) for f in Windows._fields[:-1]),
-                   clamped=sum(p.clamped for p in parts))
+    arrays = [np.concatenate([getattr(p, f) for p in parts]) for f in Windows._fields[:-1]]
+    return Windows._make([*arrays, sum(p.clamped for p in parts)])
 
 
 class DriftFilter:
@@ -302,13 +303,13 @@ class DriftFilter:
                 self._chunk = min(2 * self._chunk, _MAX_CHUNK_WINDOWS)
             else:
                 self._chunk = max(1, self._chunk // 2)
-            rejected = int(np.sum(~out.accepted))
+            rejected = int(out.accepted.size - np.count_nonzero(out.accepted))
             self.rejected_total += rejected
             parts.append(Windows(ends[i:i + c], out.q_nb, out.gyro_bias_rad_s, out.gyro_bias_std_rad_s,
                                  out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,
                                  g[sl][M - 1::M], 0))
             i += c
         self.q_nb = self.ekf_state.q_nb
-        result = _concat(parts, self.rows)
+        result = concat_windows(parts, self.rows)
         self.last_nis = float(result.nis[-1])
         return result
