@@ -60,8 +60,13 @@ def align_at_rest(cfg: Config, gyro_rad_s: Array, specific_force_b_m_s2: Array,
     """Alignment while still: bias from the mean gyro, roll/pitch from gravity (yaw 0) unless the
     flight controller's attitude is known."""
     n = gyro_rad_s.shape[0]
+    span_s = n / cfg.filter.sample_rate_hz
     mean = np.mean(gyro_rad_s, axis=0)
-    var = cfg.sensors.gyro.noise_density_rad_s_rthz**2 / (n / cfg.filter.sample_rate_hz)
+    g = cfg.sensors.gyro
+    # White noise averages down as density²/T; the Gauss–Markov drift keeps moving while we
+    # average, and the mean stands for the bias T/2 before the end: a random walk's mean over T
+    # differs from its end value by variance q·T/3 (q = 2σ²/τ).
+    var = g.noise_density_rad_s_rthz**2 / span_s + 2.0 * g.markov_sigma_rad_s**2 / g.markov_tau_s * span_s / 3.0
     q0 = q_nb_reference if q_nb_reference is not None else att.gravity_alignment(specific_force_b_m_s2)
     return Alignment(np.asarray(q0, dtype=float), n, mean, float(var))
 
