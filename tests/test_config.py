@@ -102,3 +102,13 @@ def test_cli_bad_config_exits_2_with_one_line(tmp_path: Path) -> None:
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 2
     assert out.stderr.count("\n") == 1 and "filter.method" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_shipped_scenarios_load() -> None:
+    from companion.sim.scenario import available_scenarios, load_scenario
+
+    names = available_scenarios()
+    assert {"paper", "level", "static", "aggressive", "aggressive_misaligned", "paper_rest"} <= set(names)
+    for name in names:
+        sc = load_scenario(name)
+        assert sc.duration_s > 0 and sc.profile in ("paper", "level", "static", "aggressive")

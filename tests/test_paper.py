@@ -55,5 +55,10 @@ def test_paper_filter_learns_a_constant_bias(default_cfg: Config) -> None:
     inc = att.window_increments(gyro, 1 / default_cfg.filter.sample_rate_hz, 10)
     x = np.zeros(9)
     P = paper.initial_covariance(gyro_bias_sigma=0.0087, gyro_markov_sigma=8.7e-4, params=p)
-    x, P, _, out = paper.run_windows(p, x, P, np.array([1.0, 0, 0, 0]), gyro, np.abs(w), inc)
+    # accelerometer readings of these rates on the seed layout (no specific force needed: it cancels)
+    r, n = default_cfg.array.positions_b_m, default_cfg.array.axes_b
+    accel = np.einsum("ia,nia->ni", n, np.cross(w[:, None, :], np.cross(w[:, None, :], r[None, :, :])))
+    meas = paper.window_measurements(p, gyro, accel)
+    assert meas.clamped == 0
+    x, P, _, out = paper.run_windows(p, x, P, np.array([1.0, 0, 0, 0]), meas.z_rad_s, inc)
     np.testing.assert_allclose(out.gyro_bias_rad_s[-1], bias, atol=1e-3)

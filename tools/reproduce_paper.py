@@ -101,11 +101,11 @@ def table(results: dict[str, list[dict[str, Any]]], unbiased: dict[str, list[dic
     rows += [
         "",
         f"* Yaw error `off` / `ekf`: median {np.median(ratio):.0f}×, smallest {min(ratio):.0f}× over the seeds.",
-        f"* `paper` has a smaller final yaw error than `off` for {better} of {len(seeds)} seeds. Its square "
-        "roots turn the accelerometers' 5 mg turn-on bias into a rate error it cannot tell from gyro drift "
-        "(both enter z with the same sign): through the 0.15 m pair that is a few 0.01 rad/s.",
-        f"* With accelerometers free of turn-on bias (the seed's implicit assumption; otherwise the same seeds), "
-        f"`paper` beats `off` in yaw for {better_u} of {len(seeds)} seeds: median final yaw error "
+        f"* `paper` ends with a smaller yaw error than `off` for {better} of {len(seeds)} seeds (median "
+        f"{np.median([_yaw(r) for r in results['paper']]):.1f} deg against "
+        f"{np.median([_yaw(r) for r in results['off']]):.1f} deg raw).",
+        f"* With accelerometers free of turn-on bias (otherwise the same seeds), `paper` beats `off` in yaw "
+        f"for {better_u} of {len(seeds)} seeds: median final yaw error "
         f"{np.median([_yaw(r) for r in unbiased['paper']]):.1f} deg against "
         f"{np.median([_yaw(r) for r in unbiased['off']]):.1f} deg raw.",
     ]

@@ -7,8 +7,8 @@ Per sample the rates' squares are solved from the three radial pair differences,
 (the seed's eq. (9) swaps ω_y and ω_z and drops signs; this is the form its physics gives: see
 DESIGN §3), a negative radicand is clamped to 0 and counted, the sign comes from the gyro, and
 z = ω_g − ω_acc = ε_c + ε_r − ∇_r + noise with H = [I I −I] (seed eq. 14–15).  A linear Kalman
-filter (filterpy, Joseph form) runs on it.  Because H and R are constant, the M samples of a window
-are exactly one measurement: their mean, with noise R / M.
+filter (filterpy, Joseph form) runs on it, one update per window of M samples on the window's
+means (see `window_measurements` for why the square root is taken after averaging).
 """
 
 from __future__ import annotations
@@ -37,7 +37,8 @@ class PaperParams:
     samples_per_window: int
     Phi: Array
     Qd: Array
-    R: Array  # per-sample measurement noise (3, 3), rad²/s²
+    R: Array  # per-sample white measurement noise (3, 3), rad²/s²
+    R_turn_on: Array  # (3, 3) rad²/s²: the turn-on bias's rate error, which no averaging removes
 
 
 def rate_square_variance(pairs: tuple[RadialPair, RadialPair, RadialPair], accel_var: float) -> Array:
@@ -56,21 +57,23 @@ def make_params(pairs: tuple[RadialPair, RadialPair, RadialPair], axes_b: Array,
     The accelerometer errors reach ω_acc through ω_k = √(ω_k²): δω ≈ δ(ω²) / (2ω).  The seed gives no
     noise figures, so they are evaluated at `nominal_rate_rad_s`.  Its ∇_r is the accelerometers'
     first-order Markov drift (seed eq. 11) and nothing else: the turn-on bias is not in its model
-    (the weakness DESIGN §4 names), so `accel_bias_sigma` does not enter.
+    (the weakness DESIGN §4 names); its rate error enters only R.
     """
     axes = np.asarray(axes_b, dtype=float)
     signs = np.array([np.sign(axes[p.plus, p.axis]) for p in pairs])
     accel_var = accel_density**2 * sample_rate_hz
     rate_var = rate_square_variance(pairs, accel_var) / (2.0 * nominal_rate_rad_s) ** 2
     R = np.diag(rate_var + gyro_density**2 * sample_rate_hz)
-    del accel_bias_sigma  # not part of the seed's model, see above
+    # The seed has no state for the turn-on bias; left out of R too, its rate error (not white,
+    # and not reduced by averaging) would make the filter trust z far too much: count it as noise.
+    R_turn_on = np.diag(rate_square_variance(pairs, accel_bias_sigma**2) / (2.0 * nominal_rate_rad_s) ** 2)
     bias_var_sq = rate_square_variance(pairs, accel_markov_sigma**2)
     rate_error_sigma = float(np.sqrt(bias_var_sq[0]) / (2.0 * nominal_rate_rad_s))
     F, G, q = paper_continuous(gyro_markov_sigma=gyro_markov_sigma, gyro_tau_s=gyro_tau_s,
                                rate_error_sigma=rate_error_sigma, accel_tau_s=accel_tau_s)
     dt = 1.0 / sample_rate_hz
     Phi, Qd = discretise(F, G, q, dt * samples_per_window)
-    return PaperParams(pairs, signs, dt, samples_per_window, Phi, Qd, R)
+    return PaperParams(pairs, signs, dt, samples_per_window, Phi, Qd, R, R_turn_on)
 
 
 def initial_covariance(*, gyro_bias_sigma: float, gyro_markov_sigma: float, params: PaperParams) -> Array:
@@ -109,15 +112,35 @@ class PaperOutputs(NamedTuple):
     bias_cov: Array  # (W, 3, 3)
 
 
-def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, gyro_rad_s: Array,
-                omega_abs_rad_s: Array, inc: att.WindowIncrements
+class WindowMeasurement(NamedTuple):
+    z_rad_s: Array  # (W, 3) z = ω_g − ω_acc per window
+    clamped: int
+
+
+def window_measurements(params: PaperParams, gyro_rad_s: Array, accel_m_s2: Array) -> WindowMeasurement:
+    """z per window: the seed's eq. (9) on the window means of the accelerometers.
+
+    The pair differences are linear in the readings, so averaging the M samples first is exact for
+    them; it is the square root that must not see single samples: at 5 kHz one sample's radicand
+    has a noise of ~0.17 (rad/s)² (mostly through the 0.15 m pair), larger than ω² over much of a
+    flight, and √ of that is biased upwards, a bias the gyro's sign then passes into z wherever the
+    rate's sign is not balanced.  Averaged over the window the noise is √M smaller.
+    """
+    M = params.samples_per_window
+    m = accel_m_s2.shape[1]
+    a_w = accel_m_s2.reshape(-1, M, m).mean(axis=1)
+    g_w = gyro_rad_s.reshape(-1, M, 3).mean(axis=1)
+    sol = rates_from_pairs(params, a_w)
+    z = g_w - np.where(g_w < 0.0, -sol.omega_abs_rad_s, sol.omega_abs_rad_s)
+    return WindowMeasurement(np.asarray(z, dtype=float), sol.clamped)
+
+
+def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array, inc: att.WindowIncrements
                 ) -> tuple[Array, Array, Array, PaperOutputs]:
-    """Filter W windows of M samples: one Joseph-form update per window on the mean z."""
+    """Filter W windows: one Joseph-form update per window on its z, noise R / M."""
     L = PaperLayout
     M = params.samples_per_window
-    z = gyro_rad_s - np.where(gyro_rad_s < 0.0, -omega_abs_rad_s, omega_abs_rad_s)
-    zw = z.reshape(-1, M, 3).mean(axis=1)
-    R = params.R / M
+    R = params.R / M + params.R_turn_on
     nw = zw.shape[0]
     Tb = np.hstack((np.eye(3), np.eye(3), np.zeros((3, 3))))
     out = PaperOutputs(np.empty((nw, 4)), np.empty((nw, 3)), np.empty((nw, 3)), np.empty((nw, 3)),

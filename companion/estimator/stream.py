@@ -265,13 +265,13 @@ class DriftFilter:
             return self._filter_ekf(g, a, wdot, ends)
         inc = att.window_increments(g, self.dt_s, M)
         if self.method == "paper":
-            sol = paper.rates_from_pairs(self.paper_params, a)
-            self.clamped_total += sol.clamped
+            meas = paper.window_measurements(self.paper_params, g, a)
+            self.clamped_total += meas.clamped
             self.paper_x, self.paper_P, self.q_nb, po = paper.run_windows(
-                self.paper_params, self.paper_x, self.paper_P, self.q_nb, g, sol.omega_abs_rad_s, inc)
+                self.paper_params, self.paper_x, self.paper_P, self.q_nb, meas.z_rad_s, inc)
             self.last_nis = float(po.nis[-1])
             return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, po.rate_error_rad_s,
-                           po.nis, np.ones(nw, dtype=bool), po.bias_cov, g[M - 1::M], sol.clamped)
+                           po.nis, np.ones(nw, dtype=bool), po.bias_cov, g[M - 1::M], meas.clamped)
         # off: raw gyro, no compensation.
         phi = att.all_window_rotations(inc, np.zeros((nw, 3)), self.dt_s)
         q_out = np.empty((nw, 4))

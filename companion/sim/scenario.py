@@ -88,7 +88,8 @@ def load_scenario(name_or_path: str) -> Scenario:
     if not path.exists():
         raise ConfigError(f"scenario {name_or_path!r}: no such file {path} "
                           f"(available: {', '.join(available_scenarios())})")
+    raw = read_yaml(path)  # its errors already name the file
     try:
-        return parse_scenario(read_yaml(path), path.stem, path.parent)
+        return parse_scenario(raw, path.stem, path.parent)
     except ConfigError as exc:
         raise ConfigError(f"{path}: {exc}") from None

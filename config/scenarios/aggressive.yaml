@@ -1,4 +1,4 @@
-description: Aggressive manoeuvres (rates 0.5-1.5 rad/s), 300 s.
+description: "Aggressive manoeuvres (rates 0.5-1.5 rad/s), 300 s."
 profile: aggressive
 duration_s: 300
 sample_rate_hz: 5000

@@ -1,4 +1,4 @@
-description: Aggressive 300 s with the misaligned, off-centre layout given truthfully to the filter.
+description: "Aggressive 300 s with the misaligned, off-centre layout given truthfully to the filter."
 profile: aggressive
 config: ../layouts/misaligned.yaml
 duration_s: 300

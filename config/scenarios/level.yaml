@@ -1,4 +1,4 @@
-description: Mostly straight flight with occasional turns, 600 s.
+description: "Mostly straight flight with occasional turns, 600 s."
 profile: level
 duration_s: 600
 sample_rate_hz: 5000

@@ -1,4 +1,4 @@
-description: The seed's case. 600 s of manoeuvring flight at 5 kHz, starting in flight.
+description: "The seed's case. 600 s of manoeuvring flight at 5 kHz, starting in flight."
 profile: paper
 duration_s: 600
 sample_rate_hz: 5000

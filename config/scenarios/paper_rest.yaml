@@ -1,4 +1,4 @@
-description: The paper case starting at rest (10 s still), bias seeded by the alignment.
+description: "The paper case starting at rest (10 s still), bias seeded by the alignment."
 profile: paper
 duration_s: 600
 sample_rate_hz: 5000

@@ -1,4 +1,4 @@
-description: Vehicle at rest for 300 s: the array carries almost no information.
+description: "Vehicle at rest for 300 s: the array carries almost no information."
 profile: static
 duration_s: 300
 sample_rate_hz: 5000

@@ -1,0 +1,89 @@
+"""The live-loop benchmark: `companion run` fed by `companion sim` over loopback UDP.
+
+Both run as real processes.  The service's CPU time is sampled from /proc while the simulator
+plays, and the CPU fraction is taken over the steady middle of the run (after the first 10 s,
+before the last 5 s), so start-up and the simulator's data generation do not count.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from companion.config import default_config_path
+
+CLOCK_TICKS = 100.0  # USER_HZ on Linux: /proc/<pid>/stat times are in 1/100 s
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _cpu_s(pid: int) -> float:
+    """utime + stime of a process, s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
+    port = _free_udp_port()
+    with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp:
+        stats_path = Path(tmp) / "stats.json"
+        score_path = Path(tmp) / "score.json"
+        service = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(default_config_path()), "--link",
+             f"udpin:127.0.0.1:{port}", "--stats", str(stats_path)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        samples: list[tuple[float, float]] = []
+        try:
+            sim = subprocess.Popen(
+                [sys.executable, "-m", "companion.cli", "sim", "--scenario", "paper", "--link",
+                 f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--score", str(score_path)],
+                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+            while sim.poll() is None:
+                samples.append((time.monotonic(), _cpu_s(service.pid)))
+                time.sleep(0.5)
+            if sim.returncode != 0:
+                assert sim.stderr is not None
+                raise RuntimeError(f"companion sim failed: {sim.stderr.read().strip()}")
+        finally:
+            service.terminate()
+            service.wait(timeout=10)
+        stats = json.loads(stats_path.read_text())
+        score = json.loads(score_path.read_text())
+    # Steady state: the window of the run where the simulator was playing, minus its edges.
+    t_end = samples[-1][0]
+    play_start = t_end - duration_s
+    window = [(t, c) for t, c in samples if play_start + 10.0 <= t <= t_end - 5.0]
+    (t0, c0), (t1, c1) = window[0], window[-1]
+    cpu_fraction = (c1 - c0) / (t1 - t0)
+    lat = score["latency_ms"]["all"]
+    rates = score["output_rate_hz"]
+    rows = [
+        {"figure": "service CPU, fraction of one core (steady state)", "target": "≤ 15 %",
+         "measured": f"{100 * cpu_fraction:.1f} %"},
+        {"figure": "service CPU over its whole life (incl. start-up, idle before and after)", "target": "",
+         "measured": f"{100 * stats['cpu_fraction']:.1f} %"},
+        {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample)",
+         "target": "p99 ≤ 10 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
+        {"figure": "tick overruns", "target": "≤ 0.1 %",
+         "measured": f"{stats['overruns']} of {stats['ticks']} ({100 * stats['overrun_fraction']:.3f} %)"},
+        {"figure": "samples dropped", "target": "0", "measured": str(stats["samples_dropped"])},
+        {"figure": "output rates (Hz)", "target": "50 ± 5 %",
+         "measured": ", ".join(f"{k} {v:.2f}" for k, v in rates.items() if v is not None)},
+    ]
+    return {
+        "description": (f"`companion run --config config/default.yaml` and `companion sim --scenario paper "
+                        f"--duration {duration_s:g}` (gyro 1 kHz HIGHRES_IMU, array 5 kHz in ACCEL_ARRAY "
+                        "batches of 10) on loopback UDP, both on this machine's 2 cores."),
+        "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats,
+        "latency_ms": score["latency_ms"], "output_rate_hz": rates,
+    }
