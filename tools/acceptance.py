@@ -36,7 +36,7 @@ CASES = (
 
 def measure(name: str, seeds: list[int]) -> dict[str, Any]:
     sc = load_scenario(name)
-    angles, yaws, worst_z, walls = [], [], [], []
+    angles, yaws, worst_z, first_z, walls = [], [], [], [], []
     for seed in seeds:
         t0 = time.perf_counter()
         cfg = scenario_config(sc, None, "ekf")
@@ -46,10 +46,11 @@ def measure(name: str, seeds: list[int]) -> dict[str, Any]:
         angles.append(summary["attitude_error_deg"]["final"]["angle"])
         yaws.append(abs(summary["attitude_error_deg"]["final"]["yaw"]))
         worst_z.append(float(np.max(np.abs(z))))
+        first_z.append(float(np.max(np.abs(z[0]))))
         walls.append(summary["wall_s"])
         print(f"{name} seed {seed}: angle {angles[-1]:.2f} deg, max |bias error|/σ {worst_z[-1]:.2f} "
               f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
-    return {"angle": angles, "yaw": yaws, "z": worst_z, "duration": sc.duration_s}
+    return {"angle": angles, "yaw": yaws, "z": worst_z, "z0": first_z, "duration": sc.duration_s}
 
 
 def main() -> int:
@@ -60,11 +61,15 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     rows = [f"`ekf` method, medians over seeds {', '.join(map(str, seeds))} (`python tools/acceptance.py`).",
             "", "| scenario | what it shows | final attitude error (deg) median [min–max] | "
-            "final yaw error (deg) | worst bias error over the run (σ) |", "|---|---|---:|---:|---:|"]
+            "final yaw error (deg) | worst bias error over the run (σ) | worst at the first update (σ) |",
+            "|---|---|---:|---:|---:|---:|"]
     for name, what in CASES:
         r = measure(name, seeds)
         rows.append(f"| `{name}` | {what} | {np.median(r['angle']):.2f} [{min(r['angle']):.2f}–"
-                    f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {max(r['z']):.2f} |")
+                    f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {max(r['z']):.2f} | {max(r['z0']):.2f} |")
+    rows += ["", "The bias error is |estimate − truth| / σ per axis, the worst over all windows, axes and seeds. "
+             "At the first update it is the prior's own draw (the turn-on bias is drawn from the prior the "
+             "filter is given), so it bounds what any later figure can be measured against."]
     md = "\n".join(rows) + "\n"
     (ROOT / "docs").mkdir(exist_ok=True)
     (ROOT / "docs" / "acceptance.md").write_text(md, encoding="utf-8")

@@ -127,25 +127,25 @@ def figure(plot: dict[str, Any], path: Path) -> None:
 
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     off = plot["off"]
-    t = off["t_s"]
-    # Z gyro error: what the gyro says minus the true rate (drift + noise), raw and compensated.
-    raw = off["gyro_end"][:, 2] - off["omega_true"][:, 2]
-    ax1.plot(t, np.rad2deg(raw), color="0.6", lw=0.6, label="raw Z gyro − true rate")
+    # Z drift the output still carries: raw = the gyro's whole drift; compensated = truth − estimate.
+    ax1.plot(off["t_s"], np.rad2deg(off["bias_true_rad_s"][:, 2]), color="0.4", lw=1.5, ls="--",
+             label="raw Z gyro drift (off)")
     for method, colour in (("paper", "tab:orange"), ("ekf", "tab:blue")):
         p = plot[method]
-        comp = p["gyro_end"][:, 2] - p["bias_rad_s"][:, 2] - p["omega_true"][:, 2]
-        ax1.plot(p["t_s"], np.rad2deg(comp), color=colour, lw=0.6, label=f"compensated ({method})")
-    ax1.plot(t, np.rad2deg(off["bias_true_rad_s"][:, 2]), "k--", lw=1.0, label="true Z drift")
-    ax1.set_ylabel("Z rate error (deg/s)")
-    ax1.set_ylim(-1.5, 1.5)
-    ax1.legend(loc="upper right", fontsize=8, ncol=2)
-    ax1.set_title("Z gyro, 5 kHz, 600 s: raw vs compensated (cf. the seed's Fig. 3)")
-    for method, colour in (("off", "0.4"), ("paper", "tab:orange"), ("ekf", "tab:blue")):
-        ax2.plot(plot[method]["t_s"], plot[method]["rpy_deg"][:, 2], color=colour, label=method)
+        residual = p["bias_true_rad_s"][:, 2] - p["bias_rad_s"][:, 2]
+        ax1.plot(p["t_s"], np.rad2deg(residual), color=colour, lw=1.0, label=f"drift left after {method}")
+    ax1.axhline(0.0, color="k", lw=0.5)
+    ax1.set_ylabel("Z rate drift (deg/s)")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.set_title("Z gyro, 5 kHz, 600 s: raw vs compensated drift (cf. the seed's Fig. 3)")
+    for method, colour, style, width in (("off", "0.4", "--", 2.5), ("paper", "tab:orange", "-", 1.2),
+                                         ("ekf", "tab:blue", "-", 1.2)):
+        ax2.plot(plot[method]["t_s"], plot[method]["rpy_deg"][:, 2], color=colour, ls=style, lw=width,
+                 label=method)
     ax2.set_yscale("symlog", linthresh=1.0)
     ax2.set_ylabel("heading error (deg, symlog)")
     ax2.set_xlabel("time (s)")
-    ax2.legend(loc="upper left", fontsize=8)
+    ax2.legend(loc="lower left", fontsize=8)
     ax2.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
