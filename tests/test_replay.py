@@ -80,3 +80,22 @@ def test_npz_stream_chunks_equal_whole(recorded: tuple[Path, np.ndarray]) -> Non
     with NpzStream(path) as s, np.load(path) as whole:
         parts = np.concatenate(list(s.chunks("accel_m_s2", 7777)))
         np.testing.assert_array_equal(parts, whole["accel_m_s2"])
+
+
+def test_misaligned_layout_needs_and_gets_the_zero_phase_omega_dot(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Axes 1–2 deg off their baselines let ω̇ into y; modelled (centred slope) it costs nothing."""
+    import dataclasses
+
+    import companion.estimator.stream as stream
+    from companion.replay import replay_scenario, scenario_config
+    from companion.sim.scenario import load_scenario
+
+    sc = dataclasses.replace(load_scenario("aggressive_misaligned"), duration_s=60.0)
+    cfg = scenario_config(sc, None, "ekf")
+    with_wdot, run, _ = replay_scenario(sc, cfg, 1)
+    assert with_wdot["attitude_error_deg"]["final"]["angle"] < 1.5
+    assert abs(with_wdot["nis_mean"] - 1.0) < 0.02
+    monkeypatch.setattr(stream, "_LEAK_THRESHOLD_M", float("inf"))  # pretend the layout were radial
+    without, _, _ = replay_scenario(sc, cfg, 1, run=run)
+    assert without["attitude_error_deg"]["final"]["angle"] > 5 * with_wdot["attitude_error_deg"]["final"]["angle"]
+    assert without["nis_mean"] > 1.05  # the unmodelled term shows in the innovations
