@@ -47,7 +47,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_run(args: argparse.Namespace) -> int:
     from companion.service import run_service
 
-    return run_service(args.config, link_url=args.link, duration_s=args.duration)
+    return run_service(args.config, link_url=args.link, duration_s=args.duration, stats_path=args.stats)
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
@@ -134,6 +134,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--config", required=True)
     run.add_argument("--link", help="pymavlink connection string (overrides link.url)")
     run.add_argument("--duration", type=float, help="stop after this many seconds")
+    run.add_argument("--stats", help="write the final statistics (JSON) to this file too")
     run.set_defaults(func=cmd_run)
 
     s = sub.add_parser("sim", help="loopback simulator: play flight controller and accelerometer board")

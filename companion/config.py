@@ -165,6 +165,15 @@ class ServiceConfig:
     # Accelerometer gaps up to this long are bridged for the filter; longer ones are crossed on
     # the gyro alone (the filter is restarted after them, keeping its estimate).
     max_gap_fill_s: float = 0.02
+    # Between ticks, wait on the link and drain every datagram as it arrives (True), or drain
+    # once per tick (False).  Outputs are published on ticks either way, so their latency is
+    # nearly the same; draining on arrival costs a wake-up per datagram (measured +5 % of a core
+    # at 1.5 k datagrams/s on a 2-core VM).
+    drain_on_arrival: bool = False
+    # Skip the ticks at which nothing is due (no output, estimator update, heartbeat, status or
+    # save): the loop then wakes ~60 times a second instead of tick_hz, on the same deadline grid
+    # (not with drain_on_arrival, which waits on the link between deadlines anyway).
+    skip_idle_ticks: bool = True
 
 
 @dataclass(frozen=True, slots=True)

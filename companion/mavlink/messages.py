@@ -97,6 +97,22 @@ class AccelArrayBatch:
 
 
 @dataclass(frozen=True, slots=True)
+class AccelArrayFlat:
+    """An ACCEL_ARRAY as one flat list (``decode_stream``): no tuple per sample, for hot loops.
+
+    ``values_m_s2[s*channels + c]`` is channel c at ``t_us + s*sample_interval_us``.
+    """
+
+    t_us: int
+    sample_interval_us: int
+    system_id: int
+    component_id: int
+    channels: int
+    count: int
+    values_m_s2: list[float]  # channels*count values, sample-major
+
+
+@dataclass(frozen=True, slots=True)
 class AttitudeSample:
     t_us: int
     q_nb: Quaternion  # unit, scalar first
@@ -281,23 +297,32 @@ def _decode_raw_imu(msg: Any) -> ImuSample:
 
 def _decode_scaled_imu(msg: Any) -> ImuSample:
     name = msg.get_type()
-    if name in _SCALED_IMU_INSTANCE:
-        imu_id = _SCALED_IMU_INSTANCE[name]
-    else:
-        imu_id = int(msg.id) if _has_field(msg, "id") else 0
+    imu_id = _SCALED_IMU_INSTANCE[name] if name in _SCALED_IMU_INSTANCE else int(msg.id) if _has_field(msg, "id") else 0
     return _imu(msg, int(msg.time_boot_ms) * 1000, imu_id, MRAD_S_TO_RAD_S, MG_TO_M_S2)
 
 
-def _decode_accel_array(msg: Any) -> AccelArrayBatch:
+def _accel_array_shape(msg: Any) -> tuple[int, int]:
     channels, count = int(msg.channels), int(msg.count)
-    where = f"ACCEL_ARRAY from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
-    if not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS:
-        raise MessageError(f"{where}: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}")
-    if count < 1:
-        raise MessageError(f"{where}: count must be >= 1, got {count}")
-    if channels * count > ACCEL_ARRAY_CAPACITY:
+    if not (1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS and count >= 1
+            and channels * count <= ACCEL_ARRAY_CAPACITY):
+        where = f"ACCEL_ARRAY from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
+        if not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS:
+            raise MessageError(f"{where}: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}")
+        if count < 1:
+            raise MessageError(f"{where}: count must be >= 1, got {count}")
         raise MessageError(
             f"{where}: channels*count must be <= {ACCEL_ARRAY_CAPACITY}, got {channels}*{count}")
+    return channels, count
+
+
+def _decode_accel_array_flat(msg: Any) -> AccelArrayFlat:
+    channels, count = _accel_array_shape(msg)
+    return AccelArrayFlat(int(msg.time_usec), int(msg.sample_interval_us), msg.get_srcSystem(),
+                          msg.get_srcComponent(), channels, count, list(msg.accel[:channels * count]))
+
+
+def _decode_accel_array(msg: Any) -> AccelArrayBatch:
+    channels, count = _accel_array_shape(msg)
     flat = msg.accel
     samples = tuple(tuple(float(a) for a in flat[s * channels:(s + 1) * channels]) for s in range(count))
     return AccelArrayBatch(t_us=int(msg.time_usec), sample_interval_us=int(msg.sample_interval_us),
@@ -346,10 +371,25 @@ def decode(msg: Any) -> Decoded | None:
     return None if decoder is None else decoder(msg)
 
 
+_STREAM_DECODERS: dict[str, Callable[[Any], Decoded | AccelArrayFlat]] = {
+    **_DECODERS, "ACCEL_ARRAY": _decode_accel_array_flat}
+
+
+def decode_stream(msg: Any) -> Decoded | AccelArrayFlat | None:
+    """``decode``, except that ACCEL_ARRAY comes back as ``AccelArrayFlat`` (the service's hot path)."""
+    decoder = _STREAM_DECODERS.get(msg.get_type())
+    return None if decoder is None else decoder(msg)
+
+
 def message_name(msg: Any) -> str:
     """The message type name (``"HEARTBEAT"``, ``"ACCEL_ARRAY"``, ``"BAD_DATA"``, ...)."""
     name: str = msg.get_type()
     return name
+
+
+def wire_length(msg: Any) -> int:
+    """Bytes of the packet on the wire (header, payload, CRC, signature)."""
+    return len(msg.get_msgbuf())
 
 
 def message_source(msg: Any) -> tuple[int, int]:

@@ -18,7 +18,11 @@ Irregularities, all counted in ``AlignerCounters``:
   already seen are duplicates (dropped); out-of-order batches still waiting for their gyro
   bracket are simply sorted into place;
 * missing gyro samples (time steps above 1.5 gyro periods) are counted as gyro drops; the
-  interpolation bridges them.
+  interpolation bridges them;
+* a stream whose time jumps back by more than ``max_gap_us`` (a sensor reboot) restarts: its
+  buffer is dropped and, for the accelerometers, the grid starts again (``restart``);
+* samples with a non-finite value are dropped on arrival (and counted): a NaN would otherwise
+  poison the filter.
 
 Everything is vectorised per call; the per-sample path has no Python loop (gaps and
 discontinuities are handled per gap, and they are rare).
@@ -31,6 +35,9 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
+
+from companion.config import Config
+from companion.service.health import FAIL_FACTOR
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -66,7 +73,8 @@ class AlignerCounters:
     late: int = 0  # arrived after their grid time had been emitted
     duplicates: int = 0  # a time stamp seen before
     skipped: int = 0  # could not be bracketed by the gyro (start-up, no gyro, buffer overflow)
-    discontinuities: int = 0  # gaps too long to fill, or times off the grid
+    discontinuities: int = 0  # gaps too long to fill, times off the grid, or time running backwards
+    non_finite: int = 0  # samples with a NaN or infinite value (dropped on arrival)
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: int(getattr(self, f.name)) for f in fields(self)}
@@ -102,7 +110,8 @@ class StreamAligner:
 
     def reset(self) -> None:
         """Forget all buffered samples and the grid phase (the next block is a restart)."""
-        self._g_t = np.empty(0, dtype=np.int64)
+        # Gyro times as float64 µs: exact below 2**53 µs (285 years), and what np.interp wants.
+        self._g_t = np.empty(0)
         self._g_w = np.empty((0, 3))
         self._g_period_us: float | None = None
         self._p_t = np.empty(0, dtype=np.int64)
@@ -114,54 +123,70 @@ class StreamAligner:
 
     @property
     def newest_gyro_t_us(self) -> int | None:
-        return int(self._g_t[-1]) if self._g_t.size else None
+        return round(float(self._g_t[-1])) if self._g_t.size else None
 
     @property
     def pending_accel(self) -> int:
         return int(self._p_t.shape[0])
 
     def add_gyro(self, t_us: IntArray, omega_rad_s: Array) -> None:
+        n = len(t_us)
+        if n == 0:
+            return
         t = np.asarray(t_us, dtype=np.int64).reshape(-1)
+        w = np.asarray(omega_rad_s, dtype=float).reshape(n, 3)
+        self.counters.gyro_samples_in += n
+        t, w = self._finite(t, w)
         if t.size == 0:
             return
-        w = np.asarray(omega_rad_s, dtype=float).reshape(t.shape[0], 3)
-        self.counters.gyro_samples_in += int(t.shape[0])
         t, w, dup = _sorted_unique(t, w)
         self.counters.duplicates += dup
+        if self._g_t.size and int(t[-1]) < int(self._g_t[-1]) - self.max_gap_us:
+            # The gyro's clock went back (a reboot): its old samples bracket nothing any more.
+            self.counters.discontinuities += 1
+            self._g_t, self._g_w, self._g_period_us = np.empty(0), np.empty((0, 3)), None
         if self._g_t.size:
             last = int(self._g_t[-1])
-            old = t <= last
-            if old.any():
+            if int(t[0]) <= last:
+                old = t <= last
                 seen = np.isin(t[old], self._g_t)
                 self.counters.duplicates += int(np.count_nonzero(seen))
                 self.counters.late += int(np.count_nonzero(~seen))
                 t, w = t[~old], w[~old]
                 if t.size == 0:
                     return
-            steps = np.diff(np.concatenate(([last], t)))
+            self._count_gyro_gaps(np.diff(t, prepend=last), int(t[-1]) - last)
         else:
-            steps = np.diff(t)
-        self._update_gyro_period(steps)
-        if self._g_period_us is not None and steps.size:
-            gaps = steps[steps > _GYRO_GAP_FACTOR * self._g_period_us]
-            if gaps.size:
-                self.counters.gyro_dropped += int(np.sum(np.round(gaps / self._g_period_us) - 1))
+            self._count_gyro_gaps(np.diff(t), int(t[-1]) - int(t[0]))
         self._g_t = np.concatenate((self._g_t, t))
         self._g_w = np.concatenate((self._g_w, w))
         if self._last_t is None and self._g_t[-1] - self._g_t[0] > _MAX_GYRO_HISTORY_US:
             keep = self._g_t >= self._g_t[-1] - _MAX_GYRO_HISTORY_US
             self._g_t, self._g_w = self._g_t[keep], self._g_w[keep]
 
-    def _update_gyro_period(self, steps: IntArray) -> None:
-        if steps.size < 3:
+    def _finite(self, t: IntArray, values: Array) -> tuple[IntArray, Array]:
+        ok = np.isfinite(values).all(axis=1)
+        if bool(ok.all()):
+            return t, values
+        self.counters.non_finite += int(t.shape[0] - np.count_nonzero(ok))
+        return t[ok], values[ok]
+
+    def _count_gyro_gaps(self, steps: IntArray, span_us: int) -> None:
+        """Count missing gyro samples; learn the gyro period from gap-free chunks."""
+        if steps.size == 0:
             return
-        median = float(np.median(steps))
-        if median <= 0:
+        period = self._g_period_us
+        if period is None:
+            if steps.size >= 3:
+                self._g_period_us = float(np.median(steps))
             return
-        if self._g_period_us is None:
-            self._g_period_us = median
-        else:
-            self._g_period_us += _GYRO_PERIOD_SMOOTHING * (median - self._g_period_us)
+        limit = _GYRO_GAP_FACTOR * period
+        if int(steps.max()) > limit:
+            gaps = steps[steps > limit]
+            self.counters.gyro_dropped += int(np.sum(np.round(gaps / period) - 1))
+        elif steps.size >= 3:
+            # Gap free: the mean step is the period (smoothed, so jitter does not move it).
+            self._g_period_us = period + _GYRO_PERIOD_SMOOTHING * (span_us / steps.size - period)
 
     def add_accel(self, t_us: IntArray, accel_m_s2: Array) -> None:
         t = np.asarray(t_us, dtype=np.int64).reshape(-1)
@@ -169,6 +194,14 @@ class StreamAligner:
             return
         a = np.asarray(accel_m_s2, dtype=float).reshape(t.shape[0], self.channels)
         self.counters.accel_samples_in += int(t.shape[0])
+        t, a = self._finite(t, a)
+        if t.size == 0:
+            return
+        if self._last_t is not None and int(t.max()) < self._last_t - self.max_gap_us:
+            # The board's clock went back (a reboot): start a new grid.
+            self.counters.discontinuities += 1
+            self._p_t, self._p_a = np.empty(0, dtype=np.int64), np.empty((0, self.channels))
+            self._last_t, self._last_a = None, None
         if self._last_t is not None:
             old = t <= self._last_t
             if old.any():
@@ -226,10 +259,10 @@ class StreamAligner:
         else:
             assert self._last_a is not None
             prev_t, prev_a, restart = self._last_t, self._last_a, False
-        d = np.diff(np.concatenate(([prev_t], t)))
-        irregular = np.flatnonzero(d != step)
-        if irregular.size == 0:
+        d = np.diff(t, prepend=prev_t)
+        if int(d.min()) == step == int(d.max()):
             return [(t, a, np.zeros(t.shape[0], dtype=bool), restart)]
+        irregular = np.flatnonzero(d != step)
         parts: list[tuple[IntArray, Array, BoolArray, bool]] = []
         cur_t: list[IntArray] = []
         cur_a: list[Array] = []
@@ -244,13 +277,13 @@ class StreamAligner:
             cur_f.clear()
 
         block_restart = restart
-        for i in irregular:
-            i = int(i)
+        for gap_index in irregular:
+            i = int(gap_index)
             if i > start:
                 cur_t.append(t[start:i])
                 cur_a.append(a[start:i])
                 cur_f.append(np.zeros(i - start, dtype=bool))
-            before_t = int(t[i - 1]) if i > 0 else prev_t
+            before_t: int = int(t[i - 1]) if i > 0 else prev_t
             before_a = a[i - 1] if i > 0 else prev_a
             gap = int(t[i]) - before_t
             missing = round(gap / step) - 1
@@ -274,10 +307,17 @@ class StreamAligner:
         return parts
 
     def _interpolate(self, t: IntArray, a: Array, filled: BoolArray, restart: bool) -> GridBlock:
-        # µs as float64 are exact up to 2**53 µs (285 years), so np.interp loses nothing.
         tf = t.astype(np.float64)
-        gt = self._g_t.astype(np.float64)
+        gt, gw = self._g_t, self._g_w
         g = np.empty((t.shape[0], 3))
         for axis in range(3):
-            g[:, axis] = np.interp(tf, gt, self._g_w[:, axis])
+            g[:, axis] = np.interp(tf, gt, gw[:, axis])
         return GridBlock(t, g, a, filled, restart)
+
+
+def aligner_for(cfg: Config) -> StreamAligner:
+    """The aligner the service and the tlog replay build from a config: the grid interval from
+    filter.sample_rate_hz, discontinuity beyond the failure silence (10x service.stale_timeout_s)."""
+    interval_us = round(1e6 / cfg.filter.sample_rate_hz)
+    max_gap_us = round(FAIL_FACTOR * cfg.service.stale_timeout_s * 1e6)
+    return StreamAligner(len(cfg.array.accelerometers), interval_us, max_gap_us=max_gap_us)

@@ -277,7 +277,7 @@ class Engine:
                 flt, resume.method, resume.x, resume.P, resume.gyro_bias_rad_s,
                 float(np.mean(resume.gyro_bias_std_rad_s ** 2)))
         self._flt = flt
-        self._filter_t0_us = int(t[first]) if first < t.shape[0] else int(round(t[-1] + self.interval_us))
+        self._filter_t0_us = int(t[first]) if first < t.shape[0] else round(float(t[-1]) + self.interval_us)
         self._filter_samples = 0
         self._resume = None
         self.phase = Phase.RUNNING
@@ -318,7 +318,7 @@ class Engine:
     # Running
 
     def _next_t_us(self) -> int:
-        return int(round(self._filter_t0_us + self._filter_samples * self.interval_us))
+        return round(self._filter_t0_us + self._filter_samples * self.interval_us)
 
     def _run(self, t: IntArray, g: Array, a: Array, filled: BoolArray) -> None:
         limit = max(0, round(self.cfg.service.max_gap_fill_s * self.cfg.filter.sample_rate_hz))
@@ -376,7 +376,7 @@ class Engine:
         flt = self._flt
         assert flt is not None
         q = propagate_rates(flt.head_attitude(), g, flt.gyro_bias_rad_s, self.dt_s, self._window())
-        self._rebuild(q, int(round(t[-1] + self.interval_us)))
+        self._rebuild(q, round(float(t[-1]) + self.interval_us))
         self.counters.bridges += 1
 
     def _rebuild(self, q_nb: Array, t0_us: int) -> None:
@@ -396,9 +396,16 @@ class Engine:
 
     def head_attitude(self) -> Array | None:
         """q_nb at the newest grid sample, or None before the filter runs."""
-        if self._flt is None:
+        flt = self._flt
+        if flt is None:
             return None
-        q = self._flt.head_attitude()
+        # DriftFilter.head_attitude's arithmetic, with the rotation vector written out
+        # (window_rotation_fast): this runs at the output rate.
+        pending = flt.pending_gyro()
+        q = flt.q_nb
+        if pending.shape[0]:
+            inc = att.window_increments(pending, flt.dt_s, pending.shape[0])
+            q = att.propagate(q, att.window_rotation_fast(inc, 0, flt.gyro_bias_rad_s, flt.dt_s))
         return q if bool(np.all(np.isfinite(q))) else None
 
     def corrected_rate(self) -> Array:

@@ -10,7 +10,9 @@ States (``Health``) and their GYRO_DRIFT_ESTIMATE.health code / HEARTBEAT.system
     FAILED    3 failed   / EMERGENCY    the estimate is not finite, or an input has been silent
                                         for 10x the stale timeout (the attitude is lost)
 
-Transition rules, evaluated every tick in this order (T = service.stale_timeout_s):
+Transition rules, evaluated every tick in this order (T = service.stale_timeout_s; "a stream"
+is the gyro, the accelerometers, or the aligned grid itself, which stops while both inputs flow
+when their time bases disagree or a sensor rebooted):
 
 1. any state -> FAILED when the estimate is not finite;
 2. WAITING -> ALIGNING when both streams are fresh (newest sample younger than T) and the
@@ -68,10 +70,10 @@ class Health(enum.Enum):
         return _SEVERITY[self]
 
 
-_CODES = {Health.WAITING: HEALTH_CODES["aligning"], Health.ALIGNING: HEALTH_CODES["aligning"],
+_CODES: dict[Health, int] = {Health.WAITING: HEALTH_CODES["aligning"], Health.ALIGNING: HEALTH_CODES["aligning"],
           Health.RUNNING: HEALTH_CODES["ok"], Health.DEGRADED: HEALTH_CODES["degraded"],
           Health.FAILED: HEALTH_CODES["failed"]}
-_SEVERITY = {Health.WAITING: dialect.MAV_SEVERITY_NOTICE, Health.ALIGNING: dialect.MAV_SEVERITY_INFO,
+_SEVERITY: dict[Health, int] = {Health.WAITING: dialect.MAV_SEVERITY_NOTICE, Health.ALIGNING: dialect.MAV_SEVERITY_INFO,
              Health.RUNNING: dialect.MAV_SEVERITY_INFO, Health.DEGRADED: dialect.MAV_SEVERITY_WARNING,
              Health.FAILED: dialect.MAV_SEVERITY_CRITICAL}
 
@@ -81,6 +83,7 @@ class HealthInputs:
     now_s: float  # monotonic
     gyro_age_s: float  # since the newest gyro sample arrived (inf: never)
     accel_age_s: float
+    grid_age_s: float  # since the aligner last produced a grid sample (inf: never)
     phase: Phase
     finite: bool  # the estimate (bias, attitude) is finite
     rejections_in_a_row: int  # NIS-gate rejected windows since the last accepted one
@@ -110,6 +113,8 @@ class HealthMonitor:
             return f"gyro stale {inp.gyro_age_s:.1f} s"
         if inp.accel_age_s > self.stale_timeout_s:
             return f"accel stale {inp.accel_age_s:.1f} s"
+        if inp.grid_age_s > self.stale_timeout_s:
+            return f"no aligned sample {inp.grid_age_s:.1f} s"
         if inp.rejections_in_a_row >= self.max_rejections:
             return f"{inp.rejections_in_a_row} NIS rejections"
         if inp.dropped > 0:
@@ -127,22 +132,23 @@ class HealthMonitor:
 
     def _next(self, inp: HealthInputs) -> tuple[Health, str]:
         s, T = self.state, self.stale_timeout_s
-        oldest = max(inp.gyro_age_s, inp.accel_age_s)
+        streams_fresh = max(inp.gyro_age_s, inp.accel_age_s) <= T
+        oldest = max(inp.gyro_age_s, inp.accel_age_s, inp.grid_age_s)
         fresh = oldest <= T
         if not inp.finite:
             return Health.FAILED, "estimate not finite"
         if s is Health.WAITING:
-            if fresh and inp.phase is not Phase.IDLE:
+            if streams_fresh and inp.phase is not Phase.IDLE:
                 return Health.ALIGNING, "inputs flowing"
             return s, ""
         if s is Health.ALIGNING:
             if not fresh:
-                return Health.WAITING, "input stale while aligning"
+                return Health.WAITING, "input stale while aligning" if not streams_fresh else "no aligned sample"
             if inp.phase is Phase.RUNNING:
                 return Health.RUNNING, "aligned"
             return s, ""
         if s is Health.FAILED:
-            if fresh and inp.phase is not Phase.IDLE:
+            if streams_fresh and inp.phase is not Phase.IDLE:
                 return Health.ALIGNING, "re-aligning"
             return s, ""
         # RUNNING or DEGRADED

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.mavlink.messages import AccelArrayBatch, AttitudeSample, Decoded, ImuSample
+from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -126,10 +126,10 @@ class InputRouter:
         self._b_t0: list[int] = []
         self._b_dt: list[int] = []
         self._b_n: list[int] = []
-        self._b_rows: list[tuple[float, ...]] = []
+        self._b_vals: list[float] = []  # sample-major values of every batch, in arrival order
         self._att: list[AttitudeSample] = []
 
-    def route(self, item: Decoded, now_s: float) -> None:
+    def route(self, item: Decoded | AccelArrayFlat, now_s: float) -> None:
         """File one decoded message under its stream (or ignore it)."""
         if isinstance(item, ImuSample):
             if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
@@ -146,7 +146,7 @@ class InputRouter:
                         self._combiner.add(channel, item.t_us, item.accel_b_m_s2[axis])
                     self.counters.accel_messages += 1
                     self.last_accel_s = now_s
-        elif isinstance(item, AccelArrayBatch):
+        elif isinstance(item, AccelArrayFlat | AccelArrayBatch):
             if not self._array_mode or item.system_id != self._accel_system or (
                     self._accel_component is not None and item.component_id != self._accel_component):
                 return
@@ -160,13 +160,16 @@ class InputRouter:
             self._b_t0.append(item.t_us)
             self._b_dt.append(item.sample_interval_us)
             self._b_n.append(item.count)
-            self._b_rows.extend(item.samples_m_s2)
+            if isinstance(item, AccelArrayFlat):
+                self._b_vals.extend(item.values_m_s2)
+            else:
+                for row in item.samples_m_s2:
+                    self._b_vals.extend(row)
             self.counters.accel_messages += 1
             self.last_accel_s = now_s
-        elif isinstance(item, AttitudeSample):
-            if (item.system_id, item.component_id) == self._fc:
-                self._att.append(item)
-                self.counters.attitude_messages += 1
+        elif isinstance(item, AttitudeSample) and (item.system_id, item.component_id) == self._fc:
+            self._att.append(item)
+            self.counters.attitude_messages += 1
 
     def _reject(self, reason: str) -> None:
         self.counters.rejected_batches += 1
@@ -182,15 +185,26 @@ class InputRouter:
         if self._combiner is not None:
             a_t, a = self._combiner.take()
         elif self._b_n:
-            counts = np.asarray(self._b_n, dtype=np.int64)
-            first = np.repeat(np.asarray(self._b_t0, dtype=np.int64), counts)
-            step = np.repeat(np.asarray(self._b_dt, dtype=np.int64), counts)
-            offsets = np.repeat(np.cumsum(counts) - counts, counts)
-            index = np.arange(int(counts.sum()), dtype=np.int64) - offsets
-            a_t = first + index * step
-            a = np.asarray(self._b_rows, dtype=float).reshape(-1, m)
+            t0s, dts, ns = self._b_t0, self._b_dt, self._b_n
+            total = sum(ns)
+            if all(dts[i] == dts[0] and t0s[i + 1] == t0s[i] + ns[i] * dts[i] for i in range(len(ns) - 1)):
+                # The usual case: consecutive batches of one interval.
+                a_t = t0s[0] + dts[0] * np.arange(total, dtype=np.int64)
+            else:
+                a_t = self._batch_times()
+            a = np.asarray(self._b_vals, dtype=float).reshape(-1, m)
         else:
             a_t, a = np.empty(0, dtype=np.int64), np.empty((0, m))
         out = TickInputs(g_t, g_w, g_f, a_t, a, self._att)
         self._clear()
+        return out
+
+    def _batch_times(self) -> IntArray:
+        """Sample times of the batches of this tick, in arrival order (the aligner sorts)."""
+        counts = np.asarray(self._b_n, dtype=np.int64)
+        first = np.repeat(np.asarray(self._b_t0, dtype=np.int64), counts)
+        step = np.repeat(np.asarray(self._b_dt, dtype=np.int64), counts)
+        offsets = np.repeat(np.cumsum(counts) - counts, counts)
+        index = np.arange(int(counts.sum()), dtype=np.int64) - offsets
+        out: IntArray = first + index * step
         return out

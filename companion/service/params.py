@@ -21,6 +21,7 @@ import enum
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
@@ -48,27 +49,23 @@ class ParamSpec:
     doc: str
 
 
-def _outputs(**kw: object) -> Callable[[Config], Config]:
-    return lambda c: replace(c, outputs=replace(c.outputs, **kw))
-
-
-def _f(c: Config, **kw: object) -> Config:
+def _f(c: Config, **kw: Any) -> Config:
     return replace(c, filter=replace(c.filter, **kw))
 
 
-def _o(c: Config, **kw: object) -> Config:
+def _o(c: Config, **kw: Any) -> Config:
     return replace(c, outputs=replace(c.outputs, **kw))
 
 
-def _g(c: Config, **kw: object) -> Config:
+def _g(c: Config, **kw: Any) -> Config:
     return replace(c, sensors=replace(c.sensors, gyro=replace(c.sensors.gyro, **kw)))
 
 
-def _a(c: Config, **kw: object) -> Config:
+def _a(c: Config, **kw: Any) -> Config:
     return replace(c, sensors=replace(c.sensors, accel=replace(c.sensors.accel, **kw)))
 
 
-def _s(c: Config, **kw: object) -> Config:
+def _s(c: Config, **kw: Any) -> Config:
     return replace(c, service=replace(c.service, **kw))
 
 

@@ -1,0 +1,135 @@
+"""Everything the service sends: outputs at their rates, heartbeat, status, text, parameters.
+
+Outputs are published on the loop's ticks when their rate timer is due, and only when a newer
+sample has arrived since the last one of their kind (a stalled input produces no repeated,
+stale outputs).  Every output is stamped with the sensor time of the newest grid sample it
+includes, in the inputs' time base (``time_usec``, or ``time_boot_ms`` = that / 1000).
+
+What each health state publishes (fail safe: consumers see outputs stop rather than see wrong
+ones):
+
+* WAITING: HEARTBEAT and SYS_STATUS only;
+* ALIGNING: plus GYRO_DRIFT_ESTIMATE (health 1) with the bias the filter will start from (the
+  resumed one, or zero with the prior's σ); no attitude, no rates;
+* RUNNING / DEGRADED: plus HIGHRES_IMU (gyro − bias at the newest grid sample, under its own
+  ``outputs.highres_imu_id``; its accelerometer fields pass the flight controller's newest
+  accelerometer through), ATTITUDE_QUATERNION and ATTITUDE (attitude carried to the newest
+  sample, rates = gyro − bias) and optionally ODOMETRY (quality 100 when running, 50 when
+  degraded), as configured;
+* FAILED: GYRO_DRIFT_ESTIMATE with health 3 while samples arrive; never an attitude (the filter
+  is discarded when its estimate is not finite, and re-aligns).
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from companion.config import OutputsConfig
+from companion.mavlink import messages as mm
+from companion.mavlink.link import Link
+from companion.service.engine import Engine
+from companion.service.health import Health
+
+_ODOMETRY_QUALITY = {Health.RUNNING: 100, Health.DEGRADED: 50}
+
+
+class RateTimer:
+    """Due at `rate_hz` on the monotonic clock: next += period, re-phased after a long stall."""
+
+    def __init__(self, rate_hz: float, now_s: float) -> None:
+        self.period_s = 1.0 / rate_hz
+        self.next_s = now_s
+
+    def due(self, now_s: float) -> bool:
+        if now_s < self.next_s:
+            return False
+        self.next_s += self.period_s
+        if now_s - self.next_s > self.period_s:
+            self.next_s = now_s + self.period_s  # more than a period behind: do not burst
+        return True
+
+
+class Publisher:
+    def __init__(self, link: Link, outputs: OutputsConfig, now_s: float) -> None:
+        self.link = link
+        self.outputs = outputs
+        self.sent: Counter[str] = Counter()
+        self._out = RateTimer(outputs.rate_hz, now_s)
+        self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
+        self._last_out_t: int | None = None
+        self._last_drift_t: int | None = None
+
+    def reconfigure(self, outputs: OutputsConfig, now_s: float) -> None:
+        if outputs.rate_hz != self.outputs.rate_hz:
+            self._out = RateTimer(outputs.rate_hz, now_s)
+        if outputs.drift_estimate_rate_hz != self.outputs.drift_estimate_rate_hz:
+            self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
+        self.outputs = outputs
+
+    @staticmethod
+    def _drift_phase(outputs: OutputsConfig, now_s: float) -> float:
+        # Half an output period after the attitude outputs: the two never share a tick, which
+        # keeps the longest tick short (the loop's overrun margin).
+        return now_s + 0.5 / outputs.rate_hz
+
+    def next_due_s(self) -> float:
+        """When the next output of the enabled kinds is due (inf when none is enabled)."""
+        o = self.outputs
+        due = float("inf")
+        if o.highres_imu or o.attitude_quaternion or o.attitude or o.odometry:
+            due = self._out.next_s
+        if o.drift_estimate:
+            due = min(due, self._drift.next_s)
+        return due
+
+    def _send(self, name: str, msg: object) -> None:
+        self.link.send(msg)
+        self.sent[name] += 1
+
+    def publish(self, now_s: float, health: Health, engine: Engine) -> None:
+        # The timers run whatever the state, so the output phase (and next_due_s) stays regular.
+        out_due = self._out.due(now_s)
+        drift_due = self._drift.due(now_s)
+        t = engine.newest_t_us
+        if t is None:
+            return
+        o, mav = self.outputs, self.link.mav
+        if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
+            q = engine.head_attitude()
+            if q is not None:
+                rate = engine.corrected_rate().tolist()
+                q = q.tolist()
+                # HIGHRES_IMU first: it carries the µs stamp a listener can pair the attitude
+                # messages (ms stamps) of the same tick with.
+                if o.highres_imu:
+                    self._send("HIGHRES_IMU", mm.encode_highres_imu(mav, t, rate, engine.newest_fc_accel_m_s2.tolist(),
+                                                                    o.highres_imu_id))
+                if o.attitude_quaternion:
+                    self._send("ATTITUDE_QUATERNION", mm.encode_attitude_quaternion(mav, t, q, rate))
+                if o.attitude:
+                    self._send("ATTITUDE", mm.encode_attitude(mav, t, q, rate))
+                if o.odometry:
+                    self._send("ODOMETRY", mm.encode_odometry(mav, t, q, rate, _ODOMETRY_QUALITY[health]))
+                self._last_out_t = t
+        if o.drift_estimate and health is not Health.WAITING and drift_due and t != self._last_drift_t:
+            est = engine.estimate()
+            self._send("GYRO_DRIFT_ESTIMATE", mm.encode_drift_estimate(
+                mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
+                est.accel_bias.tolist(), est.nis, est.method_code, health.code))
+            self._last_drift_t = t
+
+    def heartbeat(self, health: Health) -> None:
+        self._send("HEARTBEAT", mm.encode_heartbeat(self.link.mav, health.code))
+
+    def sys_status(self, *, gyro_ok: bool, accel_ok: bool, estimate_ok: bool, load_fraction: float,
+                   drop_rate_fraction: float, errors_count: tuple[int, int, int, int]) -> None:
+        self._send("SYS_STATUS", mm.encode_sys_status(
+            self.link.mav, gyro_ok=gyro_ok, accel_ok=accel_ok, estimate_ok=estimate_ok,
+            load_fraction=load_fraction, drop_rate_fraction=drop_rate_fraction,
+            errors_comm=self.link.bad_packets, errors_count=errors_count))
+
+    def statustext(self, severity: int, text: str) -> None:
+        self._send("STATUSTEXT", mm.encode_statustext(self.link.mav, severity, text))
+
+    def param_value(self, name: str, value: float, index: int, count: int) -> None:
+        self._send("PARAM_VALUE", mm.encode_param_value(self.link.mav, name, value, index, count))

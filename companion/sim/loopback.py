@@ -1,0 +1,468 @@
+"""`companion sim`: play the flight controller and the accelerometer board in real time, score
+the companion's outputs against the simulated truth.
+
+Roles on the link (all from system 1):
+
+* flight controller (component 1): HIGHRES_IMU (id 0) at ``--gyro-rate`` with gyro and
+  accelerometer, each the boxcar average of the 5 kHz simulated samples over one gyro period
+  (that keeps the white-noise density right) stamped at the period's centre and sent when the
+  period ends; ATTITUDE (the truth, as a flight controller's own estimate would be) at the start
+  and at 1 Hz; HEARTBEAT at 1 Hz;
+* accelerometer board (component 158, MAV_COMP_ID_PERIPHERAL): ACCEL_ARRAY batches of
+  ``--accel-batch`` samples of every channel, time_usec = the first sample, sent when the last
+  sample of the batch is taken.
+
+The sensor time base is microseconds since the start of the simulation (like a flight
+controller's boot time).  All data are generated before playing; sending follows a schedule on
+the monotonic clock (late sends are caught up, never skipped, and the lag is reported).  Before
+playing, the simulator pings the companion (PARAM_REQUEST_READ of CMP_METHOD) until it answers,
+so the companion is known to be listening and to route its replies back.
+
+Scores (returned and written to ``--score`` as JSON):
+
+* attitude error over time and at the end: each ATTITUDE_QUATERNION is matched to the truth
+  sample at its stamp (its ms stamp is refined with the µs stamp of the HIGHRES_IMU the
+  companion sends just before it in the same tick), then ``sim.scores.attitude_errors`` aligned
+  at the first output (as the replay scores do);
+* heading (yaw) error of the compensated attitude, and of the raw gyro integrated without
+  correction from the true initial attitude, for comparison;
+* bias error: GYRO_DRIFT_ESTIMATE (once running) minus the simulated total gyro bias;
+* output rates per message type, measured on arrival: (n - 1) / (last - first), over the whole
+  run and over its last 5 s;
+* latency: arrival time of an output minus the send time of the ACCEL_ARRAY carrying the sample
+  it is stamped with (the newest sample it includes), p50/p95/p99/max in ms;
+* what the companion reports: samples dropped, late, tick overruns (SYS_STATUS errors_count1..3),
+  the worst drop rate, its STATUSTEXTs; and the sample counts sent and received.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections import Counter, defaultdict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.errors import ConfigError, InputDataError, LinkError
+from companion.estimator import attitude as att
+from companion.estimator import quaternion as quat
+from companion.mavlink import messages as mm
+from companion.mavlink.link import Link, open_link
+from companion.replay import SimulatedRun, scenario_config, simulate_scenario
+from companion.sim.scenario import load_scenario
+from companion.sim.scores import attitude_errors
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+SYSTEM_ID = 1
+FC_COMPONENT = 1
+ARRAY_COMPONENT = 158  # MAV_COMP_ID_PERIPHERAL
+COMPANION_COMPONENT = 191
+FC_IMU_ID = 0
+
+_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT = 0, 1, 2, 3
+_HANDSHAKE_TIMEOUT_S = 20.0
+_HANDSHAKE_PERIOD_S = 0.25
+_LINGER_S = 0.5  # keep listening after the last send, for the outputs still on their way
+_LEAD_S = 0.05  # schedule starts this long after the handshake
+_DRAIN_EVERY = 32  # drain the link at least every this many sends (when running late)
+_RAW_WINDOW = 10  # gyro samples per rotation vector when integrating the raw gyro
+_TAIL_S = 5.0  # the final stretch over which output_rate_hz_last_5s is measured
+
+
+@dataclass(frozen=True, slots=True)
+class Plan:
+    """Everything to send, generated up front, and when (s from the start of playing)."""
+
+    run: SimulatedRun
+    fs_hz: float
+    dt_us: int
+    decimation: int  # simulated samples per gyro message
+    batch: int
+    gyro_t_us: IntArray
+    gyro_rad_s: Array
+    fc_accel_m_s2: Array
+    gyro_send_s: Array
+    accel_t_us: IntArray  # first sample of each batch
+    accel_send_s: Array
+    attitude_index: IntArray  # truth sample of each ATTITUDE
+    attitude_send_s: Array
+    heartbeat_send_s: Array
+
+
+@dataclass(slots=True)
+class Received:
+    """The companion's outputs as they arrived (times in s since the start of playing)."""
+
+    counts: Counter[str] = field(default_factory=Counter)
+    arrivals: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    att_t_us: list[int] = field(default_factory=list)
+    att_q: list[tuple[float, float, float, float]] = field(default_factory=list)
+    att_arrival: list[float] = field(default_factory=list)
+    att_paired: list[bool] = field(default_factory=list)
+    imu_t_us: list[int] = field(default_factory=list)
+    imu_arrival: list[float] = field(default_factory=list)
+    drift: list[mm.DriftEstimate] = field(default_factory=list)
+    drift_arrival: list[float] = field(default_factory=list)
+    status: list[mm.SysStatus] = field(default_factory=list)
+    texts: list[tuple[float, str]] = field(default_factory=list)
+    params: dict[str, float] = field(default_factory=dict)
+    last_imu_t_us: int | None = None
+
+
+def _integer_ratio(a: float, b: float, what: str) -> int:
+    r = a / b
+    n = round(r)
+    if n < 1 or abs(r - n) > 1e-9 * max(1.0, r):
+        raise ConfigError(f"{what}: {b:g} does not divide {a:g} (need a whole number of samples)")
+    return n
+
+
+def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int) -> Plan:
+    fs = run.truth.sample_rate_hz
+    dt_us_f = 1e6 / fs
+    dt_us = round(dt_us_f)
+    if abs(dt_us - dt_us_f) > 1e-6:
+        raise ConfigError(f"sample_rate_hz: {fs:g} Hz is not a whole number of µs per sample")
+    if not gyro_rate_hz > 0:
+        raise ConfigError(f"--gyro-rate: must be > 0, got {gyro_rate_hz:g}")
+    D = _integer_ratio(fs, gyro_rate_hz, "--gyro-rate")
+    m = run.meas.accel_m_s2.shape[1]
+    if not 1 <= accel_batch <= mm.ACCEL_ARRAY_CAPACITY // m:
+        raise ConfigError(f"--accel-batch: must be 1..{mm.ACCEL_ARRAY_CAPACITY // m} for {m} channels, "
+                          f"got {accel_batch}")
+    n = run.truth.t_s.shape[0]
+    dt = 1.0 / fs
+    n_g = n // D
+    gyro = run.meas.gyro_rad_s[:n_g * D].reshape(n_g, D, 3).mean(axis=1)
+    fc = run.meas.fc_accel_m_s2[:n_g * D].reshape(n_g, D, 3).mean(axis=1)
+    j = np.arange(n_g, dtype=np.int64)
+    gyro_t = np.round((j * D + (D - 1) / 2.0) * dt_us).astype(np.int64)
+    gyro_send = (j * D + D - 1) * dt
+    n_b = n // accel_batch
+    b = np.arange(n_b, dtype=np.int64)
+    accel_t = b * accel_batch * dt_us
+    accel_send = (b * accel_batch + accel_batch - 1) * dt
+    n_att = int((n - 1) * dt) + 1
+    k = np.arange(n_att, dtype=np.int64)
+    att_index = np.minimum(np.round(k * fs).astype(np.int64), n - 1)
+    return Plan(run, fs, dt_us, D, accel_batch, gyro_t, gyro, fc, gyro_send, accel_t, accel_send,
+                att_index, att_index * dt, k.astype(float) + 0.5)
+
+
+class Player:
+    """Sends the plan on schedule over one Link and records what comes back."""
+
+    def __init__(self, plan: Plan, link: Link, progress: bool) -> None:
+        self.plan = plan
+        self.link = link
+        self.progress = progress
+        self.rx = Received()
+        self.t0 = time.monotonic()
+        self.accel_sent_s = np.full(plan.accel_t_us.shape[0], np.nan)
+        self.send_lag_s: list[float] = []
+        self.sent: Counter[str] = Counter()
+
+    def _now(self) -> float:
+        return time.monotonic() - self.t0
+
+    # -----------------------------------------------------------------------------------------
+
+    def _send(self, msg: Any, name: str, component: int = FC_COMPONENT) -> None:
+        mav = self.link.mav
+        if component != FC_COMPONENT:
+            # The accelerometer board is another component of the vehicle, on the same link.
+            mav.srcComponent = component
+            try:
+                self.link.send(msg)
+            finally:
+                mav.srcComponent = FC_COMPONENT
+        else:
+            self.link.send(msg)
+        self.sent[name] += 1
+
+    def receive(self) -> None:
+        now = self._now()
+        rx = self.rx
+        for msg in self.link.recv_all(10_000):
+            system, component = mm.message_source(msg)
+            if system != SYSTEM_ID or component != COMPANION_COMPONENT:
+                continue
+            name = mm.message_name(msg)
+            rx.counts[name] += 1
+            rx.arrivals[name].append(now)
+            try:
+                item = mm.decode(msg)
+                ctl = None if item is not None else mm.decode_control(msg)
+            except mm.MessageError:
+                rx.counts["MALFORMED"] += 1
+                continue
+            if isinstance(item, mm.ImuSample):
+                rx.last_imu_t_us = item.t_us
+                rx.imu_t_us.append(item.t_us)
+                rx.imu_arrival.append(now)
+            elif isinstance(item, mm.AttitudeSample) and name == "ATTITUDE_QUATERNION":
+                t_us = item.t_us
+                paired = rx.last_imu_t_us is not None and rx.last_imu_t_us // 1000 == t_us // 1000
+                rx.att_t_us.append(rx.last_imu_t_us if paired and rx.last_imu_t_us is not None else t_us)
+                rx.att_paired.append(paired)
+                rx.att_q.append(item.q_nb)
+                rx.att_arrival.append(now)
+            elif isinstance(item, mm.DriftEstimate):
+                rx.drift.append(item)
+                rx.drift_arrival.append(now)
+            elif isinstance(ctl, mm.SysStatus):
+                rx.status.append(ctl)
+            elif isinstance(ctl, mm.StatusText):
+                rx.texts.append((round(now, 3), ctl.text))
+            elif isinstance(ctl, mm.ParamValue):
+                rx.params[ctl.name] = ctl.value
+
+    def handshake(self) -> None:
+        """Ping the companion until it answers (it then knows where to send its outputs)."""
+        deadline = time.monotonic() + _HANDSHAKE_TIMEOUT_S
+        mav = self.link.mav
+        while time.monotonic() < deadline:
+            self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
+            self._send(mm.encode_param_request_read(mav, SYSTEM_ID, COMPANION_COMPONENT, "CMP_METHOD"),
+                       "PARAM_REQUEST_READ")
+            until = time.monotonic() + _HANDSHAKE_PERIOD_S
+            while (remaining := until - time.monotonic()) > 0:
+                if self.link.wait_readable(remaining):
+                    self.receive()
+                    if "CMP_METHOD" in self.rx.params:
+                        return
+        raise LinkError(f"{self.link.url}: no answer from a companion (system {SYSTEM_ID} component "
+                        f"{COMPANION_COMPONENT}) within {_HANDSHAKE_TIMEOUT_S:g} s")
+
+    def play(self) -> None:
+        p = self.plan
+        times = np.concatenate((p.attitude_send_s, p.gyro_send_s, p.accel_send_s, p.heartbeat_send_s))
+        kinds = np.concatenate((np.full(p.attitude_send_s.shape[0], _KIND_ATTITUDE),
+                                np.full(p.gyro_send_s.shape[0], _KIND_GYRO),
+                                np.full(p.accel_send_s.shape[0], _KIND_ACCEL),
+                                np.full(p.heartbeat_send_s.shape[0], _KIND_HEARTBEAT)))
+        index = np.concatenate([np.arange(a.shape[0]) for a in
+                                (p.attitude_send_s, p.gyro_send_s, p.accel_send_s, p.heartbeat_send_s)])
+        order = np.lexsort((kinds, times))
+        mav = self.link.mav
+        truth, run = p.run.truth, p.run
+        accel = run.meas.accel_m_s2
+        B = p.batch
+        self.rx = Received()  # the handshake's replies are not outputs
+        self.t0 = time.monotonic() + _LEAD_S
+        next_progress = 1.0
+        since_drain = 0
+        for e in order:
+            target = float(times[e])
+            while (remaining := target - self._now()) > 0:
+                if self.link.wait_readable(remaining):
+                    self.receive()
+                    since_drain = 0
+            kind, i = int(kinds[e]), int(index[e])
+            if kind == _KIND_GYRO:
+                self._send(mm.encode_highres_imu(mav, int(p.gyro_t_us[i]), p.gyro_rad_s[i].tolist(),
+                                                 p.fc_accel_m_s2[i].tolist(), FC_IMU_ID), "HIGHRES_IMU")
+            elif kind == _KIND_ACCEL:
+                self._send(mm.encode_accel_array(mav, int(p.accel_t_us[i]), p.dt_us,
+                                                 accel[i * B:(i + 1) * B].tolist()), "ACCEL_ARRAY", ARRAY_COMPONENT)
+                self.accel_sent_s[i] = self._now()
+            elif kind == _KIND_ATTITUDE:
+                k = int(p.attitude_index[i])
+                self._send(mm.encode_attitude(mav, k * p.dt_us, truth.q_nb[k].tolist(),
+                                              truth.omega_b_rad_s[k].tolist()), "ATTITUDE")
+            else:
+                self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
+            self.send_lag_s.append(self._now() - target)
+            since_drain += 1
+            if since_drain >= _DRAIN_EVERY:
+                self.receive()
+                since_drain = 0
+            if self.progress and target >= next_progress:
+                sys.stderr.write(f"\rsim: {target:6.1f} / {times[order[-1]]:.1f} s")
+                sys.stderr.flush()
+                next_progress += 1.0
+        end = self._now() + _LINGER_S
+        while (remaining := end - self._now()) > 0:
+            if self.link.wait_readable(remaining):
+                self.receive()
+        if self.progress:
+            sys.stderr.write("\n")
+
+
+# ---------------------------------------------------------------------------------------------
+# Scores
+
+
+def _percentiles_ms(values_s: list[float] | Array) -> dict[str, float | int | None]:
+    v = np.asarray(values_s, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"n": 0, "p50": None, "p95": None, "p99": None, "max": None}
+    p50, p95, p99 = np.percentile(v, [50, 95, 99]) * 1e3
+    return {"n": int(v.size), "p50": round(float(p50), 3), "p95": round(float(p95), 3),
+            "p99": round(float(p99), 3), "max": round(float(np.max(v)) * 1e3, 3)}
+
+
+def _rate_hz(arrivals: list[float]) -> float | None:
+    if len(arrivals) < 2 or arrivals[-1] <= arrivals[0]:
+        return None
+    return round((len(arrivals) - 1) / (arrivals[-1] - arrivals[0]), 3)
+
+
+def _latencies(plan: Plan, sent_s: Array, t_us: list[int], arrival: list[float]) -> Array:
+    if not t_us:
+        return np.empty(0)
+    k = np.asarray(t_us, dtype=np.int64) // plan.dt_us
+    batch = k // plan.batch
+    ok = (batch >= 0) & (batch < sent_s.shape[0])
+    out = np.full(k.shape[0], np.nan)
+    out[ok] = np.asarray(arrival, dtype=float)[ok] - sent_s[batch[ok]]
+    return out
+
+
+def _raw_heading(plan: Plan, until_index: int) -> tuple[float | None, float | None]:
+    """Yaw error of the raw gyro integrated from the true initial attitude, at `until_index`."""
+    truth = plan.run.truth
+    D, M = plan.decimation, _RAW_WINDOW
+    n_w = plan.gyro_rad_s.shape[0] // M
+    if n_w == 0:
+        return None, None
+    q = att.integrate_rates(truth.q_nb[0], plan.gyro_rad_s[:n_w * M], D / plan.fs_hz, M)
+    end_index = np.minimum((np.arange(1, n_w + 1) * M * D) - 1, truth.t_s.shape[0] - 1)
+    keep = end_index <= until_index
+    if not keep.any():
+        return None, None
+    q_true = np.vstack((truth.q_nb[0][None, :], truth.q_nb[end_index[keep]]))
+    errs = attitude_errors(q_true, np.vstack((truth.q_nb[0][None, :], q[keep])), align_index=0)
+    yaw = errs.rpy_deg[1:, 2]
+    return round(float(yaw[-1]), 4), round(float(np.max(np.abs(yaw))), 4)
+
+
+def score(plan: Plan, player: Player) -> dict[str, Any]:
+    rx, run = player.rx, plan.run
+    truth = run.truth
+    n = truth.t_s.shape[0]
+    out: dict[str, Any] = {}
+    if rx.att_q:
+        idx = np.clip(np.asarray(rx.att_t_us, dtype=np.int64) // plan.dt_us, 0, n - 1)
+        q_est = np.asarray(rx.att_q, dtype=float)
+        errs = attitude_errors(truth.q_nb[idx], q_est, align_index=0)
+        absolute = np.rad2deg(quat.error_angle_rad(truth.q_nb[idx], q_est))
+        t_s = truth.t_s[idx]
+        step = max(1, round(len(idx) / max(1.0, float(t_s[-1] - t_s[0]))))  # about one point a second
+        out["attitude_error_deg"] = {
+            "final": {"roll": round(float(errs.rpy_deg[-1, 0]), 4), "pitch": round(float(errs.rpy_deg[-1, 1]), 4),
+                      "yaw": round(float(errs.rpy_deg[-1, 2]), 4), "angle": round(float(errs.angle_deg[-1]), 4)},
+            "max_angle": round(float(np.max(errs.angle_deg)), 4),
+            "rms_angle": round(float(np.sqrt(np.mean(errs.angle_deg ** 2))), 4),
+            "absolute_final_angle": round(float(absolute[-1]), 4),
+            "first_output_s": round(float(t_s[0]), 3), "last_output_s": round(float(t_s[-1]), 3),
+            "paired_stamps": round(float(np.mean(rx.att_paired)), 4),
+            "series": [[round(float(t_s[i]), 2), round(float(errs.angle_deg[i]), 4),
+                        round(float(errs.rpy_deg[i, 2]), 4)] for i in range(0, len(idx), step)],
+        }
+        raw_final, raw_max = _raw_heading(plan, int(idx[-1]))
+        out["heading_error_deg"] = {
+            "compensated_final": round(float(errs.rpy_deg[-1, 2]), 4),
+            "compensated_max": round(float(np.max(np.abs(errs.rpy_deg[:, 2]))), 4),
+            "raw_final": raw_final, "raw_max": raw_max}
+    else:
+        out["attitude_error_deg"] = None
+        out["heading_error_deg"] = None
+    running = [d for d in rx.drift if d.health in (mm.HEALTH_CODES["ok"], mm.HEALTH_CODES["degraded"])]
+    if running:
+        idx = np.clip(np.asarray([d.t_us for d in running], dtype=np.int64) // plan.dt_us, 0, n - 1)
+        est = np.asarray([d.gyro_bias_rad_s for d in running], dtype=float)
+        err = np.rad2deg(est - run.meas.sensor_truth.gyro_bias_rad_s[idx])
+        half = err[len(err) // 2:]
+        out["bias_error_deg_s"] = {
+            "final": [round(float(v), 5) for v in err[-1]],
+            "final_norm": round(float(np.linalg.norm(err[-1])), 5),
+            "rms_second_half": round(float(np.sqrt(np.mean(half ** 2))), 5),
+            "final_std": [round(float(v), 5) for v in np.rad2deg(running[-1].gyro_bias_std_rad_s)],
+            "true_bias_deg_s": [round(float(v), 5) for v in np.rad2deg(run.meas.sensor_truth.gyro_bias_rad_s[idx[-1]])],
+        }
+    else:
+        out["bias_error_deg_s"] = None
+    first = rx.drift[0] if rx.drift else None
+    out["first_drift_estimate"] = None if first is None else {
+        "t_us": first.t_us, "gyro_bias_rad_s": list(first.gyro_bias_rad_s), "health": first.health}
+    out["output_rate_hz"] = {name: _rate_hz(times) for name, times in sorted(rx.arrivals.items())}
+    # The rates at the end (a parameter change during the run shows here).
+    end = max((t[-1] for t in rx.arrivals.values() if t), default=0.0)
+    out["output_rate_hz_last_5s"] = {name: _rate_hz([t for t in times if t >= end - _TAIL_S])
+                                     for name, times in sorted(rx.arrivals.items())}
+    lat_imu = _latencies(plan, player.accel_sent_s, rx.imu_t_us, rx.imu_arrival)
+    paired = np.asarray(rx.att_paired, dtype=bool)
+    lat_att = _latencies(plan, player.accel_sent_s, rx.att_t_us, rx.att_arrival)[paired] if rx.att_t_us else np.empty(0)
+    lat_drift = _latencies(plan, player.accel_sent_s, [d.t_us for d in rx.drift], rx.drift_arrival)
+    out["latency_ms"] = {"all": _percentiles_ms(np.concatenate((lat_imu, lat_att, lat_drift))),
+                         "HIGHRES_IMU": _percentiles_ms(lat_imu), "ATTITUDE_QUATERNION": _percentiles_ms(lat_att),
+                         "GYRO_DRIFT_ESTIMATE": _percentiles_ms(lat_drift)}
+    last = rx.status[-1] if rx.status else None
+    out["companion"] = {
+        "samples_dropped": last.errors_count[0] if last else None,
+        "late_or_duplicate": last.errors_count[1] if last else None,
+        "tick_overruns": last.errors_count[2] if last else None,
+        "rejected_windows": last.errors_count[3] if last else None,
+        "max_drop_rate": max((s.drop_rate_fraction for s in rx.status), default=None),
+        "load": last.load_fraction if last else None,
+        "final_health": running[-1].health if running else (rx.drift[-1].health if rx.drift else None),
+        "statustext": rx.texts[:50],
+    }
+    out["sent"] = dict(sorted(player.sent.items())) | {
+        "accel_samples": int(np.count_nonzero(np.isfinite(player.accel_sent_s))) * plan.batch}
+    out["received"] = dict(sorted(rx.counts.items()))
+    out["sim_send_lag_ms"] = _percentiles_ms(player.send_lag_s)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = None, seed: int = 1,
+                 score_path: str | None = None, config_path: str | None = None, gyro_rate_hz: float = 1000.0,
+                 accel_batch: int = 10) -> dict[str, Any]:
+    """Play `scenario` to a companion on `link_url` in real time and score its outputs."""
+    scen = load_scenario(scenario)
+    if duration_s is not None:
+        if not duration_s > 0:
+            raise ConfigError(f"--duration: must be > 0, got {duration_s:g}")
+        if scen.rest_s >= duration_s:
+            raise ConfigError(f"--duration: must be longer than the scenario's rest ({scen.rest_s:g} s)")
+        scen = replace(scen, duration_s=float(duration_s))
+    cfg = scenario_config(scen, config_path, None)
+    wall0 = time.perf_counter()
+    run = simulate_scenario(scen, cfg, seed)
+    plan = make_plan(run, gyro_rate_hz, accel_batch)
+    generate_s = time.perf_counter() - wall0
+    key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
+    link = open_link(link_url, baud=cfg.link.baud, system_id=SYSTEM_ID, component_id=FC_COMPONENT,
+                     signing_key=key, input=False)
+    try:
+        player = Player(plan, link, progress=sys.stderr.isatty())
+        player.handshake()
+        method = player.rx.params.get("CMP_METHOD")
+        player.play()
+    finally:
+        link.close()
+    result: dict[str, Any] = {
+        "scenario": scen.name, "seed": seed, "duration_s": scen.duration_s, "link": link_url,
+        "gyro_rate_hz": plan.fs_hz / plan.decimation, "accel_rate_hz": plan.fs_hz, "accel_batch": plan.batch,
+        "companion_method": None if method is None else ("ekf", "paper", "off")[int(method)],
+        "generate_s": round(generate_s, 3),
+    }
+    result.update(score(plan, player))
+    if score_path is not None:
+        try:
+            Path(score_path).write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")
+        except OSError as exc:
+            raise InputDataError(f"{score_path}: cannot write the score ({exc.strerror})") from None
+    return result
