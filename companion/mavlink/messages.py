@@ -228,14 +228,17 @@ def q_nb_to_euler(q_nb: Sequence[float]) -> Vector3:
     w, x, y, z = q_nb
     # Clamp: rounding can push |sin(pitch)| a hair above 1 at ±90°.
     sin_pitch = max(-1.0, min(1.0, 2 * (w * y - z * x)))
-    if abs(sin_pitch) > 1 - 1e-10:
-        # Gimbal lock: only yaw ∓ roll is defined (both atan2 below would read 0/0); put it
-        # all in yaw.  At +90° yaw - roll = -2·atan2(x, w), at -90° yaw + roll = 2·atan2(x, w).
+    # atan2 keeps full precision near ±90° where asin loses half the digits.
+    pitch = math.atan2(sin_pitch, math.sqrt(max(0.0, 1.0 - sin_pitch * sin_pitch)))
+    roll_num, roll_den = 2 * (w * x + y * z), 1 - 2 * (x * x + y * y)
+    yaw_num, yaw_den = 2 * (w * z + x * y), 1 - 2 * (y * y + z * z)
+    if max(abs(roll_num), abs(roll_den), abs(yaw_num), abs(yaw_den)) < 1e-12:
+        # Gimbal lock: only yaw ∓ roll is defined (both atan2 would read 0/0); put it all in
+        # yaw.  At +90° yaw - roll = -2·atan2(x, w), at -90° yaw + roll = 2·atan2(x, w).
         yaw = math.remainder(-math.copysign(2.0, sin_pitch) * math.atan2(x, w), 2 * math.pi)
         return (0.0, math.copysign(math.pi / 2, sin_pitch), yaw)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(sin_pitch)
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    roll = math.atan2(roll_num, roll_den)
+    yaw = math.atan2(yaw_num, yaw_den)
     return (roll, pitch, yaw)
 
 
