@@ -9,9 +9,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
+from companion.errors import InputDataError
 from companion.estimator import attitude as att
 from companion.estimator.geometry import ArrayModel, array_model, radial_pairs
-from companion.errors import InputDataError
 from companion.estimator.stream import DriftFilter, FilterSettings, Windows
 from companion.estimator.stream import concat_windows as _concat
 
