@@ -233,7 +233,7 @@ class DriftFilter:
         g = self._gyro[lo + self.K:hi]
         a = self._accel[lo + self.K:hi]
         wdot = centred_slope(self._gyro[lo:hi + self.K], self.K, self.dt_s) if self._needs_omega_dot else None
-        result = self._filter(g, a, wdot, start)._replace(gyro_end_rad_s=g[self.M - 1::self.M])
+        result = self._filter(g, a, wdot, start)
         self._next_window_start = start + ready * self.M
         # Keep the K samples of history before the next window, and everything after it.
         keep_from = self._next_window_start - self.K - self._buf_start
@@ -271,7 +271,7 @@ class DriftFilter:
                 self.paper_params, self.paper_x, self.paper_P, self.q_nb, meas.z_rad_s, inc)
             self.last_nis = float(po.nis[-1])
             return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, po.rate_error_rad_s,
-                           po.nis, np.ones(nw, dtype=bool), po.bias_cov, g[M - 1::M], meas.clamped)
+                           po.nis, np.ones(nw, dtype=bool), po.bias_cov, g[M - 1::M].copy(), meas.clamped)
         # off: raw gyro, no compensation.
         phi = att.all_window_rotations(inc, np.zeros((nw, 3)), self.dt_s)
         q_out = np.empty((nw, 4))
@@ -282,7 +282,7 @@ class DriftFilter:
         self.q_nb = q
         zeros3 = np.zeros((nw, 3))
         return Windows(ends, q_out, zeros3, zeros3.copy(), np.zeros((nw, self.rows)), np.full(nw, np.nan),
-                       np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), g[M - 1::M], 0)
+                       np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), g[M - 1::M].copy(), 0)
 
     def _filter_ekf(self, g: Array, a: Array, wdot: Array | None, ends: Array) -> Windows:
         M = self.M
@@ -307,7 +307,7 @@ class DriftFilter:
             self.rejected_total += rejected
             parts.append(Windows(ends[i:i + c], out.q_nb, out.gyro_bias_rad_s, out.gyro_bias_std_rad_s,
                                  out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,
-                                 g[sl][M - 1::M], 0))
+                                 g[sl][M - 1::M].copy(), 0))
             i += c
         self.q_nb = self.ekf_state.q_nb
         result = concat_windows(parts, self.rows)
