@@ -321,15 +321,20 @@ def parse_array(raw: Any, key: str = "array") -> ArrayConfig:
     return ArrayConfig(tuple(accels))
 
 
+def _noise_figures(section: Mapping[str, Any], key: str, names: tuple[str, str, str, str]) -> dict[str, float]:
+    """The four required figures of a sensor model: density (> 0), bias σ, Markov σ, τ (> 0)."""
+    values = {name: _number(_require(section, key, name), f"{key}.{name}", minimum=0.0) for name in names}
+    for name in (names[0], names[3]):
+        if values[name] <= 0:
+            raise ConfigError(f"{key}.{name}: must be > 0, got {values[name]}")
+    return values
+
+
 def parse_gyro_model(raw: Any, key: str) -> GyroModel:
     section = _mapping(raw, key)
     _unknown_keys(section, key, _dataclass_fields(GyroModel))
-    req = ("noise_density_rad_s_rthz", "bias_sigma_rad_s", "markov_sigma_rad_s", "markov_tau_s")
-    values = {name: _number(_require(section, key, name), f"{key}.{name}", minimum=0.0) for name in req}
-    if values["markov_tau_s"] <= 0:
-        raise ConfigError(f"{key}.markov_tau_s: must be > 0, got {values['markov_tau_s']}")
-    if values["noise_density_rad_s_rthz"] <= 0:
-        raise ConfigError(f"{key}.noise_density_rad_s_rthz: must be > 0")
+    values = _noise_figures(section, key, ("noise_density_rad_s_rthz", "bias_sigma_rad_s", "markov_sigma_rad_s",
+                                           "markov_tau_s"))
     quant = _number(section.get("quantisation_rad_s", 0.0), f"{key}.quantisation_rad_s", minimum=0.0)
     sat = _number(section.get("saturation_rad_s", math.inf), f"{key}.saturation_rad_s",
                   minimum=0.0, strict=True, allow_inf=True)
@@ -339,12 +344,8 @@ def parse_gyro_model(raw: Any, key: str) -> GyroModel:
 def parse_accel_model(raw: Any, key: str) -> AccelModel:
     section = _mapping(raw, key)
     _unknown_keys(section, key, _dataclass_fields(AccelModel))
-    req = ("noise_density_m_s2_rthz", "bias_sigma_m_s2", "markov_sigma_m_s2", "markov_tau_s")
-    values = {name: _number(_require(section, key, name), f"{key}.{name}", minimum=0.0) for name in req}
-    if values["markov_tau_s"] <= 0:
-        raise ConfigError(f"{key}.markov_tau_s: must be > 0, got {values['markov_tau_s']}")
-    if values["noise_density_m_s2_rthz"] <= 0:
-        raise ConfigError(f"{key}.noise_density_m_s2_rthz: must be > 0")
+    values = _noise_figures(section, key, ("noise_density_m_s2_rthz", "bias_sigma_m_s2", "markov_sigma_m_s2",
+                                           "markov_tau_s"))
     sf = _number(section.get("scale_factor_sigma", 0.0), f"{key}.scale_factor_sigma", minimum=0.0)
     mis = _number(section.get("misalignment_sigma_rad", 0.0), f"{key}.misalignment_sigma_rad", minimum=0.0)
     return AccelModel(scale_factor_sigma=sf, misalignment_sigma_rad=mis, **values)

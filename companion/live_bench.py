@@ -21,7 +21,8 @@ from companion.config import default_config_path
 CLOCK_TICKS = 100.0  # USER_HZ on Linux: /proc/<pid>/stat times are in 1/100 s
 
 
-def _free_udp_port() -> int:
+def free_udp_port() -> int:
+    """A loopback UDP port nobody holds right now."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -34,7 +35,7 @@ def _cpu_s(pid: int) -> float:
 
 
 def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
-    port = _free_udp_port()
+    port = free_udp_port()
     with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp:
         stats_path = Path(tmp) / "stats.json"
         score_path = Path(tmp) / "score.json"

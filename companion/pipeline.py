@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,6 +16,10 @@ from companion.estimator.stream import DriftFilter, FilterSettings, Windows
 from companion.estimator.stream import concat_windows as _concat
 
 Array = NDArray[np.float64]
+Progress = Callable[[float], None]
+
+# Samples pushed per call in replays: large enough to amortise Python, small enough to stream.
+CHUNK_SAMPLES = 50_000
 
 
 def filter_settings(cfg: Config) -> FilterSettings:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -13,7 +12,9 @@ from numpy.typing import NDArray
 from companion.config import Config, default_config_path, load_config
 from companion.estimator.stream import Windows
 from companion.pipeline import (
+    CHUNK_SAMPLES,
     Alignment,
+    Progress,
     align_at_rest,
     array_chunks,
     concat_windows,
@@ -27,10 +28,6 @@ from companion.sim.sensors import Measurements, simulate
 from companion.sim.truth import Truth, make_truth
 
 Array = NDArray[np.float64]
-Progress = Callable[[float], None]
-
-# Samples pushed per call: large enough to amortise Python, small enough to stream.
-CHUNK_SAMPLES = 50_000
 
 
 @dataclass(frozen=True, slots=True)

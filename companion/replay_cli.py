@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
@@ -16,6 +16,8 @@ from companion.errors import ConfigError, InputDataError
 from companion.estimate_io import write_estimate
 from companion.npzstream import NpzStream
 from companion.pipeline import (
+    CHUNK_SAMPLES,
+    Progress,
     align_at_rest,
     array_specific_force,
     concat_windows,
@@ -26,8 +28,6 @@ from companion.pipeline import (
 )
 
 Array = NDArray[np.float64]
-Progress = Callable[[float], None]
-CHUNK_SAMPLES = 50_000
 
 
 def main(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:

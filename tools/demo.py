@@ -14,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -22,14 +21,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from companion.live_bench import free_udp_port
+
 ROOT = Path(__file__).resolve().parents[1]
 STOP_TIMEOUT_S = 1.0  # the service must exit this soon after SIGTERM
-
-
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _companion(*args: str) -> list[str]:
@@ -88,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args(argv)
-    port = _free_udp_port()
+    port = free_udp_port()
     with tempfile.TemporaryDirectory(prefix="companion-demo-") as tmp:
         stats_path = Path(tmp) / "stats.json"
         score_path = Path(tmp) / "score.json"
