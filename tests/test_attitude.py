@@ -32,7 +32,10 @@ def test_window_rotation_matches_sample_by_sample_product(seed: int, M: int) -> 
     coning = np.linalg.norm(np.cross(alpha[:-1], alpha[1:]).sum(axis=0)) / 12.0
     swept = float(np.abs(alpha).sum())
     assert quat.error_angle_rad(got, expect) < coning + 0.1 * swept**3
-    np.testing.assert_allclose(att.window_rotation_fast(inc, 0, bias, dt), phi, atol=1e-15)
+    b = bias * dt
+    written_out = (inc.s[0] - M * b + 0.5 * (inc.X[0] + np.cross(inc.u[0], b))
+                   + (inc.Y[0] + np.cross(inc.v[0], b)) / 12.0)
+    np.testing.assert_allclose(phi, written_out, atol=1e-15)
     np.testing.assert_allclose(att.all_window_rotations(inc, bias[None, :], dt)[0], phi, atol=1e-15)
 
 

@@ -62,24 +62,17 @@ def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int
 
 
 def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s: float) -> Array:
-    """Rotation vector (rad, body) of window `index` with rates corrected by the bias."""
-    beta = np.asarray(bias_b_rad_s, dtype=float) * dt_s
-    return np.asarray(
-        inc.s[index] - inc.samples * beta
-        + 0.5 * (inc.X[index] + np.cross(inc.u[index], beta))
-        + (inc.Y[index] + np.cross(inc.v[index], beta)) / 12.0,
-        dtype=float,
-    )
+    """Rotation vector (rad, body) of window `index` with rates corrected by the bias.
 
-
-def window_rotation_fast(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s: float) -> Array:
-    """`window_rotation` with the cross products written out (np.cross costs ~17 µs a call)."""
+    The cross products are written out: it runs once per window in the filter loop and at the
+    output rate in the service, where np.cross would cost ~17 µs a call.
+    """
     bx, by, bz = (float(v) * dt_s for v in bias_b_rad_s)
     ux, uy, uz = inc.u[index]
     vx, vy, vz = inc.v[index]
     M = inc.samples
-    cu = (uy * bz - uz * by, uz * bx - ux * bz, ux * by - uy * bx)
-    cv = (vy * bz - vz * by, vz * bx - vx * bz, vx * by - vy * bx)
+    cu = (uy * bz - uz * by, uz * bx - ux * bz, ux * by - uy * bx)  # u × β
+    cv = (vy * bz - vz * by, vz * bx - vx * bz, vx * by - vy * bx)  # v × β
     s, X, Y = inc.s[index], inc.X[index], inc.Y[index]
     return np.array((s[0] - M * bx + 0.5 * (X[0] + cu[0]) + (Y[0] + cv[0]) / 12.0,
                      s[1] - M * by + 0.5 * (X[1] + cu[1]) + (Y[1] + cv[1]) / 12.0,

@@ -230,7 +230,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     eye_d = np.eye(d)
     for i in range(nw):
         bias = x[3:6] + x[6:9]
-        phi = att.window_rotation_fast(inc, i, bias, dt)
+        phi = att.window_rotation(inc, i, bias, dt)
         # Covariance over the window at the mid-window attitude.
         q_mid = quat.propagate_tuple(q, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
         q = quat.propagate_tuple(q, phi[0], phi[1], phi[2])

@@ -399,13 +399,7 @@ class Engine:
         flt = self._flt
         if flt is None:
             return None
-        # DriftFilter.head_attitude's arithmetic, with the rotation vector written out
-        # (window_rotation_fast): this runs at the output rate.
-        pending = flt.pending_gyro()
-        q = flt.q_nb
-        if pending.shape[0]:
-            inc = att.window_increments(pending, flt.dt_s, pending.shape[0])
-            q = att.propagate(q, att.window_rotation_fast(inc, 0, flt.gyro_bias_rad_s, flt.dt_s))
+        q = flt.head_attitude()
         return q if bool(np.all(np.isfinite(q))) else None
 
     def corrected_rate(self) -> Array:
