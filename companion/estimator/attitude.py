@@ -94,16 +94,20 @@ def propagate(q_nb: Array, rotation_vector_b: Array) -> Array:
     return quat.normalise(quat.multiply(q_nb, quat.from_rotation_vector(rotation_vector_b)))
 
 
-def integrate_rates(q0_nb: Array, omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> Array:
-    """Attitude at each window end from uncorrected rates (used by `off` and for tests)."""
-    inc = window_increments(omega_b_rad_s, dt_s, samples_per_window)
-    phi = all_window_rotations(inc, np.zeros((inc.s.shape[0], 3)), dt_s)
-    out = np.empty((phi.shape[0], 4))
+def chain(q0_nb: Array, rotation_vectors_b: Array) -> Array:
+    """Attitudes (W, 4) after each of W successive body rotations from q0."""
+    out = np.empty((rotation_vectors_b.shape[0], 4))
     q = np.asarray(q0_nb, dtype=float)
-    for i in range(phi.shape[0]):
-        q = propagate(q, phi[i])
+    for i in range(rotation_vectors_b.shape[0]):
+        q = propagate(q, rotation_vectors_b[i])
         out[i] = q
     return out
+
+
+def integrate_rates(q0_nb: Array, omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> Array:
+    """Attitude at each window end from uncorrected rates (the raw-gyro reference)."""
+    inc = window_increments(omega_b_rad_s, dt_s, samples_per_window)
+    return chain(q0_nb, all_window_rotations(inc, np.zeros((inc.s.shape[0], 3)), dt_s))
 
 
 def gravity_alignment(specific_force_b_m_s2: Array) -> Array:

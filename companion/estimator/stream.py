@@ -273,13 +273,8 @@ class DriftFilter:
             return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, po.rate_error_rad_s,
                            po.nis, np.ones(nw, dtype=bool), po.bias_cov, g[M - 1::M].copy(), meas.clamped)
         # off: raw gyro, no compensation.
-        phi = att.all_window_rotations(inc, np.zeros((nw, 3)), self.dt_s)
-        q_out = np.empty((nw, 4))
-        q = self.q_nb
-        for i in range(nw):
-            q = att.propagate(q, phi[i])
-            q_out[i] = q
-        self.q_nb = q
+        q_out = att.chain(self.q_nb, att.all_window_rotations(inc, np.zeros((nw, 3)), self.dt_s))
+        self.q_nb = q_out[-1]
         zeros3 = np.zeros((nw, 3))
         return Windows(ends, q_out, zeros3, zeros3.copy(), np.zeros((nw, self.rows)), np.full(nw, np.nan),
                        np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), g[M - 1::M].copy(), 0)
