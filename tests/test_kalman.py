@@ -29,7 +29,8 @@ def test_information_update_equals_stacked_joseph_update(seed: int) -> None:
     Lam = sum(H.T @ np.linalg.inv(R) @ H for H, R in zip(Hs, Rs, strict=True))
     eta = sum(H.T @ np.linalg.inv(R) @ r for H, R, r in zip(Hs, Rs, rs, strict=True))
     q = float(sum(r @ np.linalg.inv(R) @ r for R, r in zip(Rs, rs, strict=True)))
-    info = correct_information(x, P, T, Lam, eta, q)
+    PT = P @ T.T
+    info = correct_information(x, P, PT, T @ PT, Lam, eta, q)
     # The same measurements stacked, through filterpy's Joseph-form update.
     H = np.vstack([Hi @ T for Hi in Hs])
     R = np.zeros((m * k, m * k))
@@ -48,7 +49,8 @@ def test_information_update_equals_stacked_joseph_update(seed: int) -> None:
 def test_zero_information_changes_nothing() -> None:
     P, x, T, *_ = random_problem(1)
     d = T.shape[0]
-    out = correct_information(x, P, T, np.zeros((d, d)), np.zeros(d), 0.0)
+    PT = P @ T.T
+    out = correct_information(x, P, PT, T @ PT, np.zeros((d, d)), np.zeros(d), 0.0)
     np.testing.assert_allclose(out.x, x)
     np.testing.assert_allclose(out.P, symmetrise(P))
     assert out.nis == 0.0

@@ -24,12 +24,12 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import lapack
 from scipy.special import gammaincinv
 
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
 from companion.estimator.geometry import ArrayModel
+from companion.estimator.kalman import correct_information
 from companion.estimator.models import StateLayout, ekf_discrete
 
 Array = NDArray[np.float64]
@@ -209,7 +209,6 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     """
     L = params.layout
     k = params.model.rows
-    d = 3 + k
     nw = info.eta.shape[0]
     dof = params.samples_per_window * k
     out_q = np.empty((nw, 4))
@@ -227,7 +226,6 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     q_ab = params.Qd0[0:3, 3:]
     dt = params.dt_s
     z0 = info.z0
-    eye_d = np.eye(d)
     for i in range(nw):
         bias = x[3:6] + x[6:9]
         phi = att.window_rotation(inc, i, bias, dt)
@@ -249,15 +247,11 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         Ldz = Lam @ dz
         eta = info.eta[i] - Ldz
         qres = float(info.q[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
-        A = eye_d + Lam @ Pzz
-        # G = PT A⁻¹ (Woodbury form of the stacked update; see kalman.correct_information)
-        Gt = lapack.dgesv(A.T, PT.T)[2]
-        nis = qres - float(eta @ (Pzz @ lapack.dgesv(A, eta)[2]))
+        upd = correct_information(x, P, PT, Pzz, Lam, eta, qres)
+        nis = upd.nis
         accepted = nis <= params.nis_gate
         if accepted:
-            x = x + Gt.T @ eta
-            P = P - Gt.T @ (Lam @ PT.T)
-            P = 0.5 * (P + P.T)
+            x, P = upd.x, upd.P
             # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
             q = quat.correct_tuple(q, x[0], x[1], x[2])
             x[0:3] = 0.0

@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import expm
+from scipy.linalg import expm, lapack
 
 Array = NDArray[np.float64]
 
@@ -43,20 +43,13 @@ def correct(x: Array, P: Array, z: Array, H: Array, R: Array) -> Correction:
                       innovation, nis)
 
 
-def innovation_nis(P: Array, z: Array, Hx: Array, H: Array, R: Array) -> float:
-    """NIS of a linear(ised) measurement before it is applied (for gating)."""
-    innovation = np.atleast_1d(z - Hx)
-    S = H @ P @ H.T + R
-    return float(innovation @ np.linalg.solve(S, innovation))
-
-
 class InformationCorrection(NamedTuple):
     x: Array
     P: Array
     nis: float
 
 
-def correct_information(x: Array, P: Array, T: Array, Lam: Array, eta: Array,
+def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, eta: Array,
                         weighted_sq_residual: float) -> InformationCorrection:
     """One update from accumulated information on the reduced state z = T x.
 
@@ -67,15 +60,16 @@ def correct_information(x: Array, P: Array, T: Array, Lam: Array, eta: Array,
 
         G  = P Tᵀ (I + Λ T P Tᵀ)⁻¹,   x⁺ = x + G η,   P⁺ = P − G Λ T P
         NIS = q − ηᵀ T P Tᵀ (I + Λ T P Tᵀ)⁻¹ η    (stacked innovation, dof = Σ dim r_k)
+
+    The caller passes PT = P Tᵀ and Pzz = T P Tᵀ (for a selector T they are sums of slices).
+    LAPACK's dgesv is called directly: this runs once per filter window.
     """
-    PT = P @ T.T
-    Pzz = T @ PT
     A = np.eye(Lam.shape[0]) + Lam @ Pzz
     # G = PT A⁻¹  ⇔  Aᵀ Gᵀ = PTᵀ
-    G = np.linalg.solve(A.T, PT.T).T
+    G = lapack.dgesv(A.T, PT.T)[2].T
     x_new = x + G @ eta
     P_new = symmetrise(P - G @ (Lam @ PT.T))
-    nis = float(weighted_sq_residual - eta @ (Pzz @ np.linalg.solve(A, eta)))
+    nis = float(weighted_sq_residual - eta @ (Pzz @ lapack.dgesv(A, eta)[2]))
     return InformationCorrection(x_new, P_new, nis)
 
 
