@@ -78,19 +78,25 @@ def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
     return concat_windows(parts), counters
 
 
-def score(run: SimulatedRun, alignment: Alignment, win: Windows) -> dict[str, Any]:
-    """Scores of the estimate against truth at every window end."""
+def series(run: SimulatedRun, alignment: Alignment, win: Windows) -> dict[str, Array]:
+    """Time series at every window end: time, attitude errors, bias estimate, its σ and truth."""
     idx = np.minimum(alignment.start_sample + win.end_sample, run.truth.t_s.shape[0] - 1)
-    q_true = run.truth.q_nb[idx]
     q_est = np.vstack((alignment.q0_nb[None, :], win.q_nb))
-    q_true_all = np.vstack((run.truth.q_nb[alignment.start_sample][None, :], q_true))
-    errs = attitude_errors(q_true_all, q_est, align_index=0)
-    bias_true = run.meas.sensor_truth.gyro_bias_rad_s[idx]
-    bias_err = win.gyro_bias_rad_s - bias_true
-    final = {name: float(errs.rpy_deg[-1, i]) for i, name in enumerate(("roll", "pitch", "yaw"))}
-    final["angle"] = float(errs.angle_deg[-1])
+    q_true = np.vstack((run.truth.q_nb[alignment.start_sample][None, :], run.truth.q_nb[idx]))
+    errs = attitude_errors(q_true, q_est, align_index=0)
+    return {"t_s": run.truth.t_s[idx], "angle_deg": errs.angle_deg[1:], "rpy_deg": errs.rpy_deg[1:],
+            "bias_rad_s": win.gyro_bias_rad_s, "bias_std_rad_s": win.gyro_bias_std_rad_s,
+            "bias_true_rad_s": run.meas.sensor_truth.gyro_bias_rad_s[idx]}
+
+
+def score(s: dict[str, Array], win: Windows) -> dict[str, Any]:
+    """Scores of the estimate against truth, from its `series`."""
+    bias_err = s["bias_rad_s"] - s["bias_true_rad_s"]
+    final = {name: float(s["rpy_deg"][-1, i]) for i, name in enumerate(("roll", "pitch", "yaw"))}
+    final["angle"] = float(s["angle_deg"][-1])
     result: dict[str, Any] = {
-        "attitude_error_deg": {"final": final, "max_angle": float(np.max(errs.angle_deg))},
+        # max over the windows and the aligned start (where the error is 0 by construction)
+        "attitude_error_deg": {"final": final, "max_angle": float(np.max(s["angle_deg"], initial=0.0))},
         "bias_error_rad_s": {"final": [float(v) for v in bias_err[-1]],
                              "rms": float(np.sqrt(np.mean(bias_err[-len(bias_err) // 2:] ** 2)))},
     }
@@ -106,17 +112,6 @@ def score(run: SimulatedRun, alignment: Alignment, win: Windows) -> dict[str, An
     return result
 
 
-def series(run: SimulatedRun, alignment: Alignment, win: Windows) -> dict[str, Array]:
-    """Time series for plots: time, attitude errors, bias estimate and truth."""
-    idx = np.minimum(alignment.start_sample + win.end_sample, run.truth.t_s.shape[0] - 1)
-    q_est = np.vstack((alignment.q0_nb[None, :], win.q_nb))
-    q_true = np.vstack((run.truth.q_nb[alignment.start_sample][None, :], run.truth.q_nb[idx]))
-    errs = attitude_errors(q_true, q_est, align_index=0)
-    return {"t_s": run.truth.t_s[idx], "angle_deg": errs.angle_deg[1:], "rpy_deg": errs.rpy_deg[1:],
-            "bias_rad_s": win.gyro_bias_rad_s, "bias_std_rad_s": win.gyro_bias_std_rad_s,
-            "bias_true_rad_s": run.meas.sensor_truth.gyro_bias_rad_s[idx]}
-
-
 def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progress | None = None,
                     run: SimulatedRun | None = None) -> tuple[dict[str, Any], SimulatedRun, Windows]:
     """Simulate (unless `run` is given), estimate, score.  Returns the JSON summary too."""
@@ -130,7 +125,7 @@ def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progre
     wall = time.perf_counter() - t1
     summary: dict[str, Any] = {"scenario": scenario.name, "method": cfg.filter.method, "seed": seed,
                                "start": scenario.start}
-    summary.update(score(run, alignment, win))
+    summary.update(score(series(run, alignment, win), win))
     summary.update(counters)
     summary["samples"] = int(run.meas.gyro_rad_s.shape[0] - alignment.start_sample)
     summary["wall_s"] = wall

@@ -42,7 +42,7 @@ def main(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
 
 
 def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
-    from companion.replay import replay_scenario, scenario_config
+    from companion.replay import replay_scenario, scenario_alignment, scenario_config
     from companion.sim.scenario import load_scenario
 
     scenario = load_scenario(args.scenario)
@@ -53,8 +53,7 @@ def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, 
     cfg = scenario_config(scenario, args.config, args.method)
     summary, run, win = replay_scenario(scenario, cfg, args.seed, progress)
     if args.output:
-        start = 0 if scenario.start == "flight" else round(min(cfg.filter.align_s, scenario.rest_s)
-                                                               * scenario.sample_rate_hz)
+        start = scenario_alignment(run, cfg).start_sample
         idx = np.minimum(start + win.end_sample, run.truth.t_s.shape[0] - 1)
         write_estimate(args.output, run.truth.t_s[idx], win, win.gyro_end_rad_s)
         summary["output"] = args.output
@@ -84,17 +83,17 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         head_g = next(npz.chunks("gyro_rad_s", max(1, n_align)))
         head_a = next(npz.chunks("accel_m_s2", max(1, n_align)))
         q0 = npz.read("q0_nb").reshape(4) if "q0_nb" in npz.members else None
+        # Specific force for alignment: the flight controller's accelerometer if recorded, else the
+        # array's least-squares force over the first filter.align_s (valid at rest).
+        f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
+               else array_specific_force(layout_model(cfg), head_a)[None, :])
         if rest:
-            f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
-                   else array_specific_force(layout_model(cfg), head_a)[None, :])
             alignment = align_at_rest(cfg, head_g, f_b, q0)
         elif q0 is not None:
             alignment = in_flight(q0)
         else:
             from companion.estimator.attitude import gravity_alignment
 
-            f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
-                   else array_specific_force(layout_model(cfg), head_a)[None, :])
             alignment = in_flight(gravity_alignment(f_b))
         flt = start_filter(cfg, alignment)
         total = max(1, n - alignment.start_sample)
