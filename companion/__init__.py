@@ -18,3 +18,6 @@ Conventions (stated once here; every module follows them):
 """
 
 __version__ = "0.1.0"
+
+# Standard gravity (m/s²): |g_n|, and the mG of RAW_IMU/SCALED_IMU.
+STANDARD_GRAVITY_M_S2 = 9.80665

@@ -21,6 +21,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+from companion import STANDARD_GRAVITY_M_S2
 from companion.errors import CompanionError
 from companion.mavlink.dialect import companion as dialect
 
@@ -28,7 +29,7 @@ Vector3 = tuple[float, float, float]
 Quaternion = tuple[float, float, float, float]
 
 # 1 mG (milli standard gravity) in m/s², as used by RAW_IMU (ArduPilot) and SCALED_IMU*.
-MG_TO_M_S2 = 0.001 * 9.80665
+MG_TO_M_S2 = 0.001 * STANDARD_GRAVITY_M_S2
 # 1 mrad/s in rad/s.
 MRAD_S_TO_RAD_S = 0.001
 

@@ -35,6 +35,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import STANDARD_GRAVITY_M_S2
 from companion.config import Config
 from companion.estimator import attitude as att
 from companion.estimator.stream import METHOD_CODES, DriftFilter, Windows
@@ -48,7 +49,7 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-GRAVITY_M_S2 = 9.80665
+GRAVITY_M_S2 = STANDARD_GRAVITY_M_S2
 # Rest detection.  Rate spread allowed above the white noise (vibration of a parked vehicle).
 _REST_RATE_ALLOWANCE_RAD_S = 0.005
 # | |f| - g | allowed at rest (m/s²), and the accelerometer spread (m/s², per axis).

@@ -20,9 +20,11 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import STANDARD_GRAVITY_M_S2
+
 FloatArray = NDArray[np.float64]
 
-GRAVITY_M_S2 = 9.80665  # standard gravity, magnitude of g_n = (0, 0, g) in NED
+GRAVITY_M_S2 = STANDARD_GRAVITY_M_S2  # magnitude of g_n = (0, 0, g) in NED
 PROFILES = ("paper", "level", "static", "aggressive")
 
 # After a rest, the Euler-angle deviations are blended in over this long with a quintic
