@@ -4,8 +4,9 @@ Every figure is measured here, on this machine, when the command runs:
 
 * replay: `companion replay --input FILE.npz --method ekf` on 600 s of 5 kHz data (3 M samples), as a
   separate process, timed from start to exit (imports and file reading included);
-* baseline: a per-sample loop over filterpy's ExtendedKalmanFilter with the same 15-state model,
-  timed on a short slice (its per-sample cost is extrapolated, which the output says);
+* baseline: the per-sample EKF (``estimator.reference``: filterpy's Joseph-form predict/update
+  every sample, the same 15-state model), timed on a short slice (its per-sample cost is
+  extrapolated, which the output says);
 * memory: the same replay on 1 h of 5 kHz data (18 M samples), peak RSS of that process;
 * live: `companion run` fed by `companion sim` over loopback UDP (gyro 1 kHz, array 5 kHz).
 """
@@ -26,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import default_config_path, load_config
+from companion.estimator.ekf import EkfEstimator
 
 Array = NDArray[np.float64]
 
@@ -52,7 +54,7 @@ def write_replay_file(path: Path, duration_s: float, seed: int, repeat: int = 1)
     """Simulate the paper scenario and save it as a replay .npz (uncompressed); `repeat` tiles it."""
     import dataclasses
 
-    from companion.replay import scenario_config, simulate_scenario
+    from companion.sim.run import scenario_config, simulate_scenario
     from companion.sim.scenario import load_scenario
 
     sc = dataclasses.replace(load_scenario("paper"), duration_s=duration_s)
@@ -95,51 +97,27 @@ def replay_benchmark(path: Path, samples: int) -> dict[str, Any]:
 
 
 def filterpy_baseline(samples: int, seed: int = 1) -> dict[str, Any]:
-    """Per-sample filterpy ExtendedKalmanFilter with the `ekf` model, on `samples` samples."""
+    """The per-sample EKF (``estimator.reference``: filterpy's Joseph-form predict/update every
+    sample, same model as `ekf`) on the first `samples` samples of the paper scenario."""
     import dataclasses
 
-    from filterpy.kalman import ExtendedKalmanFilter
-
-    from companion.estimator import quaternion as quat
-    from companion.estimator.models import rotate_model
-    from companion.estimator.reference import measurement
-    from companion.pipeline import build_filter
-    from companion.replay import scenario_config, simulate_scenario
+    from companion.estimator import reference
+    from companion.ingest.build import build_driver
+    from companion.sim.run import scenario_config, simulate_scenario
     from companion.sim.scenario import load_scenario
 
     sc = dataclasses.replace(load_scenario("paper"), duration_s=samples / 5000.0 + 0.1)
     cfg = scenario_config(sc, None, "ekf")
     run = simulate_scenario(sc, cfg, seed)
-    flt = build_filter(cfg, run.truth.q_nb[0])
-    p = flt.ekf_params
-    layout, model = p.layout, p.model
-    from companion.estimator.models import ekf_discrete
-
-    s = cfg.sensors
-    dt = 1.0 / cfg.filter.sample_rate_hz
-    Phi0, Qd0 = ekf_discrete(layout, dt, gyro_density=s.gyro.noise_density_rad_s_rthz,
-                             gyro_markov_sigma=s.gyro.markov_sigma_rad_s, gyro_tau_s=s.gyro.markov_tau_s,
-                             accel_markov_sigma=s.accel.markov_sigma_m_s2, accel_tau_s=s.accel.markov_tau_s)
-    ekf = ExtendedKalmanFilter(dim_x=layout.size, dim_z=model.rows)
-    ekf.x = flt.ekf_state.x.copy()
-    ekf.P = flt.ekf_state.P.copy()
+    est = build_driver(cfg, run.truth.q_nb[0]).estimator
+    assert isinstance(est, EkfEstimator)
+    g, a = cfg.sensors.gyro, cfg.sensors.accel
     gyro, accel = run.meas.gyro_rad_s[:samples], run.meas.accel_m_s2[:samples]
-    y = accel @ model.P.T
-    q = run.truth.q_nb[0]
-    Tb = layout.gyro_bias_total()
-    k = model.rows
     t0 = time.perf_counter()
-    for i in range(samples):
-        b = Tb @ ekf.x
-        q = quat.normalise(quat.multiply(q, quat.from_rotation_vector((gyro[i] - b) * dt)))
-        ekf.F, ekf.Q = rotate_model(layout, Phi0, Qd0, quat.to_dcm(q))
-        ekf.predict()
-        h, H = measurement(model, layout, ekf.x, gyro[i], None, p.gyro_var)
-        J = -H[:, 3:6]
-        R = p.accel_var * np.eye(k) + p.gyro_var * (J @ J.T)
-        ekf.update(y[i], HJacobian=lambda _x, H=H: H, Hx=lambda _x, h=h: h, R=R)
-        q = quat.normalise(quat.multiply(quat.from_rotation_vector(ekf.x[0:3]), q))
-        ekf.x[0:3] = 0.0
+    reference.run_per_sample(
+        est.model, est.state, gyro, accel, None, sample_rate_hz=cfg.filter.sample_rate_hz,
+        gyro_density=g.noise_density_rad_s_rthz, gyro_markov_sigma=g.markov_sigma_rad_s, gyro_tau_s=g.markov_tau_s,
+        accel_density=a.noise_density_m_s2_rthz, accel_markov_sigma=a.markov_sigma_m_s2, accel_tau_s=a.markov_tau_s)
     wall = time.perf_counter() - t0
     return {"samples": samples, "wall_s": wall, "per_sample_us": wall / samples * 1e6,
             "note": f"timed on {samples} samples; per-sample cost extrapolated to the full replay"}
@@ -147,15 +125,16 @@ def filterpy_baseline(samples: int, seed: int = 1) -> dict[str, Any]:
 
 def batched_in_process(path: Path) -> dict[str, Any]:
     """The batched filter alone on the same file, in this process (no start-up, no reading)."""
-    from companion.pipeline import in_flight, start_filter
+    from companion.estimator.startup import in_flight
+    from companion.ingest.build import start_driver
 
     cfg = load_config(default_config_path())
     with np.load(path) as z:
         gyro, accel, q0 = z["gyro_rad_s"], z["accel_m_s2"], z["q0_nb"]
-    flt = start_filter(cfg, in_flight(q0))
+    drv = start_driver(cfg, in_flight(q0))
     t0 = time.perf_counter()
     for i in range(0, gyro.shape[0], 50_000):
-        flt.push(gyro[i:i + 50_000], accel[i:i + 50_000])
+        drv.push(gyro[i:i + 50_000], accel[i:i + 50_000])
     wall = time.perf_counter() - t0
     return {"samples": int(gyro.shape[0]), "wall_s": wall, "per_sample_us": wall / gyro.shape[0] * 1e6}
 

@@ -9,37 +9,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from companion import __version__
 from companion.errors import CompanionError
+from companion.estimator.methods import labels
 
 EXIT_USER_ERROR = 2
 
 
-def _progress_printer(label: str, enabled: bool) -> Callable[[float], None] | None:
-    """A progress line on stderr (only on a terminal, so pipes and JSON stay clean)."""
-    if not enabled:
-        return None
-    last = [-1]
-
-    def show(fraction: float) -> None:
-        pct = int(100 * min(max(fraction, 0.0), 1.0))
-        if pct != last[0]:
-            last[0] = pct
-            sys.stderr.write(f"\r{label}: {pct:3d} %")
-            if pct == 100:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-
-    return show
-
-
 def cmd_replay(args: argparse.Namespace) -> int:
-    from companion import replay_cli
+    from companion.progress import terminal_progress
+    from companion.replay import cli as replay_cli
 
-    result = replay_cli.main(args, _progress_printer("replay", sys.stderr.isatty() and not args.quiet))
+    result = replay_cli.main(args, terminal_progress("replay", args.quiet))
     _emit(result, args.json)
     return 0
 
@@ -120,7 +104,7 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--input", help=".npz with t_s, gyro_rad_s, accel_m_s2 on one time grid")
     src.add_argument("--tlog", help=".tlog recording of a live run")
     r.add_argument("--config", help="filter config (default: the scenario's, else config/default.yaml)")
-    r.add_argument("--method", choices=("ekf", "paper", "off"), help="override filter.method")
+    r.add_argument("--method", choices=labels(), help="override filter.method")
     r.add_argument("--seed", type=int, default=1, help="simulation seed (scenario only)")
     r.add_argument("--duration", type=float, help="shorten the scenario to this many seconds")
     r.add_argument("--output", help="write the estimate at each filter update to this .npz")

@@ -16,8 +16,8 @@ import numpy as np
 import yaml
 
 from companion.errors import ConfigError
+from companion.estimator.methods import Method
 
-METHODS = ("ekf", "paper", "off")
 GYRO_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 ACCEL_MESSAGES = ("ACCEL_ARRAY", "HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 
@@ -84,7 +84,7 @@ class SensorsConfig:
 
 @dataclass(frozen=True, slots=True)
 class FilterConfig:
-    method: str = "ekf"
+    method: Method = Method.EKF
     sample_rate_hz: float = 5000.0
     # Length of one batched update (DESIGN §4): the filter linearises once per window.
     window_s: float = 0.05
@@ -187,9 +187,11 @@ class Config:
     service: ServiceConfig = field(default_factory=ServiceConfig)
 
     def with_method(self, method: str) -> Config:
-        if method not in METHODS:
-            raise ConfigError(f"filter.method: must be one of {', '.join(METHODS)}, got {method!r}")
-        return replace(self, filter=replace(self.filter, method=method))
+        try:
+            m = Method.parse(method)
+        except ValueError as exc:
+            raise ConfigError(f"filter.method: {exc}") from None
+        return replace(self, filter=replace(self.filter, method=m))
 
 
 # --------------------------------------------------------------------------------------------
@@ -361,7 +363,10 @@ def parse_sensors(raw: Any, key: str = "sensors") -> SensorsConfig:
 
 def parse_filter(raw: Any, key: str = "filter") -> FilterConfig:
     section = dict(_mapping(raw, key))
-    method = _choice(section.pop("method", "ekf"), f"{key}.method", METHODS)
+    try:
+        method = Method.parse(section.pop("method", "ekf"))
+    except ValueError as exc:
+        raise ConfigError(f"{key}.method: {exc}") from None
     cfg: FilterConfig = _scalar_section(FilterConfig, section, key)
     if cfg.nis_gate_probability >= 1.0:
         raise ConfigError(f"{key}.nis_gate_probability: must be < 1, got {cfg.nis_gate_probability}")

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from companion.replay import replay_scenario, scenario_config
+from companion.replay.scenario import replay_scenario
+from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 from companion.sim.scores import nees
 
@@ -29,7 +30,7 @@ def monte_carlo() -> tuple[np.ndarray, np.ndarray]:
     cfg = scenario_config(sc, None, "ekf")
     rows, nis = [], []
     for seed in range(1, RUNS + 1):
-        summary, run, win = replay_scenario(sc, cfg, seed)
+        summary, run, win, _ = replay_scenario(sc, cfg, seed)
         idx = np.minimum(win.end_sample, run.truth.t_s.shape[0] - 1)
         err = win.gyro_bias_rad_s - run.meas.sensor_truth.gyro_bias_rad_s[idx]
         e = nees(err, win.bias_cov)

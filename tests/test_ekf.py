@@ -8,20 +8,26 @@ import pytest
 from companion.config import Config, load_config
 from companion.estimator import ekf, reference
 from companion.estimator.derivative import centred_slope, slope_variance_factor
-from companion.estimator.stream import DriftFilter
-from companion.pipeline import build_filter, filter_settings
+from companion.estimator.driver import WindowDriver
+from companion.estimator.ekf import EkfEstimator
+from companion.ingest.build import build_driver, filter_settings
 from companion.sim.sensors import simulate
 from companion.sim.truth import make_truth
 from tests.conftest import ROOT
 
 
-def short_run(cfg: Config, fs: float, seconds: float, seed: int) -> tuple[DriftFilter, np.ndarray, np.ndarray,
-                                                                            np.ndarray]:
+def short_run(cfg: Config, fs: float, seconds: float, seed: int) -> tuple[WindowDriver, np.ndarray, np.ndarray,
+                                                                             np.ndarray]:
     cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=fs))
     rng = np.random.default_rng(seed)
     truth = make_truth("paper", seconds, fs, rng)
     meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
-    return build_filter(cfg, truth.q_nb[0]), meas.gyro_rad_s, meas.accel_m_s2, truth.q_nb
+    return build_driver(cfg, truth.q_nb[0]), meas.gyro_rad_s, meas.accel_m_s2, truth.q_nb
+
+
+def ekf_of(drv: WindowDriver) -> EkfEstimator:
+    assert isinstance(drv.estimator, EkfEstimator)
+    return drv.estimator
 
 
 @pytest.mark.parametrize("layout", ["default.yaml", "layouts/misaligned.yaml"])
@@ -30,31 +36,33 @@ def test_batched_update_agrees_with_per_sample_ekf(layout: str) -> None:
     cfg = load_config(ROOT / "config" / layout)
     fs = 1000.0
     flt, gyro, accel, _ = short_run(cfg, fs, 12.0, seed=3)
-    state0 = flt.ekf_state
+    est = ekf_of(flt)
+    state0 = est.state
     win = flt.push(gyro, accel)
     s = filter_settings(dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=fs)))
-    K = flt.K
+    K = flt.lag_samples
     n = flt.samples_filtered
     wdot = None
     if K:
         padded = np.vstack((np.repeat(gyro[:1], K, axis=0), gyro[:n + K]))
         wdot = centred_slope(padded, K, 1 / fs)
     ref = reference.run_per_sample(
-        flt.model, state0, gyro[:n], accel[:n], wdot, sample_rate_hz=fs, gyro_density=s.gyro_density,
-        gyro_markov_sigma=s.gyro_markov_sigma, gyro_tau_s=s.gyro_tau_s, accel_density=s.accel_density,
-        accel_markov_sigma=s.accel_markov_sigma, accel_tau_s=s.accel_tau_s,
-        omega_dot_var=s.gyro_density**2 * fs * slope_variance_factor(K, 1 / fs) if K else 0.0)
+        est.model, state0, gyro[:n], accel[:n], wdot, sample_rate_hz=fs, gyro_density=s.gyro.density_rad_s_rthz,
+        gyro_markov_sigma=s.gyro.markov_sigma_rad_s, gyro_tau_s=s.gyro.markov_tau_s,
+        accel_density=s.accel.density_m_s2_rthz, accel_markov_sigma=s.accel.markov_sigma_m_s2,
+        accel_tau_s=s.accel.markov_tau_s,
+        omega_dot_var=s.gyro.density_rad_s_rthz**2 * fs * slope_variance_factor(K, 1 / fs) if K else 0.0)
     idx = win.end_sample - 1
     z = (win.gyro_bias_rad_s - ref.gyro_bias_rad_s[idx]) / ref.gyro_bias_std_rad_s[idx]
     assert np.max(np.abs(z)) < 0.1
     np.testing.assert_allclose(win.gyro_bias_std_rad_s, ref.gyro_bias_std_rad_s[idx], rtol=0.01)
     # the bias really was learned (not a vacuous agreement)
-    assert np.all(win.gyro_bias_std_rad_s[-1] < 0.2 * s.gyro_bias_sigma)
+    assert np.all(win.gyro_bias_std_rad_s[-1] < 0.2 * s.gyro.bias_sigma_rad_s)
 
 
 def test_accumulate_equals_per_sample_sums(default_cfg: Config) -> None:
     flt, gyro, accel, _ = short_run(default_cfg, 1000.0, 0.2, seed=5)
-    p = flt.ekf_params
+    p = ekf_of(flt).params
     M, k = p.samples_per_window, p.model.rows
     z0 = np.r_[0.01, -0.02, 0.005, 0.03, -0.01, 0.02]
     y = accel @ p.model.P.T
@@ -71,7 +79,7 @@ def test_accumulate_equals_per_sample_sums(default_cfg: Config) -> None:
         np.testing.assert_allclose(info.Lam[w], sum(h.T @ W @ h for h in H), rtol=1e-9)
         np.testing.assert_allclose(info.eta[w], sum(h.T @ W @ ri for h, ri in zip(H, r, strict=True)),
                                    rtol=1e-9, atol=1e-12)
-        assert info.q[w] == pytest.approx(sum(ri @ W @ ri for ri in r), rel=1e-9)
+        assert info.rho[w] == pytest.approx(sum(ri @ W @ ri for ri in r), rel=1e-9)
 
 
 def test_static_vehicle_does_not_invent_a_bias(default_cfg: Config) -> None:
@@ -81,7 +89,7 @@ def test_static_vehicle_does_not_invent_a_bias(default_cfg: Config) -> None:
     rng = np.random.default_rng(8)
     truth = make_truth("static", 120.0, fs, rng)
     meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
-    flt = build_filter(cfg, truth.q_nb[0])
+    flt = build_driver(cfg, truth.q_nb[0])
     win = flt.push(meas.gyro_rad_s, meas.accel_m_s2)
     true_b = meas.sensor_truth.gyro_bias_rad_s[win.end_sample - 1]
     z = (win.gyro_bias_rad_s - true_b) / win.gyro_bias_std_rad_s
@@ -94,7 +102,7 @@ def test_pushing_in_pieces_equals_one_push(default_cfg: Config) -> None:
     cfg = load_config(ROOT / "config" / "layouts" / "misaligned.yaml")
     a, gyro, accel, q = short_run(cfg, 1000.0, 3.0, seed=2)
     whole = a.push(gyro, accel)
-    b = DriftFilter(a.settings, a.model, None, q[0])
+    b = build_driver(dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=1000.0)), q[0])
     parts = [b.push(gyro[i:i + 37], accel[i:i + 37]) for i in range(0, gyro.shape[0], 37)]
     bias = np.concatenate([p.gyro_bias_rad_s for p in parts])
     # Chunks of different lengths linearise at different points; the estimates differ only

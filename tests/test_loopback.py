@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from companion.errors import ConfigError
-from companion.replay import SimulatedRun, scenario_config, simulate_scenario
 from companion.sim import loopback as lb
+from companion.sim.run import SimulatedRun, scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 
 

@@ -5,7 +5,7 @@ import numpy as np
 from companion.config import Config
 from companion.estimator import paper
 from companion.estimator.geometry import radial_pairs
-from companion.pipeline import filter_settings
+from companion.ingest.build import filter_settings
 
 
 def make(cfg: Config, accel_errors: bool = True) -> paper.PaperParams:
@@ -13,11 +13,11 @@ def make(cfg: Config, accel_errors: bool = True) -> paper.PaperParams:
     scale = 1.0 if accel_errors else 1e-6
     pairs = radial_pairs(cfg.array.positions_b_m, cfg.array.axes_b)
     return paper.make_params(pairs, cfg.array.axes_b, sample_rate_hz=s.sample_rate_hz, samples_per_window=10,
-                             gyro_density=s.gyro_density, gyro_markov_sigma=s.gyro_markov_sigma,
-                             gyro_tau_s=s.gyro_tau_s, accel_density=s.accel_density,
-                             accel_bias_sigma=scale * s.accel_bias_sigma,
-                             accel_markov_sigma=scale * s.accel_markov_sigma,
-                             accel_tau_s=s.accel_tau_s, nominal_rate_rad_s=0.3)
+                             gyro_density=s.gyro.density_rad_s_rthz, gyro_markov_sigma=s.gyro.markov_sigma_rad_s,
+                             gyro_tau_s=s.gyro.markov_tau_s, accel_density=s.accel.density_m_s2_rthz,
+                             accel_bias_sigma=scale * s.accel.bias_sigma_m_s2,
+                             accel_markov_sigma=scale * s.accel.markov_sigma_m_s2,
+                             accel_tau_s=s.accel.markov_tau_s, nominal_rate_rad_s=0.3)
 
 
 def test_rates_from_pairs_hand_case(default_cfg: Config) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from companion.npzstream import NpzStream
+from companion.replay.npzstream import NpzStream
 from companion.sim.sensors import simulate
 from companion.sim.truth import make_truth
 from tests.conftest import ROOT
@@ -86,16 +86,17 @@ def test_misaligned_layout_needs_and_gets_the_zero_phase_omega_dot(monkeypatch: 
     """Axes 1–2 deg off their baselines let ω̇ into y; modelled (centred slope) it costs nothing."""
     import dataclasses
 
-    import companion.estimator.stream as stream
-    from companion.replay import replay_scenario, scenario_config
+    import companion.estimator.ekf as ekf
+    from companion.replay.scenario import replay_scenario
+    from companion.sim.run import scenario_config
     from companion.sim.scenario import load_scenario
 
     sc = dataclasses.replace(load_scenario("aggressive_misaligned"), duration_s=60.0)
     cfg = scenario_config(sc, None, "ekf")
-    with_wdot, run, _ = replay_scenario(sc, cfg, 1)
+    with_wdot, run, _, _ = replay_scenario(sc, cfg, 1)
     assert with_wdot["attitude_error_deg"]["final"]["angle"] < 1.5
     assert abs(with_wdot["nis_mean"] - 1.0) < 0.02
-    monkeypatch.setattr(stream, "_LEAK_THRESHOLD_M", float("inf"))  # pretend the layout were radial
-    without, _, _ = replay_scenario(sc, cfg, 1, run=run)
+    monkeypatch.setattr(ekf, "OMEGA_DOT_LEAK_THRESHOLD_M", float("inf"))  # pretend the layout were radial
+    without, _, _, _ = replay_scenario(sc, cfg, 1, run=run)
     assert without["attitude_error_deg"]["final"]["angle"] > 5 * with_wdot["attitude_error_deg"]["final"]["angle"]
     assert without["nis_mean"] > 1.05  # the unmodelled term shows in the innovations

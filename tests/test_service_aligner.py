@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.service.aligner import GridBlock, StreamAligner, aligner_for
+from companion.ingest.grid import GridBlock, GridResampler, resampler_for
 
 
 def _accel(t0: int, n: int, step: int = 200, channels: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -28,7 +28,7 @@ def _one(blocks: list[GridBlock]) -> GridBlock:
 
 
 def test_gyro_is_interpolated_to_the_accelerometer_times_by_hand() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([0, 1000, 2000], [0.0, 1.0, 3.0]))
     al.add_accel(*_accel(0, 10))
     b = _one(al.take())
@@ -42,7 +42,7 @@ def test_gyro_is_interpolated_to_the_accelerometer_times_by_hand() -> None:
 
 
 def test_a_sample_waits_until_the_gyro_brackets_it() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([0, 1000, 2000], [0.0, 1.0, 3.0]))
     al.add_accel(*_accel(0, 20))  # up to 3800 µs, gyro only to 2000
     assert _one(al.take()).t_us[-1] == 2000
@@ -57,7 +57,7 @@ def test_a_sample_waits_until_the_gyro_brackets_it() -> None:
 
 
 def test_accelerometer_samples_before_the_first_gyro_are_skipped() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_accel(*_accel(0, 10))
     al.add_gyro(*_gyro([1000, 2000], [1.0, 1.0]))
     b = _one(al.take())
@@ -67,7 +67,7 @@ def test_accelerometer_samples_before_the_first_gyro_are_skipped() -> None:
 
 
 def test_a_short_gap_is_filled_on_the_grid_and_counted() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro(list(range(0, 7000, 1000)), [1.0] * 7))
     al.add_accel(*_accel(0, 10))
     al.add_accel(*_accel(4000, 10))  # 2000..3800 lost: one batch of 10
@@ -82,7 +82,7 @@ def test_a_short_gap_is_filled_on_the_grid_and_counted() -> None:
 
 
 def test_a_gap_across_two_takes_is_filled_too() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([0, 1000, 2000, 3000], [0.0] * 4))
     al.add_accel(*_accel(0, 10))
     assert _one(al.take()).t_us[-1] == 1800
@@ -95,7 +95,7 @@ def test_a_gap_across_two_takes_is_filled_too() -> None:
 
 
 def test_a_long_gap_or_an_off_grid_time_is_a_discontinuity() -> None:
-    al = StreamAligner(2, 200, max_gap_us=5_000)
+    al = GridResampler(2, 200, max_gap_us=5_000)
     al.add_gyro(*_gyro(list(range(0, 30_001, 1000)), [0.0] * 31))
     al.add_accel(*_accel(0, 10))
     al.add_accel(*_accel(12_000, 10))  # 10 ms gap > 5 ms
@@ -108,7 +108,7 @@ def test_a_long_gap_or_an_off_grid_time_is_a_discontinuity() -> None:
 
 
 def test_out_of_order_batches_are_sorted_while_they_wait() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_accel(*_accel(2000, 10))  # the second batch arrives first
     al.add_accel(*_accel(0, 10))
     al.add_gyro(*_gyro([0, 1000, 2000, 3000, 4000], [0.0] * 5))
@@ -120,7 +120,7 @@ def test_out_of_order_batches_are_sorted_while_they_wait() -> None:
 
 
 def test_duplicates_and_late_samples_are_dropped_and_counted() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([0, 1000, 2000, 3000, 4000], [0.0] * 5))
     al.add_accel(*_accel(0, 10))
     al.add_accel(*_accel(0, 10))  # the same batch twice before the take
@@ -136,7 +136,7 @@ def test_duplicates_and_late_samples_are_dropped_and_counted() -> None:
 
 
 def test_missing_gyro_samples_are_counted() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([400, 1400, 2400, 3400], [0.0] * 4))  # learns the 1 ms period
     al.add_gyro(*_gyro([4400, 7400, 8400], [0.0] * 3))  # 5400 and 6400 missing
     assert al.counters.gyro_dropped == 2
@@ -145,7 +145,7 @@ def test_missing_gyro_samples_are_counted() -> None:
 
 
 def test_reset_starts_a_new_grid() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([0, 1000, 2000], [0.0] * 3))
     al.add_accel(*_accel(0, 5))
     al.take()
@@ -162,11 +162,11 @@ def test_chunking_does_not_change_the_grid(default_cfg: object) -> None:
     w = rng.normal(size=(t_g.size, 3))
     t_a = np.arange(0, 200_000, 200, dtype=np.int64)
     a = rng.normal(size=(t_a.size, 6))
-    whole = aligner_for(default_cfg)  # type: ignore[arg-type]
+    whole = resampler_for(default_cfg)  # type: ignore[arg-type]
     whole.add_gyro(t_g, w)
     whole.add_accel(t_a, a)
     ref = whole.take()
-    pieces = aligner_for(default_cfg)  # type: ignore[arg-type]
+    pieces = resampler_for(default_cfg)  # type: ignore[arg-type]
     out: list[GridBlock] = []
     gi = ai = 0
     while gi < t_g.size or ai < t_a.size:
@@ -186,11 +186,11 @@ def test_chunking_does_not_change_the_grid(default_cfg: object) -> None:
 @pytest.mark.parametrize("interval", [0, -200])
 def test_bad_interval_is_refused(interval: int) -> None:
     with pytest.raises(ValueError):
-        StreamAligner(2, interval, max_gap_us=1000)
+        GridResampler(2, interval, max_gap_us=1000)
 
 
 def test_a_sensor_reboot_restarts_the_grid() -> None:
-    al = StreamAligner(2, 200, max_gap_us=5_000)
+    al = GridResampler(2, 200, max_gap_us=5_000)
     al.add_gyro(*_gyro(list(range(1_000_000, 1_010_001, 1000)), [0.0] * 11))
     al.add_accel(*_accel(1_000_000, 20))
     assert _one(al.take()).restart
@@ -203,7 +203,7 @@ def test_a_sensor_reboot_restarts_the_grid() -> None:
 
 
 def test_non_finite_samples_are_dropped_on_arrival() -> None:
-    al = StreamAligner(2, 200, max_gap_us=1_000_000)
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
     t, w = _gyro([0, 1000, 2000, 3000], [0.0, 1.0, 2.0, 3.0])
     w[1, 2] = np.nan
     al.add_gyro(t, w)

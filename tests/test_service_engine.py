@@ -9,11 +9,11 @@ import pytest
 
 from companion.config import Config
 from companion.estimator import quaternion as quat
+from companion.ingest.engine import Engine
+from companion.ingest.grid import GridBlock
+from companion.ingest.phase import Phase
 from companion.mavlink.messages import AttitudeSample
-from companion.replay import SimulatedRun, scenario_config, simulate_scenario
-from companion.service.aligner import GridBlock
-from companion.service.engine import Engine
-from companion.service.health import Phase
+from companion.sim.run import SimulatedRun, scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 
 DT_US = 200

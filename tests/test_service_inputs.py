@@ -8,9 +8,9 @@ import numpy as np
 import yaml
 
 from companion.config import Config, parse_config
+from companion.ingest.inputs import InputRouter
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
-from companion.service.inputs import InputRouter
 from tests.test_service_live import DEFAULT_CONFIG
 from tests.test_service_params import wire
 

@@ -19,10 +19,10 @@ import pytest
 from companion.config import Config
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
-from companion.replay import scenario_config, simulate_scenario
 from companion.service.health import Health
 from companion.service.loop import Service
 from companion.sim.loopback import Plan, make_plan
+from companion.sim.run import scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 from tests.test_service_params import FakeLink, wire
 
@@ -148,7 +148,7 @@ def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, p
     h = Harness(default_cfg, plan, skip={lost})
     h.run_until(3.1)
     assert h.state() is Health.DEGRADED
-    assert h.svc.aligner.counters.accel_dropped == 10
+    assert h.svc.pipe.grid.counters.accel_dropped == 10
     h.run_until(4.5)
     assert h.state() is Health.RUNNING  # recovered after service.recover_s
     status = h.of("SYS_STATUS")[-1]

@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from companion.config import Config
+from companion.estimator.ekf import EkfEstimator
+from companion.estimator.methods import Method
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
 from companion.service.loop import Service
@@ -199,7 +201,7 @@ def test_set_of_an_unknown_name_is_ignored(default_cfg: Config) -> None:
 
 
 def test_filter_parameters_rebuild_the_running_filter_keeping_the_bias(default_cfg: Config) -> None:
-    from companion.service.aligner import GridBlock
+    from companion.ingest.grid import GridBlock
 
     svc, link = _service(default_cfg)
     eng = svc.engine
@@ -211,14 +213,17 @@ def test_filter_parameters_rebuild_the_running_filter_keeping_the_bias(default_c
     g = bias + rng.normal(0, 1e-3, (n, 3))
     a = np.tile([0.0, 0.0, 0.0, 0.0, 9.80665, 9.80665], (n, 1)) * np.array([1, 1, 1, 1, -1, -1])
     eng.feed([GridBlock(t, g, a, np.zeros(n, dtype=bool), True)], t[::5], np.tile([0, 0, -9.80665], (n // 5, 1)), [])
-    assert eng.filter is not None and eng.last_start is not None and eng.last_start.at_rest
+    assert eng.driver is not None and eng.last_start is not None and eng.last_start.at_rest
     before = eng.estimate().gyro_bias_rad_s.copy()
     np.testing.assert_allclose(before, bias, atol=2e-4)
     _exchange(svc, link, mm.encode_param_set(_gcs(), 1, 191, "CMP_GYR_ND", 2e-4))
-    assert eng.counters.rebuilds == 1 and eng.filter.settings.gyro_density == pytest.approx(2e-4)
+    assert eng.counters.rebuilds == 1 and eng.driver is not None
+    assert isinstance(eng.driver.estimator, EkfEstimator)
+    assert eng.driver.estimator.settings.gyro.density_rad_s_rthz == pytest.approx(2e-4)
     np.testing.assert_allclose(eng.estimate().gyro_bias_rad_s, before, atol=1e-12)  # whole state kept
     _exchange(svc, link, mm.encode_param_set(_gcs(), 1, 191, "CMP_METHOD", 1.0))
-    assert eng.filter.method == "paper"
+    assert eng.driver is not None and eng.driver.estimator.method is Method.PAPER
     np.testing.assert_allclose(eng.estimate().gyro_bias_rad_s, before, atol=1e-9)  # bias seeded across methods
     _exchange(svc, link, mm.encode_param_set(_gcs(), 1, 191, "CMP_METHOD", 2.0))
-    assert eng.filter.method == "off" and not np.any(eng.estimate().gyro_bias_rad_s)
+    assert eng.driver is not None and eng.driver.estimator.method is Method.OFF
+    assert not np.any(eng.estimate().gyro_bias_rad_s)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from companion.errors import ConfigError, InputDataError
-from companion.service import state_file as sf
+from companion.ingest import state_file as sf
 
 
 def _state(method: str = "ekf", n: int = 15) -> sf.SavedState:

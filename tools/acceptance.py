@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.replay import replay_scenario, scenario_alignment, scenario_config, series
+from companion.replay.scenario import replay_scenario, series
+from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -40,8 +41,8 @@ def measure(name: str, seeds: list[int]) -> dict[str, Any]:
     for seed in seeds:
         t0 = time.perf_counter()
         cfg = scenario_config(sc, None, "ekf")
-        summary, run, win = replay_scenario(sc, cfg, seed)
-        s = series(run, scenario_alignment(run, cfg), win)
+        summary, run, win, alignment = replay_scenario(sc, cfg, seed)
+        s = series(run, alignment, win)
         z = (s["bias_rad_s"] - s["bias_true_rad_s"]) / s["bias_std_rad_s"]
         angles.append(summary["attitude_error_deg"]["final"]["angle"])
         yaws.append(abs(summary["attitude_error_deg"]["final"]["yaw"]))

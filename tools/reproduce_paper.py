@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from companion.replay import replay_scenario, scenario_config, series
+from companion.replay.scenario import replay_scenario, series
+from companion.sim.run import scenario_config
 from companion.sim.scenario import Scenario, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +40,7 @@ def run_without_accel_bias(seeds: list[int], duration_s: float) -> dict[str, lis
     for seed in seeds:
         sim = None
         for method in out:
-            summary, sim, _ = replay_scenario(sc, scenario_config(sc, None, method), seed, run=sim)
+            summary, sim, _, _ = replay_scenario(sc, scenario_config(sc, None, method), seed, run=sim)
             out[method].append(summary)
             print(f"seed {seed} {method:5s} (no accelerometer turn-on bias) yaw "
                   f"{summary['attitude_error_deg']['final']['yaw']:9.2f} deg", file=sys.stderr, flush=True)
@@ -55,15 +56,13 @@ def run(seeds: list[int], duration_s: float) -> tuple[dict[str, list[dict[str, A
         for method in METHODS:
             t0 = time.perf_counter()
             cfg = scenario_config(sc, None, method)
-            summary, sim, win = replay_scenario(sc, cfg, seed, run=sim)
+            summary, sim, win, alignment = replay_scenario(sc, cfg, seed, run=sim)
             results[method].append(summary)
             print(f"seed {seed} {method:5s} angle {summary['attitude_error_deg']['final']['angle']:8.2f} deg "
                   f"yaw {summary['attitude_error_deg']['final']['yaw']:9.2f} deg  ({time.perf_counter() - t0:.1f} s)",
                   file=sys.stderr, flush=True)
             if seed == seeds[0]:
-                from companion.replay import scenario_alignment
-
-                plot[method] = series(sim, scenario_alignment(sim, cfg), win)
+                plot[method] = series(sim, alignment, win)
                 plot[method]["gyro_end"] = win.gyro_end_rad_s
                 idx = np.minimum(win.end_sample, sim.truth.t_s.shape[0] - 1)
                 plot[method]["omega_true"] = sim.truth.omega_b_rad_s[idx - 1]

@@ -11,7 +11,7 @@ and R = σ_a² I + J R_g Jᵀ + σ_ω̇² c cᵀ carries the gyro noise that ent
 
 Batching: within a window of M samples the filter linearises once.  All per-sample work reduces to
 moment sums of ω̂ and of the residual r (vectorised over every window of a chunk); from them the
-information Λ = Σ Hᵀ R⁻¹ H, η = Σ Hᵀ R⁻¹ r and q = Σ rᵀ R⁻¹ r follow exactly, with R evaluated once
+information Λ = Σ Hᵀ R⁻¹ H, η = Σ Hᵀ R⁻¹ r and ρ = Σ rᵀ R⁻¹ r follow exactly, with R evaluated once
 per window from the window's mean of J Jᵀ (R changes with ω only through the ~1 % gyro term).  A
 chunk is linearised at its start ẑ₀; within it the residuals move with the state as
 r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop applies exactly.
@@ -20,7 +20,7 @@ r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop appl
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,11 +28,19 @@ from scipy.special import gammaincinv
 
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
+from companion.estimator.base import FilterSettings, IntArray, Windows, concat_windows
+from companion.estimator.derivative import slope_variance_factor
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct_information
+from companion.estimator.methods import Method
 from companion.estimator.models import StateLayout, ekf_discrete
 
 Array = NDArray[np.float64]
+
+# The reduced state z = T x = [ε_c + ε_r, ∇_c + ∇_r] the array sees (StateLayout.reduction), and
+# the matching columns [ω̂, r] of the per-sample moment rows in `accumulate`.
+Z_GYRO = slice(0, 3)
+Z_ACCEL = slice(3, None)
 
 
 @dataclass(frozen=True, slots=True)
@@ -130,9 +138,9 @@ def seed_gyro_bias(state: EkfState, params: EkfParams, mean_gyro_rad_s: Array, m
 class WindowInformation(NamedTuple):
     """Per-window information at the chunk's linearisation point z0, (W, …) each."""
 
-    Lam: Array  # (W, d, d)
-    eta: Array  # (W, d)
-    q: Array  # (W,)
+    Lam: Array  # (W, d, d) Σ Hᵀ R⁻¹ H
+    eta: Array  # (W, d) Σ Hᵀ R⁻¹ r
+    rho: Array  # (W,) Σ rᵀ R⁻¹ r (the residuals' weighted square sum)
     z0: Array  # (d,)
 
 
@@ -143,30 +151,30 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     gyro_rad_s (W·M, 3); accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
     omega_dot_rad_s2 (W·M, 3) or None when the layout has no ω̇ leak.
 
-    Only moments of the samples are formed (one batched matmul); Λ, η and q follow exactly from
+    Only moments of the samples are formed (one batched matmul); Λ, η and ρ follow exactly from
     them because J = 2 S ω̂ is linear in ω̂ and R is constant within the window.
     """
     model = params.model
     M, k = params.samples_per_window, model.rows
     d = 3 + k
-    w = np.asarray(gyro_rad_s, dtype=float) - z0[:3]  # ω̂ (N, 3)
+    w = np.asarray(gyro_rad_s, dtype=float) - z0[Z_GYRO]  # ω̂ (N, 3)
     n = w.shape[0]
     nw = n // M
     # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇
     ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
     F = np.empty((n, d))
-    F[:, :3] = w
-    F[:, 3:] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[3:])
+    F[:, Z_GYRO] = w
+    F[:, Z_ACCEL] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[Z_ACCEL])
     if omega_dot_rad_s2 is not None:
-        F[:, 3:] -= omega_dot_rad_s2 @ model.c.T
+        F[:, Z_ACCEL] -= omega_dot_rad_s2 @ model.c.T
     Fw = F.reshape(nw, M, d)
     mom = np.matmul(Fw.transpose(0, 2, 1), Fw)  # Σ [ω̂; r][ω̂; r]ᵀ (W, d, d)
     tot = Fw.sum(axis=1)  # Σ [ω̂; r] (W, d)
-    m2 = mom[:, :3, :3]
-    cr = mom[:, :3, 3:]  # Σ ω̂ rᵀ (W, 3, k)
-    rr = mom[:, 3:, 3:]
-    m1 = tot[:, :3]
-    rs = tot[:, 3:]
+    m2 = mom[:, Z_GYRO, Z_GYRO]
+    cr = mom[:, Z_GYRO, Z_ACCEL]  # Σ ω̂ rᵀ (W, 3, k)
+    rr = mom[:, Z_ACCEL, Z_ACCEL]
+    m1 = tot[:, Z_GYRO]
+    rs = tot[:, Z_ACCEL]
 
     # R = σ_a² I + σ_g² mean(J Jᵀ) + σ_ω̇² c cᵀ, mean(J Jᵀ) = (4/M) Σ_bc m2_bc S_b S_cᵀ
     R = (4.0 * params.gyro_var / M) * (m2.reshape(nw, 9) @ params.SS_flat).reshape(nw, k, k)
@@ -178,16 +186,16 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     # Y[w, a, b, d, c] = Σ_l SW[w, a, b, l] S[l, d, c]
     Y = (SW.reshape(nw, 9, k) @ params.S_flat).reshape(nw, 3, 3, 3, 3)
     Lam = np.empty((nw, d, d))
-    Lam[:, :3, :3] = 4.0 * np.einsum("wbc,wabdc->wad", m2, Y)
+    Lam[:, Z_GYRO, Z_GYRO] = 4.0 * np.einsum("wbc,wabdc->wad", m2, Y)
     JtW = 2.0 * np.einsum("wb,wabl->wal", m1, SW)  # Σ Jᵀ W (W, 3, k)
-    Lam[:, :3, 3:] = -JtW
-    Lam[:, 3:, :3] = -JtW.transpose(0, 2, 1)
-    Lam[:, 3:, 3:] = M * Wm
+    Lam[:, Z_GYRO, Z_ACCEL] = -JtW
+    Lam[:, Z_ACCEL, Z_GYRO] = -JtW.transpose(0, 2, 1)
+    Lam[:, Z_ACCEL, Z_ACCEL] = M * Wm
     eta = np.empty((nw, d))
-    eta[:, :3] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
-    eta[:, 3:] = np.einsum("wjl,wl->wj", Wm, rs)
-    q = np.einsum("wjl,wjl->w", Wm, rr)
-    return WindowInformation(Lam, eta, q, np.asarray(z0, dtype=float).copy())
+    eta[:, Z_GYRO] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
+    eta[:, Z_ACCEL] = np.einsum("wjl,wl->wj", Wm, rs)
+    rho = np.einsum("wjl,wjl->w", Wm, rr)
+    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy())
 
 
 class WindowOutputs(NamedTuple):
@@ -218,51 +226,189 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     out_ok = np.empty(nw, dtype=bool)
     out_cov = np.empty((nw, 3, 3))
     x, P = state.x.copy(), state.P
-    q: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]), float(state.q_nb[3]))
+    q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
+                       float(state.q_nb[3]))
     decay = np.diag(params.Phi0).copy()
     Phi = params.Phi0.copy()
     Qd = params.Qd0.copy()
-    phi_ab = params.Phi0[0:3, 3:]  # attitude rows of Φ for C = I (the attitude block is I)
-    q_ab = params.Qd0[0:3, 3:]
+    att_rows, rest = L.ATT, slice(L.ATT.stop, None)
+    phi_ab = params.Phi0[att_rows, rest]  # attitude rows of Φ for C = I (the attitude block is I)
+    q_ab = params.Qd0[att_rows, rest]
+    eb, er = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV
+    ac, ar = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
     dt = params.dt_s
     z0 = info.z0
     for i in range(nw):
-        bias = x[3:6] + x[6:9]
+        bias = x[eb] + x[er]
         phi = att.window_rotation(inc, i, bias, dt)
         # Covariance over the window at the mid-window attitude.
-        q_mid = quat.propagate_tuple(q, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
-        q = quat.propagate_tuple(q, phi[0], phi[1], phi[2])
+        q_mid = quat.propagate_tuple(q_nb, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
+        q_nb = quat.propagate_tuple(q_nb, phi[0], phi[1], phi[2])
         C = quat.dcm_tuple(q_mid)
-        Phi[0:3, 3:] = C @ phi_ab
+        Phi[att_rows, rest] = C @ phi_ab
         cq = C @ q_ab
-        Qd[0:3, 3:] = cq
-        Qd[3:, 0:3] = cq.T
+        Qd[att_rows, rest] = cq
+        Qd[rest, att_rows] = cq.T
         x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
         P = Phi @ P @ Phi.T + Qd
         # z = T x and P Tᵀ by slicing (T sums the constant and Markov parts).
-        dz = np.concatenate((x[3:6] + x[6:9], x[9:9 + k] + x[9 + k:])) - z0
-        PT = np.concatenate((P[:, 3:6] + P[:, 6:9], P[:, 9:9 + k] + P[:, 9 + k:]), axis=1)
-        Pzz = np.concatenate((PT[3:6] + PT[6:9], PT[9:9 + k] + PT[9 + k:]), axis=0)
+        dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar])) - z0
+        PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar]), axis=1)
+        Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar]), axis=0)
         Lam = info.Lam[i]
         Ldz = Lam @ dz
         eta = info.eta[i] - Ldz
-        qres = float(info.q[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
-        upd = correct_information(x, P, PT, Pzz, Lam, eta, qres)
+        rho = float(info.rho[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
+        upd = correct_information(x, P, PT, Pzz, Lam, eta, rho)
         nis = upd.nis
         accepted = nis <= params.nis_gate
         if accepted:
             x, P = upd.x, upd.P
             # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
-            q = quat.correct_tuple(q, x[0], x[1], x[2])
-            x[0:3] = 0.0
-        Pb = P[3:6, 3:6] + P[3:6, 6:9] + P[6:9, 3:6] + P[6:9, 6:9]
-        out_q[i] = q
-        out_b[i] = x[3:6] + x[6:9]
-        out_a[i] = x[9:9 + k] + x[9 + k:]
+            dth = x[att_rows]
+            q_nb = quat.correct_tuple(q_nb, dth[0], dth[1], dth[2])
+            x[att_rows] = 0.0
+        Pb = P[eb, eb] + P[eb, er] + P[er, eb] + P[er, er]
+        out_q[i] = q_nb
+        out_b[i] = x[eb] + x[er]
+        out_a[i] = x[ac] + x[ar]
         out_nis[i] = nis / dof
         out_ok[i] = accepted
         out_cov[i] = Pb
-    assert slice(0, 3) == L.ATT and slice(3, 6) == L.GYRO_BIAS_CONST  # the slicing above relies on it
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
-    return (EkfState(x, P, np.asarray(q, dtype=float)),
+    return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
             WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov))
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator the driver runs.
+
+# Chunks of windows share one linearisation; the chunk grows while the bias moves less than this
+# (rad/s) within it, so the linearisation error stays far below the bias's own uncertainty.
+_RELINEARISE_RAD_S = 1e-4
+_MAX_CHUNK_WINDOWS = 256
+# Above this ω̇ gain (m) the layout lets angular acceleration into y and ω̇ is estimated.
+OMEGA_DOT_LEAK_THRESHOLD_M = 1e-9
+
+
+def params_from_settings(model: ArrayModel, settings: FilterSettings) -> EkfParams:
+    """EkfParams for a layout and the filter settings (ω̇ used when the layout lets it in)."""
+    g, a = settings.gyro, settings.accel
+    return make_params(
+        model, sample_rate_hz=settings.sample_rate_hz, samples_per_window=settings.samples_per_window,
+        gyro_density=g.density_rad_s_rthz, gyro_markov_sigma=g.markov_sigma_rad_s, gyro_tau_s=g.markov_tau_s,
+        accel_density=a.density_m_s2_rthz, accel_markov_sigma=a.markov_sigma_m_s2, accel_tau_s=a.markov_tau_s,
+        omega_dot_var_factor=slope_variance_factor(settings.derivative_half_samples, settings.dt_s),
+        nis_gate_probability=settings.nis_gate_probability,
+        use_omega_dot=model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M)
+
+
+class EkfEstimator:
+    """The `ekf` method over complete windows (see the module docstring for the model)."""
+
+    method: ClassVar[Method] = Method.EKF
+    estimates_bias: ClassVar[bool] = True
+
+    def __init__(self, settings: FilterSettings, model: ArrayModel, q0_nb: Array) -> None:
+        self.settings = settings
+        self.model = model
+        self.params = params_from_settings(model, settings)
+        g, a = settings.gyro, settings.accel
+        self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
+                                   gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
+                                   accel_markov_sigma=a.markov_sigma_m_s2)
+        self._needs_omega_dot = model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M
+        self._chunk = 1
+        self._rejected = 0
+        self._last_nis = float("nan")
+
+    @property
+    def rows(self) -> int:
+        return self.model.rows
+
+    @property
+    def needs_omega_dot(self) -> bool:
+        return self._needs_omega_dot
+
+    @property
+    def q_nb(self) -> Array:
+        return self.state.q_nb
+
+    @property
+    def gyro_bias_rad_s(self) -> Array:
+        L = self.params.layout
+        x = self.state.x
+        return np.asarray(x[L.GYRO_BIAS_CONST] + x[L.GYRO_BIAS_MARKOV], dtype=float)
+
+    @property
+    def gyro_bias_cov(self) -> Array:
+        Tb = self.params.layout.gyro_bias_total()
+        return np.asarray(Tb @ self.state.P @ Tb.T, dtype=float)
+
+    @property
+    def accel_bias_m_s2(self) -> Array:
+        L = self.params.layout
+        x = self.state.x
+        return np.asarray(x[L.ACCEL_BIAS_CONST] + x[L.ACCEL_BIAS_MARKOV], dtype=float)
+
+    @property
+    def attitude_cov(self) -> Array:
+        a = self.params.layout.ATT
+        return np.asarray(self.state.P[a, a], dtype=float).copy()
+
+    @property
+    def last_nis(self) -> float:
+        return self._last_nis
+
+    @property
+    def rejected_total(self) -> int:
+        return self._rejected
+
+    @property
+    def clamped_total(self) -> int:
+        return 0
+
+    def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
+        self.state = seed_gyro_bias(self.state, self.params, mean_gyro_rad_s, mean_var)
+
+    def export_state(self) -> dict[str, Array]:
+        return {"x": self.state.x.copy(), "P": self.state.P.copy()}
+
+    def import_state(self, state: dict[str, Array]) -> None:
+        n = self.params.layout.size
+        x, P = state.get("x"), state.get("P")
+        if x is None or P is None or x.shape != (n,) or P.shape != (n, n):
+            shape = None if x is None else x.shape
+            raise ValueError(f"saved state has shape {shape}, this layout needs ({n},)")
+        self.state = EkfState(x.astype(float), P.astype(float), self.state.q_nb)
+
+    def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,
+                       ends: IntArray) -> Windows:
+        M = self.params.samples_per_window
+        params = self.params
+        y = accel_m_s2 @ self.model.P.T
+        nw = gyro_rad_s.shape[0] // M
+        parts: list[Windows] = []
+        i = 0
+        while i < nw:
+            c = min(self._chunk, nw - i)
+            sl = slice(i * M, (i + c) * M)
+            z0 = params.T @ self.state.x
+            info = accumulate(params, z0, gyro_rad_s[sl], y[sl],
+                              None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl])
+            inc = att.window_increments(gyro_rad_s[sl], params.dt_s, M)
+            self.state, out = run_windows(params, self.state, info, inc)
+            moved = float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO])))
+            if moved < _RELINEARISE_RAD_S:
+                self._chunk = min(2 * self._chunk, _MAX_CHUNK_WINDOWS)
+            else:
+                self._chunk = max(1, self._chunk // 2)
+            self._rejected += int(out.accepted.size - np.count_nonzero(out.accepted))
+            parts.append(Windows(ends[i:i + c], out.q_nb, out.gyro_bias_rad_s, out.gyro_bias_std_rad_s,
+                                 out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,
+                                 gyro_rad_s[sl][M - 1::M].copy(), 0))
+            i += c
+        result = concat_windows(parts, self.rows)
+        if result.nis.size:
+            self._last_nis = float(result.nis[-1])
+        return result

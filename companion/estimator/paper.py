@@ -14,14 +14,16 @@ means (see `window_measurements` for why the square root is taken after averagin
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
-from companion.estimator.geometry import RadialPair
+from companion.estimator.base import FilterSettings, IntArray, Windows
+from companion.estimator.geometry import ArrayModel, RadialPair, radial_pairs
 from companion.estimator.kalman import correct, discretise, predict
+from companion.estimator.methods import Method
 from companion.estimator.models import PaperLayout, paper_continuous
 
 Array = NDArray[np.float64]
@@ -142,7 +144,7 @@ def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array,
     M = params.samples_per_window
     R = params.R / M + params.R_turn_on
     nw = zw.shape[0]
-    Tb = np.hstack((np.eye(3), np.eye(3), np.zeros((3, 3))))
+    Tb = _GYRO_BIAS_TOTAL
     out = PaperOutputs(np.empty((nw, 4)), np.empty((nw, 3)), np.empty((nw, 3)), np.empty((nw, 3)),
                        np.empty(nw), np.empty((nw, 3, 3)))
     q = q_nb
@@ -160,3 +162,105 @@ def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array,
         out.nis[i] = upd.nis / 3.0
         out.bias_cov[i] = cov
     return x, P, q, out
+
+
+# --------------------------------------------------------------------------------------------
+# The estimator the driver runs.
+
+
+class PaperEstimator:
+    """The seed's filter over complete windows.  Its accelerometer state is a rate error (rad/s),
+    not an accelerometer bias, so ``accel_bias_m_s2`` is NaN."""
+
+    method: ClassVar[Method] = Method.PAPER
+    estimates_bias: ClassVar[bool] = True
+
+    def __init__(self, settings: FilterSettings, model: ArrayModel, q0_nb: Array) -> None:
+        g, a = settings.gyro, settings.accel
+        pairs = radial_pairs(model.positions_b_m, model.axes_b)
+        self.params = make_params(
+            pairs, model.axes_b, sample_rate_hz=settings.sample_rate_hz,
+            samples_per_window=settings.samples_per_window, gyro_density=g.density_rad_s_rthz,
+            gyro_markov_sigma=g.markov_sigma_rad_s, gyro_tau_s=g.markov_tau_s, accel_density=a.density_m_s2_rthz,
+            accel_bias_sigma=a.bias_sigma_m_s2, accel_markov_sigma=a.markov_sigma_m_s2, accel_tau_s=a.markov_tau_s,
+            nominal_rate_rad_s=settings.paper_nominal_rate_rad_s)
+        self.x = np.zeros(PaperLayout.size)
+        self.P = initial_covariance(gyro_bias_sigma=g.bias_sigma_rad_s, gyro_markov_sigma=g.markov_sigma_rad_s,
+                                    params=self.params)
+        self._q_nb = np.asarray(q0_nb, dtype=float)
+        self._clamped = 0
+        self._last_nis = float("nan")
+
+    rows: ClassVar[int] = 3
+    needs_omega_dot: ClassVar[bool] = False
+
+    @property
+    def q_nb(self) -> Array:
+        return self._q_nb
+
+    @property
+    def gyro_bias_rad_s(self) -> Array:
+        L = PaperLayout
+        return np.asarray(self.x[L.GYRO_BIAS_CONST] + self.x[L.GYRO_BIAS_MARKOV], dtype=float)
+
+    @property
+    def gyro_bias_cov(self) -> Array:
+        Tb = _GYRO_BIAS_TOTAL
+        return np.asarray(Tb @ self.P @ Tb.T, dtype=float)
+
+    @property
+    def accel_bias_m_s2(self) -> Array:
+        return np.full(3, np.nan)
+
+    @property
+    def rate_error_rad_s(self) -> Array:
+        """The seed's ∇_r: the accelerometer-derived rate error (rad/s)."""
+        return np.asarray(self.x[PaperLayout.RATE_ERROR_MARKOV], dtype=float)
+
+    @property
+    def attitude_cov(self) -> None:
+        return None  # the seed's model has no attitude states
+
+    @property
+    def last_nis(self) -> float:
+        return self._last_nis
+
+    @property
+    def rejected_total(self) -> int:
+        return 0  # the seed's filter has no gate
+
+    @property
+    def clamped_total(self) -> int:
+        return self._clamped
+
+    def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
+        L = PaperLayout
+        self.x[L.GYRO_BIAS_CONST] = mean_gyro_rad_s
+        self.x[L.GYRO_BIAS_MARKOV] = 0.0
+        self.P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_CONST] = np.eye(3) * mean_var
+
+    def export_state(self) -> dict[str, Array]:
+        return {"x": self.x.copy(), "P": self.P.copy()}
+
+    def import_state(self, state: dict[str, Array]) -> None:
+        n = PaperLayout.size
+        x, P = state.get("x"), state.get("P")
+        if x is None or P is None or x.shape != (n,) or P.shape != (n, n):
+            shape = None if x is None else x.shape
+            raise ValueError(f"saved state has shape {shape}, the paper method needs ({n},)")
+        self.x, self.P = x.astype(float), P.astype(float)
+
+    def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,
+                       ends: IntArray) -> Windows:
+        M = self.params.samples_per_window
+        nw = gyro_rad_s.shape[0] // M
+        inc = att.window_increments(gyro_rad_s, self.params.dt_s, M)
+        meas = window_measurements(self.params, gyro_rad_s, accel_m_s2)
+        self._clamped += meas.clamped
+        self.x, self.P, self._q_nb, po = run_windows(self.params, self.x, self.P, self._q_nb, meas.z_rad_s, inc)
+        self._last_nis = float(po.nis[-1])
+        return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, np.full((nw, 3), np.nan),
+                       po.nis, np.ones(nw, dtype=bool), po.bias_cov, gyro_rad_s[M - 1::M].copy(), meas.clamped)
+
+
+_GYRO_BIAS_TOTAL = np.hstack((np.eye(3), np.eye(3), np.zeros((3, 3))))

@@ -1,15 +1,18 @@
-"""The companion service (DESIGN §6-7), one concept per module:
+"""The companion service (docs/design.md §6–7), one concept per module:
 
-* ``inputs``     pick the configured streams out of the decoded messages, batch them per tick;
-* ``aligner``    put gyro and accelerometers on the filter's sample grid by timestamp;
-* ``engine``     alignment, the running DriftFilter, rebuilds;
-* ``health``     the health states and their transition rules;
-* ``params``     the tunable settings as MAVLink parameters;
-* ``publisher``  what is sent, at which rate, in which state;
-* ``state_file`` atomic save and resume of the estimate;
-* ``loop``       the fixed-rate loop, signals and statistics (``run_service``).
+* ``health``          the health states and their transition rules;
+* ``params``          the tunable settings as MAVLink parameters;
+* ``param_protocol``  answering PARAM_REQUEST_LIST / _READ / PARAM_SET;
+* ``publisher``       what is sent, at which rate, in which state;
+* ``status``          SYS_STATUS and the final statistics;
+* ``loop``            the fixed-rate scheduler over one link;
+* ``main``            ``companion run``: config, link, signals (``run_service``).
+
+The input path (routing, time grid, estimator start-up and rebuilds, the state file) is
+``companion.ingest``, shared with the tlog replay.
 """
 
-from companion.service.loop import Service, run_service
+from companion.service.loop import Service
+from companion.service.main import run_service
 
 __all__ = ["Service", "run_service"]

@@ -37,19 +37,11 @@ import enum
 import math
 from dataclasses import dataclass
 
+from companion.ingest.phase import FAIL_FACTOR, Phase
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import HEALTH_CODES
 
-# Silence for this multiple of the stale timeout makes the service fail.
-FAIL_FACTOR = 10.0
-
-
-class Phase(enum.Enum):
-    """Where the estimator is (reported by ``companion.service.engine.Engine``)."""
-
-    IDLE = "idle"  # no grid sample since the (re)start
-    ALIGNING = "aligning"  # collecting the alignment samples
-    RUNNING = "running"  # filter running
+__all__ = ["FAIL_FACTOR", "Health", "HealthInputs", "HealthMonitor", "Phase", "Transition"]
 
 
 class Health(enum.Enum):

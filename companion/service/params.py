@@ -25,9 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import METHODS, Config
+from companion.config import Config
 from companion.errors import ConfigError
 from companion.estimator.geometry import check_layout
+from companion.estimator.methods import Method
 
 
 class Effect(enum.Enum):
@@ -72,8 +73,9 @@ def _s(c: Config, **kw: Any) -> Config:
 _O, _F, _A, _S = Effect.OUTPUTS, Effect.FILTER, Effect.ALIGNMENT, Effect.SERVICE
 
 PARAMS: tuple[ParamSpec, ...] = (
-    ParamSpec("CMP_METHOD", 0, len(METHODS) - 1, True, _F, lambda c: float(METHODS.index(c.filter.method)),
-              lambda c, v: _f(c, method=METHODS[int(v)]), "estimator: 0 ekf, 1 paper, 2 off (raw gyro)"),
+    ParamSpec("CMP_METHOD", 0, len(Method) - 1, True, _F, lambda c: float(c.filter.method.code),
+              lambda c, v: _f(c, method=Method.from_code(int(v))),
+              "estimator: " + ", ".join(f"{m.code} {m.value}" for m in Method)),
     ParamSpec("CMP_OUT_HZ", 0.1, 1000.0, False, _O, lambda c: c.outputs.rate_hz,
               lambda c, v: _o(c, rate_hz=v), "attitude / HIGHRES_IMU / ODOMETRY rate, Hz (<= tick rate)"),
     ParamSpec("CMP_DRIFT_HZ", 0.1, 1000.0, False, _O, lambda c: c.outputs.drift_estimate_rate_hz,

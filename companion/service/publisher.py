@@ -25,9 +25,9 @@ from __future__ import annotations
 from collections import Counter
 
 from companion.config import OutputsConfig
+from companion.ingest.engine import Engine
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link
-from companion.service.engine import Engine
 from companion.service.health import Health
 
 _ODOMETRY_QUALITY = {Health.RUNNING: 100, Health.DEGRADED: 50}

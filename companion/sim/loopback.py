@@ -51,9 +51,10 @@ from numpy.typing import NDArray
 from companion.errors import ConfigError, InputDataError, LinkError
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
+from companion.estimator.methods import Method
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link, open_link
-from companion.replay import SimulatedRun, scenario_config, simulate_scenario
+from companion.sim.run import SimulatedRun, scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 from companion.sim.scores import attitude_errors
 
@@ -456,7 +457,7 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
     result: dict[str, Any] = {
         "scenario": scen.name, "seed": seed, "duration_s": scen.duration_s, "link": link_url,
         "gyro_rate_hz": plan.fs_hz / plan.decimation, "accel_rate_hz": plan.fs_hz, "accel_batch": plan.batch,
-        "companion_method": None if method is None else ("ekf", "paper", "off")[int(method)],
+        "companion_method": None if method is None else Method.from_code(int(method)).value,
         "generate_s": round(generate_s, 3),
     }
     result.update(score(plan, player))

@@ -1,7 +1,7 @@
 """Pick the configured input streams out of the decoded messages and batch them per tick.
 
 ``InputRouter.route`` takes one decoded message (cheap: it appends to lists); ``collect`` turns
-everything routed since the last call into numpy arrays, so the aligner and the filter see one
+everything routed since the last call into numpy arrays, so the resampler and the filter see one
 batch per tick instead of one call per sample.
 
 Sources (``inputs`` section of the config):
@@ -200,7 +200,7 @@ class InputRouter:
         return out
 
     def _batch_times(self) -> IntArray:
-        """Sample times of the batches of this tick, in arrival order (the aligner sorts)."""
+        """Sample times of the batches of this tick, in arrival order (the resampler sorts)."""
         counts = np.asarray(self._b_n, dtype=np.int64)
         first = np.repeat(np.asarray(self._b_t0, dtype=np.int64), counts)
         step = np.repeat(np.asarray(self._b_dt, dtype=np.int64), counts)

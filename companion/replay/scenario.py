@@ -1,58 +1,24 @@
-"""Offline replay: simulate a scenario (or read recorded samples) and run an estimator over it."""
+"""Replay of a simulated scenario: simulate, run an estimator, score it against the truth."""
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
-from companion.config import Config, default_config_path, load_config
-from companion.estimator.stream import Windows
-from companion.pipeline import (
-    CHUNK_SAMPLES,
-    Alignment,
-    Progress,
-    align_at_rest,
-    array_chunks,
-    concat_windows,
-    in_flight,
-    run_chunks,
-    start_filter,
-)
+from companion.config import Config
+from companion.estimator.base import Windows
+from companion.estimator.startup import Alignment, in_flight
+from companion.ingest.build import align_at_rest_cfg, start_driver
+from companion.progress import Progress
+from companion.replay.summary import all_windows, array_chunks, nis_mean, run_chunks
+from companion.sim.run import SimulatedRun, simulate_scenario
 from companion.sim.scenario import Scenario
 from companion.sim.scores import attitude_errors, nees
-from companion.sim.sensors import Measurements, simulate
-from companion.sim.truth import Truth, make_truth
 
 Array = NDArray[np.float64]
-
-
-@dataclass(frozen=True, slots=True)
-class SimulatedRun:
-    scenario: Scenario
-    truth: Truth
-    meas: Measurements
-
-
-def scenario_config(scenario: Scenario, config_path: str | None, method: str | None) -> Config:
-    path = config_path or scenario.config_path or default_config_path()
-    cfg = load_config(path)
-    if cfg.filter.sample_rate_hz != scenario.sample_rate_hz:
-        cfg = replace(cfg, filter=replace(cfg.filter, sample_rate_hz=scenario.sample_rate_hz))
-    return cfg.with_method(method) if method else cfg
-
-
-def simulate_scenario(scenario: Scenario, cfg: Config, seed: int) -> SimulatedRun:
-    rng = np.random.default_rng(seed)
-    truth = make_truth(scenario.profile, scenario.duration_s, scenario.sample_rate_hz, rng,
-                       rest_s=scenario.rest_s)
-    array = scenario.truth_array or cfg.array
-    sensors = scenario.truth_sensors or cfg.sensors
-    meas = simulate(truth, array.positions_b_m, array.axes_b, sensors.gyro, sensors.accel, rng)
-    return SimulatedRun(scenario, truth, meas)
 
 
 def scenario_alignment(run: SimulatedRun, cfg: Config) -> Alignment:
@@ -60,22 +26,22 @@ def scenario_alignment(run: SimulatedRun, cfg: Config) -> Alignment:
         # The flight controller's ATTITUDE gives the initial attitude; no rest period.
         return in_flight(run.truth.q_nb[0])
     n = round(min(cfg.filter.align_s, run.scenario.rest_s) * run.scenario.sample_rate_hz)
-    return align_at_rest(cfg, run.meas.gyro_rad_s[:n], run.meas.fc_accel_m_s2[:n])
+    return align_at_rest_cfg(cfg, run.meas.gyro_rad_s[:n], run.meas.fc_accel_m_s2[:n])
 
 
 def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
                progress: Progress | None = None) -> tuple[Windows, dict[str, int]]:
-    flt = start_filter(cfg, alignment)
+    drv = start_driver(cfg, alignment)
     g, a = gyro[alignment.start_sample:], accel[alignment.start_sample:]
     parts: list[Windows] = []
     total = max(1, g.shape[0])
-    for part in run_chunks(flt, array_chunks(g, a, CHUNK_SAMPLES)):
+    for part in run_chunks(drv, array_chunks(g, a)):
         parts.append(part)
         if progress is not None:
             progress(float(part.end_sample[-1]) / total)
-    counters = {"windows": flt.windows_total, "rejected_windows": flt.rejected_total,
-                "clamped_radicands": flt.clamped_total}
-    return concat_windows(parts), counters
+    counters = {"windows": drv.windows_total, "rejected_windows": drv.estimator.rejected_total,
+                "clamped_radicands": drv.estimator.clamped_total}
+    return all_windows(parts), counters
 
 
 def series(run: SimulatedRun, alignment: Alignment, win: Windows) -> dict[str, Array]:
@@ -107,13 +73,19 @@ def score(s: dict[str, Array], win: Windows) -> dict[str, Any]:
     else:
         result["nees_mean"] = None
         result["nees_final"] = None
-    finite = win.nis[np.isfinite(win.nis)]
-    result["nis_mean"] = float(np.mean(finite)) if finite.size else None
+    result["nis_mean"] = nis_mean(win)
     return result
 
 
+class ScenarioReplay(NamedTuple):
+    summary: dict[str, Any]  # the JSON `companion replay --scenario` prints
+    run: SimulatedRun
+    windows: Windows
+    alignment: Alignment
+
+
 def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progress | None = None,
-                    run: SimulatedRun | None = None) -> tuple[dict[str, Any], SimulatedRun, Windows]:
+                    run: SimulatedRun | None = None) -> ScenarioReplay:
     """Simulate (unless `run` is given), estimate, score.  Returns the JSON summary too."""
     t0 = time.perf_counter()
     if run is None:
@@ -130,4 +102,4 @@ def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progre
     summary["samples"] = int(run.meas.gyro_rad_s.shape[0] - alignment.start_sample)
     summary["wall_s"] = wall
     summary["simulate_wall_s"] = t_sim
-    return summary, run, win
+    return ScenarioReplay(summary, run, win, alignment)

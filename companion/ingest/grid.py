@@ -2,11 +2,11 @@
 
 The grid is the accelerometer sample times (the array runs at ``filter.sample_rate_hz``, e.g.
 5 kHz); the gyro (e.g. 1 kHz, its samples stamped at the centre of their averaging period) is
-linearly interpolated to each grid time.  A grid sample is complete, and leaves the aligner, once
+linearly interpolated to each grid time.  A grid sample is complete, and leaves the resampler, once
 gyro samples bracket it (one at or before it, one at or after it), so the grid lags the newest
 gyro sample by at most one gyro period.
 
-Irregularities, all counted in ``AlignerCounters``:
+Irregularities, all counted in ``GridCounters``:
 
 * a gap in the accelerometer times (lost ACCEL_ARRAY messages) of up to ``max_gap_us`` is
   filled on the grid: the gyro is interpolated as usual and the accelerometer values are bridged
@@ -37,7 +37,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.service.health import FAIL_FACTOR
+from companion.ingest.phase import FAIL_FACTOR
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -64,7 +64,7 @@ class GridBlock(NamedTuple):
 
 
 @dataclass(slots=True)
-class AlignerCounters:
+class GridCounters:
     gyro_samples_in: int = 0
     accel_samples_in: int = 0
     grid_samples: int = 0  # emitted, filled ones included
@@ -96,7 +96,7 @@ def _sorted_unique(t: IntArray, values: Array) -> tuple[IntArray, Array, int]:
     return t[keep], values[keep], removed
 
 
-class StreamAligner:
+class GridResampler:
     """Gyro and accelerometer samples in (any chunking, any order), grid blocks out."""
 
     def __init__(self, channels: int, interval_us: int, *, max_gap_us: int) -> None:
@@ -105,7 +105,7 @@ class StreamAligner:
         self.channels = channels
         self.interval_us = int(interval_us)
         self.max_gap_us = int(max_gap_us)
-        self.counters = AlignerCounters()
+        self.counters = GridCounters()
         self.reset()
 
     def reset(self) -> None:
@@ -315,9 +315,9 @@ class StreamAligner:
         return GridBlock(t, g, a, filled, restart)
 
 
-def aligner_for(cfg: Config) -> StreamAligner:
-    """The aligner the service and the tlog replay build from a config: the grid interval from
+def resampler_for(cfg: Config) -> GridResampler:
+    """The resampler the service and the tlog replay build from a config: the grid interval from
     filter.sample_rate_hz, discontinuity beyond the failure silence (10x service.stale_timeout_s)."""
     interval_us = round(1e6 / cfg.filter.sample_rate_hz)
     max_gap_us = round(FAIL_FACTOR * cfg.service.stale_timeout_s * 1e6)
-    return StreamAligner(len(cfg.array.accelerometers), interval_us, max_gap_us=max_gap_us)
+    return GridResampler(len(cfg.array.accelerometers), interval_us, max_gap_us=max_gap_us)

@@ -1,22 +1,22 @@
-"""The estimator side of the service: alignment, the running filter, rebuilds across changes.
+"""The estimator side of the live service and the tlog replay: start-up, the running filter, rebuilds.
 
-``Engine.feed`` takes the aligner's grid blocks (plus the flight controller's accelerometer and
-attitude messages) and moves through three phases (``health.Phase``):
+``Engine.feed`` takes the resampler's grid blocks (plus the flight controller's accelerometer and
+attitude messages) and moves through three phases (``ingest.phase.Phase``):
 
 IDLE → ALIGNING
     on the first grid sample after a (re)start.
 ALIGNING → RUNNING
     once ``filter.align_s`` of grid samples are buffered.  If the vehicle was still (gyro spread
     near its white noise, mean gyro within the bias prior, |f| ≈ g from the flight controller's
-    accelerometer) the bias is seeded from the mean gyro (``pipeline.align_at_rest``) and the
+    accelerometer) the bias is seeded from the mean gyro (``estimator.startup``) and the
     filter starts after the buffer; the attitude is the flight controller's ATTITUDE /
     ATTITUDE_QUATERNION when one was heard (propagated over the gyro to the start), otherwise
     roll/pitch from gravity and yaw 0.  Otherwise the vehicle is flying: the filter starts at the
-    newest flight-controller attitude inside the buffer (``pipeline.in_flight``) and the buffered
+    newest flight-controller attitude inside the buffer (``estimator.startup.in_flight``) and the buffered
     samples after it are filtered at once, so the initial attitude is not propagated on an
     uncorrected gyro; without an attitude message it falls back to gravity (a warning).
 RUNNING
-    every grid block is pushed to the DriftFilter.  A gap bridged by the aligner longer than
+    every grid block is pushed to the windowing driver.  A gap bridged by the grid resampler longer than
     ``service.max_gap_fill_s`` is not shown to the filter (its accelerometer values are made up):
     the attitude is carried across it on the gyro minus the bias and the filter is rebuilt from
     there keeping its state.  A discontinuity (``GridBlock.restart``) restarts the alignment,
@@ -35,26 +35,22 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
-from companion import STANDARD_GRAVITY_M_S2
 from companion.config import Config
 from companion.estimator import attitude as att
-from companion.estimator.stream import METHOD_CODES, DriftFilter, Windows
+from companion.estimator import startup
+from companion.estimator.base import Windows
+from companion.estimator.driver import WindowDriver
+from companion.estimator.registry import estimates_bias
+from companion.ingest.build import align_at_rest_cfg, build_driver, gyro_noise, layout_model, start_driver
+from companion.ingest.grid import GridBlock
+from companion.ingest.phase import Phase
+from companion.ingest.state_file import SavedState, now_unix_s
 from companion.mavlink.messages import AttitudeSample
-from companion.pipeline import align_at_rest, array_specific_force, build_filter, in_flight, layout_model, start_filter
-from companion.service.aligner import GridBlock
-from companion.service.health import Phase
-from companion.service.state_file import SavedState, now_unix_s
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-GRAVITY_M_S2 = STANDARD_GRAVITY_M_S2
-# Rest detection.  Rate spread allowed above the white noise (vibration of a parked vehicle).
-_REST_RATE_ALLOWANCE_RAD_S = 0.005
-# | |f| - g | allowed at rest (m/s²), and the accelerometer spread (m/s², per axis).
-_REST_ACCEL_TOLERANCE_M_S2 = 0.3
-_REST_ACCEL_SPREAD_M_S2 = 0.5
 # A flight-controller attitude this far (µs) outside the alignment buffer is not used.
 _ATTITUDE_REACH_US = 1_000_000
 # Floor of a transferred bias variance ((rad/s)²) so a seeded covariance is never singular.
@@ -70,6 +66,7 @@ class EstimateView:
     accel_bias: Array  # (3,) the first three accelerometer drift terms
     nis: float
     method_code: int
+    attitude_cov: Array | None = None  # (3, 3) rad², NED small-rotation error of q_nb, when estimated
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,35 +96,18 @@ class EngineCounters:
         return {f.name: int(getattr(self, f.name)) for f in fields(self)}
 
 
-def propagate_rates(q_nb: Array, omega_rad_s: Array, bias_rad_s: Array, dt_s: float, window: int) -> Array:
-    """Carry q over the rates minus the bias, one rotation vector per `window` samples."""
-    q = np.asarray(q_nb, dtype=float)
-    g = np.asarray(omega_rad_s, dtype=float).reshape(-1, 3)
-    n_win = g.shape[0] // window
-    if n_win:
-        inc = att.window_increments(g[:n_win * window], dt_s, window)
-        phi = att.all_window_rotations(inc, np.broadcast_to(bias_rad_s, (n_win, 3)), dt_s)
-        for i in range(n_win):
-            q = att.propagate(q, phi[i])
-    rest = g[n_win * window:]
-    if rest.shape[0]:
-        inc = att.window_increments(rest, dt_s, rest.shape[0])
-        q = att.propagate(q, att.window_rotation(inc, 0, bias_rad_s, dt_s))
-    return q
-
-
-def _transfer(flt: DriftFilter, method: str, x: Array | None, P: Array | None, bias: Array,
-              bias_var: float) -> bool:
-    """Give a new filter a previous estimate: the whole state when it fits, else the gyro bias."""
-    if flt.method == "off" or method == "off":
+def _transfer(drv: WindowDriver, method: str, state: dict[str, Array], bias: Array, bias_var: float) -> bool:
+    """Give a new estimator a previous estimate: the whole state when it fits, else the gyro bias."""
+    est = drv.estimator
+    if not est.estimates_bias or not estimates_bias(est.method.parse(method)):
         return False
-    if method == flt.method and x is not None and P is not None:
+    if method == est.method and state:
         try:
-            flt.import_state(x, P)
+            est.import_state(state)
             return True
         except ValueError:
             pass  # another layout: fall back to the bias, which always fits
-    flt.seed_gyro_bias(bias, max(bias_var, _MIN_BIAS_VAR))
+    est.seed_gyro_bias(bias, max(bias_var, _MIN_BIAS_VAR))
     return True
 
 
@@ -146,7 +126,7 @@ class Engine:
         self.rejections_in_a_row = 0
         self.finite = True
         self._resume = resume
-        self._flt: DriftFilter | None = None
+        self._drv: WindowDriver | None = None
         self._filter_t0_us = 0
         self._filter_samples = 0
         self._attitudes: deque[AttitudeSample] = deque(maxlen=32)
@@ -164,14 +144,14 @@ class Engine:
         return 1.0 / self.cfg.filter.sample_rate_hz
 
     @property
-    def filter(self) -> DriftFilter | None:
-        return self._flt
+    def driver(self) -> WindowDriver | None:
+        return self._drv
 
     def reconfigure(self, cfg: Config) -> None:
         """New settings; a running filter is rebuilt keeping its estimate."""
         self.cfg = cfg
-        if self._flt is not None:
-            self._rebuild(self._flt.head_attitude(), self._next_t_us())
+        if self._drv is not None:
+            self._rebuild(self._drv.head_attitude(), self._next_t_us())
             self.counters.rebuilds += 1
 
     def reset(self, keep_state: bool) -> None:
@@ -182,20 +162,22 @@ class Engine:
                 self._resume = saved
         else:
             self._resume = None
-        self._flt = None
+        self._drv = None
         self.phase = Phase.IDLE
         self.finite = True
         self.rejections_in_a_row = 0
         self._clear_alignment()
 
     def _clear_alignment(self) -> None:
-        self._al_t: list[IntArray] = []
-        self._al_g: list[Array] = []
-        self._al_a: list[Array] = []
-        self._al_f: list[BoolArray] = []
-        self._al_n = 0
-        self._fc_t: list[IntArray] = []
-        self._fc_f: list[Array] = []
+        # Samples collected while aligning: grid times, gyro, accelerometers, bridged flags.
+        self._align_t_us: list[IntArray] = []
+        self._align_gyro: list[Array] = []
+        self._align_accel: list[Array] = []
+        self._align_filled: list[BoolArray] = []
+        self._align_samples = 0
+        # The flight controller's accelerometer meanwhile (specific force for rest detection).
+        self._fc_t_us: list[IntArray] = []
+        self._fc_force: list[Array] = []
 
     # -----------------------------------------------------------------------------------------
     # Input
@@ -206,8 +188,8 @@ class Engine:
         if fc_t_us.size:
             self.newest_fc_accel_m_s2 = fc_accel_m_s2[-1].copy()
             if self.phase is not Phase.RUNNING:
-                self._fc_t.append(fc_t_us)
-                self._fc_f.append(fc_accel_m_s2)
+                self._fc_t_us.append(fc_t_us)
+                self._fc_force.append(fc_accel_m_s2)
         for block in blocks:
             if block.restart and self.phase is not Phase.IDLE:
                 self.counters.restarts += 1
@@ -218,12 +200,12 @@ class Engine:
             if self.phase is Phase.IDLE:
                 self.phase = Phase.ALIGNING
             if self.phase is Phase.ALIGNING:
-                self._al_t.append(block.t_us)
-                self._al_g.append(block.gyro_rad_s)
-                self._al_a.append(block.accel_m_s2)
-                self._al_f.append(block.filled)
-                self._al_n += block.t_us.shape[0]
-                if self._al_n >= max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)):
+                self._align_t_us.append(block.t_us)
+                self._align_gyro.append(block.gyro_rad_s)
+                self._align_accel.append(block.accel_m_s2)
+                self._align_filled.append(block.filled)
+                self._align_samples += block.t_us.shape[0]
+                if self._align_samples >= max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)):
                     self._start()
             else:
                 self._run(block.t_us, block.gyro_rad_s, block.accel_m_s2, block.filled)
@@ -235,17 +217,18 @@ class Engine:
 
     def _start(self) -> None:
         cfg = self.cfg
-        t = np.concatenate(self._al_t)
-        g = np.concatenate(self._al_g)
-        a = np.concatenate(self._al_a)
-        filled = np.concatenate(self._al_f)
-        fc_t = np.concatenate(self._fc_t) if self._fc_t else np.empty(0, dtype=np.int64)
-        fc_f = np.concatenate(self._fc_f) if self._fc_f else np.empty((0, 3))
+        t = np.concatenate(self._align_t_us)
+        g = np.concatenate(self._align_gyro)
+        a = np.concatenate(self._align_accel)
+        filled = np.concatenate(self._align_filled)
+        fc_t = np.concatenate(self._fc_t_us) if self._fc_t_us else np.empty(0, dtype=np.int64)
+        fc_f = np.concatenate(self._fc_force) if self._fc_force else np.empty((0, 3))
         in_span = (fc_t >= t[0]) & (fc_t <= t[-1])
-        f_b = fc_f[in_span] if np.any(in_span) else array_specific_force(layout_model(cfg), a)[None, :]
+        measured = bool(np.any(in_span))
+        f_b = fc_f[in_span] if measured else startup.array_specific_force(layout_model(cfg), a)[None, :]
         self._clear_alignment()
         resume = self._resume
-        still = self._is_still(g, f_b, fc_measured=bool(np.any(in_span)))
+        still = startup.is_still(gyro_noise(cfg), cfg.filter.sample_rate_hz, g, f_b, force_measured=measured)
         attitude = self._attitude_near(int(t[0]), int(t[-1]))
         dt = self.dt_s
         if still:
@@ -253,31 +236,25 @@ class Engine:
             q_ref = None
             if attitude is not None:
                 after = t > attitude.t_us
-                q_ref = propagate_rates(np.asarray(attitude.q_nb), g[after], mean, dt, self._window())
-            alignment = align_at_rest(cfg, g, f_b, q_ref)
-            flt = start_filter(cfg, alignment)
-            resumed = resume is not None and _transfer(
-                flt, resume.method, resume.x, resume.P, resume.gyro_bias_rad_s,
-                float(np.mean(resume.gyro_bias_std_rad_s ** 2)))
-            if resumed and alignment.bias_seed is not None and flt.method != "off":
-                flt.seed_gyro_bias(alignment.bias_seed, alignment.bias_seed_var)  # fresher than the file
+                q_ref = startup.propagate_rates(np.asarray(attitude.q_nb), g[after], mean, dt, self._window())
+            alignment = align_at_rest_cfg(cfg, g, f_b, q_ref)
+            drv = start_driver(cfg, alignment)
+            resumed = resume is not None and self._resume_into(drv, resume)
+            if resumed and alignment.bias_seed is not None and drv.estimator.estimates_bias:
+                drv.estimator.seed_gyro_bias(alignment.bias_seed, alignment.bias_seed_var)  # fresher than the file
             first = t.shape[0]  # the filter starts after the alignment samples
         else:
             bias0 = resume.gyro_bias_rad_s if resume is not None else np.zeros(3)
             if attitude is not None:
-                first = min(int(np.searchsorted(t, attitude.t_us, side="left")), t.shape[0] - 1)
-                # q0 is the attitude at the start of sample `first`'s interval (t - dt/2).
-                lead_s = (t[first] - self.interval_us / 2 - attitude.t_us) * 1e-6
-                q0 = att.propagate(np.asarray(attitude.q_nb), (g[first] - bias0) * lead_s)
+                first, q0 = startup.in_flight_from_attitude(t, g, attitude.t_us, np.asarray(attitude.q_nb), bias0,
+                                                            self.interval_us)
             else:
                 first = 0
                 q0 = att.gravity_alignment(f_b)
                 self.notices.append("no FC attitude: roll/pitch from accel")
-            flt = start_filter(cfg, in_flight(q0))
-            resumed = resume is not None and _transfer(
-                flt, resume.method, resume.x, resume.P, resume.gyro_bias_rad_s,
-                float(np.mean(resume.gyro_bias_std_rad_s ** 2)))
-        self._flt = flt
+            drv = start_driver(cfg, startup.in_flight(q0))
+            resumed = resume is not None and self._resume_into(drv, resume)
+        self._drv = drv
         self._filter_t0_us = int(t[first]) if first < t.shape[0] else round(float(t[-1]) + self.interval_us)
         self._filter_samples = 0
         self._resume = None
@@ -288,22 +265,14 @@ class Engine:
         if first < t.shape[0]:
             self._run(t[first:], g[first:], a[first:], filled[first:])
 
+    @staticmethod
+    def _resume_into(drv: WindowDriver, saved: SavedState) -> bool:
+        state = {"x": saved.x, "P": saved.P} if saved.x is not None and saved.P is not None else {}
+        return _transfer(drv, saved.method, state, saved.gyro_bias_rad_s,
+                         float(np.mean(saved.gyro_bias_std_rad_s ** 2)))
+
     def _window(self) -> int:
         return max(1, round(self.cfg.filter.window_s * self.cfg.filter.sample_rate_hz))
-
-    def _is_still(self, g: Array, f_b: Array, fc_measured: bool) -> bool:
-        s = self.cfg.sensors
-        fs = self.cfg.filter.sample_rate_hz
-        sigma = s.gyro.noise_density_rad_s_rthz * np.sqrt(fs)
-        if np.any(np.std(g, axis=0) > 3 * sigma + _REST_RATE_ALLOWANCE_RAD_S):
-            return False
-        bias_bound = 4 * np.hypot(s.gyro.bias_sigma_rad_s, s.gyro.markov_sigma_rad_s) + 3 * sigma / np.sqrt(len(g))
-        if np.any(np.abs(np.mean(g, axis=0)) > bias_bound):
-            return False
-        f_mean = np.mean(f_b, axis=0)
-        if abs(float(np.linalg.norm(f_mean)) - GRAVITY_M_S2) > _REST_ACCEL_TOLERANCE_M_S2:
-            return False
-        return not (fc_measured and f_b.shape[0] > 1 and np.any(np.std(f_b, axis=0) > _REST_ACCEL_SPREAD_M_S2))
 
     def _attitude_near(self, t0_us: int, t1_us: int) -> AttitudeSample | None:
         """The newest flight-controller attitude at or before t1 that is not far before t0."""
@@ -341,11 +310,11 @@ class Engine:
             self._push(g[i:], a[i:], filled[i:])
 
     def _push(self, g: Array, a: Array, filled: BoolArray | None = None) -> None:
-        flt = self._flt
-        assert flt is not None
+        drv = self._drv
+        assert drv is not None
         if filled is not None:
             self.counters.filled_samples_filtered += int(np.count_nonzero(filled))
-        w = flt.push(g, a)
+        w = drv.push(g, a)
         self._filter_samples += g.shape[0]
         n = int(w.end_sample.shape[0])
         if n:
@@ -367,28 +336,28 @@ class Engine:
     def _fail(self) -> None:
         self.finite = False
         self.notices.append("estimate not finite: discarded")
-        self._flt = None
+        self._drv = None
         self._resume = None
         self.phase = Phase.IDLE
         self._clear_alignment()
 
     def _bridge(self, t: IntArray, g: Array) -> None:
         """Carry the attitude over a long gap on the gyro alone; restart the filter after it."""
-        flt = self._flt
-        assert flt is not None
-        q = propagate_rates(flt.head_attitude(), g, flt.gyro_bias_rad_s, self.dt_s, self._window())
+        drv = self._drv
+        assert drv is not None
+        q = startup.propagate_rates(drv.head_attitude(), g, drv.estimator.gyro_bias_rad_s, self.dt_s,
+                                    self._window())
         self._rebuild(q, round(float(t[-1]) + self.interval_us))
         self.counters.bridges += 1
 
     def _rebuild(self, q_nb: Array, t0_us: int) -> None:
-        old = self._flt
+        old = self._drv
         assert old is not None
-        state = old.export_state()
-        flt = build_filter(self.cfg, q_nb)
-        cov = old.gyro_bias_cov
-        _transfer(flt, old.method, state.get("x"), state.get("P"), old.gyro_bias_rad_s,
-                  float(np.mean(np.diag(cov))))
-        self._flt = flt
+        est = old.estimator
+        drv = build_driver(self.cfg, q_nb)
+        _transfer(drv, est.method, est.export_state(), est.gyro_bias_rad_s,
+                  float(np.mean(np.diag(est.gyro_bias_cov))))
+        self._drv = drv
         self._filter_t0_us = t0_us
         self._filter_samples = 0
 
@@ -397,45 +366,51 @@ class Engine:
 
     def head_attitude(self) -> Array | None:
         """q_nb at the newest grid sample, or None before the filter runs."""
-        flt = self._flt
-        if flt is None:
+        drv = self._drv
+        if drv is None:
             return None
-        q = flt.head_attitude()
+        q = drv.head_attitude()
         return q if bool(np.all(np.isfinite(q))) else None
 
     def corrected_rate(self) -> Array:
-        bias = self._flt.gyro_bias_rad_s if self._flt is not None else np.zeros(3)
+        bias = self._drv.estimator.gyro_bias_rad_s if self._drv is not None else np.zeros(3)
         return np.asarray(self.newest_gyro_rad_s - bias, dtype=float)
 
     def estimate(self) -> EstimateView:
-        flt = self._flt
-        if flt is not None:
-            std = np.sqrt(np.clip(np.diag(flt.gyro_bias_cov), 0.0, None))
-            accel = np.zeros(3)
-            ab = flt.accel_bias[:3]
-            accel[:ab.shape[0]] = ab
-            return EstimateView(flt.gyro_bias_rad_s, std, accel, float(flt.last_nis), METHOD_CODES[flt.method])
+        drv = self._drv
+        if drv is not None:
+            est = drv.estimator
+            std = np.sqrt(np.clip(np.diag(est.gyro_bias_cov), 0.0, None))
+            return EstimateView(est.gyro_bias_rad_s, std, _first3(est.accel_bias_m_s2), float(est.last_nis),
+                                est.method.code, est.attitude_cov)
         method = self.cfg.filter.method
-        code = METHOD_CODES[method]
-        if method == "off":
-            return EstimateView(np.zeros(3), np.zeros(3), np.zeros(3), float("nan"), code)
+        if not estimates_bias(method):
+            return EstimateView(np.zeros(3), np.zeros(3), np.zeros(3), float("nan"), method.code, None)
         if self._resume is not None:
             r = self._resume
-            accel = np.zeros(3)
-            accel[:min(3, r.accel_bias.shape[0])] = r.accel_bias[:3]
-            return EstimateView(r.gyro_bias_rad_s.copy(), r.gyro_bias_std_rad_s.copy(), accel, float("nan"), code)
+            return EstimateView(r.gyro_bias_rad_s.copy(), r.gyro_bias_std_rad_s.copy(), _first3(r.accel_bias),
+                                float("nan"), method.code, None)
         g = self.cfg.sensors.gyro
         prior = float(np.hypot(g.bias_sigma_rad_s, g.markov_sigma_rad_s))
-        return EstimateView(np.zeros(3), np.full(3, prior), np.zeros(3), float("nan"), code)
+        return EstimateView(np.zeros(3), np.full(3, prior), np.zeros(3), float("nan"), method.code, None)
 
     def export(self) -> SavedState | None:
         """The estimate to save (None when there is nothing finite to save)."""
-        flt = self._flt
-        if flt is None or flt.method == "off" or not self.finite:
+        drv = self._drv
+        if drv is None or not drv.estimator.estimates_bias or not self.finite:
             return None
-        state = flt.export_state()
-        est = self.estimate()
+        est = drv.estimator
+        state = est.export_state()
+        view = self.estimate()
         if not (np.all(np.isfinite(state["x"])) and np.all(np.isfinite(state["P"]))):
             return None
-        return SavedState(flt.method, state["x"], state["P"], est.gyro_bias_rad_s, est.gyro_bias_std_rad_s,
-                          np.asarray(flt.accel_bias, dtype=float), now_unix_s())
+        return SavedState(est.method.value, state["x"], state["P"], view.gyro_bias_rad_s, view.gyro_bias_std_rad_s,
+                          np.asarray(est.accel_bias_m_s2, dtype=float), now_unix_s())
+
+
+def _first3(values: Array) -> Array:
+    """The first three accelerometer-bias terms, zero-padded (what GYRO_DRIFT_ESTIMATE carries)."""
+    out = np.zeros(3)
+    v = np.asarray(values, dtype=float)[:3]
+    out[:v.shape[0]] = v
+    return out

@@ -1,0 +1,90 @@
+"""From the validated config to a running estimator: settings, layout, start-up, driver.
+
+The one place the config meets the pure estimator (``companion.estimator`` never imports the
+config); the offline replays and the live service all start filters through here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import Config
+from companion.estimator.base import AccelNoise, FilterSettings, GyroNoise
+from companion.estimator.driver import WindowDriver
+from companion.estimator.geometry import ArrayModel, array_model, quadratic_form
+from companion.estimator.registry import make_estimator
+from companion.estimator.startup import Alignment, align_at_rest
+
+Array = NDArray[np.float64]
+
+
+def gyro_noise(cfg: Config) -> GyroNoise:
+    g = cfg.sensors.gyro
+    return GyroNoise(g.noise_density_rad_s_rthz, g.bias_sigma_rad_s, g.markov_sigma_rad_s, g.markov_tau_s)
+
+
+def accel_noise(cfg: Config) -> AccelNoise:
+    a = cfg.sensors.accel
+    return AccelNoise(a.noise_density_m_s2_rthz, a.bias_sigma_m_s2, a.markov_sigma_m_s2, a.markov_tau_s)
+
+
+def samples_per_window(cfg: Config) -> int:
+    return max(1, round(cfg.filter.window_s * cfg.filter.sample_rate_hz))
+
+
+def filter_settings(cfg: Config) -> FilterSettings:
+    f = cfg.filter
+    return FilterSettings(
+        method=f.method, sample_rate_hz=f.sample_rate_hz, samples_per_window=samples_per_window(cfg),
+        derivative_half_samples=max(1, round(f.derivative_half_window_s * f.sample_rate_hz)),
+        gyro=gyro_noise(cfg), accel=accel_noise(cfg), nis_gate_probability=f.nis_gate_probability,
+        paper_nominal_rate_rad_s=f.paper_nominal_rate_rad_s)
+
+
+def layout_model(cfg: Config) -> ArrayModel:
+    return array_model(cfg.array.positions_b_m, cfg.array.axes_b)
+
+
+def build_driver(cfg: Config, q0_nb: Array) -> WindowDriver:
+    """A new estimator of the configured method, in its windowing driver, at attitude q0_nb."""
+    settings = filter_settings(cfg)
+    estimator = make_estimator(settings, layout_model(cfg), q0_nb)
+    return WindowDriver(estimator, samples_per_window=settings.samples_per_window,
+                        derivative_half_samples=settings.derivative_half_samples, dt_s=settings.dt_s)
+
+
+def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:
+    """build_driver at the alignment's attitude, its gyro bias seeded when it was at rest."""
+    drv = build_driver(cfg, alignment.q0_nb)
+    if alignment.bias_seed is not None:
+        drv.estimator.seed_gyro_bias(alignment.bias_seed, alignment.bias_seed_var)
+    return drv
+
+
+def align_at_rest_cfg(cfg: Config, gyro_rad_s: Array, specific_force_b_m_s2: Array,
+                      q_nb_reference: Array | None = None) -> Alignment:
+    """startup.align_at_rest with the configured gyro model and rate."""
+    return align_at_rest(gyro_noise(cfg), cfg.filter.sample_rate_hz, gyro_rad_s, specific_force_b_m_s2,
+                         q_nb_reference)
+
+
+def warm_up(cfg: Config) -> None:
+    """Build the configured estimator and run it over a few windows of synthetic samples.
+
+    The live loop calls this before it accepts the first sample, so every import, table and code
+    path the filter needs (the centred ω̇ slope, the χ² quantile, LAPACK) is loaded and exercised
+    during start-up instead of stalling the first tick that carries real data.
+    """
+    settings = filter_settings(cfg)
+    model = layout_model(cfg)
+    drv = build_driver(cfg, np.array([1.0, 0.0, 0.0, 0.0]))
+    n = 3 * settings.samples_per_window + 2 * settings.derivative_half_samples + 1
+    t = np.arange(n) * settings.dt_s
+    gyro = np.column_stack((0.3 * np.sin(2 * np.pi * t), 0.2 * np.cos(2 * np.pi * t), np.full(n, 0.1)))
+    # Readings of a rotating but otherwise still array (gravity along body z plus the rotation terms).
+    f_b = np.array([0.0, 0.0, -9.80665])
+    S_i = quadratic_form(model.positions_b_m, model.axes_b)
+    accel = np.einsum("ni,mij,nj->nm", gyro, S_i, gyro) + model.axes_b @ f_b
+    drv.push(gyro, accel)
+    drv.head_attitude()

@@ -1,0 +1,74 @@
+"""What every replay shares: loading the config, pushing chunks, and the summary it prints."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.config import Config, default_config_path, load_config
+from companion.errors import InputDataError
+from companion.estimator.base import Windows
+from companion.estimator.base import concat_windows as _concat
+from companion.estimator.driver import WindowDriver
+
+Array = NDArray[np.float64]
+
+# Samples pushed per call in replays: large enough to amortise Python, small enough to stream.
+CHUNK_SAMPLES = 50_000
+
+
+def replay_config(config_path: str | None, method: str | None) -> Config:
+    """The config a replay runs with: the file (default config/default.yaml), --method applied."""
+    cfg = load_config(config_path or default_config_path())
+    return cfg.with_method(method) if method else cfg
+
+
+def run_chunks(drv: WindowDriver, chunks: Iterable[tuple[Array, Array]]) -> Iterator[Windows]:
+    """Push (gyro, accel) chunks through the driver, yielding each chunk's completed windows."""
+    for gyro, accel in chunks:
+        out = drv.push(gyro, accel)
+        if out.end_sample.size:
+            yield out
+
+
+def array_chunks(gyro: Array, accel: Array, chunk: int = CHUNK_SAMPLES) -> Iterator[tuple[Array, Array]]:
+    for i in range(0, gyro.shape[0], chunk):
+        yield gyro[i:i + chunk], accel[i:i + chunk]
+
+
+def all_windows(parts: list[Windows]) -> Windows:
+    """All windows of a run; an input shorter than one window is a user error."""
+    if not parts:
+        raise InputDataError("no complete filter window: the input is shorter than one window")
+    return _concat(parts, 0)
+
+
+def nis_mean(win: Windows) -> float | None:
+    """Mean NIS per degree of freedom over the windows that had a measurement."""
+    finite = win.nis[np.isfinite(win.nis)]
+    return float(np.mean(finite)) if finite.size else None
+
+
+def estimate_summary(win: Windows) -> dict[str, Any]:
+    """The final bias, its σ and the mean NIS: the part of every replay's JSON about the estimate."""
+    return {
+        "windows": int(win.end_sample.size),
+        "final_gyro_bias_rad_s": [float(v) for v in win.gyro_bias_rad_s[-1]],
+        "final_gyro_bias_std_rad_s": [float(v) for v in win.gyro_bias_std_rad_s[-1]],
+        "nis_mean": nis_mean(win),
+    }
+
+
+def peak_rss_mb() -> float | None:
+    """This process's peak resident memory (VmHWM), MB; None where /proc is unavailable."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None

@@ -1,0 +1,29 @@
+"""The figures of the seed scenario are pinned: a change of structure must not move them.
+
+Values from `companion replay --scenario paper --method M --seed 1 --json` (600 s at 5 kHz), as
+published in the README's per-seed table.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from companion.replay.scenario import replay_scenario
+from companion.sim.run import scenario_config
+from companion.sim.scenario import load_scenario
+
+PINNED = {  # method: (final attitude angle deg, final yaw deg)
+    "ekf": (0.7618744689973878, 0.014877724124208496),
+    "paper": (28.842058109785867, -355.6147599721707),
+    "off": (29.325612159728134, -364.818843684737),
+}
+
+
+@pytest.mark.parametrize("method", sorted(PINNED))
+def test_paper_scenario_seed_1_is_unchanged(method: str) -> None:
+    sc = load_scenario("paper")
+    summary = replay_scenario(sc, scenario_config(sc, None, method), 1).summary
+    final = summary["attitude_error_deg"]["final"]
+    angle, yaw = PINNED[method]
+    assert final["angle"] == pytest.approx(angle, rel=1e-6)
+    assert final["yaw"] == pytest.approx(yaw, rel=1e-6, abs=1e-9)
