@@ -86,7 +86,7 @@ class SensorsConfig:
 class FilterConfig:
     method: str = "ekf"
     sample_rate_hz: float = 5000.0
-    # Length of one batched update (DESIGN §4): the filter linearises once per window.
+    # Length of one batched update (docs/design.md §4.6): the filter linearises once per window.
     window_s: float = 0.05
     # Half width of the centred least-squares derivative of the gyro used for ω̇ (zero phase).
     derivative_half_window_s: float = 0.025
@@ -427,7 +427,7 @@ SECTIONS = {"array", "sensors", "filter", "link", "inputs", "outputs", "service"
 
 
 def parse_config(raw: Any) -> Config:
-    """Validate a parsed YAML document and run the layout check (DESIGN §3)."""
+    """Validate a parsed YAML document and run the layout check (docs/design.md §3.5)."""
     from companion.estimator.geometry import check_layout  # local: geometry imports nothing of ours
 
     top = _mapping(raw, "config")

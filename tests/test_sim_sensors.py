@@ -101,7 +101,7 @@ def test_pair_differences_cancel_specific_force() -> None:
     a2, *_ = simulate_accels(other, POSITIONS_B_M, AXES_B, NO_ACCEL_ERRORS, rng(0))
     d1, d2 = a1[:, 0::2] - a1[:, 1::2], a2[:, 0::2] - a2[:, 1::2]
     np.testing.assert_allclose(d1, d2, rtol=0, atol=1e-11)
-    # ... leaving DESIGN §3: Δa = n·(ω×(ω×d)) + ω̇·(d×n) with d = r_A − r_B
+    # ... leaving docs/design.md §3.2: Δa = n·(ω×(ω×d)) + ω̇·(d×n) with d = r_A − r_B
     w, wd = tr.omega_b_rad_s, tr.omega_dot_b_rad_s2
     for k in range(3):
         d = POSITIONS_B_M[2 * k] - POSITIONS_B_M[2 * k + 1]

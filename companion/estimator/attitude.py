@@ -1,4 +1,4 @@
-"""Strapdown attitude from corrected rates, one rotation vector per window (DESIGN §4).
+"""Strapdown attitude from corrected rates, one rotation vector per window (docs/design.md §4.9).
 
 For the M rate samples of a window, with increments α_k = (ω_k − b) dt (the sample taken as the
 midpoint of its interval), the rotation vector of the whole window is, to third order,

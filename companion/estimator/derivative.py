@@ -1,7 +1,7 @@
 """Zero-phase angular acceleration: slope of a centred least-squares line through the gyro.
 
 A causal low-passed derivative lags the true ω̇ and that lag leaks into the measurement wherever
-sensing axes are not exactly along their baselines (DESIGN §4).  The centred slope over ±K samples
+sensing axes are not exactly along their baselines (docs/design.md §4.8).  The centred slope over ±K samples
 has no lag; the filter therefore runs K samples behind the newest sample.  A gyro bias is constant
 over the window, so it does not change ω̇.
 """

@@ -1,4 +1,4 @@
-"""The `ekf` method: quadratic measurement model, batched per window (DESIGN §4).
+"""The `ekf` method: quadratic measurement model, batched per window (docs/design.md §4.2–4.6).
 
 No square roots.  The force-free combinations y = P a are predicted from the gyro:
 

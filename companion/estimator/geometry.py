@@ -1,4 +1,4 @@
-"""Geometry of the accelerometer array (DESIGN §3).
+"""Geometry of the accelerometer array (docs/design.md §3).
 
 An accelerometer at body position ``r`` (from the reference point O, m) with unit sensing axis ``n``
 reads ``nᵀ(f + ω×(ω×r) + ω̇×r)``.  With the identities

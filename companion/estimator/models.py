@@ -1,4 +1,4 @@
-"""Continuous-time error models and their exact discretisation (DESIGN §4).
+"""Continuous-time error models and their exact discretisation (docs/design.md §4.5).
 
 Gyro:  ω_g = ω + ε_c + ε_r + w_g,   ε̇_c = 0,   ε̇_r = −ε_r/τ_g + w_r
 Accel: per force-free row j,  ∇_j = ∇_c,j + ∇_r,j,  ∇̇_c = 0,  ∇̇_r = −∇_r/τ_a + w_a

@@ -5,7 +5,7 @@ Per sample the rates' squares are solved from the three radial pair differences,
     s_k = −Δa_k / (2 L_k) = |ω|² − ω_k²,      ω_k² = ½ (s_x + s_y + s_z) − s_k
 
 (the seed's eq. (9) swaps ω_y and ω_z and drops signs; this is the form its physics gives: see
-DESIGN §3), a negative radicand is clamped to 0 and counted, the sign comes from the gyro, and
+docs/design.md §3.3), a negative radicand is clamped to 0 and counted, the sign comes from the gyro, and
 z = ω_g − ω_acc = ε_c + ε_r − ∇_r + noise with H = [I I −I] (seed eq. 14–15).  A linear Kalman
 filter (filterpy, Joseph form) runs on it, one update per window of M samples on the window's
 means (see `window_measurements` for why the square root is taken after averaging).
@@ -57,7 +57,7 @@ def make_params(pairs: tuple[RadialPair, RadialPair, RadialPair], axes_b: Array,
     The accelerometer errors reach ω_acc through ω_k = √(ω_k²): δω ≈ δ(ω²) / (2ω).  The seed gives no
     noise figures, so they are evaluated at `nominal_rate_rad_s`.  Its ∇_r is the accelerometers'
     first-order Markov drift (seed eq. 11) and nothing else: the turn-on bias is not in its model
-    (the weakness DESIGN §4 names); its rate error enters only R.
+    (the weakness docs/design.md §4.7 names); its rate error enters only R.
     """
     axes = np.asarray(axes_b, dtype=float)
     signs = np.array([np.sign(axes[p.plus, p.axis]) for p in pairs])

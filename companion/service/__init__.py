@@ -1,4 +1,4 @@
-"""The companion service (DESIGN §6-7), one concept per module:
+"""The companion service (docs/design.md §6–7), one concept per module:
 
 * ``inputs``     pick the configured streams out of the decoded messages, batch them per tick;
 * ``aligner``    put gyro and accelerometers on the filter's sample grid by timestamp;

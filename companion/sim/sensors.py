@@ -1,5 +1,5 @@
 """Sensor error models for the simulator: the flight controller's gyro and accelerometer and the
-single-axis accelerometer array (DESIGN §3 and §5), driven by a truth trajectory.
+single-axis accelerometer array (docs/design.md §3.1 and §5), driven by a truth trajectory.
 
 Every error source draws from its own child generator (``Generator.spawn``), so switching one
 source off or on leaves the realisation of the others unchanged for the same seed.
@@ -154,7 +154,7 @@ def simulate_accels(truth: Truth, positions_b_m: FloatArray, axes_b: FloatArray,
     bias_total = gauss_markov(n, m, model.markov_sigma_m_s2, model.markov_tau_s, fs, rng_markov)
     bias_total += bias_const
 
-    # n·(ω×(ω×r)) = (n·ω)(r·ω) − (n·r)|ω|²  and  n·(ω̇×r) = ω̇·(r×n)   (DESIGN §3)
+    # n·(ω×(ω×r)) = (n·ω)(r·ω) − (n·r)|ω|²  and  n·(ω̇×r) = ω̇·(r×n)   (docs/design.md §3.1)
     gain_t = (axes * (1.0 + scale)[:, None]).T  # (3, m): scale factor folded into the axes
     r_t = r.T
     n_dot_r = np.einsum("ij,ij->i", axes, r)

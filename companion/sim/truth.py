@@ -1,4 +1,4 @@
-"""Exact, smooth rigid-body truth trajectories for the simulator (DESIGN §5).
+"""Exact, smooth rigid-body truth trajectories for the simulator (docs/design.md §5).
 
 The attitude is defined analytically as ZYX Euler angles φ(t), θ(t), ψ(t) built from sums of
 sinusoids (plus, for ``level``, smooth-step turn windows), each with analytic first and second
