@@ -26,11 +26,53 @@ def slope_variance_factor(half_width: int, dt_s: float) -> float:
     return float(1.0 / (dt_s * dt_s * np.sum(j * j)))
 
 
-def centred_slope(x: Array, half_width: int, dt_s: float) -> Array:
-    """Slope at samples K … n−K−1 of x (n, d): returns (n − 2K, d)."""
-    from scipy.signal import oaconvolve  # only layouts with an ω̇ leak need it
+# Output samples per block of the prefix sums, in half widths.  The sums grow with the block's
+# length squared while the slope's own sum grows with K², so blocks a few K long, each referred to
+# its own end-to-end line, keep the float64 rounding near 1e-13 of the slope's scale at any K.
+_BLOCK_HALF_WIDTHS = 8
+_MIN_BLOCK = 64
 
-    kernel = slope_kernel(half_width, dt_s)
-    # Convolution flips the kernel; correlate by flipping it back.
-    return np.asarray(oaconvolve(np.asarray(x, dtype=float), kernel[::-1, None], mode="valid", axes=0),
-                      dtype=float)
+
+def centred_slope(x: Array, half_width: int, dt_s: float) -> Array:
+    """Slope at samples K … n−K−1 of x (n, d): returns (n − 2K, d).
+
+    O(n) with prefix sums: Σ_j j·x_{k+j} = S1(k) − k·S0(k), S0 and S1 the windowed sums of x and
+    of i·x.  The outputs are taken in blocks of a few K (all blocks at once, vectorised); each
+    block's samples are referred to the straight line through its first and last sample, whose
+    slope is exact and added back, so the cancellation S1 − k·S0 works only on what is left (the
+    signal's curvature and noise) with block-local indices.
+    """
+    K = int(half_width)
+    xa = np.asarray(x, dtype=float)
+    if xa.ndim == 1:
+        return centred_slope(xa[:, None], K, dt_s)[:, 0]
+    n, d = xa.shape
+    m = n - 2 * K
+    if m <= 0:
+        return np.empty((0, d))
+    j = np.arange(-K, K + 1, dtype=float)
+    denom = dt_s * float(np.sum(j * j))
+    B = min(max(_BLOCK_HALF_WIDTHS * K, _MIN_BLOCK), m)
+    nb = -(-m // B)
+    L = B + 2 * K  # samples each block needs
+    if nb * B + 2 * K > n:  # pad the last block by repeating the final sample (its outputs are cut)
+        xa = np.concatenate((xa, np.repeat(xa[-1:], nb * B + 2 * K - n, axis=0)))
+    seg = xa[(np.arange(nb) * B)[:, None] + np.arange(L)[None, :]]  # (nb, L, d), a copy
+    i = np.arange(L, dtype=float)[:, None]
+    first = seg[:, :1].copy()
+    rise = seg[:, -1:] - first
+    seg -= first
+    seg -= rise * (i / (L - 1))
+    c0 = np.cumsum(seg, axis=1)
+    seg *= i
+    c1 = np.cumsum(seg, axis=1)
+    w = 2 * K + 1
+    # Sums over [k, k + 2K] for the block's outputs k = 0 … B−1: c[k + 2K] − c[k − 1].
+    s0 = c0[:, w - 1:].copy()
+    s0[:, 1:] -= c0[:, :L - w]
+    s1 = c1[:, w - 1:].copy()
+    s1[:, 1:] -= c1[:, :L - w]
+    s1 -= (i[:B] + K) * s0
+    s1 /= denom
+    s1 += rise / ((L - 1) * dt_s)
+    return np.asarray(s1.reshape(nb * B, d)[:m], dtype=float)
