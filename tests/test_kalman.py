@@ -54,3 +54,15 @@ def test_zero_information_changes_nothing() -> None:
     np.testing.assert_allclose(out.x, x)
     np.testing.assert_allclose(out.P, symmetrise(P))
     assert out.nis == 0.0
+
+
+def test_own_expm_matches_scipy() -> None:
+    from scipy.linalg import expm as scipy_expm
+
+    from companion.estimator.kalman import expm
+
+    rng = np.random.default_rng(4)
+    for scale in (1e-6, 1e-2, 0.3, 1.0):
+        A = rng.normal(0, scale, (30, 30))
+        np.testing.assert_allclose(expm(A), scipy_expm(A), rtol=1e-11, atol=1e-13 * np.abs(scipy_expm(A)).max())
+    np.testing.assert_array_equal(expm(np.zeros((3, 3))), np.eye(3))

@@ -24,11 +24,11 @@ from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.special import gammaincinv
 
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
 from companion.estimator.base import FilterSettings, IntArray, Windows, concat_windows
+from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.derivative import slope_variance_factor
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct_information
@@ -90,8 +90,7 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         Qd0=Qd0, accel_var=accel_density**2 * sample_rate_hz, gyro_var=gyro_var,
         omega_dot_var=omega_dot_var,
         noise_square_mean=np.asarray(trace_S * gyro_var, dtype=float),
-        # χ² quantile: chi2.ppf(p, ν) = 2 · gammaincinv(ν/2, p) (scipy.stats costs 0.5 s to import)
-        nis_gate=float(2.0 * gammaincinv(0.5 * samples_per_window * model.rows, nis_gate_probability)),
+        nis_gate=chi2_quantile(nis_gate_probability, samples_per_window * model.rows),
         T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const)
 
 

@@ -12,7 +12,6 @@ from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import expm, lapack
 
 Array = NDArray[np.float64]
 
@@ -62,19 +61,38 @@ def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, e
         NIS = q − ηᵀ T P Tᵀ (I + Λ T P Tᵀ)⁻¹ η    (stacked innovation, dof = Σ dim r_k)
 
     The caller passes PT = P Tᵀ and Pzz = T P Tᵀ (for a selector T they are sums of slices).
-    LAPACK's dgesv is called directly: this runs once per filter window.
+    This runs once per filter window: one LAPACK call (the inverse of the small d×d A serves both
+    the gain and the NIS).
     """
-    A = np.eye(Lam.shape[0]) + Lam @ Pzz
-    # G = PT A⁻¹  ⇔  Aᵀ Gᵀ = PTᵀ
-    G = lapack.dgesv(A.T, PT.T)[2].T
+    A_inv = np.linalg.inv(np.eye(Lam.shape[0]) + Lam @ Pzz)
+    G = PT @ A_inv
     x_new = x + G @ eta
     P_new = symmetrise(P - G @ (Lam @ PT.T))
-    nis = float(weighted_sq_residual - eta @ (Pzz @ lapack.dgesv(A, eta)[2]))
+    nis = float(weighted_sq_residual - eta @ (Pzz @ (A_inv @ eta)))
     return InformationCorrection(x_new, P_new, nis)
 
 
 def symmetrise(P: Array) -> Array:
     return np.asarray(0.5 * (P + P.T), dtype=float)
+
+
+def expm(A: Array) -> Array:
+    """Matrix exponential by scaling and squaring of a Taylor series (the Van Loan blocks are small
+    and well scaled; a test checks this against scipy.linalg.expm).  Kept here so the estimator
+    does not import scipy.linalg, a large share of a short replay's start-up."""
+    A = np.asarray(A, dtype=float)
+    norm = float(np.max(np.sum(np.abs(A), axis=1))) if A.size else 0.0
+    squarings = max(0, int(np.ceil(np.log2(norm / 0.25)))) if norm > 0.25 else 0
+    X = A / (2.0**squarings)
+    # ‖X‖ ≤ 1/4: 20 terms leave a remainder below 4⁻²⁰/20! ≈ 4e-31.
+    term = np.eye(A.shape[0])
+    E = term.copy()
+    for k in range(1, 21):
+        term = term @ X / k
+        E = E + term
+    for _ in range(squarings):
+        E = E @ E
+    return E
 
 
 def discretise(F: Array, G: Array, spectral_density: Array, dt: float) -> tuple[Array, Array]:
