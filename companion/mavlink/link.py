@@ -26,6 +26,7 @@ which ``recv_all`` drops and counts in ``Link.bad_packets``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import socket
@@ -269,6 +270,20 @@ class Link:
         self.close()
 
 
+# Receive buffer asked of the kernel for a network link (bytes): at 1 kHz gyro + 5 kHz array
+# (~0.25 MB/s) the default ~208 KiB overflows after a scheduling stall of under a second, and the
+# samples in the lost datagrams would be counted as dropped.  Linux caps it at net.core.rmem_max.
+_RECEIVE_BUFFER_BYTES = 4 << 20
+
+
+def _enlarge_receive_buffer(conn: object) -> None:
+    sock = getattr(conn, "port", None)
+    if isinstance(sock, socket.socket):
+        # The default buffer still works when refused; only a long stall then loses datagrams.
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RECEIVE_BUFFER_BYTES)
+
+
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
               tlog_path: str | None = None, input: bool = True) -> Link:
     """Open a pymavlink connection string as a Link of our dialect; failures raise LinkError.
@@ -292,6 +307,7 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         # optional transport package (websockets) that is not installed.
         raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
 
+    _enlarge_receive_buffer(conn)
     mav = dialect.MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True  # corrupt bytes become BAD_DATA instead of exceptions
     conn.mav = mav

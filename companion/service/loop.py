@@ -35,6 +35,7 @@ from collections.abc import Callable
 from typing import Any
 
 from companion.config import Config
+from companion.errors import CompanionError
 from companion.ingest.build import warm_up
 from companion.ingest.pipeline import IngestPipeline
 from companion.ingest.state_file import SavedState, save_state
@@ -123,7 +124,16 @@ class Service:
             self._loop(duration_s)
         finally:
             self._final_save()
+            self._final_report()
         return self.final_stats()
+
+    def _final_report(self) -> None:
+        """On stop: the health the statistics report is the one the link heard last."""
+        try:
+            self.publisher.drift_estimate(self.health, self.engine)
+            self.publisher.heartbeat(self.health)
+        except (OSError, CompanionError) as exc:
+            self.log(f"warning: final report not sent ({exc})")
 
     def _loop(self, duration_s: float | None) -> None:
         clock, link = self.clock, self.link

@@ -58,6 +58,7 @@ class Publisher:
         self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
         self._last_out_t: int | None = None
         self._last_drift_t: int | None = None
+        self._last_drift_health: Health | None = None
 
     def reconfigure(self, outputs: OutputsConfig, now_s: float) -> None:
         if outputs.rate_hz != self.outputs.rate_hz:
@@ -111,12 +112,23 @@ class Publisher:
                 if o.odometry:
                     self._send("ODOMETRY", mm.encode_odometry(mav, t, q, rate, _ODOMETRY_QUALITY[health]))
                 self._last_out_t = t
-        if o.drift_estimate and health is not Health.WAITING and drift_due and t != self._last_drift_t:
-            est = engine.estimate()
-            self._send("GYRO_DRIFT_ESTIMATE", mm.encode_drift_estimate(
-                mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
-                est.accel_bias.tolist(), est.nis, est.method_code, health.code))
-            self._last_drift_t = t
+        # A new estimate, or the same one under a new health (inputs gone stale): a listener's
+        # last GYRO_DRIFT_ESTIMATE always carries the current health.
+        fresh = t != self._last_drift_t or health is not self._last_drift_health
+        if o.drift_estimate and health is not Health.WAITING and drift_due and fresh:
+            self.drift_estimate(health, engine)
+
+    def drift_estimate(self, health: Health, engine: Engine) -> None:
+        """Send GYRO_DRIFT_ESTIMATE now (also on stop, so the last one carries the final health)."""
+        t = engine.newest_t_us
+        if t is None or not self.outputs.drift_estimate:
+            return
+        est = engine.estimate()
+        self._send("GYRO_DRIFT_ESTIMATE", mm.encode_drift_estimate(
+            self.link.mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
+            est.accel_bias.tolist(), est.nis, est.method_code, health.code))
+        self._last_drift_t = t
+        self._last_drift_health = health
 
     def heartbeat(self, health: Health) -> None:
         self._send("HEARTBEAT", mm.encode_heartbeat(self.link.mav, health.code))
