@@ -110,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--output", help="write the estimate at each filter update to this .npz")
     r.add_argument("--rest", action="store_true",
                    help="input starts at rest: seed the bias from the mean gyro over filter.align_s")
+    r.add_argument("--check-live", action="store_true",
+                   help="--tlog: also compare the replayed attitude with the one the service published")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=cmd_replay)

@@ -105,7 +105,9 @@ def test_pushing_in_pieces_equals_one_push(default_cfg: Config) -> None:
     b = build_driver(dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=1000.0)), q[0])
     parts = [b.push(gyro[i:i + 37], accel[i:i + 37]) for i in range(0, gyro.shape[0], 37)]
     bias = np.concatenate([p.gyro_bias_rad_s for p in parts])
-    # Chunks of different lengths linearise at different points; the estimates differ only
-    # far below their uncertainty.
+    q = np.concatenate([p.q_nb for p in parts])
+    # Linearisation chunks count windows from the start, whatever the pushes: the same estimate
+    # (to rounding: sums over differently sized blocks add in a different order).
     assert bias.shape == whole.gyro_bias_rad_s.shape
-    assert np.max(np.abs(bias - whole.gyro_bias_rad_s) / whole.gyro_bias_std_rad_s) < 0.05
+    assert np.max(np.abs(bias - whole.gyro_bias_rad_s) / whole.gyro_bias_std_rad_s) < 1e-9
+    np.testing.assert_allclose(q, whole.q_nb, rtol=0, atol=1e-12)

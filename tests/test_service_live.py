@@ -223,10 +223,15 @@ def test_mavlogdump_prints_our_messages_by_name(e2e: E2E) -> None:
 def test_replay_of_the_recording_matches_the_live_estimate(e2e: E2E, tmp_path: Path) -> None:
     out = tmp_path / "replay.npz"
     done = subprocess.run(companion("replay", "--tlog", str(e2e.tlog), "--config", str(e2e.config),
-                                    "--output", str(out), "--json", "--quiet"),
+                                    "--output", str(out), "--json", "--quiet", "--check-live"),
                           cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     summary = json.loads(done.stdout)
+    # Every published bias and attitude is reproduced at the same sample (live equals replay).
+    agree = summary["live_agreement"]
+    assert agree["drift_estimates"] > 150 and agree["attitudes"] > 800
+    assert agree["max_bias_diff_sigma"] < 0.01
+    assert agree["max_attitude_diff_deg"] < 0.01
     assert summary["samples"] == e2e.stats["grid_samples"]
     assert summary["samples_dropped"] == 0 and summary["alignments"] == 1
     assert summary["windows"] == e2e.stats["windows"]

@@ -317,7 +317,10 @@ class EkfEstimator:
                                    gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
                                    accel_markov_sigma=a.markov_sigma_m_s2)
         self._needs_omega_dot = model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M
-        self._chunk = 1
+        self._chunk = 1  # windows per linearisation chunk (adapted at each chunk's end)
+        self._chunk_left = 0  # windows left in the current chunk
+        self._chunk_moved = 0.0  # largest bias move (rad/s) from the chunk's linearisation point so far
+        self._z0 = np.zeros(3 + model.rows)
         self._rejected = 0
         self._last_nis = float("nan")
 
@@ -383,6 +386,12 @@ class EkfEstimator:
 
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,
                        ends: IntArray) -> Windows:
+        """Filter the windows in chunks that share one linearisation point.
+
+        A chunk spans a fixed run of windows counted from the first one, and its linearisation
+        point is the state at its start, kept across calls: the estimate is the same however the
+        samples were pushed (the live loop and the tlog replay push in different pieces).
+        """
         M = self.params.samples_per_window
         params = self.params
         y = accel_m_s2 @ self.model.P.T
@@ -390,18 +399,24 @@ class EkfEstimator:
         parts: list[Windows] = []
         i = 0
         while i < nw:
-            c = min(self._chunk, nw - i)
+            if self._chunk_left == 0:
+                self._z0 = params.T @ self.state.x
+                self._chunk_left = self._chunk
+                self._chunk_moved = 0.0
+            c = min(self._chunk_left, nw - i)
             sl = slice(i * M, (i + c) * M)
-            z0 = params.T @ self.state.x
+            z0 = self._z0
             info = accumulate(params, z0, gyro_rad_s[sl], y[sl],
                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl])
             inc = att.window_increments(gyro_rad_s[sl], params.dt_s, M)
             self.state, out = run_windows(params, self.state, info, inc)
-            moved = float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO])))
-            if moved < _RELINEARISE_RAD_S:
-                self._chunk = min(2 * self._chunk, _MAX_CHUNK_WINDOWS)
-            else:
-                self._chunk = max(1, self._chunk // 2)
+            self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO]))))
+            self._chunk_left -= c
+            if self._chunk_left == 0:
+                if self._chunk_moved < _RELINEARISE_RAD_S:
+                    self._chunk = min(2 * self._chunk, _MAX_CHUNK_WINDOWS)
+                else:
+                    self._chunk = max(1, self._chunk // 2)
             self._rejected += int(out.accepted.size - np.count_nonzero(out.accepted))
             parts.append(Windows(ends[i:i + c], out.q_nb, out.gyro_bias_rad_s, out.gyro_bias_std_rad_s,
                                  out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,

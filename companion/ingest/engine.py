@@ -199,16 +199,21 @@ class Engine:
             self.newest_gyro_rad_s = block.gyro_rad_s[-1].copy()
             if self.phase is Phase.IDLE:
                 self.phase = Phase.ALIGNING
+            rest = 0  # first sample of the block not used by the alignment
             if self.phase is Phase.ALIGNING:
-                self._align_t_us.append(block.t_us)
-                self._align_gyro.append(block.gyro_rad_s)
-                self._align_accel.append(block.accel_m_s2)
-                self._align_filled.append(block.filled)
-                self._align_samples += block.t_us.shape[0]
-                if self._align_samples >= max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)):
+                # Exactly `align_s` of samples, whatever the blocks' lengths: the start is the same
+                # however the input was chunked (the live loop and the tlog replay chunk differently).
+                need = max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)) - self._align_samples
+                rest = min(need, block.t_us.shape[0])
+                self._align_t_us.append(block.t_us[:rest])
+                self._align_gyro.append(block.gyro_rad_s[:rest])
+                self._align_accel.append(block.accel_m_s2[:rest])
+                self._align_filled.append(block.filled[:rest])
+                self._align_samples += rest
+                if rest == need:
                     self._start()
-            else:
-                self._run(block.t_us, block.gyro_rad_s, block.accel_m_s2, block.filled)
+            if self.phase is Phase.RUNNING and rest < block.t_us.shape[0]:
+                self._run(block.t_us[rest:], block.gyro_rad_s[rest:], block.accel_m_s2[rest:], block.filled[rest:])
             if not self.finite:
                 return
 

@@ -21,7 +21,8 @@ def main(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
         return replay_npz(args.input, args.config, args.method, args.output, args.rest, progress)
     from companion.replay.tlog import replay_tlog
 
-    return replay_tlog(args.tlog, args.config, args.method, args.output, progress)
+    return replay_tlog(args.tlog, args.config, args.method, args.output, progress,
+                       check_live=bool(getattr(args, "check_live", False)))
 
 
 def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:

@@ -22,6 +22,7 @@ from companion.ingest.pipeline import IngestPipeline
 from companion.mavlink import messages as mm
 from companion.mavlink.tlog import read_tlog
 from companion.progress import Progress
+from companion.replay.live_check import GridRecord, LiveOutputs, compare
 from companion.replay.output import write_estimate
 from companion.replay.summary import all_windows, estimate_summary, replay_config
 
@@ -31,8 +32,13 @@ _TLOG_RECORD_HEADER = 8  # the µs time stamp before each packet
 
 
 def replay_tlog(path: str, config_path: str | None, method: str | None, output: str | None,
-                progress: Progress | None) -> dict[str, Any]:
-    """Replay a .tlog through the service's input path and estimator; returns a summary."""
+                progress: Progress | None, check_live: bool = False) -> dict[str, Any]:
+    """Replay a .tlog through the service's input path and estimator; returns a summary.
+
+    The summary's ``live_agreement`` compares the replayed estimate with the bias the live
+    service published in the same recording (and, with `check_live`, its attitude outputs: this
+    keeps the grid's gyro samples in memory, about 120 kB per second of recording).
+    """
     t_start = time.perf_counter()
     cfg = replay_config(config_path, method)
     try:
@@ -41,12 +47,19 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         size = 1  # read_tlog reports the missing file with its own message
     pipe = IngestPipeline(cfg, record=True)
     engine = pipe.engine
+    ours = (cfg.link.system_id, cfg.link.component_id)
+    live = LiveOutputs()
+    grid = GridRecord() if check_live else None
     records = 0
     consumed = 0
     malformed = 0
 
     def push() -> None:
-        pipe.advance()
+        blocks = pipe.advance()
+        if grid is not None:
+            for b in blocks:
+                grid.t_us.append(b.t_us)
+                grid.gyro_rad_s.append(b.gyro_rad_s)
         if not engine.finite:
             engine.reset(keep_state=False)
 
@@ -59,7 +72,10 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
             malformed += 1
             continue
         if item is not None:
-            pipe.route(item, t_unix_us * 1e-6)
+            if (getattr(item, "system_id", None), getattr(item, "component_id", None)) == ours:
+                live.add(item)  # the service's own output, recorded beside its inputs
+            else:
+                pipe.route(item, t_unix_us * 1e-6)
         if records % _CHUNK_MESSAGES == 0:
             push()
             if progress is not None:
@@ -81,11 +97,15 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
     if output:
         write_estimate(output, t_end_us * 1e-6, win)
     start = engine.last_start
+    drv = engine.driver
+    lag_us = (drv.lag_samples if drv is not None else 0) * 1e6 / cfg.filter.sample_rate_hz
+    agreement = compare(live, t_end_us, win, lag_us, grid, 1.0 / cfg.filter.sample_rate_hz)
     return {
         "input": path, "method": cfg.filter.method, "records": records, "malformed": malformed,
         "samples": int(c.grid_samples), "samples_dropped": int(c.accel_dropped + c.gyro_dropped),
         **estimate_summary(win), "rejected_windows": engine.counters.rejected_windows,
         "alignments": engine.counters.alignments, "start": None if start is None else start.text(),
         "first_window_t_s": float(t_end_us[0]) * 1e-6, "last_window_t_s": float(t_end_us[-1]) * 1e-6,
+        "live_agreement": agreement,
         "output": output, "wall_s": time.perf_counter() - t_start,
     }

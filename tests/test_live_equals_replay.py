@@ -1,0 +1,71 @@
+"""Live equals replay on a layout that needs ω̇ (sensing axes 1–2 deg off their baselines).
+
+`companion run` records its inputs and outputs; `companion replay --tlog --check-live` runs the
+same ingest path on the recorded inputs and must reproduce every published bias (to 0.01 σ) and
+attitude (to 0.01 deg) at the same sample.  With another filter setting the same check fails,
+so it can tell.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from tests.test_service_live import ROOT, companion, free_udp_ports, run_sim, start_service
+
+MISALIGNED = ROOT / "config" / "layouts" / "misaligned.yaml"
+
+
+def _config(path: Path, **link: Any) -> Path:
+    doc = yaml.safe_load(MISALIGNED.read_text())
+    doc.setdefault("link", {}).update(link)
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _replay(tlog: Path, cfg: Path) -> dict[str, Any]:
+    done = subprocess.run(companion("replay", "--tlog", str(tlog), "--config", str(cfg), "--json", "--quiet",
+                                    "--check-live"), cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    out: dict[str, Any] = json.loads(done.stdout)
+    return out
+
+
+@pytest.fixture(scope="module")
+def misaligned_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dict[str, Any]]:
+    tmp = tmp_path_factory.mktemp("misaligned")
+    tlog = tmp / "run.tlog"
+    cfg = _config(tmp / "companion.yaml", tlog=str(tlog))
+    (port,) = free_udp_ports()
+    service = start_service(cfg, f"udpin:127.0.0.1:{port}", "--stats", str(tmp / "stats.json"))
+    try:
+        score = run_sim(f"udpout:127.0.0.1:{port}", 15.0, tmp / "score.json", "--scenario", "aggressive_misaligned")
+    finally:
+        service.stop()
+    return tlog, cfg, score
+
+
+def test_replay_of_the_recording_reproduces_every_published_estimate(
+        misaligned_run: tuple[Path, Path, dict[str, Any]]) -> None:
+    tlog, cfg, score = misaligned_run
+    assert score["attitude_error_deg"]["final"]["angle"] < 1.0
+    agree = _replay(tlog, cfg)["live_agreement"]
+    assert agree["drift_estimates"] > 50 and agree["attitudes"] > 200
+    assert agree["max_bias_diff_sigma"] < 0.01
+    assert agree["max_attitude_diff_deg"] < 0.01
+
+
+def test_the_check_notices_a_different_filter(misaligned_run: tuple[Path, Path, dict[str, Any]],
+                                              tmp_path: Path) -> None:
+    tlog, _, _ = misaligned_run
+    doc = yaml.safe_load(MISALIGNED.read_text())
+    doc["sensors"]["gyro"]["noise_density_rad_s_rthz"] *= 3.0
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(doc))
+    agree = _replay(tlog, other)["live_agreement"]
+    assert agree["max_bias_diff_sigma"] > 0.05
