@@ -7,8 +7,8 @@ the body frame FRD and every quaternion is ``q_nb`` scalar first (see ``companio
 Decoding: ``decode(msg)`` returns an ``ImuSample``, ``AccelArrayBatch``, ``AttitudeSample`` or
 ``DriftEstimate``, or None for messages the companion does not use (and BAD_DATA).  A message of
 a known type with impossible content raises ``MessageError``.  ``decode_control(msg)`` does the
-same for the link-management messages (HEARTBEAT, SYS_STATUS, STATUSTEXT and the PARAM protocol),
-which are not sensor inputs; ``message_name``/``message_source`` give any message's type and sender.
+same for the link-management messages (HEARTBEAT, SYS_STATUS, STATUSTEXT, the PARAM protocol
+and TIMESYNC), which are not sensor inputs; ``message_name``/``message_source`` give any message's type and sender.
 
 Encoding: ``encode_*(mav, ...)`` return the message object; send it with ``Link.send``.  ``mav``
 is any ``MAVLink`` instance of our generated dialect (``Link.mav`` or ``dialect.MAVLink(None)``).
@@ -206,7 +206,23 @@ class ParamSet:
     param_type: int  # MAV_PARAM_TYPE the sender claims
 
 
-Control = Heartbeat | SysStatus | StatusText | ParamValue | ParamRequestList | ParamRequestRead | ParamSet
+@dataclass(frozen=True, slots=True)
+class Timesync:
+    """A TIMESYNC: a request (tc1 = 0, the sender's clock in ts1) or an answer (tc1 = the
+    answerer's clock, ts1 = the request's mirrored); both fields int64 ns."""
+
+    system_id: int
+    component_id: int
+    tc1_ns: int
+    ts1_ns: int
+
+    @property
+    def is_request(self) -> bool:
+        return self.tc1_ns == 0
+
+
+Control = (Heartbeat | SysStatus | StatusText | ParamValue | ParamRequestList | ParamRequestRead | ParamSet
+           | Timesync)
 
 
 # --------------------------------------------------------------------------------------------
@@ -447,6 +463,10 @@ def _decode_param_set(msg: Any) -> ParamSet:
                     int(msg.param_type))
 
 
+def _decode_timesync(msg: Any) -> Timesync:
+    return Timesync(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.tc1), int(msg.ts1))
+
+
 _CONTROL_DECODERS: dict[str, Callable[[Any], Control]] = {
     "HEARTBEAT": _decode_heartbeat,
     "SYS_STATUS": _decode_sys_status,
@@ -455,6 +475,7 @@ _CONTROL_DECODERS: dict[str, Callable[[Any], Control]] = {
     "PARAM_REQUEST_LIST": _decode_param_request_list,
     "PARAM_REQUEST_READ": _decode_param_request_read,
     "PARAM_SET": _decode_param_set,
+    "TIMESYNC": _decode_timesync,
 }
 
 
@@ -602,6 +623,15 @@ def encode_param_set(mav: Any, target_system: int, target_component: int, name: 
         raise MessageError("parameter name must not be empty")
     return mav.param_set_encode(target_system, target_component, _param_id(name), float(value),
                                 dialect.MAV_PARAM_TYPE_REAL32)
+
+
+def encode_timesync(mav: Any, tc1_ns: int, ts1_ns: int) -> Any:
+    """TIMESYNC: tc1 = 0 for a request, else the answerer's clock; ts1 the requester's (ns)."""
+    tc1, ts1 = int(tc1_ns), int(ts1_ns)
+    for name, v in (("tc1", tc1), ("ts1", ts1)):
+        if not -(2**63) <= v < 2**63:
+            raise MessageError(f"TIMESYNC {name} must fit int64 ns, got {v}")
+    return mav.timesync_encode(tc1, ts1)
 
 
 def encode_accel_array(mav: Any, t_us: int, interval_us: int, samples: Sequence[Sequence[float]]) -> Any:

@@ -1,0 +1,220 @@
+"""Count a source's samples on its nominal grid from the stamps of its batches.
+
+A source (the flight controller's IMU, the accelerometer board) sends batches of ``count``
+consecutive samples, stamped with the time of the first one in the source's clock (integer µs).
+The stamps are not exactly on the nominal grid: firmware rounds a float down to the µs, stamps
+jitter by tens of µs, the source's oscillator runs up to a few hundred ppm off its nominal rate,
+and the clock jumps back when the source reboots.  What the estimator needs is the sample
+*index*: which sample of a uniformly spaced series a batch starts with.
+
+The counter predicts the stamp of the next expected sample from a straight-line fit of the
+stamps against their sample index (exponentially forgotten least squares, so the interval
+estimate follows a source that runs 200 ppm fast) and rounds the difference to whole samples:
+
+* within ± half an interval of the prediction: the next sample (``NEXT``); jitter and
+  rounding, being far below half an interval, never make a discontinuity;
+* k whole intervals ahead: a genuine gap of k missing samples (``GAP``, counted);
+* behind: a batch already seen (``DUPLICATE``) or one that arrives after its successors
+  (``LATE``, UDP reordering) — neither moves the grid;
+* more than ``max_gap_us`` ahead or ``max_back_us`` behind, or ``max_consecutive_late``
+  batches in a row behind: the source's clock jumped (a reboot) and the counter re-synchronises
+  on this batch (``RESET``: a new epoch whose index restarts at 0).  The interval estimate is
+  kept across a reset: the oscillator is the same.
+
+``stamp_us(index)`` is the fitted (de-jittered) stamp of a sample index in the current epoch:
+what a clock map should be fed, and what the sample's time is in the source's clock.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass, fields
+
+# Default bounds, µs and ppm.
+DEFAULT_MAX_GAP_US = 2_000_000  # a longer silence re-synchronises (too long to count through)
+DEFAULT_MAX_BACK_US = 500_000  # further back than any reordering: the clock jumped back
+DEFAULT_MAX_PPM = 1000.0  # the interval estimate is kept within this of nominal
+DEFAULT_MEMORY_S = 30.0  # time constant of the interval fit's forgetting
+DEFAULT_MAX_CONSECUTIVE_LATE = 10
+# Weight of the prior interval in the fit, as a co-moment Σ(k − k̄)²: about four batches spread
+# over 100 samples.  Negligible after a second of data, decisive for the first few batches.
+_PRIOR_COMOMENT = 4.0 * 100.0**2 / 12.0
+_RECENT = 64  # first indices of recently accepted batches kept (to tell duplicates from late)
+
+
+class Kind(enum.Enum):
+    FIRST = "first"  # the first batch: the counter synchronised on it (epoch 0, index 0)
+    NEXT = "next"  # the expected next batch
+    GAP = "gap"  # after `missing` missing samples
+    LATE = "late"  # behind the grid, not seen before (reordered); index is where it belongs
+    DUPLICATE = "duplicate"  # behind the grid, a batch already accepted
+    RESET = "reset"  # the clock jumped: re-synchronised on this batch (new epoch, index 0)
+
+
+@dataclass(frozen=True, slots=True)
+class Verdict:
+    kind: Kind
+    epoch: int  # increments at every RESET
+    index: int  # sample index of the batch's first sample in this epoch
+    missing: int  # samples missing before this batch (GAP), else 0
+    deviation_us: float  # stamp minus the predicted stamp of the next expected sample
+
+    @property
+    def accepted(self) -> bool:
+        """The batch extends the grid (FIRST, NEXT, GAP, RESET); LATE/DUPLICATE do not."""
+        return self.kind in (Kind.FIRST, Kind.NEXT, Kind.GAP, Kind.RESET)
+
+
+@dataclass(slots=True)
+class CounterStats:
+    batches: int = 0
+    samples: int = 0  # samples in accepted batches
+    gaps: int = 0
+    missing: int = 0  # samples missing in the gaps, net of late batches that filled them
+    late: int = 0
+    duplicates: int = 0
+    resets: int = 0
+    max_abs_deviation_us: float = 0.0  # worst |stamp − prediction| of a NEXT batch
+
+    def as_dict(self) -> dict[str, float | int]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+class SampleCounter:
+    """One source's sample index from its batch stamps (see the module docstring)."""
+
+    def __init__(self, interval_us: float, *, max_gap_us: int = DEFAULT_MAX_GAP_US,
+                 max_back_us: int = DEFAULT_MAX_BACK_US, max_ppm: float = DEFAULT_MAX_PPM,
+                 memory_s: float = DEFAULT_MEMORY_S,
+                 max_consecutive_late: int = DEFAULT_MAX_CONSECUTIVE_LATE) -> None:
+        if not interval_us > 0:
+            raise ValueError(f"interval_us must be > 0, got {interval_us}")
+        if not max_gap_us > interval_us:
+            raise ValueError(f"max_gap_us must exceed the interval, got {max_gap_us}")
+        self.nominal_us = float(interval_us)
+        self.max_gap_us = int(max_gap_us)
+        self.max_back_us = int(max_back_us)
+        self.max_rel = max_ppm * 1e-6
+        self.memory_us = memory_s * 1e6
+        self.max_consecutive_late = int(max_consecutive_late)
+        self.stats = CounterStats()
+        self.epoch = -1  # no batch yet
+        self._prior_us = self.nominal_us
+        self._origin_us = 0  # stamp of index 0 in this epoch
+        self._next = 0  # index of the next expected sample
+        self._consecutive_late = 0
+        self._recent: deque[int] = deque(maxlen=_RECENT)
+        self._clear_fit()
+
+    def _clear_fit(self) -> None:
+        # Exponentially weighted least squares of s = stamp − origin against k = index.
+        self._w = 0.0
+        self._mk = 0.0
+        self._ms = 0.0
+        self._ckk = 0.0
+        self._cks = 0.0
+        self._last_k = 0
+
+    # -----------------------------------------------------------------------------------------
+
+    @property
+    def synced(self) -> bool:
+        return self.epoch >= 0
+
+    @property
+    def interval_us(self) -> float:
+        """Current estimate of the true sample interval in the source's µs."""
+        slope = (self._cks + self._prior_us * _PRIOR_COMOMENT) / (self._ckk + _PRIOR_COMOMENT)
+        lo, hi = self.nominal_us * (1.0 - self.max_rel), self.nominal_us * (1.0 + self.max_rel)
+        return min(max(slope, lo), hi)
+
+    @property
+    def rate_ppm(self) -> float:
+        """How far the source's sample interval is from nominal, in ppm of its own clock."""
+        return (self.interval_us / self.nominal_us - 1.0) * 1e6
+
+    @property
+    def next_index(self) -> int:
+        return self._next
+
+    @property
+    def origin_us(self) -> int:
+        return self._origin_us
+
+    def stamp_us(self, index: float) -> float:
+        """Fitted (de-jittered) stamp of sample `index` of the current epoch, µs of the source."""
+        if self._w == 0.0:
+            return self._origin_us + index * self.interval_us
+        return self._origin_us + self._ms + self.interval_us * (index - self._mk)
+
+    # -----------------------------------------------------------------------------------------
+
+    def observe(self, stamp_us: int, count: int = 1) -> Verdict:
+        """Classify one batch of `count` samples whose first sample is stamped `stamp_us`."""
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        st = self.stats
+        st.batches += 1
+        stamp = int(stamp_us)
+        if not self.synced:
+            return self._sync(stamp, count, Kind.FIRST, 0.0)
+        T = self.interval_us
+        deviation = stamp - self.stamp_us(self._next)
+        if deviation > self.max_gap_us or deviation < -self.max_back_us:
+            return self._sync(stamp, count, Kind.RESET, deviation)
+        steps = math.floor(deviation / T + 0.5)
+        if steps < 0:
+            index = self._next + steps
+            self._consecutive_late += 1
+            if self._consecutive_late > self.max_consecutive_late:
+                # Behind, batch after batch: the clock went back by less than max_back_us.
+                return self._sync(stamp, count, Kind.RESET, deviation)
+            if index in self._recent:
+                st.duplicates += 1
+                return Verdict(Kind.DUPLICATE, self.epoch, index, 0, deviation)
+            st.late += 1
+            st.missing = max(0, st.missing - count)  # it fills (part of) a gap counted before
+            return Verdict(Kind.LATE, self.epoch, index, 0, deviation)
+        self._consecutive_late = 0
+        index = self._next + steps
+        if steps == 0:
+            kind = Kind.NEXT
+            st.max_abs_deviation_us = max(st.max_abs_deviation_us, abs(deviation))
+        else:
+            kind = Kind.GAP
+            st.gaps += 1
+            st.missing += steps
+        self._accept(index, stamp, count)
+        return Verdict(kind, self.epoch, index, steps, deviation)
+
+    def _sync(self, stamp: int, count: int, kind: Kind, deviation: float) -> Verdict:
+        if self.synced:
+            self._prior_us = self.interval_us  # the same oscillator after the jump
+            self.stats.resets += 1
+        self.epoch += 1
+        self._origin_us = stamp
+        self._next = 0
+        self._consecutive_late = 0
+        self._recent.clear()
+        self._clear_fit()
+        self._accept(0, stamp, count)
+        return Verdict(kind, self.epoch, 0, 0, deviation)
+
+    def _accept(self, index: int, stamp: int, count: int) -> None:
+        k, s = float(index), float(stamp - self._origin_us)
+        # Forget by elapsed source time (≈ index distance × interval), not per batch.
+        lam = math.exp(-max(0, index - self._last_k) * self.nominal_us / self.memory_us) if self._w else 0.0
+        w = lam * self._w + 1.0
+        dk_old, ds_old = k - self._mk, s - self._ms
+        self._mk += dk_old / w
+        self._ms += ds_old / w
+        # Co-moments: C = λC + (x − x̄_old)(y − ȳ_new), exact for exponential weights.
+        self._ckk = lam * self._ckk + dk_old * (k - self._mk)
+        self._cks = lam * self._cks + dk_old * (s - self._ms)
+        self._w = w
+        self._last_k = index
+        self._next = index + count
+        self._recent.append(index)
+        self.stats.samples += count

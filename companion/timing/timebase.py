@@ -1,0 +1,143 @@
+"""One time base for the filter: each source's counter and clock map, and the array's samples
+in the flight controller's time base.
+
+Per source (``SourceClock``): every received batch goes through the ``SampleCounter`` (which
+sample index it starts with, or a gap, a late batch, a reset) and its newest sample's fitted
+stamp with the arrival time into the ``ClockMap``.  When the counter re-synchronises, the map
+decides whether the source's clock really jumped (a reboot: the map restarts, keeping the
+oscillator's rate) or the source only fell silent for long (the map stays).
+
+``TimeBase`` composes the two maps through the local monotonic clock: array sample k of the
+current epoch → array stamp (fitted) → local µs → flight-controller µs, minus the configured
+residual delay of the array.  Outputs stamped with these times are in the flight controller's
+time base.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.timing.clockmap import ClockFit, ClockMap
+from companion.timing.counter import Kind, SampleCounter, Verdict
+from companion.timing.timesync import RoundTrip
+
+Array = NDArray[np.float64]
+
+
+class SourceClock:
+    """A source's sample counter and clock map, fed one batch at a time."""
+
+    def __init__(self, interval_us: float, *, counter: SampleCounter | None = None,
+                 clock: ClockMap | None = None) -> None:
+        self.counter = counter if counter is not None else SampleCounter(interval_us)
+        self.clock = clock if clock is not None else ClockMap()
+        self.reboots = 0  # resets whose arrival disagreed with the map (the clock jumped)
+        self.silences = 0  # resets after a long silence with the clock unchanged
+
+    def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
+        """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
+        v = self.counter.observe(stamp_us, count)
+        if v.kind is Kind.RESET:
+            newest_raw = stamp_us + (count - 1) * self.counter.interval_us
+            if self.clock.consistent(newest_raw, local_arrival_us):
+                self.silences += 1
+            else:
+                self.reboots += 1
+                self.clock.reset(keep_rate=True)
+        # Late and duplicate batches are valid clock observations too (a larger delay never
+        # moves the minimum-delay envelope).
+        self.clock.add_arrival(self.counter.stamp_us(v.index + count - 1), local_arrival_us)
+        return v
+
+    def on_round_trip(self, rt: RoundTrip) -> None:
+        """A TIMESYNC round trip with this source (ns), e.g. from TimesyncRequester.on_response."""
+        self.clock.add_round_trip(rt.local_send_ns * 1e-3, rt.peer_ns * 1e-3, rt.local_receive_ns * 1e-3)
+
+    def fit(self) -> ClockFit | None:
+        return self.clock.fit()
+
+    def sample_stamp_us(self, index: int | Array) -> Array:
+        """Fitted (de-jittered) stamp of sample index/indices of the current epoch, source µs."""
+        idx = np.asarray(index, dtype=float)
+        return np.asarray(self.counter.stamp_us(0.0) + idx * self.counter.interval_us, dtype=float)
+
+    def sample_local_us(self, index: int | Array) -> Array | None:
+        """Local monotonic µs of sample index/indices of the current epoch (None: no map yet)."""
+        f = self.fit()
+        return None if f is None else f.to_local_array(self.sample_stamp_us(index))
+
+    def summary(self) -> dict[str, Any]:
+        f = self.fit()
+        st = self.counter.stats
+        return {
+            "epoch": self.counter.epoch, "sample_rate_ppm": round(self.counter.rate_ppm, 3),
+            "clock_source": None if f is None else f.source.value,
+            "clock_ppm": None if f is None else round(f.source_ppm, 3),
+            "clock_windows": None if f is None else f.windows,
+            "one_way_delay_us": _round(self.clock.one_way_delay_us()),
+            "reboots": self.reboots, "silences": self.silences, "gaps": st.gaps, "missing": st.missing,
+            "late": st.late, "duplicates": st.duplicates, "resets": st.resets,
+            "max_abs_deviation_us": round(st.max_abs_deviation_us, 3),
+        }
+
+
+def _round(x: float | None) -> float | None:
+    return None if x is None else round(x, 3)
+
+
+@dataclass(frozen=True, slots=True)
+class Relation:
+    """Array clock against the flight controller's: t_fc = fc_c_us + rate · (t_array − array_c_us)."""
+
+    array_c_us: float
+    fc_c_us: float
+    rate: float  # flight-controller µs per array µs
+    std_us: float  # 1σ of t_fc at array_c_us (both maps' statistics)
+
+    @property
+    def offset_us(self) -> float:
+        """Array clock minus flight-controller clock at the centre (µs): +2e6 = 2 s ahead."""
+        return self.array_c_us - self.fc_c_us
+
+    def offset_at_fc_us(self, t_fc_us: float) -> float:
+        """Array clock minus flight-controller clock when the latter reads `t_fc_us`."""
+        t_array = self.array_c_us + (t_fc_us - self.fc_c_us) / self.rate
+        return t_array - t_fc_us
+
+    @property
+    def drift_ppm(self) -> float:
+        """How fast the array's clock runs against the flight controller's (ppm)."""
+        return (1.0 / self.rate - 1.0) * 1e6
+
+
+class TimeBase:
+    """The array's sample times in the flight controller's time base."""
+
+    def __init__(self, fc: SourceClock, array: SourceClock, *, array_delay_us: float = 0.0) -> None:
+        self.fc = fc
+        self.array = array
+        self.array_delay_us = float(array_delay_us)  # inputs.accel.delay_s: subtracted
+
+    def ready(self) -> bool:
+        return self.fc.fit() is not None and self.array.fit() is not None
+
+    def array_to_fc_us(self, array_index: int | Array) -> Array | None:
+        """FC-time µs of array sample index/indices of the current epoch (None: not mapped yet)."""
+        fa, ff = self.array.fit(), self.fc.fit()
+        if fa is None or ff is None:
+            return None
+        local = fa.to_local_array(self.array.sample_stamp_us(array_index))
+        return np.asarray(ff.source_c_us + (local - ff.local_c_us) / ff.rate - self.array_delay_us, dtype=float)
+
+    def relation(self) -> Relation | None:
+        """The composed array → FC line with its uncertainty (what STATUSTEXT/stats report)."""
+        fa, ff = self.array.fit(), self.fc.fit()
+        if fa is None or ff is None:
+            return None
+        fc_c = ff.to_source_us(fa.local_c_us) - self.array_delay_us
+        std = float(np.sqrt(fa.std_us(fa.source_c_us) ** 2 + ff.std_us(ff.to_source_us(fa.local_c_us)) ** 2))
+        return Relation(fa.source_c_us, fc_c, fa.rate / ff.rate, std)
