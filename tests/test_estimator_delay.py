@@ -1,0 +1,75 @@
+"""Residual array-to-gyro delay: simulated delays on the seed and misaligned layouts (paper)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from companion.config import Config, load_config
+from companion.estimator.delay import estimate_delay
+from companion.estimator.geometry import ArrayModel, array_model
+from companion.sim.sensors import Measurements, simulate
+from companion.sim.truth import make_truth
+
+ROOT = Path(__file__).resolve().parents[1]
+FS = 5000.0
+DT = 1.0 / FS
+
+
+def _layout(name: str) -> tuple[Config, ArrayModel]:
+    cfg = load_config(ROOT / "config" / "layouts" / f"{name}.yaml")
+    return cfg, array_model(cfg.array.positions_b_m, cfg.array.axes_b)
+
+
+def _measure(cfg: Config, seed: int, duration_s: float = 30.0) -> Measurements:
+    rng = np.random.default_rng(seed)
+    truth = make_truth("paper", duration_s, FS, rng)
+    return simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+
+
+def _delayed(meas: Measurements, samples: int) -> tuple[np.ndarray, np.ndarray]:
+    """Gyro and array on one grid, the array's sample stamped t taken at t − samples·dt."""
+    g, a = meas.gyro_rad_s, meas.accel_m_s2
+    if samples > 0:
+        return g[samples:], a[:-samples]
+    if samples < 0:
+        return g[:samples], a[-samples:]
+    return g, a
+
+
+@pytest.mark.parametrize(("layout", "seed"), [("seed", 21), ("misaligned", 22)])
+def test_three_ms_delay_within_half_a_ms(layout: str, seed: int) -> None:
+    cfg, model = _layout(layout)
+    g, a = _delayed(_measure(cfg, seed), 15)  # 3 ms
+    est = estimate_delay(g, a, model, DT)
+    assert est.delay_s == pytest.approx(3e-3, abs=0.5e-3)
+    assert not est.at_limit and 0 < est.std_s < 0.5e-3
+
+
+def test_negative_delay_and_none() -> None:
+    cfg, model = _layout("misaligned")
+    meas = _measure(cfg, 23)
+    early = estimate_delay(*_delayed(meas, -10), model, DT)  # the array 2 ms early
+    assert early.delay_s == pytest.approx(-2e-3, abs=0.5e-3)
+    none = estimate_delay(*_delayed(meas, 0), model, DT)
+    assert none.delay_s == pytest.approx(0.0, abs=0.5e-3)
+    # The cost curve has its minimum there and rises on both sides.
+    best = int(np.argmin(none.cost))
+    assert none.cost[0] > none.cost[best] < none.cost[-1]
+
+
+def test_delay_outside_the_range_is_flagged() -> None:
+    cfg, model = _layout("seed")
+    g, a = _delayed(_measure(cfg, 24, 20.0), 40)  # 8 ms against a ±5 ms search
+    est = estimate_delay(g, a, model, DT, max_delay_s=5e-3)
+    assert est.at_limit and est.delay_s == pytest.approx(5e-3, abs=0.3e-3)
+
+
+def test_bad_shapes() -> None:
+    _, model = _layout("seed")
+    with pytest.raises(ValueError):
+        estimate_delay(np.zeros((100, 3)), np.zeros((100, 5)), model, DT)
+    with pytest.raises(ValueError):
+        estimate_delay(np.zeros((100, 3)), np.zeros((100, 6)), model, DT)  # too short
