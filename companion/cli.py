@@ -51,11 +51,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from companion.sim.clock_cli import clock_overrides
     from companion.sim.loopback import run_loopback
 
     result = run_loopback(args.scenario, link_url=args.link, duration_s=args.duration, seed=args.seed,
                           score_path=args.score, config_path=args.config, gyro_rate_hz=args.gyro_rate,
-                          accel_batch=args.accel_batch)
+                          accel_batch=args.accel_batch, clock_overrides=clock_overrides(args),
+                          timesync=args.timesync)
     _emit(result, args.json)
     return 0
 
@@ -147,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gyro-rate", type=float, default=1000.0, help="HIGHRES_IMU rate, Hz")
     s.add_argument("--accel-batch", type=int, default=10, help="samples per ACCEL_ARRAY message")
     s.add_argument("--json", action="store_true")
+    from companion.sim.clock_cli import add_clock_options
+
+    add_clock_options(s)
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bench", help="measure replay speed, the filterpy baseline and the live loop")

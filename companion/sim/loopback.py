@@ -12,8 +12,13 @@ Roles on the link (all from system 1):
   ``--accel-batch`` samples of every channel, time_usec = the first sample, sent when the last
   sample of the batch is taken.
 
-The sensor time base is microseconds since the start of the simulation (like a flight
-controller's boot time).  All data are generated before playing; sending follows a schedule on
+Each device stamps with its own clock (``companion.sim.clocks.DeviceClock``, from the scenario's
+``clocks`` section and the ``--fc-*``/``--array-*`` options): offset, drift, jitter, µs
+rounding, a reboot, a transport delay.  By default both clocks are ideal and identical: µs since
+the start of the simulation (like a flight controller's boot time).  With ``--timesync`` the
+flight controller answers the companion's TIMESYNC requests in its own clock (at once, without
+its transport delay; not while rebooting or before its clock reads 0).  All data are generated
+before playing; sending follows a schedule on
 the monotonic clock (late sends are caught up, never skipped, and the lag is reported).  Before
 playing, the simulator pings the companion (PARAM_REQUEST_READ of CMP_METHOD) until it answers,
 so the companion is known to be listening and to route its replies back.
@@ -21,9 +26,9 @@ so the companion is known to be listening and to route its replies back.
 Scores (returned and written to ``--score`` as JSON):
 
 * attitude error over time and at the end: each ATTITUDE_QUATERNION is matched to the truth
-  sample at its stamp (its ms stamp is refined with the µs stamp of the HIGHRES_IMU the
-  companion sends just before it in the same tick), then ``sim.scores.attitude_errors`` aligned
-  at the first output (as the replay scores do);
+  sample at its stamp, read on the flight controller's clock (its ms stamp is refined with the µs
+  stamp of the HIGHRES_IMU the companion sends just before it in the same tick), then
+  ``sim.scores.attitude_errors`` aligned at the first output (as the replay scores do);
 * heading (yaw) error of the compensated attitude, and of the raw gyro integrated without
   correction from the true initial attitude, for comparison;
 * bias error: GYRO_DRIFT_ESTIMATE (once running) minus the simulated total gyro bias;
@@ -41,7 +46,8 @@ import json
 import sys
 import time
 from collections import Counter, defaultdict
-from dataclasses import dataclass, field, replace
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +60,7 @@ from companion.estimator import quaternion as quat
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link, open_link
 from companion.replay import SimulatedRun, scenario_config, simulate_scenario
+from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock
 from companion.sim.scenario import load_scenario
 from companion.sim.scores import attitude_errors
 
@@ -74,6 +81,7 @@ _LEAD_S = 0.05  # schedule starts this long after the handshake
 _DRAIN_EVERY = 32  # drain the link at least every this many sends (when running late)
 _RAW_WINDOW = 10  # gyro samples per rotation vector when integrating the raw gyro
 _TAIL_S = 5.0  # the final stretch over which output_rate_hz_last_5s is measured
+_CLOCK_SEED = 0xC10C  # the clocks' jitter draws from its own generator: the sensors' stay as replay's
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,15 +93,21 @@ class Plan:
     dt_us: int
     decimation: int  # simulated samples per gyro message
     batch: int
-    gyro_t_us: IntArray
+    gyro_t_us: IntArray  # flight controller's stamps
     gyro_rad_s: Array
     fc_accel_m_s2: Array
     gyro_send_s: Array
-    accel_t_us: IntArray  # first sample of each batch
+    accel_t_us: IntArray  # board's stamp of the first sample of each batch sent
     accel_send_s: Array
     attitude_index: IntArray  # truth sample of each ATTITUDE
     attitude_send_s: Array
     heartbeat_send_s: Array
+    accel_batch: IntArray = field(default_factory=lambda: np.empty(0, dtype=np.int64))  # batch number
+    attitude_t_us: IntArray = field(default_factory=lambda: np.empty(0, dtype=np.int64))  # FC stamps
+    n_batches: int = 0  # batches in the run (sent or not)
+    fc_clock: DeviceClock = IDEAL_CLOCK
+    array_clock: DeviceClock = IDEAL_CLOCK
+    timesync: bool = False
 
 
 @dataclass(slots=True)
@@ -124,7 +138,9 @@ def _integer_ratio(a: float, b: float, what: str) -> int:
     return n
 
 
-def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int) -> Plan:
+def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int, *, fc_clock: DeviceClock = IDEAL_CLOCK,
+              array_clock: DeviceClock = IDEAL_CLOCK, timesync: bool = False,
+              rng: np.random.Generator | None = None) -> Plan:
     fs = run.truth.sample_rate_hz
     dt_us_f = 1e6 / fs
     dt_us = round(dt_us_f)
@@ -143,17 +159,34 @@ def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int) -> Plan:
     gyro = run.meas.gyro_rad_s[:n_g * D].reshape(n_g, D, 3).mean(axis=1)
     fc = run.meas.fc_accel_m_s2[:n_g * D].reshape(n_g, D, 3).mean(axis=1)
     j = np.arange(n_g, dtype=np.int64)
-    gyro_t = np.round((j * D + (D - 1) / 2.0) * dt_us).astype(np.int64)
+    gyro_truth_s = (j * D + (D - 1) / 2.0) * dt
     gyro_send = (j * D + D - 1) * dt
     n_b = n // accel_batch
     b = np.arange(n_b, dtype=np.int64)
-    accel_t = b * accel_batch * dt_us
     accel_send = (b * accel_batch + accel_batch - 1) * dt
     n_att = int((n - 1) * dt) + 1
     k = np.arange(n_att, dtype=np.int64)
     att_index = np.minimum(np.round(k * fs).astype(np.int64), n - 1)
-    return Plan(run, fs, dt_us, D, accel_batch, gyro_t, gyro, fc, gyro_send, accel_t, accel_send,
-                att_index, att_index * dt, k.astype(float) + 0.5)
+    heartbeat_send = k.astype(float) + 0.5
+    rng_fc, rng_array = (rng if rng is not None else np.random.default_rng(_CLOCK_SEED)).spawn(2)
+    if fc_clock.ideal:
+        gyro_t = np.round((j * D + (D - 1) / 2.0) * dt_us).astype(np.int64)
+        att_t = att_index * dt_us
+    else:
+        gyro_t = fc_clock.stamps_us(gyro_truth_s, rng_fc)
+        att_t = fc_clock.stamps_us(att_index * dt, rng_fc)
+    accel_first_s = b * accel_batch * dt
+    accel_t = b * accel_batch * dt_us if array_clock.ideal else array_clock.stamps_us(accel_first_s, rng_array)
+    # A rebooting device samples and sends nothing; every message leaves `delay` late.
+    g_on = ~fc_clock.silent(gyro_send)
+    a_on = ~array_clock.silent(accel_send)
+    att_on = ~fc_clock.silent(att_index * dt)
+    hb_on = ~fc_clock.silent(heartbeat_send)
+    return Plan(run, fs, dt_us, D, accel_batch, gyro_t[g_on], gyro[g_on], fc[g_on],
+                gyro_send[g_on] + fc_clock.delay_s, accel_t[a_on], accel_send[a_on] + array_clock.delay_s,
+                att_index[att_on], att_index[att_on] * dt + fc_clock.delay_s,
+                heartbeat_send[hb_on] + fc_clock.delay_s, b[a_on], att_t[att_on], n_b, fc_clock, array_clock,
+                timesync)
 
 
 class Player:
@@ -165,9 +198,10 @@ class Player:
         self.progress = progress
         self.rx = Received()
         self.t0 = time.monotonic()
-        self.accel_sent_s = np.full(plan.accel_t_us.shape[0], np.nan)
+        self.accel_sent_s = np.full(max(plan.n_batches, plan.accel_t_us.shape[0]), np.nan)  # per batch number
         self.send_lag_s: list[float] = []
         self.sent: Counter[str] = Counter()
+        self.playing = False  # TIMESYNC is answered only once the clocks run (during play)
 
     def _now(self) -> float:
         return time.monotonic() - self.t0
@@ -196,6 +230,9 @@ class Player:
                 continue
             name = mm.message_name(msg)
             rx.counts[name] += 1
+            if name == "TIMESYNC":
+                self._timesync(msg)
+                continue
             rx.arrivals[name].append(now)
             try:
                 item = mm.decode(msg)
@@ -223,6 +260,26 @@ class Player:
                 rx.texts.append((round(now, 3), ctl.text))
             elif isinstance(ctl, mm.ParamValue):
                 rx.params[ctl.name] = ctl.value
+
+    def _timesync(self, msg: Any) -> None:
+        """Answer a TIMESYNC request as the flight controller would: its clock, in ns."""
+        if not (self.plan.timesync and self.playing):
+            return
+        try:
+            ts = mm.decode_control(msg)
+        except mm.MessageError:
+            self.rx.counts["MALFORMED"] += 1
+            return
+        if not isinstance(ts, mm.Timesync) or not ts.is_request:
+            return
+        now = self._now()
+        clock = self.plan.fc_clock
+        if bool(clock.silent(np.array([now]))[0]):
+            return
+        fc_us = round(clock.clock_now_s(now) * 1e6)  # µs resolution, as micros64()·1000
+        if fc_us <= 0:
+            return  # not booted yet: its clock does not run
+        self._send(mm.encode_timesync(self.link.mav, fc_us * 1000, ts.ts1_ns), "TIMESYNC")
 
     def handshake(self) -> None:
         """Ping the companion until it answers (it then knows where to send its outputs)."""
@@ -257,6 +314,7 @@ class Player:
         B = p.batch
         self.rx = Received()  # the handshake's replies are not outputs
         self.t0 = time.monotonic() + _LEAD_S
+        self.playing = True
         next_progress = 1.0
         since_drain = 0
         for e in order:
@@ -270,12 +328,14 @@ class Player:
                 self._send(mm.encode_highres_imu(mav, int(p.gyro_t_us[i]), p.gyro_rad_s[i].tolist(),
                                                  p.fc_accel_m_s2[i].tolist(), FC_IMU_ID), "HIGHRES_IMU")
             elif kind == _KIND_ACCEL:
+                nb = int(p.accel_batch[i]) if p.accel_batch.size else i
                 self._send(mm.encode_accel_array(mav, int(p.accel_t_us[i]), p.dt_us,
-                                                 accel[i * B:(i + 1) * B].tolist()), "ACCEL_ARRAY", ARRAY_COMPONENT)
-                self.accel_sent_s[i] = self._now()
+                                                 accel[nb * B:(nb + 1) * B].tolist()), "ACCEL_ARRAY", ARRAY_COMPONENT)
+                self.accel_sent_s[nb] = self._now()
             elif kind == _KIND_ATTITUDE:
                 k = int(p.attitude_index[i])
-                self._send(mm.encode_attitude(mav, k * p.dt_us, truth.q_nb[k].tolist(),
+                t_att = int(p.attitude_t_us[i]) if p.attitude_t_us.size else k * p.dt_us
+                self._send(mm.encode_attitude(mav, t_att, truth.q_nb[k].tolist(),
                                               truth.omega_b_rad_s[k].tolist()), "ATTITUDE")
             else:
                 self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
@@ -316,10 +376,20 @@ def _rate_hz(arrivals: list[float]) -> float | None:
     return round((len(arrivals) - 1) / (arrivals[-1] - arrivals[0]), 3)
 
 
+def truth_index(plan: Plan, t_us: list[int] | IntArray, seen_s: list[float] | Array) -> IntArray:
+    """Truth sample of stamps in the flight controller's time base (seen at `seen_s`)."""
+    t = np.asarray(t_us, dtype=np.int64)
+    if plan.fc_clock.ideal:
+        return np.asarray(t // plan.dt_us, dtype=np.int64)
+    truth_s = plan.fc_clock.to_truth_s(t.astype(float), np.asarray(seen_s, dtype=float))
+    # The nearest sample: a stamp is the sample's clock reading, rounded or truncated to the µs.
+    return np.asarray(np.round(truth_s * plan.fs_hz), dtype=np.int64)
+
+
 def _latencies(plan: Plan, sent_s: Array, t_us: list[int], arrival: list[float]) -> Array:
     if not t_us:
         return np.empty(0)
-    k = np.asarray(t_us, dtype=np.int64) // plan.dt_us
+    k = truth_index(plan, t_us, arrival)
     batch = k // plan.batch
     ok = (batch >= 0) & (batch < sent_s.shape[0])
     out = np.full(k.shape[0], np.nan)
@@ -351,7 +421,7 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
     n = truth.t_s.shape[0]
     out: dict[str, Any] = {}
     if rx.att_q:
-        idx = np.clip(np.asarray(rx.att_t_us, dtype=np.int64) // plan.dt_us, 0, n - 1)
+        idx = np.clip(truth_index(plan, rx.att_t_us, rx.att_arrival), 0, n - 1)
         q_est = np.asarray(rx.att_q, dtype=float)
         errs = attitude_errors(truth.q_nb[idx], q_est, align_index=0)
         absolute = np.rad2deg(quat.error_angle_rad(truth.q_nb[idx], q_est))
@@ -378,7 +448,9 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
         out["heading_error_deg"] = None
     running = [d for d in rx.drift if d.health in (mm.HEALTH_CODES["ok"], mm.HEALTH_CODES["degraded"])]
     if running:
-        idx = np.clip(np.asarray([d.t_us for d in running], dtype=np.int64) // plan.dt_us, 0, n - 1)
+        seen = [a for d, a in zip(rx.drift, rx.drift_arrival, strict=True)
+                if d.health in (mm.HEALTH_CODES["ok"], mm.HEALTH_CODES["degraded"])]
+        idx = np.clip(truth_index(plan, [d.t_us for d in running], seen), 0, n - 1)
         est = np.asarray([d.gyro_bias_rad_s for d in running], dtype=float)
         err = np.rad2deg(est - run.meas.sensor_truth.gyro_bias_rad_s[idx])
         half = err[len(err) // 2:]
@@ -429,9 +501,18 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
 
 def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = None, seed: int = 1,
                  score_path: str | None = None, config_path: str | None = None, gyro_rate_hz: float = 1000.0,
-                 accel_batch: int = 10) -> dict[str, Any]:
-    """Play `scenario` to a companion on `link_url` in real time and score its outputs."""
+                 accel_batch: int = 10, clock_overrides: Mapping[str, Mapping[str, Any]] | None = None,
+                 timesync: bool | None = None) -> dict[str, Any]:
+    """Play `scenario` to a companion on `link_url` in real time and score its outputs.
+
+    `clock_overrides` maps "flight_controller"/"array" to DeviceClock keys over the scenario's
+    clocks; `timesync` overrides the scenario's clocks.timesync.
+    """
     scen = load_scenario(scenario)
+    over = clock_overrides or {}
+    fc_clock = parse_clock(over.get("flight_controller"), "--fc", base=scen.fc_clock)
+    array_clock = parse_clock(over.get("array"), "--array", base=scen.array_clock)
+    answer_timesync = scen.timesync if timesync is None else bool(timesync)
     if duration_s is not None:
         if not duration_s > 0:
             raise ConfigError(f"--duration: must be > 0, got {duration_s:g}")
@@ -441,7 +522,8 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
     cfg = scenario_config(scen, config_path, None)
     wall0 = time.perf_counter()
     run = simulate_scenario(scen, cfg, seed)
-    plan = make_plan(run, gyro_rate_hz, accel_batch)
+    plan = make_plan(run, gyro_rate_hz, accel_batch, fc_clock=fc_clock, array_clock=array_clock,
+                     timesync=answer_timesync, rng=np.random.default_rng((seed, _CLOCK_SEED)))
     generate_s = time.perf_counter() - wall0
     key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
     link = open_link(link_url, baud=cfg.link.baud, system_id=SYSTEM_ID, component_id=FC_COMPONENT,
@@ -458,6 +540,7 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
         "gyro_rate_hz": plan.fs_hz / plan.decimation, "accel_rate_hz": plan.fs_hz, "accel_batch": plan.batch,
         "companion_method": None if method is None else ("ekf", "paper", "off")[int(method)],
         "generate_s": round(generate_s, 3),
+        "clocks": {"flight_controller": asdict(fc_clock), "array": asdict(array_clock), "timesync": answer_timesync},
     }
     result.update(score(plan, player))
     if score_path is not None:

@@ -9,6 +9,11 @@
     truth:                    # what the sensors really are (default: what the config says)
       array: {accelerometers: [...]}
       sensors: {gyro: {...}, accel: {...}}
+    clocks:                   # how each device stamps (companion.sim.clocks; default: ideal)
+      flight_controller: {offset_s: 0, drift_ppm: 0, jitter_us: 0, jitter: uniform,
+                          rounding: nearest, reboot_s: null, reboot_outage_s: 0.5, delay_ms: 0}
+      array: {...}            # the accelerometer board, same keys
+      timesync: false         # the flight controller answers TIMESYNC (in its own clock)
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from companion.config import (
     read_yaml,
 )
 from companion.errors import ConfigError
+from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock
 from companion.sim.truth import PROFILES
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
@@ -44,6 +50,9 @@ class Scenario:
     config_path: Path | None
     truth_array: ArrayConfig | None
     truth_sensors: SensorsConfig | None
+    fc_clock: DeviceClock = IDEAL_CLOCK
+    array_clock: DeviceClock = IDEAL_CLOCK
+    timesync: bool = False
 
 
 def scenario_path(name_or_path: str) -> Path:
@@ -60,7 +69,7 @@ def available_scenarios() -> list[str]:
 def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     top = _mapping(raw, "scenario")
     _unknown_keys(top, "scenario", {"profile", "duration_s", "sample_rate_hz", "start", "rest_s", "config",
-                                    "truth", "description"})
+                                    "truth", "description", "clocks"})
     profile = top.get("profile", "paper")
     if profile not in PROFILES:
         raise ConfigError(f"profile: must be one of {', '.join(PROFILES)}, got {profile!r}")
@@ -80,7 +89,15 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     _unknown_keys(truth, "truth", {"array", "sensors"})
     array = parse_array(truth["array"], "truth.array") if "array" in truth else None
     sensors = parse_sensors(truth["sensors"], "truth.sensors") if "sensors" in truth else None
-    return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors)
+    clocks = _mapping(top.get("clocks"), "clocks")
+    _unknown_keys(clocks, "clocks", {"flight_controller", "array", "timesync"})
+    fc_clock = parse_clock(clocks.get("flight_controller"), "clocks.flight_controller")
+    array_clock = parse_clock(clocks.get("array"), "clocks.array")
+    timesync = clocks.get("timesync", False)
+    if not isinstance(timesync, bool):
+        raise ConfigError(f"clocks.timesync: must be true or false, got {timesync!r}")
+    return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors,
+                    fc_clock, array_clock, timesync)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
