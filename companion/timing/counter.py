@@ -99,6 +99,9 @@ class SampleCounter:
         self.max_rel = max_ppm * 1e-6
         self.memory_us = memory_s * 1e6
         self.max_consecutive_late = int(max_consecutive_late)
+        self._lo_us = self.nominal_us * (1.0 - self.max_rel)
+        self._hi_us = self.nominal_us * (1.0 + self.max_rel)
+        self._interval = self.nominal_us
         self.stats = CounterStats()
         self.epoch = -1  # no batch yet
         self._prior_us = self.nominal_us
@@ -126,9 +129,11 @@ class SampleCounter:
     @property
     def interval_us(self) -> float:
         """Current estimate of the true sample interval in the source's µs."""
+        return self._interval
+
+    def _update_interval(self) -> None:
         slope = (self._cks + self._prior_us * _PRIOR_COMOMENT) / (self._ckk + _PRIOR_COMOMENT)
-        lo, hi = self.nominal_us * (1.0 - self.max_rel), self.nominal_us * (1.0 + self.max_rel)
-        return min(max(slope, lo), hi)
+        self._interval = min(max(slope, self._lo_us), self._hi_us)
 
     @property
     def rate_ppm(self) -> float:
@@ -146,8 +151,8 @@ class SampleCounter:
     def stamp_us(self, index: float) -> float:
         """Fitted (de-jittered) stamp of sample `index` of the current epoch, µs of the source."""
         if self._w == 0.0:
-            return self._origin_us + index * self.interval_us
-        return self._origin_us + self._ms + self.interval_us * (index - self._mk)
+            return self._origin_us + index * self._interval
+        return self._origin_us + self._ms + self._interval * (index - self._mk)
 
     # -----------------------------------------------------------------------------------------
 
@@ -215,6 +220,7 @@ class SampleCounter:
         self._cks = lam * self._cks + dk_old * (s - self._ms)
         self._w = w
         self._last_k = index
+        self._update_interval()
         self._next = index + count
         self._recent.append(index)
         self.stats.samples += count
