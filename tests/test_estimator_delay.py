@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from companion.config import Config, load_config
-from companion.estimator.delay import estimate_delay
+from companion.estimator.delay import DelayTracker, estimate_delay
 from companion.estimator.geometry import ArrayModel, array_model
 from companion.sim.sensors import Measurements, simulate
 from companion.sim.truth import make_truth
@@ -73,3 +73,37 @@ def test_bad_shapes() -> None:
         estimate_delay(np.zeros((100, 3)), np.zeros((100, 5)), model, DT)
     with pytest.raises(ValueError):
         estimate_delay(np.zeros((100, 3)), np.zeros((100, 6)), model, DT)  # too short
+
+
+def test_online_tracker_equals_the_batch_estimate() -> None:
+    cfg, model = _layout("misaligned")
+    g, a = _delayed(_measure(cfg, 25, 20.0), 15)
+    batch = estimate_delay(g, a, model, DT)
+    tracker = DelayTracker(model, DT)
+    assert tracker.estimate() is None
+    rng = np.random.default_rng(0)
+    i = 0
+    while i < g.shape[0]:  # chunks as a live loop's ticks deliver them
+        n = int(rng.integers(1, 400))
+        tracker.push(g[i:i + n], a[i:i + n])
+        i += n
+    online = tracker.estimate()
+    assert online is not None
+    assert online.delay_s == pytest.approx(batch.delay_s, abs=1e-9)
+    np.testing.assert_allclose(online.cost, batch.cost, rtol=1e-9)
+
+
+def test_forgetting_follows_a_changed_delay() -> None:
+    cfg, model = _layout("seed")
+    meas = _measure(cfg, 26, 60.0)
+    g, a = meas.gyro_rad_s, meas.accel_m_s2
+    half = g.shape[0] // 2
+    tracker = DelayTracker(model, DT, memory_s=8.0)
+    tracker.push(g[:half], a[:half])  # no delay for 30 s
+    first = tracker.estimate()
+    assert first is not None and first.delay_s == pytest.approx(0.0, abs=0.5e-3)
+    # From here on the array is 3 ms late (one 3 ms splice in the gyro; the forgetting, 8 s, lets
+    # the old 30 s fade to e^(-30/8) = 2 %).
+    tracker.push(g[half + 15:], a[half:-15])
+    second = tracker.estimate()
+    assert second is not None and second.delay_s == pytest.approx(3e-3, abs=0.6e-3)

@@ -20,9 +20,15 @@ motion's time scale being seconds), whose curvature gives the 1σ (optimistic by
 gyro noise adds).  ω̇ (only for layouts where it leaks, c ≠ 0) is the centred difference of the
 box-averaged gyro, which has no lag.
 
+The least-squares problems only need sums over the boxes (a (3+k)² normal matrix, its
+right-hand side and Σr² per shift), so ``DelayTracker`` accumulates them as grid samples come in
+(exponentially forgotten over ``memory_s``) and ``estimate()`` solves the small systems at any
+time: about 0.4 ms per push of 20 ms of 5 kHz samples (2 % of a core) and 0.1 ms per estimate,
+fit for the live loop.
+``estimate_delay`` is the same on a whole recording.
+
 Accuracy (``paper`` profile, 30 s at 5 kHz, seed and misaligned layouts, 3 ms and −2 ms
 delays): within 0.3 ms, 1σ 0.06–0.23 ms depending on how hard the drawn profile manoeuvres.
-Pure: arrays in, a ``DelayEstimate`` out; about 0.5 s per 30 s of 5 kHz data.
 """
 
 from __future__ import annotations
@@ -54,75 +60,147 @@ class DelayEstimate:
     samples: int  # grid samples used per candidate
 
 
+class DelayTracker:
+    """Accumulates the per-shift least-squares sums from grid samples pushed in order."""
+
+    def __init__(self, model: ArrayModel, dt_s: float, *, max_delay_s: float = DEFAULT_MAX_DELAY_S,
+                 average_s: float = DEFAULT_AVERAGE_S, memory_s: float = math.inf) -> None:
+        if not (dt_s > 0 and max_delay_s >= 0 and average_s >= 0 and memory_s > 0):
+            raise ValueError("dt_s and memory_s must be > 0, max_delay_s and average_s >= 0")
+        self.model = model
+        self.dt_s = float(dt_s)
+        self.L = math.ceil(max_delay_s / dt_s - 1e-9)
+        self.M = max(1, round(average_s / dt_s))
+        self.shifts = np.arange(-self.L, self.L + 1)
+        self.leaks = model.omega_dot_leak > _LEAK_NEGLIGIBLE_M
+        # Forgetting per box: the sums decay with time constant memory_s.
+        self.lam = math.exp(-self.M * self.dt_s / memory_s) if math.isfinite(memory_s) else 1.0
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything (the grid restarted: samples are no longer contiguous)."""
+        S, k = self.shifts.size, self.model.rows
+        self._w = np.empty((0, 3))
+        self._y = np.empty((0, k))
+        self._buf0 = 0  # global grid index of the buffers' first sample
+        self._n = 0  # grid samples pushed
+        # First box starts where every shift (and the ω̇ neighbour box) has gyro before it.
+        self._next_box = self.L + self.M
+        self._A_bb = np.zeros((S, 3, 3))
+        self._A_bc = np.zeros((S, 3, k))
+        self._rhs_b = np.zeros((S, 3))
+        self._rhs_c = np.zeros((S, k))
+        self._rr = np.zeros(S)
+        self._wsum = 0.0
+        self.boxes = 0
+
+    def push(self, gyro_rad_s: Array, accel_m_s2: Array) -> None:
+        """Append consecutive grid samples: gyro (n, 3) and accel (n, m)."""
+        w = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3)
+        a = np.asarray(accel_m_s2, dtype=float)
+        if a.shape != (w.shape[0], self.model.P.shape[1]):
+            raise ValueError(f"gyro (n, 3) and accel (n, {self.model.P.shape[1]}), got {w.shape} and {a.shape}")
+        if w.shape[0] == 0:
+            return
+        self._w = np.concatenate((self._w, w))
+        self._y = np.concatenate((self._y, a @ self.model.P.T))
+        self._n += w.shape[0]
+        M, L = self.M, self.L
+        # Box i (start b) is ready when the gyro reaches b + 2M + L (shift −L, next box for ω̇).
+        n_ready = max(0, (self._n - (2 * M + L) - self._next_box) // M + 1)
+        if n_ready == 0:
+            return
+        starts = self._next_box + M * np.arange(n_ready) - self._buf0  # buffer-relative
+        self._accumulate(starts)
+        self._next_box += M * n_ready
+        keep_from = self._next_box - 2 * M - L - self._buf0  # earliest gyro a later box needs
+        if keep_from > 0:
+            self._w, self._y = self._w[keep_from:], self._y[keep_from:]
+            self._buf0 += keep_from
+
+    def _accumulate(self, starts: NDArray[np.int64]) -> None:
+        M, model = self.M, self.model
+        cs = np.concatenate((np.zeros((1, 3)), np.cumsum(self._w, axis=0)))
+        cy = np.concatenate((np.zeros((1, model.rows)), np.cumsum(self._y, axis=0)))
+        y = (cy[starts + M] - cy[starts]) / M  # (nb, k)
+        g0 = starts[None, :] - self.shifts[:, None]  # (S, nb) gyro window starts
+
+        def box(offset: int) -> Array:
+            return np.asarray((cs[g0 + offset + M] - cs[g0 + offset]) / M, dtype=float)
+
+        W = box(0)  # (S, nb, 3)
+        Sw = np.einsum("jab,snb->snja", model.S, W)
+        r = y[None, :, :] - np.einsum("sna,snja->snj", W, Sw)
+        if self.leaks:
+            wdot = (box(M) - box(-M)) / (2.0 * M * self.dt_s)  # centred: no lag
+            r = r - wdot @ model.c.T
+        G = -2.0 * Sw
+        nb = starts.shape[0]
+        wts = self.lam ** np.arange(nb - 1, -1, -1, dtype=float)  # newest weighs 1
+        decay = self.lam**nb
+        self._A_bb = decay * self._A_bb + np.einsum("n,snja,snjb->sab", wts, G, G)
+        self._A_bc = decay * self._A_bc + np.einsum("n,snja->saj", wts, G)
+        self._rhs_b = decay * self._rhs_b + np.einsum("n,snja,snj->sa", wts, G, r)
+        self._rhs_c = decay * self._rhs_c + np.einsum("n,snj->sj", wts, r)
+        self._rr = decay * self._rr + np.einsum("n,snj,snj->s", wts, r, r)
+        self._wsum = decay * self._wsum + float(np.sum(wts))
+        self.boxes += nb
+
+    def costs(self) -> Array:
+        """Residual sum of squares per candidate shift (box units; weighted)."""
+        k = self.model.rows
+        S = self.shifts.size
+        A = np.zeros((S, 3 + k, 3 + k))
+        A[:, :3, :3] = self._A_bb
+        A[:, :3, 3:] = self._A_bc
+        A[:, 3:, :3] = np.transpose(self._A_bc, (0, 2, 1))
+        A[:, 3:, 3:] = self._wsum * np.eye(k)
+        rhs = np.concatenate((self._rhs_b, self._rhs_c), axis=1)
+        theta = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+        return np.asarray(self._rr - np.einsum("sp,sp->s", theta, rhs), dtype=float)
+
+    def estimate(self) -> DelayEstimate | None:
+        """The delay from what was pushed so far (None: fewer than 10 boxes per unknown)."""
+        p = 3 + self.model.rows
+        if self.boxes < 10 * p:
+            return None
+        cost = self.costs()
+        shifts, M, L = self.shifts, self.M, self.L
+        best = int(np.argmin(cost))
+        # A parabola through the costs within ±M/2 shifts of the minimum (the box means make the
+        # cost smooth over that scale; the motion makes it quadratic over milliseconds).
+        half = max(1, M // 2)
+        lo_i, hi_i = max(0, best - half), min(shifts.size, best + half + 1)
+        if hi_i - lo_i < 3:
+            lo_i, hi_i = max(0, min(best - 1, shifts.size - 3)), min(shifts.size, max(best + 2, 3))
+        x = shifts[lo_i:hi_i].astype(float)
+        if x.size >= 3:
+            c2, c1, _ = np.polyfit(x, cost[lo_i:hi_i], 2)
+        else:
+            c2, c1 = 0.0, 0.0
+        if c2 > 0:
+            vertex = float(np.clip(-c1 / (2.0 * c2), -L, L))
+            sigma2 = float(cost[best]) / max(self._wsum * self.model.rows - p, 1.0)
+            # SSR(δ) ≈ SSR_min + c2·(δ − δ̂)² in samples: var(δ̂) = σ² / c2.
+            std = math.sqrt(sigma2 / c2) * self.dt_s
+        else:
+            vertex, std = float(shifts[best]), math.inf
+        at_limit = best in (0, shifts.size - 1) or abs(vertex) >= L
+        return DelayEstimate(vertex * self.dt_s, std, at_limit, shifts.astype(float) * self.dt_s, cost,
+                             self.boxes * M)
+
+
 def estimate_delay(gyro_rad_s: Array, accel_m_s2: Array, model: ArrayModel, dt_s: float, *,
                    max_delay_s: float = DEFAULT_MAX_DELAY_S, average_s: float = DEFAULT_AVERAGE_S
                    ) -> DelayEstimate:
     """The constant delay of `accel_m_s2` (n, m) against `gyro_rad_s` (n, 3), both on one grid."""
     w = np.asarray(gyro_rad_s, dtype=float)
     a = np.asarray(accel_m_s2, dtype=float)
-    n = w.shape[0]
-    if w.shape != (n, 3) or a.shape[0] != n or a.shape[1] != model.P.shape[1]:
+    if w.ndim != 2 or w.shape[1] != 3 or a.shape != (w.shape[0], model.P.shape[1]):
         raise ValueError(f"gyro (n, 3) and accel (n, {model.P.shape[1]}) on one grid, got {w.shape} and {a.shape}")
-    if not (dt_s > 0 and max_delay_s >= 0 and average_s >= 0):
-        raise ValueError("dt_s must be > 0, max_delay_s and average_s >= 0")
-    L = math.ceil(max_delay_s / dt_s - 1e-9)
-    M = max(1, round(average_s / dt_s))
-    leaks = model.omega_dot_leak > _LEAK_NEGLIGIBLE_M
-    n_c = (n - 2 * L) // M
-    p = 3 + model.rows
-    if n_c < 10 * p:
-        raise ValueError(f"need at least {2 * L + 10 * p * M} samples, got {n}")
-    # Box means over M samples (cumulative sums: every shift is just another offset into them).
-    cs_w = np.concatenate((np.zeros((1, 3)), np.cumsum(w, axis=0)))
-    cs_y = np.concatenate((np.zeros((1, model.rows)), np.cumsum(a @ model.P.T, axis=0)))
-    starts = L + M * np.arange(n_c)
-    y = (cs_y[starts + M] - cs_y[starts]) / M
-    shifts = np.arange(-L, L + 1)
-    cost = np.empty(shifts.size)
-    for i, sh in enumerate(shifts):
-        st = starts - sh
-        wb = (cs_w[st + M] - cs_w[st]) / M
-        wdot = np.gradient(wb, M * dt_s, axis=0) if leaks else None
-        cost[i] = _cost(y, wb, wdot, model)
-    best = int(np.argmin(cost))
-    # A parabola through the costs within ±M/2 shifts of the minimum (the box means make the
-    # cost smooth over that scale; the motion makes it quadratic over milliseconds).
-    half = max(1, M // 2)
-    lo_i, hi_i = max(0, best - half), min(shifts.size, best + half + 1)
-    if hi_i - lo_i < 3:
-        lo_i, hi_i = max(0, min(best - 1, shifts.size - 3)), min(shifts.size, max(best + 2, 3))
-    x = shifts[lo_i:hi_i].astype(float)
-    c2, c1, _ = np.polyfit(x, cost[lo_i:hi_i], 2)
-    if c2 > 0:
-        vertex = float(np.clip(-c1 / (2.0 * c2), -L, L))
-        sigma2 = float(cost[best]) / max(n_c * model.rows - p, 1)
-        # SSR(δ) ≈ SSR_min + c2·(δ − δ̂)² in samples: var(δ̂) = σ² / c2.
-        std = math.sqrt(sigma2 / c2) * dt_s
-    else:
-        vertex, std = float(shifts[best]), math.inf
-    at_limit = best in (0, shifts.size - 1) or abs(vertex) >= L
-    return DelayEstimate(vertex * dt_s, std, at_limit, shifts.astype(float) * dt_s, cost, n_c * M)
-
-
-def _cost(y: Array, w: Array, wdot: Array | None, model: ArrayModel) -> float:
-    """Residual sum of squares of y − ωᵀSω − c·ω̇ against −2 Sω·b + const_j, solved for b, const."""
-    k = model.rows
-    Sw = np.einsum("jab,nb->jna", model.S, w)  # (k, N, 3)
-    r = y.T - np.einsum("na,jna->jn", w, Sw)  # (k, N)
-    if wdot is not None:
-        r = r - model.c @ wdot.T
-    G = -2.0 * Sw
-    N = y.shape[0]
-    # Normal equations of θ = [b (3), const (k)], built blockwise (rows j stacked).
-    A = np.zeros((3 + k, 3 + k))
-    rhs = np.zeros(3 + k)
-    A[:3, :3] = np.einsum("jna,jnb->ab", G, G)
-    g_sum = G.sum(axis=1)  # (k, 3)
-    A[:3, 3:] = g_sum.T
-    A[3:, :3] = g_sum
-    A[3:, 3:] = N * np.eye(k)
-    rhs[:3] = np.einsum("jna,jn->a", G, r)
-    rhs[3:] = r.sum(axis=1)
-    theta = np.linalg.solve(A, rhs)
-    res = r + np.einsum("jna,a->jn", G, -theta[:3]) - theta[3:, None]
-    return float(np.einsum("jn,jn->", res, res))
+    tracker = DelayTracker(model, dt_s, max_delay_s=max_delay_s, average_s=average_s)
+    tracker.push(w, a)
+    est = tracker.estimate()
+    if est is None:
+        raise ValueError(f"too few samples for a delay estimate: {w.shape[0]}")
+    return est
