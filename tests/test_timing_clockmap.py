@@ -118,12 +118,18 @@ def test_reset_keeps_the_rate_and_consistency_tells_a_jump() -> None:
 
 
 def _feed_fc_and_array(tb: TimeBase, rng: np.random.Generator, duration_s: float, *,
-                       reboot_s: float | None = None, timesync: bool = True) -> None:
+                       reboot_s: float | None = None, fc_reboot_s: float | None = None,
+                       timesync: bool = True) -> None:
     """The flight controller (1 kHz, own clock = truth, rounded, ±20 µs) and the board
     (2 s ahead, +150 ppm, ±40 µs, rounded; optionally rebooting) through one local clock."""
     n_g = int(duration_s * 1000)
     tg = (np.arange(n_g) * 5 + 2) / FS
-    g_stamp = np.floor((tg + rng.uniform(-20e-6, 20e-6, n_g)) * 1e6).astype(np.int64)
+    fc_clock_s = tg.copy()
+    g_keep = np.ones(n_g, dtype=bool)
+    if fc_reboot_s is not None:  # its clock restarts at 0, silent for 0.3 s
+        fc_clock_s = np.where(tg >= fc_reboot_s, tg - fc_reboot_s, tg)
+        g_keep = ~((tg >= fc_reboot_s) & (tg < fc_reboot_s + 0.3))
+    g_stamp = np.floor((fc_clock_s + rng.uniform(-20e-6, 20e-6, n_g)) * 1e6).astype(np.int64)
     g_arrive = LOCAL0_US + (tg + 2 / FS) * 1e6 + _udp_delay_us(n_g, rng, 60.0)
     n_b = int(duration_s * FS / BATCH)
     t_first = np.arange(n_b) * BATCH / FS
@@ -137,7 +143,7 @@ def _feed_fc_and_array(tb: TimeBase, rng: np.random.Generator, duration_s: float
     a_stamp = np.floor((clock_s + rng.uniform(-40e-6, 40e-6, n_b)) * 1e6).astype(np.int64)
     a_arrive = LOCAL0_US + (t_first + (BATCH - 1) / FS) * 1e6 + _udp_delay_us(n_b, rng, 80.0)
     events = sorted([(float(a), 0, i) for i, a in enumerate(a_arrive) if keep[i]]
-                    + [(float(a), 1, i) for i, a in enumerate(g_arrive)])
+                    + [(float(a), 1, i) for i, a in enumerate(g_arrive) if g_keep[i]])
     req = TimesyncRequester(tag=191)
     next_sync = LOCAL0_US
     for local_us, kind, i in events:
@@ -149,7 +155,12 @@ def _feed_fc_and_array(tb: TimeBase, rng: np.random.Generator, duration_s: float
             next_sync += 100_000.0
             tc1, ts1 = req.request(int(local_us * 1e3))
             up, down = _udp_delay_us(2, rng, 60.0)
-            fc_ns = int((local_us - LOCAL0_US + up) // 1) * 1000  # the FC clock is truth here
+            t_fc_us = local_us - LOCAL0_US + up  # the FC clock is truth here (until it reboots)
+            if fc_reboot_s is not None and t_fc_us >= fc_reboot_s * 1e6:
+                if t_fc_us < (fc_reboot_s + 0.3) * 1e6:
+                    continue  # rebooting: no answer
+                t_fc_us -= fc_reboot_s * 1e6
+            fc_ns = int(t_fc_us // 1) * 1000
             reply = answer(tc1, ts1, fc_ns)
             assert reply is not None
             rt = req.on_response(reply[0], reply[1], int((local_us + up + down) * 1e3))
@@ -186,6 +197,19 @@ def test_board_reboot_remaps_within_two_seconds() -> None:
     np.testing.assert_allclose(t_fc, np.array([60.2e6, 60.2e6 + 4000 * 200.0]) + 80.0, atol=200.0)
     rel = tb.relation()
     assert rel is not None and rel.drift_ppm == pytest.approx(150.0, abs=5.0)
+
+
+def test_flight_controller_reboot_moves_the_time_base() -> None:
+    rng = np.random.default_rng(17)
+    tb = TimeBase(SourceClock(1000.0), SourceClock(200.0))
+    _feed_fc_and_array(tb, rng, 63.0, fc_reboot_s=60.0)
+    assert tb.fc.reboots == 1 and tb.fc.counter.epoch == 1 and tb.array.counter.epoch == 0
+    # Array samples now land in the rebooted FC clock: truth time minus 60 s.
+    k = np.array([62.0 * FS], dtype=float)
+    t_fc = tb.array_to_fc_us(k)
+    assert t_fc is not None
+    np.testing.assert_allclose(t_fc, (62.0 - 60.0) * 1e6 + 80.0, atol=200.0)
+    assert tb.fc.summary()["clock_source"] == "timesync"
 
 
 def test_no_map_before_data() -> None:
