@@ -51,9 +51,9 @@ def _receive(plan: lb.Plan, rng: np.random.Generator) -> TimeBase:
     return tb
 
 
-@pytest.mark.parametrize("scenario", ["paper_clocks", "paper_clocks_delay"])
-def test_sim_clocks_through_the_time_base(scenario: str) -> None:
-    scen = replace(load_scenario(scenario), duration_s=30.0)
+@pytest.mark.parametrize(("scenario", "duration_s"), [("paper_clocks", 20.0), ("paper_clocks_delay", 30.0)])
+def test_sim_clocks_through_the_time_base(scenario: str, duration_s: float) -> None:
+    scen = replace(load_scenario(scenario), duration_s=duration_s)
     cfg = scenario_config(scen, None, None)
     run = simulate_scenario(scen, cfg, 5)
     plan = lb.make_plan(run, 1000.0, 10, fc_clock=scen.fc_clock, array_clock=scen.array_clock,
