@@ -203,3 +203,13 @@ def test_clock_options() -> None:
                                      "flight_controller": {"rounding": "floor"}}
     assert args.timesync is True
     assert clock_overrides(p.parse_args([])) == {} and p.parse_args(["--no-timesync"]).timesync is False
+
+
+def test_relative_clock_truth() -> None:
+    from companion.sim.clocks import relative
+
+    off, ppm = relative(DeviceClock(offset_s=2.0, drift_ppm=150.0), DeviceClock(offset_s=0.5, drift_ppm=-50.0))
+    # At FC clock 0 the truth time is −0.5/(1 − 50e-6) s; the array then reads 2 − 0.5·(1+150e-6)/(1−50e-6).
+    assert off == pytest.approx((2.0 - 0.5 * (1 + 150e-6) / (1 - 50e-6)) * 1e6, abs=1e-3)
+    assert ppm == pytest.approx(((1 + 150e-6) / (1 - 50e-6) - 1) * 1e6, abs=1e-6)
+    assert relative(IDEAL_CLOCK, IDEAL_CLOCK) == (0.0, 0.0)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from companion.timing.clockmap import ClockMap, Source
-from companion.timing.timebase import SourceClock, TimeBase
+from companion.timing.timebase import SourceClock, TimeBase, status_text
 from companion.timing.timesync import TimesyncRequester, answer
 
 FS = 5000.0
@@ -182,6 +182,12 @@ def test_array_in_the_flight_controllers_time_base() -> None:
     t_fc = tb.array_to_fc_us(k)
     assert t_fc is not None
     np.testing.assert_allclose(t_fc, k * 200.0 + 80.0, atol=200.0)
+    # The inverse: FC time back to the array's sample index (to put the gyro on its grid).
+    back = tb.fc_to_array_index(t_fc)
+    assert back is not None
+    np.testing.assert_allclose(back, k, atol=1e-6)
+    assert status_text("array", rel, "arrival").startswith("clock array +20")
+    assert len(status_text("array", rel, "arrival").encode()) <= 50
     assert tb.fc.summary()["clock_source"] == "timesync"
     assert tb.array.summary()["resets"] == 0 and tb.array.summary()["missing"] == 0  # reordering only
 

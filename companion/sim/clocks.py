@@ -130,7 +130,15 @@ class DeviceClock:
         return self == IDEAL_CLOCK
 
 
-IDEAL_CLOCK = DeviceClock()  # the default: stamps exactly on the simulation's µs grid
+IDEAL_CLOCK = DeviceClock()
+
+
+def relative(array: DeviceClock, fc: DeviceClock) -> tuple[float, float]:
+    """(offset µs, drift ppm) of the array's clock against the flight controller's, before any
+    reboot: array − FC when the FC clock reads 0, and how fast the array's runs against it."""
+    # t = (fc − off_fc)/rate_fc  →  array = off_a + rate_a·t
+    offset_s = array.offset_s - array.rate * fc.offset_s / fc.rate
+    return offset_s * 1e6, (array.rate / fc.rate - 1.0) * 1e6  # the default: stamps exactly on the simulation's µs grid
 
 
 CLOCK_KEYS = ("offset_s", "drift_ppm", "jitter_us", "jitter", "rounding", "reboot_s", "reboot_outage_s", "delay_ms")

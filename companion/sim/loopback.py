@@ -60,7 +60,7 @@ from companion.estimator import quaternion as quat
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link, open_link
 from companion.replay import SimulatedRun, scenario_config, simulate_scenario
-from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock
+from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock, relative
 from companion.sim.scenario import load_scenario
 from companion.sim.scores import attitude_errors
 
@@ -540,7 +540,10 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
         "gyro_rate_hz": plan.fs_hz / plan.decimation, "accel_rate_hz": plan.fs_hz, "accel_batch": plan.batch,
         "companion_method": None if method is None else ("ekf", "paper", "off")[int(method)],
         "generate_s": round(generate_s, 3),
-        "clocks": {"flight_controller": asdict(fc_clock), "array": asdict(array_clock), "timesync": answer_timesync},
+        "clocks": {"flight_controller": asdict(fc_clock), "array": asdict(array_clock), "timesync": answer_timesync,
+                   # What the companion's clock estimate should find (array against FC).
+                   "array_offset_us_at_fc0": round(relative(array_clock, fc_clock)[0], 3),
+                   "array_drift_ppm": round(relative(array_clock, fc_clock)[1], 6)},
     }
     result.update(score(plan, player))
     if score_path is not None:

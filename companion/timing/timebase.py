@@ -133,6 +133,17 @@ class TimeBase:
         local = fa.to_local_array(self.array.sample_stamp_us(array_index))
         return np.asarray(ff.source_c_us + (local - ff.local_c_us) / ff.rate - self.array_delay_us, dtype=float)
 
+    def fc_to_array_index(self, t_fc_us: float | Array) -> Array | None:
+        """Array sample index (float, current epoch) at FC time(s) `t_fc_us`: the inverse of
+        array_to_fc_us, to put the gyro on the array's sample grid."""
+        fa, ff = self.array.fit(), self.fc.fit()
+        if fa is None or ff is None:
+            return None
+        local = ff.to_local_array(np.asarray(t_fc_us, dtype=float) + self.array_delay_us)
+        stamp = fa.source_c_us + (local - fa.local_c_us) / fa.rate
+        c = self.array.counter
+        return np.asarray((stamp - c.stamp_us(0.0)) / c.interval_us, dtype=float)
+
     def relation(self) -> Relation | None:
         """The composed array → FC line with its uncertainty (what STATUSTEXT/stats report)."""
         fa, ff = self.array.fit(), self.fc.fit()
@@ -141,3 +152,11 @@ class TimeBase:
         fc_c = ff.to_source_us(fa.local_c_us) - self.array_delay_us
         std = float(np.sqrt(fa.std_us(fa.source_c_us) ** 2 + ff.std_us(ff.to_source_us(fa.local_c_us)) ** 2))
         return Relation(fa.source_c_us, fc_c, fa.rate / ff.rate, std)
+
+
+def status_text(name: str, rel: Relation | None, source: str | None = None) -> str:
+    """A STATUSTEXT-sized line (≤ 50 bytes) on a source's clock against the flight controller's."""
+    if rel is None:
+        return f"clock {name}: not mapped yet"
+    via = f" {source}" if source else ""
+    return f"clock {name} {rel.offset_us * 1e-3:+.3f}ms {rel.drift_ppm:+.1f}ppm{via}"[:50]
