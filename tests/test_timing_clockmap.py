@@ -186,6 +186,8 @@ def test_array_in_the_flight_controllers_time_base() -> None:
     back = tb.fc_to_array_index(t_fc)
     assert back is not None
     np.testing.assert_allclose(back, k, atol=1e-6)
+    std = tb.array_to_fc_std_us(300_000.0)
+    assert std is not None and 0 < std < 20.0
     assert status_text("array", rel, "arrival").startswith("clock array +20")
     assert len(status_text("array", rel, "arrival").encode()) <= 50
     assert tb.fc.summary()["clock_source"] == "timesync"

@@ -11,6 +11,15 @@ oscillator's rate) or the source only fell silent for long (the map stays).
 current epoch → array stamp (fitted) → local µs → flight-controller µs, minus the configured
 residual delay of the array.  Outputs stamped with these times are in the flight controller's
 time base.
+
+Per received message (local = the service's monotonic clock, µs, at reception):
+
+    v = fc.on_batch(imu.t_us, 1, local)                  # HIGHRES_IMU: v.index = FC sample index
+    v = array.on_batch(batch.t_us, batch.count, local)   # ACCEL_ARRAY: v.index = first sample's
+    fc.on_round_trip(rt)                                 # a TIMESYNC answer from the FC
+    t_fc = timebase.array_to_fc_us(v.index + np.arange(batch.count))   # FC µs of each sample
+
+(v.kind tells NEXT / GAP (v.missing) / LATE / DUPLICATE / RESET (v.epoch: a new grid).)
 """
 
 from __future__ import annotations
@@ -60,12 +69,12 @@ class SourceClock:
     def fit(self) -> ClockFit | None:
         return self.clock.fit()
 
-    def sample_stamp_us(self, index: int | Array) -> Array:
+    def sample_stamp_us(self, index: float | Array) -> Array:
         """Fitted (de-jittered) stamp of sample index/indices of the current epoch, source µs."""
         idx = np.asarray(index, dtype=float)
         return np.asarray(self.counter.stamp_us(0.0) + idx * self.counter.interval_us, dtype=float)
 
-    def sample_local_us(self, index: int | Array) -> Array | None:
+    def sample_local_us(self, index: float | Array) -> Array | None:
         """Local monotonic µs of sample index/indices of the current epoch (None: no map yet)."""
         f = self.fit()
         return None if f is None else f.to_local_array(self.sample_stamp_us(index))
@@ -125,13 +134,22 @@ class TimeBase:
     def ready(self) -> bool:
         return self.fc.fit() is not None and self.array.fit() is not None
 
-    def array_to_fc_us(self, array_index: int | Array) -> Array | None:
+    def array_to_fc_us(self, array_index: float | Array) -> Array | None:
         """FC-time µs of array sample index/indices of the current epoch (None: not mapped yet)."""
         fa, ff = self.array.fit(), self.fc.fit()
         if fa is None or ff is None:
             return None
         local = fa.to_local_array(self.array.sample_stamp_us(array_index))
         return np.asarray(ff.source_c_us + (local - ff.local_c_us) / ff.rate - self.array_delay_us, dtype=float)
+
+    def array_to_fc_std_us(self, array_index: float) -> float | None:
+        """1σ (µs) of array_to_fc_us at one index: both maps' statistics (not the one-way delay)."""
+        fa, ff = self.array.fit(), self.fc.fit()
+        if fa is None or ff is None:
+            return None
+        stamp = float(self.array.sample_stamp_us(array_index))
+        t_fc = ff.to_source_us(fa.to_local_us(stamp))
+        return float(np.sqrt(fa.std_us(stamp) ** 2 + ff.std_us(t_fc) ** 2))
 
     def fc_to_array_index(self, t_fc_us: float | Array) -> Array | None:
         """Array sample index (float, current epoch) at FC time(s) `t_fc_us`: the inverse of
