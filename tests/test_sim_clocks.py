@@ -213,3 +213,47 @@ def test_relative_clock_truth() -> None:
     assert off == pytest.approx((2.0 - 0.5 * (1 + 150e-6) / (1 - 50e-6)) * 1e6, abs=1e-3)
     assert ppm == pytest.approx(((1 + 150e-6) / (1 - 50e-6) - 1) * 1e6, abs=1e-6)
     assert relative(IDEAL_CLOCK, IDEAL_CLOCK) == (0.0, 0.0)
+
+
+def test_timesync_round_trip_over_udp(run: SimulatedRun) -> None:
+    """A companion-side requester asks over a real UDP link; the simulated FC answers in its clock."""
+    import time
+
+    from companion.mavlink.link import open_link
+    from companion.timing.timesync import TimesyncRequester
+    from tests.test_link import free_port
+
+    port = free_port()
+    fc = DeviceClock(offset_s=7.0, drift_ppm=200.0)
+    plan = lb.make_plan(run, 1000.0, 10, fc_clock=fc, timesync=True)
+    with open_link(f"udpin:127.0.0.1:{port}", baud=57600, system_id=1, component_id=191) as companion, \
+            open_link(f"udpout:127.0.0.1:{port}", baud=57600, system_id=1, component_id=1, input=False) as sim:
+        player = lb.Player(plan, sim, progress=False)
+        player.playing = True
+        sim.send(mm.encode_heartbeat(sim.mav, mm.HEALTH_CODES["ok"]))  # udpin learns where the FC is
+        assert companion.wait_readable(2.0)
+        companion.recv_all(10)
+        req = TimesyncRequester(tag=191)
+        trips = []
+        for _ in range(5):
+            tc1, ts1 = req.request(time.monotonic_ns())
+            companion.send(mm.encode_timesync(companion.mav, tc1, ts1))
+            deadline = time.monotonic() + 2.0
+            while not player.sent["TIMESYNC"] > len(trips) and time.monotonic() < deadline:
+                if sim.wait_readable(0.05):
+                    player.receive()
+            while time.monotonic() < deadline:
+                if companion.wait_readable(0.05):
+                    answers = [m for m in companion.recv_all(10) if m.get_type() == "TIMESYNC"]
+                    if answers:
+                        ts = mm.decode_control(answers[0])
+                        assert isinstance(ts, mm.Timesync) and ts.component_id == 1
+                        rt = req.on_response(ts.tc1_ns, ts.ts1_ns, time.monotonic_ns())
+                        assert rt is not None
+                        trips.append(rt)
+                        break
+    assert len(trips) == 5
+    for rt in trips:
+        assert 0 < rt.rtt_ns < 1e9
+        now_s = (0.5 * (rt.local_send_ns + rt.local_receive_ns) * 1e-9) - player.t0  # truth time
+        assert rt.peer_ns * 1e-9 == pytest.approx(fc.clock_now_s(now_s), abs=0.05)
