@@ -69,12 +69,12 @@ class SourceClock:
     def fit(self) -> ClockFit | None:
         return self.clock.fit()
 
-    def sample_stamp_us(self, index: float | Array) -> Array:
+    def sample_stamp_us(self, index: float | NDArray[Any]) -> Array:
         """Fitted (de-jittered) stamp of sample index/indices of the current epoch, source µs."""
         idx = np.asarray(index, dtype=float)
         return np.asarray(self.counter.stamp_us(0.0) + idx * self.counter.interval_us, dtype=float)
 
-    def sample_local_us(self, index: float | Array) -> Array | None:
+    def sample_local_us(self, index: float | NDArray[Any]) -> Array | None:
         """Local monotonic µs of sample index/indices of the current epoch (None: no map yet)."""
         f = self.fit()
         return None if f is None else f.to_local_array(self.sample_stamp_us(index))
@@ -134,7 +134,7 @@ class TimeBase:
     def ready(self) -> bool:
         return self.fc.fit() is not None and self.array.fit() is not None
 
-    def array_to_fc_us(self, array_index: float | Array) -> Array | None:
+    def array_to_fc_us(self, array_index: float | NDArray[Any]) -> Array | None:
         """FC-time µs of array sample index/indices of the current epoch (None: not mapped yet)."""
         fa, ff = self.array.fit(), self.fc.fit()
         if fa is None or ff is None:
@@ -151,7 +151,7 @@ class TimeBase:
         t_fc = ff.to_source_us(fa.to_local_us(stamp))
         return float(np.sqrt(fa.std_us(stamp) ** 2 + ff.std_us(t_fc) ** 2))
 
-    def fc_to_array_index(self, t_fc_us: float | Array) -> Array | None:
+    def fc_to_array_index(self, t_fc_us: float | NDArray[Any]) -> Array | None:
         """Array sample index (float, current epoch) at FC time(s) `t_fc_us`: the inverse of
         array_to_fc_us, to put the gyro on the array's sample grid."""
         fa, ff = self.array.fit(), self.fc.fit()
