@@ -131,6 +131,11 @@ class AccelSource:
     system_id: int = 1
     component_id: int | None = None  # None = any component
     channels: tuple[ChannelSource, ...] = ()  # only for standard IMU messages
+    # Residual delay of the array's samples against the gyro's, s (positive: the array's stamps
+    # are late): subtracted when the array is put into the flight controller's time base.
+    delay_s: float = 0.0
+    # Estimate that delay from the data and compensate it once it is known (docs/design.md §7.5).
+    estimate_delay: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -399,7 +404,8 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
     comp = asec.pop("component_id", None)
     comp_id = None if comp is None else _integer(comp, f"{key}.accel.component_id", 0, 255)
     raw_channels = asec.pop("channels", None)
-    base = _scalar_section(AccelSource, asec, f"{key}.accel")
+    delay_s = _number(asec.pop("delay_s", 0.0), f"{key}.accel.delay_s")  # either sign
+    base = replace(_scalar_section(AccelSource, asec, f"{key}.accel"), delay_s=delay_s)
     channels: list[ChannelSource] = []
     if raw_channels is not None:
         if not isinstance(raw_channels, list):
@@ -415,6 +421,8 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
     if amsg != "ACCEL_ARRAY" and not channels:
         raise ConfigError(f"{key}.accel.channels: required when accel.message is {amsg}")
     accel = replace(base, message=amsg, component_id=comp_id, channels=tuple(channels))
+    if not abs(accel.delay_s) <= 0.05:
+        raise ConfigError(f"{key}.accel.delay_s: must be within ±0.05 s, got {accel.delay_s:g}")
     return InputsConfig(gyro, accel)
 
 

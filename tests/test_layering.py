@@ -30,11 +30,12 @@ def _imports(package: str) -> dict[str, set[str]]:
 ALLOWED = {
     "estimator": ("companion.estimator", "companion.errors"),
     "ingest": ("companion.ingest", "companion.estimator", "companion.config", "companion.errors",
-               "companion.mavlink.messages"),
+               "companion.mavlink.messages", "companion.timing"),
+    "timing": ("companion.timing",),
     "replay": ("companion.replay", "companion.ingest", "companion.estimator", "companion.config",
                "companion.errors", "companion.mavlink", "companion.progress", "companion.sim"),
     "service": ("companion.service", "companion.ingest", "companion.estimator", "companion.config",
-                "companion.errors", "companion.mavlink"),
+                "companion.errors", "companion.mavlink", "companion.timing"),
 }
 
 

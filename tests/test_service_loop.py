@@ -113,7 +113,9 @@ def test_states_and_what_each_publishes(default_cfg: Config, plan: Plan) -> None
     assert len(imu) == len(attq) == len(att) > 50
     assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in h.sent)
     assert {m.id for m in imu} == {default_cfg.outputs.highres_imu_id}
-    assert all(m.time_usec % 200 == 0 for m in imu)  # on the 200 µs grid
+    # In the flight controller's time base (the array's samples mapped through the two clocks;
+    # with these ideal clocks that is within a few µs of the 200 µs grid).
+    assert all(abs((m.time_usec + 100) % 200 - 100) <= 50 for m in imu)
     assert [m.time_usec // 1000 for m in imu] == [m.time_boot_ms for m in attq]
     newest = h.svc.engine.newest_t_us
     assert newest is not None and 0 <= newest - imu[-1].time_usec <= 20_000

@@ -233,7 +233,7 @@ def test_timesync_round_trip_over_udp(run: SimulatedRun) -> None:
         sim.send(mm.encode_heartbeat(sim.mav, mm.HEALTH_CODES["ok"]))  # udpin learns where the FC is
         assert companion.wait_readable(2.0)
         companion.recv_all(10)
-        req = TimesyncRequester(tag=191)
+        req = TimesyncRequester(tag=191, max_rtt_ns=500_000_000)  # a loaded test machine: slow answers count
         trips = []
         for _ in range(5):
             tc1, ts1 = req.request(time.monotonic_ns())

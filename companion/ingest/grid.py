@@ -105,6 +105,9 @@ class GridResampler:
         self.channels = channels
         self.interval_us = int(interval_us)
         self.max_gap_us = int(max_gap_us)
+        # Count missing gyro samples from the steps between their times (off when another part
+        # counts them on the source's own stamps).
+        self.count_gyro_gaps = True
         self.counters = GridCounters()
         self.reset()
 
@@ -173,7 +176,7 @@ class GridResampler:
 
     def _count_gyro_gaps(self, steps: IntArray, span_us: int) -> None:
         """Count missing gyro samples; learn the gyro period from gap-free chunks."""
-        if steps.size == 0:
+        if steps.size == 0 or not self.count_gyro_gaps:
             return
         period = self._g_period_us
         if period is None:

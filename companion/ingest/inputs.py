@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
+from companion.ingest.clocks import ClockModel
 from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
 
 Array = NDArray[np.float64]
@@ -98,8 +99,11 @@ class ChannelCombiner:
 class InputRouter:
     """Decoded messages in, per-tick arrays of the configured streams out."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, clock: ClockModel | None = None) -> None:
         self.cfg = cfg
+        # The two clocks (ACCEL_ARRAY from a board of its own): batches are placed on the
+        # board's sample count, not its raw stamps.  None: the streams share the FC's clock.
+        self.clock = clock
         gyro = cfg.inputs.gyro
         self._gyro_key = (gyro.message, gyro.system_id, gyro.component_id, gyro.imu_id)
         self._fc = (gyro.system_id, gyro.component_id)
@@ -129,10 +133,14 @@ class InputRouter:
         self._b_vals: list[float] = []  # sample-major values of every batch, in arrival order
         self._att: list[AttitudeSample] = []
 
-    def route(self, item: Decoded | AccelArrayFlat, now_s: float) -> None:
-        """File one decoded message under its stream (or ignore it)."""
+    def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
+        """File one decoded message under its stream (or ignore it); `arrival_us` feeds the clock
+        maps (default: `now_s`)."""
+        local_us = float(round(now_s * 1e6) if arrival_us is None else arrival_us)
         if isinstance(item, ImuSample):
             if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
+                if self.clock is not None:
+                    self.clock.on_gyro(item.t_us, local_us)
                 self._g_t.append(item.t_us)
                 self._g_w.append(item.omega_b_rad_s)
                 self._g_f.append(item.accel_b_m_s2)
@@ -157,8 +165,14 @@ class InputRouter:
                 self._reject(f"ACCEL_ARRAY interval {item.sample_interval_us} us, "
                              f"config {self.interval_us:g} us")
                 return
-            self._b_t0.append(item.t_us)
-            self._b_dt.append(item.sample_interval_us)
+            t0, dt = item.t_us, item.sample_interval_us
+            if self.clock is not None:
+                grid_t0 = self.clock.on_array_batch(item.t_us, item.count, local_us)
+                if grid_t0 is None:
+                    return  # a duplicate, or before the clocks are mapped (counted there)
+                t0, dt = grid_t0, self.clock.array_interval_us
+            self._b_t0.append(t0)
+            self._b_dt.append(dt)
             self._b_n.append(item.count)
             if isinstance(item, AccelArrayFlat):
                 self._b_vals.extend(item.values_m_s2)

@@ -8,6 +8,8 @@ the tlog replay every few records, so both filter the very same samples the same
 from __future__ import annotations
 
 from companion.config import Config
+from companion.ingest.build import layout_model
+from companion.ingest.clocks import ClockModel, DelayCompensation
 from companion.ingest.engine import Engine
 from companion.ingest.grid import GridBlock, GridResampler, resampler_for
 from companion.ingest.inputs import InputRouter
@@ -17,19 +19,50 @@ from companion.mavlink.messages import AccelArrayFlat, Decoded
 
 class IngestPipeline:
     def __init__(self, cfg: Config, *, resume: SavedState | None = None, record: bool = False) -> None:
-        self.router = InputRouter(cfg)
+        interval_us = round(1e6 / cfg.filter.sample_rate_hz)
+        self.clock: ClockModel | None = None
+        if cfg.inputs.accel.message == "ACCEL_ARRAY":
+            self.clock = ClockModel(interval_us, cfg.inputs.accel.delay_s)
+        self.router = InputRouter(cfg, self.clock)
         self.grid: GridResampler = resampler_for(cfg)
+        if self.clock is not None:
+            # Gyro gaps are the FC counter's (its stamps); the gyro's grid times move a little with
+            # every refit of the clock maps, which is not a lost sample.
+            self.grid.count_gyro_gaps = False
         self.engine = Engine(cfg, resume=resume, record=record)
+        self.delay = DelayCompensation(layout_model(cfg), 1.0 / cfg.filter.sample_rate_hz) if (
+            self.clock is not None and cfg.inputs.accel.estimate_delay) else None
+        self.notices: list[str] = []  # worth a STATUSTEXT (the service drains it)
+        self.unmapped_gyro = 0  # gyro samples before the clocks were mapped (start-up)
 
-    def route(self, item: Decoded | AccelArrayFlat, arrival_s: float) -> None:
-        """One decoded input message, received at `arrival_s` (the local monotonic clock, s)."""
-        self.router.route(item, arrival_s)
+    def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
+        """One decoded input message: `now_s` the service's clock (staleness), `arrival_us` when
+        the link received it (its clock maps; default `now_s`)."""
+        self.router.route(item, now_s, round(now_s * 1e6) if arrival_us is None else arrival_us)
 
     def advance(self) -> list[GridBlock]:
-        """Put everything routed so far on the grid and feed it to the engine; returns the blocks."""
+        """Put everything routed so far on the grid and feed it to the engine; returns the blocks
+        (their times in the flight controller's time base)."""
         inp = self.router.collect()
-        self.grid.add_gyro(inp.gyro_t_us, inp.gyro_rad_s)
+        gyro_t = inp.gyro_t_us
+        gyro_w = inp.gyro_rad_s
+        if self.clock is not None:
+            converted = self.clock.gyro_to_grid_us(gyro_t)
+            if converted is None:
+                self.unmapped_gyro += int(gyro_t.shape[0])
+                gyro_t, gyro_w = gyro_t[:0], gyro_w[:0]
+            else:
+                gyro_t = converted
+        self.grid.add_gyro(gyro_t, gyro_w)
         self.grid.add_accel(inp.accel_t_us, inp.accel_m_s2)
+        if self.clock is not None:
+            self.grid.counters.gyro_dropped = self.clock.gyro_missing
         blocks = self.grid.take()
+        if self.clock is not None:
+            blocks = [b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks]
+            if self.delay is not None:
+                applied = self.delay.update(blocks, self.clock)
+                if applied is not None:
+                    self.notices.append(f"array delay {applied * 1e3:+.2f} ms compensated")
         self.engine.feed(blocks, inp.gyro_t_us, inp.fc_accel_m_s2, inp.attitudes)
         return blocks

@@ -136,8 +136,20 @@ def signing_timestamp_now() -> int:
     return max(0, int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000))
 
 
+# The link's clock: monotonic, expressed as Unix µs from the wall clock when the process started
+# (a tlog's record stamps are Unix µs).  Arrivals, TIMESYNC round trips and tlog records all use
+# it, so a replay of the recording sees the very times the live clock maps saw, and a wall clock
+# stepped by NTP (a computer without RTC at boot) moves none of them.
+_LINK_EPOCH_US = time.time_ns() // 1000 - time.monotonic_ns() // 1000
+
+
+def link_time_us() -> int:
+    """Now on the link's clock (µs; the tlog's record stamp of a packet received now)."""
+    return (time.monotonic_ns() // 1000 + _LINK_EPOCH_US) & ~_TLOG_LINK_BITS
+
+
 def _now_tlog_us() -> int:
-    return (time.time_ns() // 1000) & ~_TLOG_LINK_BITS
+    return link_time_us()
 
 
 class Link:
@@ -190,8 +202,10 @@ class Link:
                     self.bad_packets += 1
                     continue
                 out.append(msg)
+                t_rx = link_time_us()
+                msg._link_rx_us = t_rx  # arrival on the link's clock (messages.arrival_us)
                 if tlog is not None:
-                    tlog.write(_now_tlog_us(), msg.get_msgbuf())
+                    tlog.write(t_rx, msg.get_msgbuf())
         except OSError as exc:
             raise LinkError(f"{self.url}: receive failed ({_one_line(exc)})") from None
         self.packets_received += len(out)

@@ -625,6 +625,12 @@ def encode_param_set(mav: Any, target_system: int, target_component: int, name: 
                                 dialect.MAV_PARAM_TYPE_REAL32)
 
 
+def arrival_us(msg: Any, default_us: int) -> int:
+    """When the link received `msg` (µs on the link's clock), or `default_us` if not recorded."""
+    t = getattr(msg, "_link_rx_us", None)
+    return int(t) if isinstance(t, int) else int(default_us)
+
+
 def encode_timesync(mav: Any, tc1_ns: int, ts1_ns: int) -> Any:
     """TIMESYNC: tc1 = 0 for a request, else the answerer's clock; ts1 the requester's (ns)."""
     tc1, ts1 = int(tc1_ns), int(ts1_ns)

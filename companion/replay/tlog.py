@@ -25,6 +25,7 @@ from companion.progress import Progress
 from companion.replay.live_check import GridRecord, LiveOutputs, compare
 from companion.replay.output import write_estimate
 from companion.replay.summary import all_windows, estimate_summary, replay_config
+from companion.timing.timesync import TimesyncRequester
 
 # Messages routed between two pushes (about 50 ms of a 1 kHz gyro + 5 kHz array recording).
 _CHUNK_MESSAGES = 100
@@ -63,11 +64,14 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         if not engine.finite:
             engine.reset(keep_state=False)
 
+    fc = (cfg.inputs.gyro.system_id, cfg.inputs.gyro.component_id)
+    requests = TimesyncRequester(tag=cfg.link.component_id % 1000)
     for t_unix_us, msg in read_tlog(path):
         records += 1
         consumed += _TLOG_RECORD_HEADER + mm.wire_length(msg)
         try:
             item = mm.decode_stream(msg)
+            ctl = None if item is not None else mm.decode_control(msg)
         except mm.MessageError:
             malformed += 1
             continue
@@ -75,7 +79,16 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
             if (getattr(item, "system_id", None), getattr(item, "component_id", None)) == ours:
                 live.add(item)  # the service's own output, recorded beside its inputs
             else:
-                pipe.route(item, t_unix_us * 1e-6)
+                pipe.route(item, t_unix_us * 1e-6, t_unix_us)
+        elif isinstance(ctl, mm.Timesync) and pipe.clock is not None:
+            # The live service's TIMESYNC round trips with the FC, rebuilt from the recording.
+            sender = (ctl.system_id, ctl.component_id)
+            if sender == ours and ctl.is_request:
+                requests.register(ctl.ts1_ns)
+            elif sender == fc and not ctl.is_request:
+                rt = requests.on_response(ctl.tc1_ns, ctl.ts1_ns, t_unix_us * 1000)
+                if rt is not None:
+                    pipe.clock.on_round_trip(rt)
         if records % _CHUNK_MESSAGES == 0:
             push()
             if progress is not None:

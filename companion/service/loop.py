@@ -41,12 +41,13 @@ from companion.ingest.pipeline import IngestPipeline
 from companion.ingest.state_file import SavedState, save_state
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
-from companion.mavlink.link import Link
+from companion.mavlink.link import Link, link_time_us
 from companion.service.health import Health, HealthInputs, HealthMonitor, Transition
 from companion.service.param_protocol import Address, ParamProtocol, ParamRequest
 from companion.service.params import Effect, ParamTable
 from companion.service.publisher import Publisher, RateTimer
 from companion.service.status import LoopStats, StatusReporter, age_s, final_stats
+from companion.timing import timesync
 
 # Messages taken from the link per drain (a bound, so one drain cannot starve the tick).
 _MAX_MESSAGES = 20_000
@@ -92,6 +93,8 @@ class Service:
         self.stats = LoopStats()
         self._stop = False
         self._requests: list[ParamRequest] = []
+        # Asks the flight controller for its clock (TIMESYNC, 10 Hz); our tag is our component id.
+        self._timesync_requester = timesync.TimesyncRequester(tag=cfg.link.component_id % 1000)
         self._heartbeat = RateTimer(_HEARTBEAT_HZ, now)
         self._status = RateTimer(_STATUS_HZ, now + 0.5 / _STATUS_HZ)
         self._save = RateTimer(1.0 / cfg.service.state_save_interval_s, now + cfg.service.state_save_interval_s)
@@ -188,11 +191,12 @@ class Service:
         self.stats.drains += 1
         self.stats.messages_in += len(msgs)
         route = self.pipe.route
+        now_us = round(now * 1e6)
         for msg in msgs:
             try:
                 item = mm.decode_stream(msg)
                 if item is not None:
-                    route(item, now)
+                    route(item, now, mm.arrival_us(msg, now_us))
                     continue
                 ctl = mm.decode_control(msg)
             except mm.MessageError:
@@ -200,6 +204,23 @@ class Service:
                 continue
             if isinstance(ctl, mm.ParamRequestList | mm.ParamRequestRead | mm.ParamSet):
                 self._requests.append(ctl)
+            elif isinstance(ctl, mm.Timesync):
+                self._timesync(ctl, mm.arrival_us(msg, now_us) * 1000)
+
+    def _timesync(self, ts: mm.Timesync, arrival_ns: int) -> None:
+        """Answer TIMESYNC requests as a component does; take the FC's answers into its clock map.
+        Both use the link's clock (``link_time_us``), the clock of the arrivals and the tlog."""
+        if (ts.system_id, ts.component_id) == (self.cfg.link.system_id, self.cfg.link.component_id):
+            return  # our own request, echoed by a router
+        reply = timesync.answer(ts.tc1_ns, ts.ts1_ns, link_time_us() * 1000)
+        if reply is not None:
+            self.publisher.timesync(*reply)
+            return
+        rt = self._timesync_requester.on_response(ts.tc1_ns, ts.ts1_ns, arrival_ns)
+        g = self.cfg.inputs.gyro
+        if rt is not None and self.pipe.clock is not None and (ts.system_id, ts.component_id) == (
+                g.system_id, g.component_id):
+            self.pipe.clock.on_round_trip(rt)
 
     def _process(self, now: float) -> None:
         """Put everything received so far on the grid and advance the estimator over it."""
@@ -236,6 +257,13 @@ class Service:
         # Next time the estimator must be current: the next output, and at least once a window
         # (so the filter keeps pace when every output is off).
         self._next_process_s = min(self.publisher.next_due_s(), self._last_process_s + self.cfg.filter.window_s)
+        if self.pipe.clock is not None:
+            now_ns = link_time_us() * 1000
+            if self._timesync_requester.due(now_ns):
+                self.publisher.timesync(*self._timesync_requester.request(now_ns))
+        for text in self.pipe.notices:
+            self.publisher.statustext(dialect.MAV_SEVERITY_INFO, f"CMP: {text}")
+        self.pipe.notices.clear()
         if self._heartbeat.due(now):
             self.publisher.heartbeat(self.health)
         if self._status.due(now):

@@ -140,6 +140,9 @@ class Publisher:
             load_fraction=load_fraction, drop_rate_fraction=drop_rate_fraction,
             errors_comm=self.link.bad_packets, errors_count=errors_count))
 
+    def timesync(self, tc1_ns: int, ts1_ns: int) -> None:
+        self._send("TIMESYNC", mm.encode_timesync(self.link.mav, tc1_ns, ts1_ns))
+
     def statustext(self, severity: int, text: str) -> None:
         self._send("STATUSTEXT", mm.encode_statustext(self.link.mav, severity, text))
 

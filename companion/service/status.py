@@ -102,4 +102,7 @@ def final_stats(*, wall_s: float, cpu_s: float, stats: LoopStats, link: Link, pi
         "health_changes": monitor.transitions,
         "gyro_bias_rad_s": [float(v) for v in est.gyro_bias_rad_s],
         "outputs": dict(sorted(publisher.sent.items())),
+        "clocks": None if pipe.clock is None else pipe.clock.summary(),
+        "delay": None if pipe.delay is None else pipe.delay.summary(),
+        "unmapped_gyro": pipe.unmapped_gyro,
     }

@@ -144,8 +144,11 @@ class _WindowedLine:
             return self._fit
         self._dirty = False
         pts = list(self._points)
-        if self._best is not None:
-            pts.append(self._best)  # the open window's best so far (fast start)
+        if self._best is not None and len(pts) < self.min_rate_windows:
+            # The open window's best so far, for a fast start only: once there are closed windows
+            # enough, a window whose minimum is not yet found would pull the map at every window
+            # boundary (a step of the arrival's delay in the FC time of the outputs).
+            pts.append(self._best)
         if not pts or self.origin_source is None:
             self._fit = None
             return None

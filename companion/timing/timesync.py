@@ -91,12 +91,20 @@ class TimesyncRequester:
         ts1 = now - now % _TAG_MODULUS + self.tag
         if ts1 == 0:
             ts1 = _TAG_MODULUS + self.tag  # ts1 = 0 is never a valid stamp
-        self._open[ts1] = now
-        while len(self._open) > self._limit:
-            self._open.popitem(last=False)
+        self.register(ts1)
         self._last_sent_ns = now
         self.stats.sent += 1
         return (0, ts1)
+
+    def register(self, ts1_ns: int) -> None:
+        """Open a request sent with `ts1_ns` (its send time: ts1 without the tag, to the µs).
+
+        ``request`` calls it; a replay of a recording calls it for each recorded request, so
+        the answers close the same round trips as they did live."""
+        ts1 = int(ts1_ns)
+        self._open[ts1] = ts1 - ts1 % _TAG_MODULUS
+        while len(self._open) > self._limit:
+            self._open.popitem(last=False)
 
     def on_response(self, tc1_ns: int, ts1_ns: int, local_now_ns: int) -> RoundTrip | None:
         """The round trip a received TIMESYNC response closes, or None (not ours, too slow)."""

@@ -1,0 +1,225 @@
+"""The two clocks on the live path: each source's samples counted on its own grid, the array's
+samples put into the flight controller's time base (docs/design.md §7.5).
+
+The grid resampler works in *grid time*: the array's samples counted by ``SampleCounter``
+(k = 0, 1, 2 … of the board's current epoch) at exactly the nominal interval,
+``g = base + k · interval`` (integer µs), so stamp jitter, µs rounding and crystal drift never
+look like gaps.  ``base`` starts at the flight controller's time of the first sample and, after
+a board reboot, continues the grid by the number of samples the flight controller's clock says
+were missed, so a reboot is a gap (bridged on the gyro, the estimate kept), not a restart.
+
+The gyro, stamped in the flight controller's clock, enters grid time through the composed clock
+maps (``TimeBase.fc_to_array_index``); the grid's samples leave it in flight-controller time
+(``TimeBase.array_to_fc_us``), which is what every output is stamped with.  The maps are fitted
+once per advance (not per message).
+
+Without a board of its own (stock hardware: the accelerometer channels are flight-controller
+IMU messages) both streams share one clock and grid time is flight-controller time.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from companion.estimator.delay import DelayEstimate, DelayTracker
+from companion.estimator.geometry import ArrayModel
+from companion.ingest.grid import GridBlock
+from companion.timing.counter import Kind, Verdict
+from companion.timing.timebase import SourceClock, TimeBase, status_text
+from companion.timing.timesync import RoundTrip
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+# Gyro stamps observed before the flight controller's sample grid is set from their median step.
+_LEARN_GYRO_SAMPLES = 16
+
+
+@dataclass(slots=True)
+class ClockCounters:
+    array_batches_late: int = 0  # batches behind the grid (may still fill a gap)
+    array_batches_duplicate: int = 0  # dropped
+    array_missing: int = 0  # samples the counter found missing (gaps), net of late fills
+    array_reboots: int = 0
+    fc_reboots: int = 0
+    unmapped_samples: int = 0  # arrived before both clocks had a map (start-up)
+
+
+class ClockModel:
+    """Per-source counters and clock maps, and the conversions between grid and FC time."""
+
+    def __init__(self, array_interval_us: int, array_delay_s: float) -> None:
+        self.array_interval_us = int(array_interval_us)
+        # The flight controller's clock; its sample grid is the gyro's own rate, learnt from the
+        # first stamps (autopilots stream HIGHRES_IMU at whatever rate they were asked).
+        self.fc = SourceClock(1000.0)
+        self._fc_learning: list[tuple[int, float]] | None = []
+        self.array = SourceClock(float(array_interval_us))
+        self.timebase = TimeBase(self.fc, self.array, array_delay_us=array_delay_s * 1e6)
+        self.counters = ClockCounters()
+        self._epoch: int | None = None
+        self._base_us: int | None = None  # grid time of sample 0 of the current epoch
+        # The newest grid sample converted to FC time, and that time: the pair a reboot's new
+        # epoch is placed against.
+        self._conv_grid_us: int | None = None
+        self._conv_fc_us: float | None = None
+
+    # -----------------------------------------------------------------------------------------
+    # Per message
+
+    def on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None:
+        if self._fc_learning is not None:
+            self._fc_learning.append((t_fc_us, local_us))
+            if len(self._fc_learning) < _LEARN_GYRO_SAMPLES:
+                return None
+            steps = np.diff([t for t, _ in self._fc_learning])
+            interval = float(np.median(steps)) if steps.size else 1000.0
+            self.fc = SourceClock(max(interval, 1.0))
+            self.timebase.fc = self.fc
+            learnt, self._fc_learning = self._fc_learning, None
+            v: Verdict | None = None
+            for t, local in learnt:
+                v = self.fc.on_batch(t, 1, local)
+            return v
+        v = self.fc.on_batch(t_fc_us, 1, local_us)
+        if v.kind is Kind.RESET and self.fc.reboots:
+            self.counters.fc_reboots = self.fc.reboots
+        return v
+
+    @property
+    def gyro_missing(self) -> int:
+        """Gyro samples the flight controller's counter found missing."""
+        return 0 if self._fc_learning is not None else int(self.fc.counter.stats.missing)
+
+    def on_round_trip(self, rt: RoundTrip) -> None:
+        self.fc.on_round_trip(rt)
+
+    def on_array_batch(self, stamp_us: int, count: int, local_us: float) -> int | None:
+        """Grid time of the batch's first sample, or None when the batch is to be dropped."""
+        v = self.array.on_batch(stamp_us, count, local_us)
+        c = self.counters
+        c.array_missing = self.array.counter.stats.missing
+        c.array_reboots = self.array.reboots
+        if v.kind is Kind.DUPLICATE:
+            c.array_batches_duplicate += 1
+            return None
+        if v.kind is Kind.LATE:
+            c.array_batches_late += 1
+        if v.epoch != self._epoch:
+            base = self._new_epoch_base()
+            if base is None:
+                c.unmapped_samples += count
+                return None
+            self._epoch, self._base_us = v.epoch, base
+        assert self._base_us is not None
+        return self._base_us + v.index * self.array_interval_us
+
+    def _new_epoch_base(self) -> int | None:
+        """Grid time of sample 0 of the board's new epoch: its FC time, snapped to the old grid."""
+        t0 = self.timebase.array_to_fc_us(0.0)
+        if t0 is None:
+            return None
+        t0_fc = float(t0)
+        if self._conv_grid_us is None or self._conv_fc_us is None:
+            return round(t0_fc)
+        missed = round((t0_fc - self._conv_fc_us) / self.array_interval_us)
+        return self._conv_grid_us + max(1, missed) * self.array_interval_us
+
+    # -----------------------------------------------------------------------------------------
+    # Per advance (vectorised, one fit of each map)
+
+    def gyro_to_grid_us(self, t_fc_us: IntArray) -> IntArray | None:
+        if t_fc_us.size == 0:
+            return t_fc_us
+        if self._base_us is None:
+            return None
+        k = self.timebase.fc_to_array_index(t_fc_us.astype(np.float64))
+        if k is None:
+            return None
+        return np.asarray(np.round(self._base_us + k * self.array_interval_us), dtype=np.int64)
+
+    def grid_to_fc_us(self, t_grid_us: IntArray) -> IntArray:
+        """FC time of grid samples (the current epoch's map; the identity before any map)."""
+        if self._base_us is None or t_grid_us.size == 0:
+            return t_grid_us
+        t = self.timebase.array_to_fc_us((t_grid_us - self._base_us) / self.array_interval_us)
+        if t is None:
+            return t_grid_us
+        out = np.asarray(np.round(t), dtype=np.int64)
+        self._conv_grid_us, self._conv_fc_us = int(t_grid_us[-1]), float(t[-1])
+        return out
+
+    # -----------------------------------------------------------------------------------------
+
+    def summary(self) -> dict[str, Any]:
+        rel = self.timebase.relation()
+        out: dict[str, Any] = {
+            "array_offset_ms": None if rel is None else round(rel.offset_us * 1e-3, 4),
+            "array_drift_ppm": None if rel is None else round(rel.drift_ppm, 3),
+            "array_map_std_us": None if rel is None else round(rel.std_us, 2),
+            "fc": self.fc.summary(), "array": self.array.summary(),
+        }
+        out.update({k: getattr(self.counters, k) for k in self.counters.__dataclass_fields__})
+        return out
+
+    def status_line(self) -> str:
+        f = self.fc.fit()
+        return status_text("array", self.timebase.relation(), None if f is None else f.source.value)
+
+
+# The residual delay is compensated once it is known this well (s), if it is at least this large.
+_DELAY_APPLY_STD_S = 1.5e-4
+_DELAY_APPLY_MIN_S = 2.5e-4
+# How much data an estimate uses before it may be applied, and how often it is evaluated (s).
+_DELAY_MIN_SPAN_S = 8.0
+_DELAY_EVERY_S = 2.0
+
+
+class DelayCompensation:
+    """Estimates the array's residual delay against the gyro on the grid samples and, once it is
+    known, moves the time base by it (docs/design.md §7.5): a constant transport or filter delay
+    inside either device becomes a rate error ≈ ω̇·δt otherwise."""
+
+    def __init__(self, model: ArrayModel, dt_s: float) -> None:
+        self.tracker = DelayTracker(model, dt_s, memory_s=30.0)
+        self.dt_s = dt_s
+        self.last: DelayEstimate | None = None
+        self.applied_s = 0.0  # total moved into the time base
+        self._since_eval = 0
+        self._span = 0
+
+    def update(self, blocks: list[GridBlock], clock: ClockModel) -> float | None:
+        """Push the new grid samples; returns the delay just compensated (s), if any."""
+        for b in blocks:
+            if b.restart:
+                self.tracker.reset()
+                self._span = 0
+            self.tracker.push(b.gyro_rad_s, b.accel_m_s2)
+            self._since_eval += b.t_us.shape[0]
+            self._span += b.t_us.shape[0]
+        if self._since_eval * self.dt_s < _DELAY_EVERY_S:
+            return None
+        self._since_eval = 0
+        est = self.tracker.estimate()
+        if est is None:
+            return None
+        self.last = est
+        if (self._span * self.dt_s >= _DELAY_MIN_SPAN_S and not est.at_limit and est.std_s < _DELAY_APPLY_STD_S
+                and abs(est.delay_s) >= _DELAY_APPLY_MIN_S):
+            clock.timebase.array_delay_us += est.delay_s * 1e6
+            self.applied_s += est.delay_s
+            self.tracker.reset()
+            self._span = 0
+            return est.delay_s
+        return None
+
+    def summary(self) -> dict[str, Any]:
+        e = self.last
+        return {"delay_estimate_ms": None if e is None else round(e.delay_s * 1e3, 4),
+                "delay_estimate_std_ms": None if e is None else round(e.std_s * 1e3, 4),
+                "delay_compensated_ms": round(self.applied_s * 1e3, 4)}
