@@ -9,37 +9,20 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from companion import __version__
 from companion.errors import CompanionError
+from companion.progress import progress_printer
 
 EXIT_USER_ERROR = 2
-
-
-def _progress_printer(label: str, enabled: bool) -> Callable[[float], None] | None:
-    """A progress line on stderr (only on a terminal, so pipes and JSON stay clean)."""
-    if not enabled:
-        return None
-    last = [-1]
-
-    def show(fraction: float) -> None:
-        pct = int(100 * min(max(fraction, 0.0), 1.0))
-        if pct != last[0]:
-            last[0] = pct
-            sys.stderr.write(f"\r{label}: {pct:3d} %")
-            if pct == 100:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-
-    return show
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
     from companion import replay_cli
 
-    result = replay_cli.main(args, _progress_printer("replay", sys.stderr.isatty() and not args.quiet))
+    result = replay_cli.main(args, progress_printer("replay", not args.quiet))
     _emit(result, args.json)
     return 0
 
@@ -77,6 +60,21 @@ def cmd_check(args: argparse.Namespace) -> int:
     _emit({"config": args.config, "method": cfg.filter.method, "channels": rep.channels,
            "force_free_rows": rep.rows, "observable_rates": rep.rate_rank,
            "omega_dot_leak_m": rep.omega_dot_leak_m, "ok": True}, args.json)
+    return 0
+
+
+def cmd_allan(args: argparse.Namespace) -> int:
+    from companion.analysis import allan_cli
+
+    out, as_json = allan_cli.run(args)
+    print(json.dumps(out) if as_json else out)
+    return 0
+
+
+def cmd_layout(args: argparse.Namespace) -> int:
+    from companion.analysis import layout_cli
+
+    _emit(layout_cli.run(args), args.json)
     return 0
 
 
@@ -159,6 +157,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", required=True)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_check)
+
+    from companion.analysis import commands
+
+    commands.add_allan(sub, cmd_allan)
+    commands.add_layout(sub, cmd_layout)
     return p
 
 

@@ -44,11 +44,12 @@ class Measurements:
 
 
 def gauss_markov(n_samples: int, n_channels: int, sigma: float, tau_s: float, sample_rate_hz: float,
-                 rng: np.random.Generator) -> FloatArray:
+                 rng: np.random.Generator, previous: FloatArray | None = None) -> FloatArray:
     """(n, c) independent first-order Gauss–Markov processes, exactly discretised.
 
     x[k+1] = e^{−T/τ} x[k] + σ √(1 − e^{−2T/τ}) w[k] with x[0] ~ N(0, σ²), i.e. stationary
-    from the first sample (stationary std σ, autocorrelation e^{−|Δt|/τ}).
+    from the first sample (stationary std σ, autocorrelation e^{−|Δt|/τ}).  With `previous` (c,),
+    the sample before x[0], the process continues it instead (long recordings made in chunks).
     """
     if sigma < 0 or not math.isfinite(sigma):
         raise ValueError(f"sigma: must be finite and >= 0, got {sigma!r}")
@@ -60,7 +61,11 @@ def gauss_markov(n_samples: int, n_channels: int, sigma: float, tau_s: float, sa
     pole = math.exp(-ratio)
     drive = sigma * math.sqrt(-math.expm1(-2.0 * ratio))  # expm1: accurate when T ≪ τ
     u = rng.standard_normal((n_samples, n_channels))
-    u[0] *= sigma  # the first sample is the stationary initial state
+    if previous is None:
+        u[0] *= sigma  # the first sample is the stationary initial state
+    else:
+        u[0] *= drive
+        u[0] += pole * np.asarray(previous, dtype=np.float64)
     u[1:] *= drive
     # x[k] = pole·x[k−1] + u[k], filtered in place chunk by chunk (the state carries over), so
     # the output needs no second full-size array.
