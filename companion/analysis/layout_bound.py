@@ -123,7 +123,8 @@ def predict(params: ekf.EkfParams, noise: NoiseFigures, omega_b_rad_s: Array, q0
     att_sig = np.empty((nw, 3))
     bias_sig = np.empty((nw, 3))
     info = np.zeros(3)
-    q = quat.normalise(np.asarray(q0_nb, dtype=float))
+    q0 = quat.normalise(np.asarray(q0_nb, dtype=float))
+    q: quat.Quat = (float(q0[0]), float(q0[1]), float(q0[2]), float(q0[3]))
     dt = params.dt_s
     for c0 in range(0, nw, _CHUNK_WINDOWS):
         c1 = min(nw, c0 + _CHUNK_WINDOWS)
@@ -132,9 +133,10 @@ def predict(params: ekf.EkfParams, noise: NoiseFigures, omega_b_rad_s: Array, q0
         info += np.einsum("wii->i", lam[:, :3, :3])
         rot = wc.reshape(-1, M, 3).sum(axis=1) * dt  # rotation vector of each window (first order)
         for i in range(c1 - c0):
-            q_mid = quat.normalise(quat.multiply(q, quat.from_rotation_vector(0.5 * rot[i])))
-            q = quat.normalise(quat.multiply(q, quat.from_rotation_vector(rot[i])))
-            Phi, Qd = rotate_model(L, params.Phi0, params.Qd0, quat.to_dcm(q_mid))
+            rx, ry, rz = (float(v) for v in rot[i])
+            q_mid = quat.propagate_tuple(q, 0.5 * rx, 0.5 * ry, 0.5 * rz)
+            q = quat.propagate_tuple(q, rx, ry, rz)
+            Phi, Qd = rotate_model(L, params.Phi0, params.Qd0, quat.dcm_tuple(q_mid))
             P = Phi @ P @ Phi.T + Qd
             PT = P @ Tsel.T
             upd = correct_information(x0, P, PT, Tsel @ PT, lam[i], np.zeros(3 + k), 0.0)
