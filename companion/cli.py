@@ -1,4 +1,4 @@
-"""`companion run | sim | replay | bench | check`: the command line.
+"""`companion run | sim | replay | bench | check | allan | layout | plot`: the command line.
 
 User errors (bad config, bad input file, unusable link) print one line to stderr and exit with
 status 2; nothing a user can cause ends in a traceback.
@@ -75,6 +75,13 @@ def cmd_layout(args: argparse.Namespace) -> int:
     from companion.analysis import layout_cli
 
     _emit(layout_cli.run(args), args.json)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from companion.analysis import plot
+
+    _emit(plot.run(args.file, args.out, args.config), args.json)
     return 0
 
 
@@ -162,6 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     commands.add_allan(sub, cmd_allan)
     commands.add_layout(sub, cmd_layout)
+    commands.add_plot(sub, cmd_plot)
     return p
 
 

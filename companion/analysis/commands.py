@@ -32,3 +32,12 @@ def add_layout(sub: Any, handler: Handler) -> None:
     p.add_argument("--plot", help="save the predicted 1σ against time to this .png")
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     p.set_defaults(func=handler)
+
+
+def add_plot(sub: Any, handler: Handler) -> None:
+    p = sub.add_parser("plot", help="picture of a run: drift estimate ±σ, rates, attitude, health")
+    p.add_argument("file", help="replay output (.npz from replay --output) or a recording (.tlog)")
+    p.add_argument("--out", help="the .png to write (default: FILE with .png)")
+    p.add_argument("--config", help="for a .tlog: the service's config (ids of its messages)")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.set_defaults(func=handler)
