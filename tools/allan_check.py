@@ -1,6 +1,6 @@
 """`companion allan` against the simulator: a long still recording, the fit, recovered vs true.
 
-    python tools/allan_check.py [--duration 3600] [--rate 5000] [--seed 1] [--plot docs/allan.png]
+    python tools/allan_check.py [--duration 3600] [--rate 5000] [--seeds 1,2,3] [--plot docs/allan.png]
 
 The recording is made in chunks of 60 s so memory stays small for an hour at 5 kHz: the truth is
 the simulator's `static` profile (constant attitude, ω = 0), `companion.sim.sensors.simulate`
@@ -71,15 +71,24 @@ def record(duration_s: float, rate_hz: float, seed: int) -> tuple[StillRecording
     return rec, true
 
 
-def table(res: AllanResult, true: dict[str, float]) -> str:
-    rows = [("gyro noise density (rad/s/√Hz)", res.gyro.density, true["gyro_density"]),
-            ("gyro Gauss–Markov σ (rad/s)", res.gyro.markov_sigma, true["gyro_sigma"]),
-            ("gyro Gauss–Markov τ (s)", res.gyro.markov_tau_s, true["gyro_tau"]),
-            ("accelerometer noise density (m/s²/√Hz)", res.accel.density, true["accel_density"]),
-            ("accelerometer Gauss–Markov σ (m/s²)", res.accel.markov_sigma, true["accel_sigma"]),
-            ("accelerometer Gauss–Markov τ (s)", res.accel.markov_tau_s, true["accel_tau"])]
-    out = ["| figure (median over axes / channels) | recovered | true | error |", "|---|---:|---:|---:|"]
-    out += [f"| {name} | {got:.4g} | {want:.4g} | {100 * (got / want - 1):+.1f} % |" for name, got, want in rows]
+ROWS = (("gyro noise density (rad/s/√Hz)", "gyro", "density", "gyro_density"),
+        ("gyro Gauss–Markov σ (rad/s)", "gyro", "markov_sigma", "gyro_sigma"),
+        ("gyro Gauss–Markov τ (s)", "gyro", "markov_tau_s", "gyro_tau"),
+        ("accelerometer noise density (m/s²/√Hz)", "accel", "density", "accel_density"),
+        ("accelerometer Gauss–Markov σ (m/s²)", "accel", "markov_sigma", "accel_sigma"),
+        ("accelerometer Gauss–Markov τ (s)", "accel", "markov_tau_s", "accel_tau"))
+
+
+def table(results: list[tuple[int, AllanResult]], true: dict[str, float]) -> str:
+    """Recovered figure and its error against the truth, one column per seed."""
+    head = "| figure (median over axes / channels) | true | " + " | ".join(f"seed {s}" for s, _ in results) + " |"
+    out = [head, "|---|---:|" + "---:|" * len(results)]
+    for name, sensor, attr, key in ROWS:
+        cells = []
+        for _, res in results:
+            got = float(getattr(getattr(res, sensor), attr))
+            cells.append(f"{got:.4g} ({100 * (got / true[key] - 1):+.1f} %)")
+        out.append(f"| {name} | {true[key]:.4g} | " + " | ".join(cells) + " |")
     return "\n".join(out)
 
 
@@ -87,18 +96,22 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     ap.add_argument("--duration", type=float, default=3600.0)
     ap.add_argument("--rate", type=float, default=5000.0)
-    ap.add_argument("--seed", type=int, default=1)
-    ap.add_argument("--plot", help="save the Allan deviation plot here")
+    ap.add_argument("--seeds", default="1,2,3")
+    ap.add_argument("--plot", help="save the Allan deviation plot of the first seed here")
     args = ap.parse_args()
+    seeds = [int(v) for v in args.seeds.split(",")]
     t0 = time.perf_counter()
-    rec, true = record(args.duration, args.rate, args.seed)
-    res = analyse(rec)
-    if args.plot:
-        save_plot(res, args.plot)
-    print(f"{args.duration:.0f} s at {args.rate:.0f} Hz, seed {args.seed} "
-          f"(`python tools/allan_check.py --duration {args.duration:.0f} --rate {args.rate:.0f} --seed {args.seed}`, "
-          f"{time.perf_counter() - t0:.0f} s):\n")
-    print(table(res, true))
+    results: list[tuple[int, AllanResult]] = []
+    true: dict[str, float] = {}
+    for seed in seeds:
+        rec, true = record(args.duration, args.rate, seed)
+        results.append((seed, analyse(rec)))
+        if args.plot and seed == seeds[0]:
+            save_plot(results[-1][1], args.plot)
+    print(f"{args.duration:.0f} s still at {args.rate:.0f} Hz (`python tools/allan_check.py --duration "
+          f"{args.duration:.0f} --rate {args.rate:.0f} --seeds {args.seeds}`, {time.perf_counter() - t0:.0f} s); "
+          "recovered (error):\n")
+    print(table(results, true))
     return 0
 
 

@@ -147,8 +147,8 @@ def analyse(cfg: Config, motion: Motion, what_if: bool = True,
     rms_rate = np.sqrt(np.mean(motion.omega_b_rad_s**2, axis=0))
     gyro_density = cfg.sensors.gyro.noise_density_rad_s_rthz
     why = (f"body {AXES[limiting]} has the least information: the array's equivalent rate noise on it is "
-           f"{noise_eq[limiting]:.3g} rad/s/√Hz (x {noise_eq[0]:.3g}, y {noise_eq[1]:.3g}, z {noise_eq[2]:.3g}, "
-           "inf = no information; "
+           f"{noise_eq[limiting]:.3g} rad/s/√Hz (x {noise_eq[0]:.3g}, y {noise_eq[1]:.3g}, z {noise_eq[2]:.3g}"
+           f"{', inf = no information' if not np.all(np.isfinite(noise_eq)) else ''}; "
            f"the gyro's own {gyro_density:.3g}); its information comes from {carriers or 'no channel'}, "
            f"and it grows with (baseline · rate)² — rms rates here x {math.degrees(rms_rate[0]):.1f}, "
            f"y {math.degrees(rms_rate[1]):.1f}, z {math.degrees(rms_rate[2]):.1f} deg/s")
