@@ -147,3 +147,58 @@ def test_allan_refuses_under_a_minute(tmp_path: Path, capsys: pytest.CaptureFixt
     _still_npz(path, 20.0, seed=1)
     assert main(["allan", "--input", str(path)]) == 2
     assert "at least 60 s" in capsys.readouterr().err
+
+
+def test_fit_is_not_biased_low_over_few_time_constants() -> None:
+    """Seeded Monte Carlo: 30 records of 12 Gauss–Markov time constants each (the longest τ rest
+    on two or three intervals): the median fitted σ is within 10 % of the truth."""
+    fs, tc, sigma = 20.0, 30.0, 1.0
+    density = 0.03 * sigma * math.sqrt(tc)
+    ratios = []
+    for seed in range(30):
+        rng = np.random.default_rng(seed)
+        n = int(12 * tc * fs)
+        x = gauss_markov(n, 1, sigma, tc, fs, rng)[:, 0] + density * math.sqrt(fs) * rng.standard_normal(n)
+        fit = allan.fit_noise(allan.allan_deviation(x, fs))
+        ratios.append(fit.markov_sigma / sigma)
+        assert fit.density == pytest.approx(density, rel=0.05)
+    assert abs(float(np.median(ratios)) - 1.0) < 0.1, np.round(ratios, 2)
+
+
+def test_allan_reads_a_tlog_like_the_npz(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """The same still samples as HIGHRES_IMU (autopilot, id 0) and ACCEL_ARRAY in a tlog give the
+    figures of the .npz (to the float32 of the messages)."""
+    from companion.mavlink import messages as mm
+    from companion.mavlink.dialect import companion as dialect
+    from companion.mavlink.tlog import TlogWriter
+
+    fs = 100.0
+    npz = tmp_path / "still.npz"
+    cfg = load_config(default_config_path())
+    g = dataclasses.replace(cfg.sensors.gyro, markov_tau_s=5.0)
+    a = dataclasses.replace(cfg.sensors.accel, markov_tau_s=5.0)
+    rng = np.random.default_rng(11)
+    truth = make_truth("static", 120.0, fs, rng)
+    m = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, g, a, rng)
+    np.savez(npz, t_s=m.t_s, gyro_rad_s=m.gyro_rad_s, accel_m_s2=m.accel_m_s2)
+    fc = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+    board = dialect.MAVLink(None, srcSystem=1, srcComponent=158)
+    tlog = tmp_path / "still.tlog"
+    step_us = round(1e6 / fs)
+    with TlogWriter(tlog) as w:
+        for k in range(m.t_s.shape[0]):
+            t_us = k * step_us
+            w.write(1_700_000_000_000_000 + t_us,
+                    mm.encode_highres_imu(fc, t_us, tuple(m.gyro_rad_s[k]), (0.0, 0.0, -9.8), 0).pack(fc))
+            if k % 10 == 9:
+                batch = m.accel_m_s2[k - 9:k + 1].tolist()
+                w.write(1_700_000_000_000_000 + t_us,
+                        mm.encode_accel_array(board, t_us - 9 * step_us, step_us, batch).pack(board))
+    assert main(["allan", "--input", str(npz), "--json"]) == 0
+    from_npz = json.loads(capsys.readouterr().out)["sensors"]
+    assert main(["allan", "--tlog", str(tlog), "--json"]) == 0
+    from_tlog = json.loads(capsys.readouterr().out)["sensors"]
+    for sensor in ("gyro", "accel"):
+        for key, value in from_npz[sensor].items():
+            if key != "channels":
+                assert from_tlog[sensor][key] == pytest.approx(value, rel=1e-3), (sensor, key)

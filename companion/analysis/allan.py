@@ -4,7 +4,7 @@ Pure arithmetic on arrays (reading files is ``allan_cli``'s job).  For each chan
 accelerometer) of rate-like data y sampled at fs:
 
 * the overlapping Allan deviation σ(τ) (allantools ``oadev``) on log-spaced τ;
-* a least-squares fit, in log σ, of the model the filter uses (companion/estimator/models.py):
+* a fit of the model the filter uses (companion/estimator/models.py):
   white noise of density N plus a first-order Gauss–Markov process of stationary σ_m and time
   constant T_c, whose Allan variance has the closed form
 
@@ -12,7 +12,11 @@ accelerometer) of rate-like data y sampled at fs:
 
   (→ ⅔ σ_m² τ/T_c, a rate random walk, for τ ≪ T_c; → 2 σ_m² T_c/τ, white-like, for τ ≫ T_c),
   so σ²(τ) = N²/τ + σ²_GM(τ) + K²τ/3 with an extra rate random walk K ≥ 0 for what the
-  Gauss–Markov process does not explain;
+  Gauss–Markov process does not explain.  It starts from least squares in log σ (which gives K)
+  and then maximises, for the filter's model (K = 0), the likelihood of the Allan-variance points,
+  each a scaled χ² of ν ≈ T/τ − 1 degrees of freedom: at long τ, where σ_m and T_c are decided,
+  only a few intervals remain and a point's spread is far from Gaussian in log σ (a seeded Monte
+  Carlo in the tests: the median σ_m over 12 time constants is within 10 %);
 * the conventional read-offs: N as the slope −½ line at τ = 1 s (the fitted white term), the bias
   instability as min σ(τ) / 0.664 (flicker floor convention; informative only), K.
 
@@ -137,7 +141,7 @@ class NoiseFit:
     rate_random_walk: float  # K beyond the Gauss–Markov process, units/√s
     bias_instability: float  # min σ(τ) / 0.664, units
     bias_instability_tau_s: float  # where the minimum is
-    rms_log_residual: float  # fit quality: rms of ln σ_fit − ln σ
+    rms_log_residual: float  # fit quality: rms of ln σ_fit − ln σ (the config's model, K = 0)
 
 
 def fit_noise(curve: AllanCurve, what: str = "channel") -> NoiseFit:
@@ -159,22 +163,51 @@ def fit_noise(curve: AllanCurve, what: str = "channel") -> NoiseFit:
     tc0 = max(float(tau[i_peak]) / 1.89, float(tau[0]))
     log_adev = np.log(adev)
 
+    hi = math.log(10.0 * curve.duration_s)
+    lo = math.log(0.5 * float(tau[0]))
+
     def residual(p: Array) -> Array:
-        density, sigma, tc = np.exp(p[:3])
+        # T_c is clamped to [τ_min/2, 10 T] here rather than by bounds (bounded trust-region
+        # solvers take hundreds of iterations on this problem; Levenberg–Marquardt a few dozen)
+        density, sigma, tc = math.exp(p[0]), math.exp(p[1]), math.exp(min(max(p[2], lo), hi))
         rrw = p[3] * p[3] * n0
         return np.asarray(weight * (0.5 * np.log(model_avar(tau, density, sigma, tc, rrw)) - log_adev), dtype=float)
 
     start = np.array([math.log(n0), math.log(sigma0), math.log(tc0), 1e-3])
-    hi = math.log(10.0 * curve.duration_s)
-    lo = math.log(0.5 * float(tau[0]))
-    sol = least_squares(residual, start, bounds=([-np.inf, -np.inf, lo, -np.inf], [np.inf, np.inf, hi, np.inf]),
-                        x_scale=np.array([1.0, 1.0, 1.0, 1.0]), method="trf")
-    density, sigma, tc = (float(v) for v in np.exp(sol.x[:3]))
+    sol = least_squares(residual, start, method="lm", max_nfev=2000)
+    density, sigma = math.exp(sol.x[0]), math.exp(sol.x[1])
+    tc = math.exp(min(max(sol.x[2], lo), hi))
     rrw = float(sol.x[3] ** 2 * n0)
+    # K is read off the log fit (what a rate random walk would add); the config's figures come
+    # from the likelihood fit of the filter's own model.
+    density, sigma, tc = _refine_likelihood(curve, weight**2, (density, sigma, tc), (lo, hi))
     i_min = int(np.argmin(adev))
-    fitted = 0.5 * np.log(model_avar(tau, density, sigma, tc, rrw))
+    fitted = 0.5 * np.log(model_avar(tau, density, sigma, tc, 0.0))
     return NoiseFit(density, sigma, tc, rrw, float(adev[i_min]) / FLICKER_FLOOR_RATIO, float(tau[i_min]),
                     float(np.sqrt(np.mean((fitted - log_adev) ** 2))))
+
+
+def _refine_likelihood(curve: AllanCurve, dof: Array, start: tuple[float, float, float],
+                       log_tc_bounds: tuple[float, float]) -> tuple[float, float, float]:
+    """Maximum likelihood of N, σ_m, T_c: AVAR points s_i ~ m_i χ²_ν/ν, minimise Σ ν/2 (s/m + ln m).
+
+    The filter's model has no rate random walk, so none is fitted here: a free K would take over
+    part of the Gauss–Markov rise and pull σ_m down.
+    """
+    from scipy.optimize import minimize
+
+    s = curve.adev**2
+    tau = curve.tau_s
+    lo, hi = log_tc_bounds
+
+    def nll(p: Array) -> float:
+        m = model_avar(tau, math.exp(p[0]), math.exp(p[1]), math.exp(min(max(p[2], lo), hi)), 0.0)
+        return float(np.sum(0.5 * dof * (s / m + np.log(m))))
+
+    p0 = np.log(np.asarray(start, dtype=float))
+    sol = minimize(nll, p0, method="Nelder-Mead", options={"maxiter": 4000, "xatol": 1e-6, "fatol": 1e-9})
+    p = sol.x if sol.fun < nll(p0) else p0
+    return math.exp(p[0]), math.exp(p[1]), math.exp(min(max(p[2], lo), hi))
 
 
 def check_still(base_means: Array, base_rate_hz: float, max_spread: float, what: str, unit: str) -> None:

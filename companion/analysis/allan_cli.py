@@ -216,8 +216,8 @@ def save_plot(res: AllanResult, path: str) -> None:
             tau = curve.tau_s
             label = f"gyro {'xyz'[i]}" if fit is res.gyro else f"channel {i}"
             ax.loglog(tau, curve.adev, ".", color=col, ms=3, label=label)
-            ax.loglog(tau, np.sqrt(allan.model_avar(tau, c.density, c.markov_sigma, c.markov_tau_s,
-                                                    c.rate_random_walk)), "-", color=col, lw=1)
+            ax.loglog(tau, np.sqrt(allan.model_avar(tau, c.density, c.markov_sigma, c.markov_tau_s, 0.0)),
+                      "-", color=col, lw=1)
         tau = fit.curves[0].tau_s
         ax.loglog(tau, fit.density / np.sqrt(tau), "k--", lw=1, label=f"white N = {fit.density:.3g} {unit}/√Hz")
         ax.loglog(tau, np.sqrt(allan.gauss_markov_avar(tau, fit.markov_sigma, fit.markov_tau_s)), "k:", lw=1.2,
