@@ -81,7 +81,7 @@ def cmd_layout(args: argparse.Namespace) -> int:
 def cmd_plot(args: argparse.Namespace) -> int:
     from companion.analysis import plot
 
-    _emit(plot.run(args.file, args.out, args.config), args.json)
+    _emit(plot.run(args.file, args.out, args.config, progress_printer("plot", not args.json)), args.json)
     return 0
 
 

@@ -90,6 +90,7 @@ def read_tlog(path: str, config_path: str | None, progress: Progress | None = No
     a_avg: allan.BlockAverager | None = None
     g_first: list[int] = []
     consumed = 0
+    records_read = 0
 
     def flush_gyro(final: bool) -> None:
         nonlocal g_avg
@@ -113,6 +114,7 @@ def read_tlog(path: str, config_path: str | None, progress: Progress | None = No
 
     for _, msg in records(path):
         consumed += 8 + mm.wire_length(msg)
+        records_read += 1
         try:
             item = mm.decode_stream(msg)
         except mm.MessageError:
@@ -131,7 +133,7 @@ def read_tlog(path: str, config_path: str | None, progress: Progress | None = No
             channels, interval_us = item.channels, item.sample_interval_us
             a_v.extend(item.values_m_s2)
             flush_accel(False)
-        if progress is not None and consumed % 64 == 0:
+        if progress is not None and records_read % 1000 == 0:
             progress(0.5 * consumed / size)
     flush_gyro(True)
     flush_accel(True)

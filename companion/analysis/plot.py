@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import InputDataError
+from companion.progress import Progress
 
 Array = NDArray[np.float64]
 AXES = ("x", "y", "z")
@@ -84,7 +85,7 @@ def series_from_npz(path: str) -> RunSeries:
                      Track.empty(3), Track(t, nis), Track.empty(1))
 
 
-def series_from_tlog(path: str, config_path: str | None = None) -> RunSeries:
+def series_from_tlog(path: str, config_path: str | None = None, progress: Progress | None = None) -> RunSeries:
     """A recording of the live service (link.tlog): its outputs and the autopilot's inputs.
 
     The companion's messages are those from `link.component_id` (GYRO_DRIFT_ESTIMATE, ATTITUDE,
@@ -106,7 +107,12 @@ def series_from_tlog(path: str, config_path: str | None = None) -> RunSeries:
         cols[key][1].append(value)
 
     t0_us: int | None = None
-    for t_us, msg in read_tlog(path):
+    size = max(1, os.path.getsize(path)) if os.path.exists(path) else 1
+    consumed = 0
+    for n_read, (t_us, msg) in enumerate(read_tlog(path), start=1):
+        consumed += 8 + mm.wire_length(msg)  # the record's time stamp and packet
+        if progress is not None and n_read % 1000 == 0:
+            progress(min(consumed / size, 0.999))
         try:
             item = mm.decode(msg)
         except mm.MessageError:
@@ -143,11 +149,11 @@ def series_from_tlog(path: str, config_path: str | None = None) -> RunSeries:
                      track("att", 3, euler=True), track("ref", 3, euler=True), track("nis", 1), track("health", 1))
 
 
-def load_series(path: str, config_path: str | None = None) -> RunSeries:
+def load_series(path: str, config_path: str | None = None, progress: Progress | None = None) -> RunSeries:
     if path.endswith(".npz"):
         return series_from_npz(path)
     if path.endswith(".tlog"):
-        return series_from_tlog(path, config_path)
+        return series_from_tlog(path, config_path, progress)
     raise InputDataError(f"{path}: expected a replay output (.npz) or a recording (.tlog)")
 
 
@@ -233,8 +239,11 @@ def draw(s: RunSeries, out: str) -> None:
         plt.close(fig)
 
 
-def run(path: str, out: str | None, config_path: str | None = None) -> dict[str, Any]:
-    s = load_series(path, config_path)
+def run(path: str, out: str | None, config_path: str | None = None, progress: Progress | None = None
+        ) -> dict[str, Any]:
+    s = load_series(path, config_path, progress)
+    if progress is not None:
+        progress(1.0)
     target = out or os.path.splitext(path)[0] + ".png"
     draw(s, target)
     return {"input": path, "output": target, "drift_estimates": s.bias_rad_s.size,
