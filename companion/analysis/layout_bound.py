@@ -73,7 +73,8 @@ def bound_params(model: ArrayModel, noise: NoiseFigures, timing: FilterTiming,
         model, sample_rate_hz=rate_hz, samples_per_window=M, gyro_density=noise.gyro_density,
         gyro_markov_sigma=noise.gyro_markov_sigma, gyro_tau_s=noise.gyro_tau_s, accel_density=noise.accel_density,
         accel_markov_sigma=noise.accel_markov_sigma, accel_tau_s=noise.accel_tau_s, omega_dot_var_factor=factor,
-        nis_gate_probability=0.5, use_omega_dot=model.omega_dot_leak > _LEAK_THRESHOLD_M)
+        nis_gate_probability=0.5,  # no gate: the recursion has no measurements to reject
+        use_omega_dot=model.omega_dot_leak > _LEAK_THRESHOLD_M)
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,7 +84,7 @@ class Bound:
     t_s: Array  # (W,) window ends
     attitude_sigma_rad: Array  # (W, 3) NED axes
     bias_sigma_rad_s: Array  # (W, 3) ε_c + ε_r, body axes
-    information_rad_s: Array  # (3,) Σ over windows of diag Λ_bias: (rad/s)⁻² of bias information
+    bias_information: Array  # (3,) Σ over windows of diag Λ of the bias, (rad/s)⁻²
     duration_s: float
 
     @property
@@ -95,7 +96,7 @@ class Bound:
     def equivalent_rate_noise(self) -> Array:
         """Per body axis, the density (rad/s/√Hz) of a rate sensor giving the array's information."""
         with np.errstate(divide="ignore"):
-            return np.asarray(np.sqrt(self.duration_s / self.information_rad_s), dtype=float)
+            return np.asarray(np.sqrt(self.duration_s / self.bias_information), dtype=float)
 
 
 def predict(params: ekf.EkfParams, noise: NoiseFigures, omega_b_rad_s: Array, q0_nb: Array,
