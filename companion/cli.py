@@ -1,4 +1,4 @@
-"""`companion run | sim | replay | bench | check`: the command line.
+"""`companion run | sim | replay | bench | check | allan | layout | plot`: the command line.
 
 User errors (bad config, bad input file, unusable link) print one line to stderr and exit with
 status 2; nothing a user can cause ends in a traceback.
@@ -63,6 +63,28 @@ def cmd_check(args: argparse.Namespace) -> int:
     _emit({"config": args.config, "method": cfg.filter.method, "channels": rep.channels,
            "force_free_rows": rep.rows, "observable_rates": rep.rate_rank,
            "omega_dot_leak_m": rep.omega_dot_leak_m, "ok": True}, args.json)
+    return 0
+
+
+def cmd_allan(args: argparse.Namespace) -> int:
+    from companion.analysis import allan_cli
+
+    out, as_json = allan_cli.run(args)
+    print(json.dumps(out) if as_json else out)
+    return 0
+
+
+def cmd_layout(args: argparse.Namespace) -> int:
+    from companion.analysis import layout_cli
+
+    _emit(layout_cli.run(args), args.json)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from companion.analysis import plot
+
+    _emit(plot.run(args.file, args.out, args.config, progress_printer("plot", not args.json)), args.json)
     return 0
 
 
@@ -150,6 +172,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", required=True)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_check)
+
+    from companion.analysis import commands
+
+    commands.add_allan(sub, cmd_allan)
+    commands.add_layout(sub, cmd_layout)
+    commands.add_plot(sub, cmd_plot)
     return p
 
 

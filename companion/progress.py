@@ -1,17 +1,34 @@
-"""Progress of long work: a line on a terminal's stderr, nothing in pipes (JSON stays clean)."""
+"""Progress lines for long work (replay, calibrate, allan, layout, acceptance).
+
+Shown on stderr only when stderr is a terminal, so pipes, files and ``--json`` output stay clean.
+One helper for every command: ``progress_printer(label, enabled)`` returns a callable taking the
+fraction done (0…1), or None when nothing is to be shown (callers pass it on as an optional
+callback).
+"""
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Callable
+from typing import TextIO
 
-# Called with the fraction done, 0…1.
 Progress = Callable[[float], None]
 
 
-def progress_printer(label: str, enabled: bool) -> Progress | None:
-    """A progress line on stderr, or None when not `enabled` (callers pass isatty() and not --quiet)."""
-    if not enabled:
+def on_terminal(stream: TextIO | None = None) -> bool:
+    """True when `stream` (stderr by default) is an interactive terminal."""
+    s = sys.stderr if stream is None else stream
+    isatty = getattr(s, "isatty", None)
+    return bool(isatty is not None and isatty())
+
+
+def progress_printer(label: str, enabled: bool = True, stream: TextIO | None = None) -> Progress | None:
+    """A ``label:  42 %`` line redrawn in place, or None unless `enabled` and on a terminal.
+
+    The line is redrawn only when the whole percentage changes, and ends with a newline at 100 %.
+    """
+    out = sys.stderr if stream is None else stream
+    if not (enabled and on_terminal(out)):
         return None
     last = [-1]
 
@@ -19,14 +36,26 @@ def progress_printer(label: str, enabled: bool) -> Progress | None:
         pct = int(100 * min(max(fraction, 0.0), 1.0))
         if pct != last[0]:
             last[0] = pct
-            sys.stderr.write(f"\r{label}: {pct:3d} %")
+            out.write(f"\r{label}: {pct:3d} %")
             if pct == 100:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
+                out.write("\n")
+            out.flush()
+
+    return show
+
+
+def scaled(progress: Progress | None, start: float, stop: float) -> Progress | None:
+    """The part [start, stop] of an overall progress, for work done in stages."""
+    if progress is None:
+        return None
+    span = stop - start
+
+    def show(fraction: float) -> None:
+        progress(start + span * min(max(fraction, 0.0), 1.0))
 
     return show
 
 
 def terminal_progress(label: str, quiet: bool = False) -> Progress | None:
-    """progress_printer enabled only when stderr is a terminal and not `quiet`."""
-    return progress_printer(label, sys.stderr.isatty() and not quiet)
+    """progress_printer for a command's --quiet flag."""
+    return progress_printer(label, not quiet)
