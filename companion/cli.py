@@ -15,6 +15,7 @@ from typing import Any
 from companion import __version__
 from companion.errors import CompanionError
 from companion.estimator.methods import labels
+from companion.progress import progress_printer
 
 EXIT_USER_ERROR = 2
 

@@ -42,14 +42,15 @@ def test_bound_does_not_depend_on_the_analysis_rate() -> None:
 def test_predicted_sigma_matches_the_ekf_replays_seeds_1_to_5() -> None:
     """Paper scenario, seeds 1–5, 60 s at 1 kHz: rms of the final attitude errors within 1.5× of
     the predicted σ's rms (the 600 s, 5 kHz figures are in the README, tools/layout_check.py)."""
-    from companion.replay import replay_scenario, scenario_config
+    from companion.replay.scenario import replay_scenario
+    from companion.sim.run import scenario_config
     from companion.sim.scenario import load_scenario
 
     sc = dataclasses.replace(load_scenario("paper"), duration_s=60.0, sample_rate_hz=1000.0)
     cfg = scenario_config(sc, None, "ekf")
     errors, sigmas = [], []
     for seed in range(1, 6):
-        summary, _, _ = replay_scenario(sc, cfg, seed)
+        summary = replay_scenario(sc, cfg, seed).summary
         errors.append(summary["attitude_error_deg"]["final"]["angle"])
         pred, _ = analyse(cfg, profile_motion("paper", 60.0, seed), what_if=False)
         sigmas.append(pred["final_attitude_sigma_deg"])

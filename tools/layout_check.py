@@ -19,7 +19,8 @@ import time
 import numpy as np
 
 from companion.analysis.layout_cli import analyse, profile_motion
-from companion.replay import replay_scenario, scenario_config
+from companion.replay.scenario import replay_scenario
+from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 
 
@@ -28,7 +29,7 @@ def check(seeds: list[int], duration_s: float) -> tuple[list[tuple[int, float, f
     cfg = scenario_config(sc, None, "ekf")
     rows = []
     for seed in seeds:
-        summary, _, _ = replay_scenario(sc, cfg, seed)
+        summary = replay_scenario(sc, cfg, seed).summary
         err = float(summary["attitude_error_deg"]["final"]["angle"])
         pred, _ = analyse(cfg, profile_motion(sc.profile, duration_s, seed), what_if=False)
         rows.append((seed, err, float(pred["final_attitude_sigma_deg"])))

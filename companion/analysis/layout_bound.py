@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 from companion.estimator import ekf
 from companion.estimator import quaternion as quat
 from companion.estimator.derivative import slope_variance_factor
+from companion.estimator.ekf import OMEGA_DOT_LEAK_THRESHOLD_M
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct_information
 from companion.estimator.models import rotate_model
@@ -33,8 +34,8 @@ Array = NDArray[np.float64]
 # Rates are resampled to this for the recursion: 25 samples per 50 ms window resolve manoeuvres
 # of a few hertz, and the bound then costs ~1 s for 600 s of flight.
 ANALYSIS_RATE_HZ = 500.0
-# Above this ω̇ gain (m) the filter estimates ω̇ (companion/estimator/stream.py uses the same).
-_LEAK_THRESHOLD_M = 1e-9
+# Above this ω̇ gain (m) the filter estimates ω̇: the ekf's own threshold.
+_LEAK_THRESHOLD_M = OMEGA_DOT_LEAK_THRESHOLD_M
 _CHUNK_WINDOWS = 512
 
 
