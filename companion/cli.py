@@ -1,4 +1,4 @@
-"""`companion run | sim | replay | bench | check`: the command line.
+"""`companion run | sim | replay | bench | check | health`: the command line.
 
 User errors (bad config, bad input file, unusable link) print one line to stderr and exit with
 status 2; nothing a user can cause ends in a traceback.
@@ -80,6 +80,12 @@ def cmd_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_health(args: argparse.Namespace) -> int:
+    from companion import health_cli
+
+    return health_cli.main(args)
+
+
 def _emit(result: dict[str, Any], as_json: bool) -> None:
     if as_json:
         print(json.dumps(result, indent=None, sort_keys=False))
@@ -159,6 +165,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", required=True)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_check)
+
+    from companion.health_cli import add_parser as add_health
+
+    add_health(sub).set_defaults(func=cmd_health)
     return p
 
 

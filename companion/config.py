@@ -158,6 +158,8 @@ class ServiceConfig:
     stale_timeout_s: float = 0.5
     state_file: str | None = None
     state_save_interval_s: float = 10.0
+    # Where the health is written about once a second for `companion health` (container HEALTHCHECK).
+    status_file: str | None = None
     # This many NIS-gate rejections in a row (one per filter window) make the service degraded.
     max_rejections: int = 25
     # DEGRADED returns to RUNNING after this long without a degrading condition.
@@ -420,6 +422,12 @@ def parse_outputs(raw: Any, key: str = "outputs") -> OutputsConfig:
 
 def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
     cfg: ServiceConfig = _scalar_section(ServiceConfig, raw, key)
+    for name in ("state_file", "status_file"):
+        value = getattr(cfg, name)
+        if value is not None and (not isinstance(value, str) or not value.strip()):
+            raise ConfigError(f"{key}.{name}: must be a file path or null, got {value!r}")
+    if cfg.status_file is not None and cfg.status_file == cfg.state_file:
+        raise ConfigError(f"{key}.status_file: must differ from {key}.state_file ({cfg.state_file})")
     return cfg
 
 

@@ -57,6 +57,7 @@ service:
   tick_hz: 200.0
   stale_timeout_s: 0.5
   state_file: null           # path of the saved drift estimate (resumed on restart)
+  status_file: null          # path the health is written to each second (`companion health`)
   state_save_interval_s: 10.0
   max_rejections: 25         # NIS-gate rejections in a row before DEGRADED
   recover_s: 1.0             # DEGRADED -> RUNNING after this long without a problem

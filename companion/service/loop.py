@@ -67,6 +67,7 @@ from companion.service.inputs import InputRouter
 from companion.service.params import Effect, ParamTable
 from companion.service.publisher import Publisher, RateTimer
 from companion.service.state_file import SavedState, check_writable, load_state, save_state
+from companion.service.status_file import StatusWriter
 
 # Messages taken from the link per drain (a bound, so one drain cannot starve the tick).
 _MAX_MESSAGES = 20_000
@@ -112,6 +113,7 @@ class Service:
         self._heartbeat = RateTimer(_HEARTBEAT_HZ, now)
         self._status = RateTimer(_STATUS_HZ, now + 0.5 / _STATUS_HZ)
         self._save = RateTimer(1.0 / cfg.service.state_save_interval_s, now + cfg.service.state_save_interval_s)
+        self.status_writer = StatusWriter(cfg.service.status_file, self.log)  # read by `companion health`
         self._dropped_seen = 0
         self._next_process_s = now
         self._last_process_s = now
@@ -246,6 +248,7 @@ class Service:
         self._next_process_s = min(self.publisher.next_due_s(), self._last_process_s + self.cfg.filter.window_s)
         if self._heartbeat.due(now):
             self.publisher.heartbeat(self.health)
+            self.status_writer.write(self.health)  # service.status_file, with each HEARTBEAT
         if self._status.due(now):
             self._send_status(now)
         if self.cfg.service.state_file is not None and self._save.due(now):

@@ -1,0 +1,163 @@
+"""The status file (``service.status_file``) and `companion health`, which a HEALTHCHECK runs."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from companion.config import Config, parse_service
+from companion.errors import ConfigError, InputDataError
+from companion.service import status_file as st
+from companion.service.health import Health
+from companion.sim.loopback import Plan
+from tests.conftest import ROOT
+from tests.test_service_loop import Harness, plan  # noqa: F401 - the module's plan fixture
+
+NOW = 1.8e9
+
+
+def test_roundtrip_and_no_temporary_left(tmp_path: Path) -> None:
+    path = tmp_path / "status.json"
+    st.write_status(path, st.Status("running", NOW, 42))
+    assert json.loads(path.read_text()) == {"health": "running", "t_unix_s": NOW, "pid": 42}
+    assert st.read_status(path) == st.Status("running", NOW, 42)
+    st.write_status(path, st.Status("degraded", NOW + 1, 42))
+    assert st.read_status(path).health == "degraded"
+    assert [p.name for p in tmp_path.iterdir()] == ["status.json"]
+
+
+def test_states_are_the_health_values() -> None:
+    assert set(st.STATES) == {h.value for h in Health}
+    assert {Health.WAITING.value, Health.ALIGNING.value, Health.RUNNING.value} == st.HEALTHY
+
+
+@pytest.mark.parametrize(("text", "why"), [
+    (None, "no status file"),
+    ("{", "not valid JSON"),
+    ("[]", "not a JSON object"),
+    ('{"health": "fine", "t_unix_s": 1, "pid": 1}', "unknown health 'fine'"),
+    ('{"health": "running", "pid": 1}', "no t_unix_s"),
+    ('{"health": "running", "t_unix_s": true, "pid": 1}', "no t_unix_s"),
+    ('{"health": "running", "t_unix_s": 1.0}', "no pid"),
+])
+def test_unusable_files_say_why(tmp_path: Path, text: str | None, why: str) -> None:
+    path = tmp_path / "status.json"
+    if text is not None:
+        path.write_text(text)
+    with pytest.raises(InputDataError, match=why):
+        st.read_status(path)
+
+
+def test_judge_needs_a_fresh_file_and_a_working_state() -> None:
+    for health in ("waiting", "aligning", "running"):
+        ok, why = st.judge(st.Status(health, NOW, 7), NOW + 1.0, 5.0)
+        assert ok and why == f"{health} (1.0 s ago, pid 7)"
+    for health in ("degraded", "failed"):
+        assert not st.judge(st.Status(health, NOW, 7), NOW + 1.0, 5.0)[0]
+    ok, why = st.judge(st.Status("running", NOW, 7), NOW + 5.5, 5.0)
+    assert not ok and why.startswith("stale: written 5.5 s ago (> 5 s), running")
+    assert st.judge(st.Status("running", NOW, 7), NOW + 4.9, 5.0)[0]
+    ok, why = st.judge(st.Status("running", NOW + 60, 7), NOW, 5.0)
+    assert not ok and "clocks disagree" in why
+
+
+def test_writer_checks_the_directory_and_logs_a_failed_write_once(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    with pytest.raises(ConfigError, match=r"service\.status_file: directory .* does not exist"):
+        st.StatusWriter(str(tmp_path / "nope" / "status.json"), print)
+    logged: list[str] = []
+    path = tmp_path / "status.json"
+    w = st.StatusWriter(str(path), logged.append, clock=lambda: NOW)
+    w.write(Health.ALIGNING)
+    assert st.read_status(path) == st.Status("aligning", NOW, os.getpid())
+    real_replace = os.replace
+
+    def full_disk(src: str, dst: str) -> None:
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "replace", full_disk)
+    w.write(Health.RUNNING)
+    w.write(Health.RUNNING)
+    assert logged == [f"warning: cannot write status to {path} (No space left on device)"]
+    assert st.read_status(path).health == "aligning"  # the old file is untouched, no temporary left
+    assert [p.name for p in tmp_path.iterdir()] == ["status.json"]
+    monkeypatch.setattr(os, "replace", real_replace)
+    w.write(Health.RUNNING)
+    assert st.read_status(path).health == "running" and w.writes == 2
+
+
+def test_writer_without_a_path_writes_nothing(tmp_path: Path) -> None:
+    w = st.StatusWriter(None, print)
+    w.write(Health.RUNNING)
+    assert w.writes == 0
+
+
+def test_the_loop_writes_its_health_about_once_a_second(default_cfg: Config, plan: Plan,  # noqa: F811
+                                                        tmp_path: Path) -> None:
+    path = tmp_path / "status.json"
+    cfg = replace(default_cfg, service=replace(default_cfg.service, status_file=str(path)))
+    h = Harness(cfg, plan)
+    h.run_until(0.5, deliver=False)
+    assert st.read_status(path).health == "waiting"
+    h.run_until(1.5)
+    assert st.read_status(path).health == "aligning"
+    h.run_until(4.0)
+    status = st.read_status(path)
+    assert status.health == "running" and status.pid == os.getpid()
+    assert abs(status.t_unix_s - time.time()) < 60
+    assert h.svc.status_writer.writes == len(h.of("HEARTBEAT"))  # one per HEARTBEAT (1 Hz)
+    assert 4 <= h.svc.status_writer.writes <= 5
+    h.run_until(5.0, deliver=False)  # inputs silent > stale_timeout_s
+    h.run_until(6.1, deliver=False)
+    assert st.read_status(path).health == h.state().value == "degraded"
+
+
+def _health(path: Path, *extra: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "companion.cli", "health", "--status-file", str(path), *extra],
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+
+
+def test_health_command_exit_status_and_one_line(tmp_path: Path) -> None:
+    path = tmp_path / "status.json"
+    missing = _health(path)
+    assert missing.returncode == 1 and missing.stdout.startswith("unhealthy: ") and "no status file" in missing.stdout
+    st.write_status(path, st.Status("running", time.time(), 1))
+    ok = _health(path)
+    assert ok.returncode == 0 and ok.stdout.startswith("healthy: running (") and ok.stdout.count("\n") == 1
+    st.write_status(path, st.Status("running", time.time() - 3.0, 1))
+    assert _health(path).returncode == 0
+    stale = _health(path, "--max-age", "2")
+    assert stale.returncode == 1 and stale.stdout.startswith("unhealthy: stale: written 3.")
+    st.write_status(path, st.Status("failed", time.time(), 1))
+    failed = _health(path)
+    assert failed.returncode == 1 and failed.stdout.startswith("unhealthy: failed (")
+    path.write_text("garbage")
+    assert _health(path).returncode == 1  # never 2: a container engine reserves it
+
+
+def test_health_command_loads_nothing_heavy(tmp_path: Path) -> None:
+    """It runs every few seconds in a container: reading a small JSON file must not import the
+    estimator, numpy or pymavlink (0.7 s of CPU each time)."""
+    path = tmp_path / "status.json"
+    st.write_status(path, st.Status("running", time.time(), 1))
+    code = ("import sys; from companion.cli import main; rc = main(['health', '--status-file', sys.argv[1]]); "
+            "print(sorted(m for m in ('numpy', 'pymavlink', 'scipy', 'yaml') if m in sys.modules), rc)")
+    out = subprocess.run([sys.executable, "-c", code, str(path)], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.stdout.splitlines()[-1] == "[] 0", out.stdout + out.stderr
+
+
+def test_config_key() -> None:
+    assert parse_service({}).status_file is None
+    assert parse_service({"status_file": "/run/c/status.json"}).status_file == "/run/c/status.json"
+    with pytest.raises(ConfigError, match=r"service\.status_file: must be a file path"):
+        parse_service({"status_file": " "})
+    with pytest.raises(ConfigError, match=r"must differ from service\.state_file"):
+        parse_service({"status_file": "/x.json", "state_file": "/x.json"})
