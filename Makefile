@@ -3,7 +3,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: install test lint demo bench figures clean
+.PHONY: install test lint demo bench figures container-test clean
 
 install: $(STAMP)
 
@@ -19,6 +19,16 @@ lint: $(STAMP)
 
 test: $(STAMP) lint
 	$(BIN)/pytest -q
+
+# The image built with podman and run against the simulator (tests/test_container.py).  Installs
+# podman, runc and mmdebstrap from Debian's packages when they are missing (needs root); the
+# test's base image and layers are kept, so a second run takes about 40 s.
+CONTAINER_PACKAGES := podman runc mmdebstrap uidmap
+container-test: $(STAMP)
+	@command -v podman >/dev/null && command -v runc >/dev/null && command -v mmdebstrap >/dev/null || \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $(CONTAINER_PACKAGES); }
+	COMPANION_REQUIRE_PODMAN=1 CONTAINERS_CONF=$${CONTAINERS_CONF:-$(CURDIR)/tools/podman/containers.conf} \
+		$(BIN)/pytest -q -rA tests/test_container.py
 
 demo: $(STAMP)
 	$(BIN)/python tools/demo.py

@@ -39,7 +39,7 @@ def hadolint() -> str:
 def image_path(cmds: list[dockerfile.Command], target: str) -> Path:
     """The repository file the image has at `target`: the last COPY that writes it."""
     for c in reversed([c for c in cmds if c.cmd == "COPY"]):
-        *sources, dest = c.value
+        *sources, dest = (str(v) for v in c.value)
         if dest == target and len(sources) == 1:
             return ROOT / sources[0]
         rel = PurePosixPath(target).relative_to(dest) if target.startswith(dest.rstrip("/") + "/") else None
