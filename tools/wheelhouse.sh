@@ -7,8 +7,8 @@
 # changed wheel invalidates the build cache (a bind mount's content does not, for buildah), and
 # checks the wheels against it.
 set -euo pipefail
+dir=$(realpath -m "${1:-$(dirname "$0")/../wheels}")
 cd "$(dirname "$0")/.."
-dir=${1:-wheels}
 python=${PYTHON:-python3}
 want=3.11
 have=$("$python" -c 'import sys; print(f"{sys.version_info[0]}.{sys.version_info[1]}")')
@@ -16,16 +16,20 @@ if [ "$have" != "$want" ]; then
     echo "wheelhouse.sh: $python is Python $have; the image runs $want" >&2
     exit 2
 fi
-rm -rf "$dir"
 mkdir -p "$dir"
+rm -f "$dir"/*.whl "$dir"/SHA256SUMS   # only what this script puts there
+tmp=$(mktemp -d)
+trap 'rm -rf "$tmp"' EXIT
+if ! "$python" -m pip --version >/dev/null 2>&1; then
+    # An interpreter without pip (Debian's python3): a throwaway venv has one.
+    "$python" -m venv "$tmp/venv"
+    python=$tmp/venv/bin/python
+fi
 # Same sources, same wheel bytes (zip timestamps), so an unchanged tree reuses the image cache.
 export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$(git log -1 --format=%ct 2>/dev/null || echo 315532800)}
-log=$(mktemp)
-if ! "$python" -m pip wheel --quiet --disable-pip-version-check --wheel-dir "$dir" . > "$log" 2>&1; then
-    cat "$log" >&2
-    rm -f "$log"
+if ! "$python" -m pip wheel --quiet --disable-pip-version-check --wheel-dir "$dir" . > "$tmp/pip.log" 2>&1; then
+    cat "$tmp/pip.log" >&2
     exit 1
 fi
-rm -f "$log"
 (cd "$dir" && sha256sum -- *.whl > SHA256SUMS)
 echo "wheelhouse.sh: $(wc -l < "$dir/SHA256SUMS") wheels in $dir"
