@@ -25,8 +25,9 @@ if ! "$python" -m pip --version >/dev/null 2>&1; then
     "$python" -m venv "$tmp/venv"
     python=$tmp/venv/bin/python
 fi
-# Same sources, same wheel bytes (zip timestamps), so an unchanged tree reuses the image cache.
-export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-$(git log -1 --format=%ct 2>/dev/null || echo 315532800)}
+# Same sources, same wheel bytes (fixed zip timestamps: 1980-01-01, the earliest zip allows),
+# so an unchanged package reuses the image's build cache.
+export SOURCE_DATE_EPOCH=${SOURCE_DATE_EPOCH:-315532800}
 if ! "$python" -m pip wheel --quiet --disable-pip-version-check --wheel-dir "$dir" . > "$tmp/pip.log" 2>&1; then
     cat "$tmp/pip.log" >&2
     exit 1
