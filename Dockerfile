@@ -1,6 +1,6 @@
 # companion: the drift-compensation service, for a companion computer or a container beside SITL.
 #   tools/wheelhouse.sh                 # wheels/: the package and its dependencies (needs PyPI once)
-#   docker build -t companion .         # installs from wheels/ only: no network in the build
+#   docker build -t companion .         # BuildKit (RUN --mount); installs from wheels/ only, no network
 #   docker run --rm --network host -v companion-data:/var/lib/companion companion \
 #       run --config /etc/companion/default.yaml --link udpin:0.0.0.0:14550
 # Any base with python3 (3.11, the wheels' version) and its venv module works in place of the

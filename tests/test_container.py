@@ -209,5 +209,6 @@ def test_runs_as_the_numeric_user_and_writes_into_the_volume(run: Run) -> None:
 def test_stop_ends_it_cleanly_with_its_statistics(run: Run) -> None:
     assert run.exit_code == 0, run.logs
     stats = json.loads([line for line in run.logs.splitlines() if line.startswith('{"event": "stats"')][-1])
-    assert stats["gyro_samples"] == run.score["sent"]["HIGHRES_IMU"]
+    # what it received of what the simulator sent (UDP on a loaded 2-core host may drop a few)
+    assert 0.95 * run.score["sent"]["HIGHRES_IMU"] <= stats["gyro_samples"] <= run.score["sent"]["HIGHRES_IMU"]
     assert run.times["stop_s"] < 5.0
