@@ -121,10 +121,13 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Run]:
                             text=True, timeout=600, env={**os.environ, "PYTHON": sys.executable})
     assert wheels.returncode == 0, wheels.stderr
     r.times["wheelhouse_s"] = time.monotonic() - t0 - sum(r.times.values())
+    previous = podman("image", "inspect", "--format", "{{.Id}}", IMAGE, check=False).stdout.strip()
     t1 = time.monotonic()
     podman("build", "--format", "docker", "--network", "none", "--from", BASE, "-t", IMAGE, str(ROOT),
            timeout_s=900)
     r.times["build_s"] = time.monotonic() - t1
+    if previous and podman("image", "inspect", "--format", "{{.Id}}", IMAGE).stdout.strip() != previous:
+        podman("rmi", previous, check=False)  # the last run's image, untagged now (~700 MB)
     name = f"companion-test-{os.getpid()}"
     (port,) = free_udp_ports()
     t2 = time.monotonic()
