@@ -1,4 +1,4 @@
-"""`companion run | sim | replay | bench | check | allan | layout | plot`: the command line.
+"""`companion run | sim | replay | bench | check | health | allan | layout | plot`: the command line.
 
 User errors (bad config, bad input file, unusable link) print one line to stderr and exit with
 status 2; nothing a user can cause ends in a traceback.
@@ -87,6 +87,12 @@ def cmd_plot(args: argparse.Namespace) -> int:
 
     _emit(plot.run(args.file, args.out, args.config, progress_printer("plot", not args.json)), args.json)
     return 0
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    from companion import health_cli
+
+    return health_cli.main(args)
 
 
 def _emit(result: dict[str, Any], as_json: bool) -> None:
@@ -179,6 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     commands.add_allan(sub, cmd_allan)
     commands.add_layout(sub, cmd_layout)
     commands.add_plot(sub, cmd_plot)
+
+    from companion.health_cli import add_parser as add_health
+
+    add_health(sub).set_defaults(func=cmd_health)
     return p
 
 

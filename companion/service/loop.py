@@ -47,6 +47,7 @@ from companion.service.param_protocol import Address, ParamProtocol, ParamReques
 from companion.service.params import Effect, ParamTable
 from companion.service.publisher import Publisher, RateTimer
 from companion.service.status import LoopStats, StatusReporter, age_s, final_stats
+from companion.service.status_file import StatusWriter
 from companion.timing import timesync
 
 # Messages taken from the link per drain (a bound, so one drain cannot starve the tick).
@@ -98,6 +99,7 @@ class Service:
         self._heartbeat = RateTimer(_HEARTBEAT_HZ, now)
         self._status = RateTimer(_STATUS_HZ, now + 0.5 / _STATUS_HZ)
         self._save = RateTimer(1.0 / cfg.service.state_save_interval_s, now + cfg.service.state_save_interval_s)
+        self.status_writer = StatusWriter(cfg.service.status_file, self.log)  # read by `companion health`
         self._dropped_seen = 0
         self._next_process_s = now
         self._last_process_s = now
@@ -266,6 +268,7 @@ class Service:
         self.pipe.notices.clear()
         if self._heartbeat.due(now):
             self.publisher.heartbeat(self.health)
+            self.status_writer.write(self.health)  # service.status_file, with each HEARTBEAT
         if self._status.due(now):
             self.status.send(now, self.health, self.stats)
         if self.cfg.service.state_file is not None and self._save.due(now):
