@@ -39,7 +39,7 @@ class StillRecording:
 
 def read_npz(path: str, progress: Progress | None = None) -> StillRecording:
     """`t_s` (n,), `gyro_rad_s` (n, 3), `accel_m_s2` (n, channels) on one grid, streamed."""
-    from companion.npzstream import NpzStream
+    from companion.replay.npzstream import NpzStream
 
     with NpzStream(path) as npz:
         for key in ("t_s", "gyro_rad_s", "accel_m_s2"):

@@ -80,7 +80,7 @@ def rate_motion(rate: str, duration_s: float) -> Motion:
 def recorded_motion(path: str, duration_s: float | None) -> Motion:
     """The `gyro_rad_s` of a replay-format .npz, block-averaged to the analysis rate (streamed)."""
     from companion.analysis.allan import BlockAverager
-    from companion.npzstream import NpzStream
+    from companion.replay.npzstream import NpzStream
 
     with NpzStream(path) as npz:
         shape = npz.shape("gyro_rad_s")

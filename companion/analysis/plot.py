@@ -64,7 +64,7 @@ def euler_from_q(q_nb: Array) -> Array:
 
 def series_from_npz(path: str) -> RunSeries:
     """`companion replay … --output est.npz`: t_s, q_nb, rate_rad_s (corrected), bias_rad_s, …"""
-    from companion.npzstream import NpzStream
+    from companion.replay.npzstream import NpzStream
 
     with NpzStream(path) as npz:
         need = ("t_s", "q_nb", "rate_rad_s", "bias_rad_s", "bias_std_rad_s")
