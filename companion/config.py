@@ -20,6 +20,10 @@ from companion.errors import ConfigError
 METHODS = ("ekf", "paper", "off")
 GYRO_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 ACCEL_MESSAGES = ("ACCEL_ARRAY", "HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+# Which autopilot the ODOMETRY output is shaped for (frames, estimator type); none = no ODOMETRY.
+AUTOPILOTS = ("ardupilot", "px4", "none")
+# ArduPilot's EKF3 keeps at most one external-nav sample per 20 ms (extNavIntervalMin_ms).
+ODOMETRY_MAX_RATE_HZ = 50.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -148,7 +152,11 @@ class OutputsConfig:
     highres_imu_id: int = 9
     drift_estimate: bool = True
     drift_estimate_rate_hz: float = 10.0
-    odometry: bool = False
+    # ODOMETRY (external yaw for the autopilot): sent when `odometry` is on and `autopilot` is
+    # not "none"; its rate is at most ODOMETRY_MAX_RATE_HZ (ArduPilot drops anything closer).
+    odometry: bool = True
+    odometry_rate_hz: float = 40.0
+    autopilot: str = "ardupilot"
 
 
 @dataclass(frozen=True, slots=True)
@@ -415,6 +423,10 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
 
 def parse_outputs(raw: Any, key: str = "outputs") -> OutputsConfig:
     cfg: OutputsConfig = _scalar_section(OutputsConfig, raw, key)
+    _choice(cfg.autopilot, f"{key}.autopilot", AUTOPILOTS)
+    if cfg.odometry_rate_hz > ODOMETRY_MAX_RATE_HZ:
+        raise ConfigError(f"{key}.odometry_rate_hz: must be <= {ODOMETRY_MAX_RATE_HZ:g} (the autopilots "
+                          f"drop external-nav samples closer than 20 ms), got {cfg.odometry_rate_hz:g}")
     return cfg
 
 

@@ -19,6 +19,7 @@ from companion.estimator import ekf, paper
 from companion.estimator.derivative import centred_slope, slope_variance_factor
 from companion.estimator.geometry import ArrayModel, RadialPair
 from companion.estimator.models import PaperLayout
+from companion.estimator.quaternion import to_dcm
 
 Array = NDArray[np.float64]
 
@@ -169,6 +170,21 @@ class DriftFilter:
         if self.method == "paper":
             return np.asarray(self.paper_x[PaperLayout.RATE_ERROR_MARKOV], dtype=float)
         return np.zeros(self.rows)
+
+    @property
+    def attitude_cov(self) -> Array | None:
+        """(3, 3) rad²: error of ``head_attitude`` as a small rotation in NED; None if not estimated.
+
+        The filter's δθ_n covariance at its window end, grown over the pending samples by the gyro
+        noise and the bias uncertainty (``ekf`` only: ``paper`` and ``off`` have no attitude state).
+        """
+        if self.method != "ekf":
+            return None
+        L = self.ekf_params.layout
+        lag_s = self.pending_gyro().shape[0] * self.dt_s
+        C = to_dcm(self.q_nb)
+        grow = (self.settings.gyro_density ** 2 * lag_s) * np.eye(3) + lag_s ** 2 * (C @ self.gyro_bias_cov @ C.T)
+        return np.asarray(self.ekf_state.P[L.ATT, L.ATT] + grow, dtype=float)
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Alignment at rest: start the bias at the mean gyro (variance `mean_var` per axis)."""

@@ -506,22 +506,56 @@ def encode_drift_estimate(mav: Any, t_us: int, gyro_bias: Sequence[float], gyro_
         _vector3(accel_bias, "accel_bias"), float(nis), method, health)
 
 
-def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float],
-                    quality: int, reset_counter: int = 0) -> Any:
-    """ODOMETRY carrying attitude and body rates only: position, velocity and covariances unknown.
+# ODOMETRY as each autopilot accepts it (docs/design.md, "Autopilot integration (ODOMETRY)").
+# ArduPilot's handle_odometry takes only frame_id LOCAL_FRD with child_frame_id BODY_FRD and reads
+# the quaternion's 3-2-1 yaw as the heading; PX4 sets its pose frame only from a finite position
+# and needs LOCAL_NED for an absolute heading, and estimator_type VISION (or VIO/NAIVE/UNKNOWN).
+ODOMETRY_PRESETS: dict[str, tuple[int, int, int]] = {
+    "ardupilot": (dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_FRAME_BODY_FRD, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN),
+    "px4": (dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_FRAME_BODY_FRD, dialect.MAV_ESTIMATOR_TYPE_VISION),
+}
+# The position we do not measure: a finite placeholder (NaN makes ArduPilot's writeExtNavData
+# drop the whole sample, yaw included) with a variance no filter would fuse (σ = 1 km).
+ODOMETRY_PLACEHOLDER_POSITION_M = (0.0, 0.0, 0.0)
+ODOMETRY_POSITION_VARIANCE_M2 = 1.0e6
+# pose_covariance: row-major upper triangle of the 6×6 covariance of (x, y, z, roll, pitch, yaw);
+# these are the diagonal's indices (MAVLink common.xml, ODOMETRY.pose_covariance).
+POSE_COV_X, POSE_COV_Y, POSE_COV_Z, POSE_COV_ROLL, POSE_COV_PITCH, POSE_COV_YAW = 0, 6, 11, 15, 18, 20
 
-    ``quality`` is the MAVLink percentage: -1 failed, 0 unknown, 1 worst .. 100 best.
+
+def pose_covariance_upper(position_var_m2: Sequence[float], attitude_var_rpy_rad2: Sequence[float]) -> list[float]:
+    """The 21 floats of ODOMETRY.pose_covariance with only the diagonal set (cross terms 0)."""
+    px, py, pz = _vector3(position_var_m2, "position variance")
+    vr, vp, vy = _vector3(attitude_var_rpy_rad2, "attitude variance")
+    cov = [0.0] * 21
+    for index, value in zip((POSE_COV_X, POSE_COV_Y, POSE_COV_Z, POSE_COV_ROLL, POSE_COV_PITCH, POSE_COV_YAW),
+                            (px, py, pz, vr, vp, vy), strict=True):
+        if not (math.isfinite(value) and value >= 0.0):
+            raise MessageError(f"pose covariance: variances must be finite and >= 0, got {value}")
+        cov[index] = value
+    return cov
+
+
+def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], attitude_var_rpy_rad2: Sequence[float],
+                    quality: int, reset_counter: int = 0, autopilot: str = "ardupilot") -> Any:
+    """ODOMETRY carrying our attitude (body→NED) and its roll/pitch/yaw variances (rad²).
+
+    Frames and estimator type follow ``ODOMETRY_PRESETS[autopilot]``; the position is the finite
+    placeholder with a huge variance; velocity, rates and their covariance are unknown (NaN, the
+    first velocity_covariance element NaN).  ``quality`` is the MAVLink percentage: -1 failed,
+    0 unknown, 1 worst .. 100 best.  ``reset_counter`` wraps at 256.
     """
+    if autopilot not in ODOMETRY_PRESETS:
+        raise MessageError(f"autopilot must be one of {sorted(ODOMETRY_PRESETS)}, got {autopilot!r}")
     if not -1 <= quality <= 100:
         raise MessageError(f"quality must be in -1..100, got {quality}")
+    frame, child, estimator = ODOMETRY_PRESETS[autopilot]
     q = _unit_quaternion(q_nb, "q_nb")
-    p, qr, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    pose_cov = pose_covariance_upper((ODOMETRY_POSITION_VARIANCE_M2,) * 3, attitude_var_rpy_rad2)
     nan = math.nan
-    # NaN in the first covariance element means "unknown"; the rest are NaN too for clarity.
-    unknown_cov = [nan] * 21
-    return mav.odometry_encode(_time_usec(t_us), dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_FRAME_BODY_FRD,
-                               nan, nan, nan, q, nan, nan, nan, p, qr, r, unknown_cov, unknown_cov,
-                               reset_counter % 256, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN, quality)
+    x, y, z = ODOMETRY_PLACEHOLDER_POSITION_M
+    return mav.odometry_encode(_time_usec(t_us), frame, child, x, y, z, q, nan, nan, nan, nan, nan, nan,
+                               pose_cov, [nan] * 21, int(reset_counter) % 256, estimator, int(quality))
 
 
 def encode_heartbeat(mav: Any, state: int) -> Any:

@@ -14,10 +14,17 @@ ones):
 * RUNNING / DEGRADED: plus HIGHRES_IMU (gyro − bias at the newest grid sample, under its own
   ``outputs.highres_imu_id``; its accelerometer fields pass the flight controller's newest
   accelerometer through), ATTITUDE_QUATERNION and ATTITUDE (attitude carried to the newest
-  sample, rates = gyro − bias) and optionally ODOMETRY (quality 100 when running, 50 when
-  degraded), as configured;
-* FAILED: GYRO_DRIFT_ESTIMATE with health 3 while samples arrive; never an attitude (the filter
-  is discarded when its estimate is not finite, and re-aligns).
+  sample, rates = gyro − bias), as configured, and ODOMETRY for the autopilot (own rate
+  ``outputs.odometry_rate_hz``, stamps at least 21 ms apart; content from
+  ``service.odometry``) unless ``outputs.autopilot`` is ``none``;
+* FAILED: GYRO_DRIFT_ESTIMATE with health 3 while samples arrive; never a new attitude (the
+  filter is discarded when its estimate is not finite, and re-aligns); ODOMETRY repeats the last
+  attitude with quality -1, which both autopilots drop (VISO_QUAL_MIN / EKF2_EV_QMIN ≥ 0 / 1).
+
+The stamps are grid times: the aligner emits a grid sample only once flight-controller gyro
+samples bracket it, and the accelerometer board shares the flight controller's time base (the
+aligner pairs the two streams by time), so every stamp is in the flight controller's
+``time_usec`` base, the clock ArduPilot's jitter correction and PX4's timesync map from.
 """
 
 from __future__ import annotations
@@ -29,8 +36,7 @@ from companion.mavlink import messages as mm
 from companion.mavlink.link import Link
 from companion.service.engine import Engine
 from companion.service.health import Health
-
-_ODOMETRY_QUALITY = {Health.RUNNING: 100, Health.DEGRADED: 50}
+from companion.service.odometry import OdometryContent, OdometryTracker
 
 
 class RateTimer:
@@ -56,6 +62,8 @@ class Publisher:
         self.sent: Counter[str] = Counter()
         self._out = RateTimer(outputs.rate_hz, now_s)
         self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
+        self._odom = RateTimer(outputs.odometry_rate_hz, now_s)
+        self.odometry = OdometryTracker()
         self._last_out_t: int | None = None
         self._last_drift_t: int | None = None
 
@@ -64,6 +72,8 @@ class Publisher:
             self._out = RateTimer(outputs.rate_hz, now_s)
         if outputs.drift_estimate_rate_hz != self.outputs.drift_estimate_rate_hz:
             self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
+        if outputs.odometry_rate_hz != self.outputs.odometry_rate_hz:
+            self._odom = RateTimer(outputs.odometry_rate_hz, now_s)
         self.outputs = outputs
 
     @staticmethod
@@ -76,11 +86,16 @@ class Publisher:
         """When the next output of the enabled kinds is due (inf when none is enabled)."""
         o = self.outputs
         due = float("inf")
-        if o.highres_imu or o.attitude_quaternion or o.attitude or o.odometry:
+        if o.highres_imu or o.attitude_quaternion or o.attitude:
             due = self._out.next_s
+        if self._odometry_on():
+            due = min(due, self._odom.next_s)
         if o.drift_estimate:
             due = min(due, self._drift.next_s)
         return due
+
+    def _odometry_on(self) -> bool:
+        return self.outputs.odometry and self.outputs.autopilot != "none"
 
     def _send(self, name: str, msg: object) -> None:
         self.link.send(msg)
@@ -90,9 +105,12 @@ class Publisher:
         # The timers run whatever the state, so the output phase (and next_due_s) stays regular.
         out_due = self._out.due(now_s)
         drift_due = self._drift.due(now_s)
+        odom_due = self._odom.due(now_s)
         t = engine.newest_t_us
         if t is None:
             return
+        if self._odometry_on() and odom_due:
+            self._publish_odometry(health, engine, t)
         o, mav = self.outputs, self.link.mav
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
             q = engine.head_attitude()
@@ -108,8 +126,6 @@ class Publisher:
                     self._send("ATTITUDE_QUATERNION", mm.encode_attitude_quaternion(mav, t, q, rate))
                 if o.attitude:
                     self._send("ATTITUDE", mm.encode_attitude(mav, t, q, rate))
-                if o.odometry:
-                    self._send("ODOMETRY", mm.encode_odometry(mav, t, q, rate, _ODOMETRY_QUALITY[health]))
                 self._last_out_t = t
         if o.drift_estimate and health is not Health.WAITING and drift_due and t != self._last_drift_t:
             est = engine.estimate()
@@ -117,6 +133,27 @@ class Publisher:
                 mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
                 est.accel_bias.tolist(), est.nis, est.method_code, health.code))
             self._last_drift_t = t
+
+    def _publish_odometry(self, health: Health, engine: Engine, t: int) -> None:
+        odo = self.odometry
+        if not odo.spaced(t):
+            return
+        content: OdometryContent | None = None
+        if health in (Health.RUNNING, Health.DEGRADED):
+            q = engine.head_attitude()
+            flt = engine.filter
+            if q is None or flt is None:
+                return
+            start = engine.last_start
+            elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6
+            content = odo.content(engine.cfg, health, t, q, engine.corrected_rate(), flt.attitude_cov,
+                                  engine.counters.alignments, elapsed_s)
+        elif health is Health.FAILED:
+            content = odo.failed(t)
+        if content is not None:
+            self._send("ODOMETRY", mm.encode_odometry(
+                self.link.mav, content.t_us, content.q_nb, content.attitude_var_rpy_rad2, content.quality,
+                content.reset_counter, self.outputs.autopilot))
 
     def heartbeat(self, health: Health) -> None:
         self._send("HEARTBEAT", mm.encode_heartbeat(self.link.mav, health.code))
