@@ -275,17 +275,29 @@ def test_drift_estimate_roundtrip(mav: Any) -> None:
         cm.encode_drift_estimate(mav, 0, (0, 0), (0, 0, 0), (0, 0, 0), 0.0, 0, 0)
 
 
-def test_odometry_frames_and_unknowns(mav: Any) -> None:
+@pytest.mark.parametrize(("autopilot", "frame", "estimator"), [
+    ("ardupilot", dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN),
+    ("px4", dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_ESTIMATOR_TYPE_VISION)])
+def test_odometry_presets_and_covariance(mav: Any, autopilot: str, frame: int, estimator: int) -> None:
     q = cm.euler_to_q_nb(0.1, 0.0, 1.0)
-    msg = _through_wire(cm.encode_odometry(mav, 77, q, (0.1, 0.2, 0.3), quality=80))
-    assert (msg.frame_id, msg.child_frame_id) == (dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_FRAME_BODY_FRD)
-    assert msg.time_usec == 77 and msg.quality == 80
-    assert all(math.isnan(v) for v in (msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
-    assert math.isnan(msg.pose_covariance[0]) and math.isnan(msg.velocity_covariance[0])
+    msg = _through_wire(cm.encode_odometry(mav, 77, q, (1e-4, 2e-4, 3e-4), quality=80, reset_counter=258,
+                                           autopilot=autopilot))
+    assert (msg.frame_id, msg.child_frame_id, msg.estimator_type) == (frame, dialect.MAV_FRAME_BODY_FRD, estimator)
+    assert msg.time_usec == 77 and msg.quality == 80 and msg.reset_counter == 2
+    assert (msg.x, msg.y, msg.z) == cm.ODOMETRY_PLACEHOLDER_POSITION_M
+    assert all(math.isnan(v) for v in (msg.vx, msg.vy, msg.vz, msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+    cov = list(msg.pose_covariance)
+    assert [cov[i] for i in (0, 6, 11)] == [cm.ODOMETRY_POSITION_VARIANCE_M2] * 3
+    assert [cov[i] for i in (15, 18, 20)] == pytest.approx([1e-4, 2e-4, 3e-4], rel=1e-6)
+    assert sum(1 for v in cov if v != 0.0) == 6  # only the diagonal
+    assert math.isnan(msg.velocity_covariance[0])
     assert list(msg.q) == pytest.approx(q, abs=1e-6)
-    assert (msg.rollspeed, msg.pitchspeed, msg.yawspeed) == pytest.approx((0.1, 0.2, 0.3), rel=1e-6)
     with pytest.raises(cm.MessageError):
         cm.encode_odometry(mav, 0, q, (0, 0, 0), quality=101)
+    with pytest.raises(cm.MessageError):
+        cm.encode_odometry(mav, 0, q, (0, 0, math.nan), quality=1)
+    with pytest.raises(cm.MessageError):
+        cm.encode_odometry(mav, 0, q, (0, 0, 0), quality=1, autopilot="none")
 
 
 @pytest.mark.parametrize(("health", "state"), [

@@ -120,7 +120,7 @@ def test_states_and_what_each_publishes(default_cfg: Config, plan: Plan) -> None
     # Corrected rate = gyro − bias; the bias is the published one.
     b = h.of("GYRO_DRIFT_ESTIMATE")[-1]
     assert np.all(np.isfinite(b.gyro_bias)) and np.all(np.asarray(b.gyro_bias_std) > 0)
-    assert not h.of("ODOMETRY")
+    assert not any(m.quality < 0 for m in h.of("ODOMETRY"))  # never "failed" while running
 
 
 def test_stale_inputs_degrade_then_fail_and_the_service_realigns(default_cfg: Config, plan: Plan) -> None:
@@ -157,16 +157,33 @@ def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, p
     assert max(m.drop_rate_comm for m in h.of("SYS_STATUS")) > 0
 
 
-def test_odometry_when_enabled(default_cfg: Config, plan: Plan) -> None:
-    cfg = replace(default_cfg, outputs=replace(default_cfg.outputs, odometry=True, attitude=False))
-    h = Harness(cfg, plan)
-    h.run_until(3.0)
+def test_odometry_by_default_and_off_with_autopilot_none(default_cfg: Config, plan: Plan) -> None:
+    h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, attitude=False)), plan)
+    h.run_until(4.0)
     odo, imu = h.of("ODOMETRY"), h.of("HIGHRES_IMU")
-    assert odo and not h.of("ATTITUDE") and len(odo) == len(imu)
+    assert odo and not h.of("ATTITUDE")
+    # 40 Hz from the start of running at 2 s (the outputs run at 50 Hz).
+    assert 0.7 * len(imu) < len(odo) < 0.9 * len(imu)
+    assert np.all(np.diff([m.time_usec for m in odo]) >= 21_000)
     assert odo[-1].frame_id == dialect.MAV_FRAME_LOCAL_FRD and odo[-1].child_frame_id == dialect.MAV_FRAME_BODY_FRD
-    assert odo[-1].quality == 100 and odo[-1].time_usec == imu[-1].time_usec
+    assert 1 <= odo[-1].quality <= 100 and all(m.time_usec % 200 == 0 for m in odo)  # grid stamps
     q = np.asarray(odo[-1].q)
-    assert abs(np.linalg.norm(q) - 1) < 1e-6 and np.isnan(odo[-1].x)
+    assert abs(np.linalg.norm(q) - 1) < 1e-6 and np.isfinite(odo[-1].x)
+    h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, autopilot="none")), plan)
+    h.run_until(3.0)
+    assert h.of("HIGHRES_IMU") and not h.of("ODOMETRY")
+
+
+def test_odometry_after_a_failure_says_failed(default_cfg: Config, plan: Plan) -> None:
+    h = Harness(default_cfg, plan)
+    h.run_until(3.0)
+    h.svc.engine._fail()  # a non-finite estimate: the filter is discarded
+    n = len(h.of("ODOMETRY"))
+    h.run_until(3.2)
+    assert any(t.startswith("CMP: FAILED") for t in h.texts())
+    after = h.of("ODOMETRY")[n:]
+    assert after and after[0].quality == -1  # then nothing until it has re-aligned
+    assert h.state() is Health.ALIGNING and len(after) == 1
 
 
 def test_the_state_file_is_written_periodically(default_cfg: Config, plan: Plan, tmp_path: Path) -> None:

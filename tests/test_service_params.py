@@ -91,8 +91,8 @@ def test_set_applies_and_reports_the_effect(default_cfg: Config) -> None:
     assert t.cfg.outputs.rate_hz == 25.0
     r = t.set("CMP_METHOD", 1.0)
     assert r is not None and r.effect is Effect.FILTER and t.cfg.filter.method == "paper"
-    r = t.set("CMP_ODOM", 1.0)
-    assert r is not None and t.cfg.outputs.odometry is True
+    r = t.set("CMP_ODOM", 0.0)
+    assert r is not None and t.cfg.outputs.odometry is False
     r = t.set("CMP_STALE_S", 2.0)
     assert r is not None and r.effect is Effect.SERVICE and t.cfg.service.stale_timeout_s == 2.0
     r = t.set("CMP_ALIGN_S", 5.0)

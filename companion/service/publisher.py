@@ -109,7 +109,8 @@ class Publisher:
         t = engine.newest_t_us
         if t is None:
             return
-        if self._odometry_on() and odom_due:
+        # A failure is told at once (it may last one tick: the service re-aligns right after).
+        if self._odometry_on() and (odom_due or health is Health.FAILED):
             self._publish_odometry(health, engine, t)
         o, mav = self.outputs, self.link.mav
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
