@@ -55,7 +55,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
     result = run_loopback(args.scenario, link_url=args.link, duration_s=args.duration, seed=args.seed,
                           score_path=args.score, config_path=args.config, gyro_rate_hz=args.gyro_rate,
-                          accel_batch=args.accel_batch)
+                          accel_batch=args.accel_batch, sim_state_hz=args.sim_state_rate,
+                          accel_board=not args.no_accel_board)
     _emit(result, args.json)
     return 0
 
@@ -146,6 +147,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="config the companion runs (layout must match; default config)")
     s.add_argument("--gyro-rate", type=float, default=1000.0, help="HIGHRES_IMU rate, Hz")
     s.add_argument("--accel-batch", type=int, default=10, help="samples per ACCEL_ARRAY message")
+    s.add_argument("--sim-state-rate", type=float, default=0.0, help="send SIM_STATE (truth) at this rate, Hz")
+    s.add_argument("--no-accel-board", action="store_true", help="do not play the accelerometer board")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_sim)
 

@@ -558,6 +558,41 @@ def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], attitude_var_rpy
                                pose_cov, [nan] * 21, int(reset_counter) % 256, estimator, int(quality))
 
 
+def odometry_time_usec(msg: Any) -> int:
+    """ODOMETRY.time_usec of a received ODOMETRY (the simulator scores its age)."""
+    return int(msg.time_usec)
+
+
+def encode_sim_state(mav: Any, q_nb: Sequence[float], omega_b_rad_s: Sequence[float],
+                     specific_force_b_m_s2: Sequence[float]) -> Any:
+    """SIM_STATE as ArduPilot's SITL sends it: true attitude, body rates and specific force (body
+    FRD); position and velocity not simulated (0)."""
+    w, x, y, z = _unit_quaternion(q_nb, "q_nb")
+    roll, pitch, yaw = q_nb_to_euler((w, x, y, z))
+    p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    fx, fy, fz = _vector3(specific_force_b_m_s2, "specific_force_b_m_s2")
+    return mav.sim_state_encode(w, x, y, z, roll, pitch, yaw, fx, fy, fz, p, q, r, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SimState:
+    """A SIM_STATE (the simulator's truth), decoded."""
+
+    q_nb: Quaternion
+    omega_b_rad_s: Vector3
+    specific_force_b_m_s2: Vector3
+
+
+def decode_sim_state(msg: Any) -> SimState | None:
+    """The truth in a SIM_STATE, or None for any other message."""
+    if msg.get_type() != "SIM_STATE":
+        return None
+    return SimState(_unit_quaternion((msg.q1, msg.q2, msg.q3, msg.q4), "SIM_STATE"),
+                    (float(msg.xgyro), float(msg.ygyro), float(msg.zgyro)),
+                    (float(msg.xacc), float(msg.yacc), float(msg.zacc)))
+
+
 def encode_heartbeat(mav: Any, state: int) -> Any:
     """HEARTBEAT of an onboard controller; ``state`` is a COMPANION_HEALTH value."""
     if state not in HEALTH_TO_MAV_STATE:

@@ -29,6 +29,7 @@ aligner pairs the two streams by time), so every stamp is in the flight controll
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 from companion.config import OutputsConfig
@@ -37,6 +38,9 @@ from companion.mavlink.link import Link
 from companion.service.engine import Engine
 from companion.service.health import Health
 from companion.service.odometry import OdometryContent, OdometryTracker
+
+# A pending ODOMETRY (its stamp too close to the previous one) is tried again this much later (s).
+_ODOMETRY_RETRY_S = 0.004
 
 
 class RateTimer:
@@ -63,6 +67,8 @@ class Publisher:
         self._out = RateTimer(outputs.rate_hz, now_s)
         self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
         self._odom = RateTimer(outputs.odometry_rate_hz, now_s)
+        self._odom_pending = False  # due, waiting for a stamp 21 ms after the previous one
+        self._odom_retry_s = now_s
         self.odometry = OdometryTracker()
         self._last_out_t: int | None = None
         self._last_drift_t: int | None = None
@@ -89,7 +95,8 @@ class Publisher:
         if o.highres_imu or o.attitude_quaternion or o.attitude:
             due = self._out.next_s
         if self._odometry_on():
-            due = min(due, self._odom.next_s)
+            # A pending ODOMETRY is retried on the next tick (its stamp was too close).
+            due = min(due, self._odom.next_s, self._odom_retry_s if self._odom_pending else math.inf)
         if o.drift_estimate:
             due = min(due, self._drift.next_s)
         return due
@@ -105,13 +112,17 @@ class Publisher:
         # The timers run whatever the state, so the output phase (and next_due_s) stays regular.
         out_due = self._out.due(now_s)
         drift_due = self._drift.due(now_s)
-        odom_due = self._odom.due(now_s)
+        self._odom_pending = self._odom.due(now_s) or self._odom_pending
         t = engine.newest_t_us
         if t is None:
+            self._odom_pending = False
             return
-        # A failure is told at once (it may last one tick: the service re-aligns right after).
-        if self._odometry_on() and (odom_due or health is Health.FAILED):
+        if not self._odometry_on() or health not in (Health.RUNNING, Health.DEGRADED, Health.FAILED):
+            self._odom_pending = False  # nothing to send: no retries
+        elif self._odom_pending or health is Health.FAILED:
+            # A failure is told at once (it may last one tick: the service re-aligns right after).
             self._publish_odometry(health, engine, t)
+            self._odom_retry_s = now_s + _ODOMETRY_RETRY_S
         o, mav = self.outputs, self.link.mav
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
             q = engine.head_attitude()
@@ -138,12 +149,14 @@ class Publisher:
     def _publish_odometry(self, health: Health, engine: Engine, t: int) -> None:
         odo = self.odometry
         if not odo.spaced(t):
-            return
+            return  # stays pending
+        self._odom_pending = False
         content: OdometryContent | None = None
         if health in (Health.RUNNING, Health.DEGRADED):
             q = engine.head_attitude()
             flt = engine.filter
             if q is None or flt is None:
+                self._odom_pending = False
                 return
             start = engine.last_start
             elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6

@@ -10,7 +10,13 @@ Roles on the link (all from system 1):
   and at 1 Hz; HEARTBEAT at 1 Hz;
 * accelerometer board (component 158, MAV_COMP_ID_PERIPHERAL): ACCEL_ARRAY batches of
   ``--accel-batch`` samples of every channel, time_usec = the first sample, sent when the last
-  sample of the batch is taken.
+  sample of the batch is taken (``--no-accel-board``: not played, another program plays it);
+* optionally (``--sim-state-rate``) SIM_STATE from the flight controller, as ArduPilot's SITL
+  sends it: the true attitude (q1..q4 and Euler), the true body rates (rad/s) and the specific
+  force at the reference point (body FRD, m/s²); position and velocity are not simulated (0);
+  the flight controller then also answers PARAM_SET / PARAM_REQUEST_READ addressed to it from a
+  small parameter store (PARAM_VALUE back), so a tool that configures an autopilot can run
+  against the simulator.
 
 The sensor time base is microseconds since the start of the simulation (like a flight
 controller's boot time).  All data are generated before playing; sending follows a schedule on
@@ -31,6 +37,8 @@ Scores (returned and written to ``--score`` as JSON):
   run and over its last 5 s;
 * latency: arrival time of an output minus the send time of the ACCEL_ARRAY carrying the sample
   it is stamped with (the newest sample it includes), p50/p95/p99/max in ms;
+* ODOMETRY age: its arrival time minus the instant of the sample it is stamped with (what an
+  autopilot's VISO_DELAY_MS / EKF2_EV_DELAY should be, plus the autopilot link's own transit);
 * what the companion reports: samples dropped, late, tick overruns (SYS_STATUS errors_count1..3),
   the worst drop rate, its STATUSTEXTs; and the sample counts sent and received.
 """
@@ -66,7 +74,7 @@ ARRAY_COMPONENT = 158  # MAV_COMP_ID_PERIPHERAL
 COMPANION_COMPONENT = 191
 FC_IMU_ID = 0
 
-_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT = 0, 1, 2, 3
+_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT, _KIND_SIM_STATE = 0, 1, 2, 3, 4
 _HANDSHAKE_TIMEOUT_S = 20.0
 _HANDSHAKE_PERIOD_S = 0.25
 _LINGER_S = 0.5  # keep listening after the last send, for the outputs still on their way
@@ -94,6 +102,9 @@ class Plan:
     attitude_index: IntArray  # truth sample of each ATTITUDE
     attitude_send_s: Array
     heartbeat_send_s: Array
+    sim_state_index: IntArray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+    sim_state_send_s: Array = field(default_factory=lambda: np.empty(0))
+    accel_board: bool = True  # play the accelerometer board (ACCEL_ARRAY)
 
 
 @dataclass(slots=True)
@@ -114,6 +125,8 @@ class Received:
     texts: list[tuple[float, str]] = field(default_factory=list)
     params: dict[str, float] = field(default_factory=dict)
     last_imu_t_us: int | None = None
+    odom_t_us: list[int] = field(default_factory=list)
+    odom_arrival: list[float] = field(default_factory=list)
 
 
 def _integer_ratio(a: float, b: float, what: str) -> int:
@@ -124,7 +137,8 @@ def _integer_ratio(a: float, b: float, what: str) -> int:
     return n
 
 
-def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int) -> Plan:
+def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int, sim_state_hz: float = 0.0,
+              accel_board: bool = True) -> Plan:
     fs = run.truth.sample_rate_hz
     dt_us_f = 1e6 / fs
     dt_us = round(dt_us_f)
@@ -152,8 +166,15 @@ def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int) -> Plan:
     n_att = int((n - 1) * dt) + 1
     k = np.arange(n_att, dtype=np.int64)
     att_index = np.minimum(np.round(k * fs).astype(np.int64), n - 1)
+    if sim_state_hz < 0:
+        raise ConfigError(f"--sim-state-rate: must be >= 0, got {sim_state_hz:g}")
+    if sim_state_hz > 0:
+        S = _integer_ratio(fs, sim_state_hz, "--sim-state-rate")
+        ss_index = np.arange(0, n, S, dtype=np.int64)
+    else:
+        ss_index = np.empty(0, dtype=np.int64)
     return Plan(run, fs, dt_us, D, accel_batch, gyro_t, gyro, fc, gyro_send, accel_t, accel_send,
-                att_index, att_index * dt, k.astype(float) + 0.5)
+                att_index, att_index * dt, k.astype(float) + 0.5, ss_index, ss_index.astype(float) * dt, accel_board)
 
 
 class Player:
@@ -168,6 +189,7 @@ class Player:
         self.accel_sent_s = np.full(plan.accel_t_us.shape[0], np.nan)
         self.send_lag_s: list[float] = []
         self.sent: Counter[str] = Counter()
+        self.fc_params: dict[str, float] = {}
 
     def _now(self) -> float:
         return time.monotonic() - self.t0
@@ -192,9 +214,14 @@ class Player:
         rx = self.rx
         for msg in self.link.recv_all(10_000):
             system, component = mm.message_source(msg)
+            if self.plan.sim_state_index.size and mm.message_name(msg) in ("PARAM_SET", "PARAM_REQUEST_READ"):
+                self._fc_param(msg)
             if system != SYSTEM_ID or component != COMPANION_COMPONENT:
                 continue
             name = mm.message_name(msg)
+            if name == "ODOMETRY":
+                rx.odom_t_us.append(mm.odometry_time_usec(msg))
+                rx.odom_arrival.append(now)
             rx.counts[name] += 1
             rx.arrivals[name].append(now)
             try:
@@ -224,6 +251,23 @@ class Player:
             elif isinstance(ctl, mm.ParamValue):
                 rx.params[ctl.name] = ctl.value
 
+    def _fc_param(self, msg: Any) -> None:
+        """The flight controller's parameter store: PARAM_SET / PARAM_REQUEST_READ addressed to it."""
+        try:
+            ctl = mm.decode_control(msg)
+        except mm.MessageError:
+            return
+        if not isinstance(ctl, mm.ParamSet | mm.ParamRequestRead):
+            return
+        if ctl.target_system != SYSTEM_ID or ctl.target_component != FC_COMPONENT or not ctl.name:
+            return
+        if isinstance(ctl, mm.ParamSet):
+            self.fc_params[ctl.name] = ctl.value
+        if ctl.name in self.fc_params:
+            names = sorted(self.fc_params)
+            self._send(mm.encode_param_value(self.link.mav, ctl.name, self.fc_params[ctl.name],
+                                             names.index(ctl.name), len(names)), "PARAM_VALUE")
+
     def handshake(self) -> None:
         """Ping the companion until it answers (it then knows where to send its outputs)."""
         deadline = time.monotonic() + _HANDSHAKE_TIMEOUT_S
@@ -243,13 +287,12 @@ class Player:
 
     def play(self) -> None:
         p = self.plan
-        times = np.concatenate((p.attitude_send_s, p.gyro_send_s, p.accel_send_s, p.heartbeat_send_s))
-        kinds = np.concatenate((np.full(p.attitude_send_s.shape[0], _KIND_ATTITUDE),
-                                np.full(p.gyro_send_s.shape[0], _KIND_GYRO),
-                                np.full(p.accel_send_s.shape[0], _KIND_ACCEL),
-                                np.full(p.heartbeat_send_s.shape[0], _KIND_HEARTBEAT)))
-        index = np.concatenate([np.arange(a.shape[0]) for a in
-                                (p.attitude_send_s, p.gyro_send_s, p.accel_send_s, p.heartbeat_send_s)])
+        accel_send = p.accel_send_s if p.accel_board else np.empty(0)
+        streams = (p.attitude_send_s, p.gyro_send_s, accel_send, p.heartbeat_send_s, p.sim_state_send_s)
+        times = np.concatenate(streams)
+        kinds = np.concatenate([np.full(a.shape[0], kind) for a, kind in zip(
+            streams, (_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT, _KIND_SIM_STATE), strict=True)])
+        index = np.concatenate([np.arange(a.shape[0]) for a in streams])
         order = np.lexsort((kinds, times))
         mav = self.link.mav
         truth, run = p.run.truth, p.run
@@ -277,6 +320,10 @@ class Player:
                 k = int(p.attitude_index[i])
                 self._send(mm.encode_attitude(mav, k * p.dt_us, truth.q_nb[k].tolist(),
                                               truth.omega_b_rad_s[k].tolist()), "ATTITUDE")
+            elif kind == _KIND_SIM_STATE:
+                k = int(p.sim_state_index[i])
+                self._send(mm.encode_sim_state(mav, truth.q_nb[k].tolist(), truth.omega_b_rad_s[k].tolist(),
+                                               truth.f_b_m_s2[k].tolist()), "SIM_STATE")
             else:
                 self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
             self.send_lag_s.append(self._now() - target)
@@ -406,6 +453,8 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
     out["latency_ms"] = {"all": _percentiles_ms(np.concatenate((lat_imu, lat_att, lat_drift))),
                          "HIGHRES_IMU": _percentiles_ms(lat_imu), "ATTITUDE_QUATERNION": _percentiles_ms(lat_att),
                          "GYRO_DRIFT_ESTIMATE": _percentiles_ms(lat_drift)}
+    out["odometry_age_ms"] = _percentiles_ms(np.asarray(rx.odom_arrival, dtype=float)
+                                             - np.asarray(rx.odom_t_us, dtype=float) * 1e-6)
     last = rx.status[-1] if rx.status else None
     out["companion"] = {
         "samples_dropped": last.errors_count[0] if last else None,
@@ -429,7 +478,7 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
 
 def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = None, seed: int = 1,
                  score_path: str | None = None, config_path: str | None = None, gyro_rate_hz: float = 1000.0,
-                 accel_batch: int = 10) -> dict[str, Any]:
+                 accel_batch: int = 10, sim_state_hz: float = 0.0, accel_board: bool = True) -> dict[str, Any]:
     """Play `scenario` to a companion on `link_url` in real time and score its outputs."""
     scen = load_scenario(scenario)
     if duration_s is not None:
@@ -441,7 +490,7 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
     cfg = scenario_config(scen, config_path, None)
     wall0 = time.perf_counter()
     run = simulate_scenario(scen, cfg, seed)
-    plan = make_plan(run, gyro_rate_hz, accel_batch)
+    plan = make_plan(run, gyro_rate_hz, accel_batch, sim_state_hz, accel_board)
     generate_s = time.perf_counter() - wall0
     key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
     link = open_link(link_url, baud=cfg.link.baud, system_id=SYSTEM_ID, component_id=FC_COMPONENT,
