@@ -9,6 +9,9 @@ integration (ODOMETRY)", lists them with the commits read):
 * GCS_Common.cpp ``GCS_MAVLINK::handle_odometry`` (ArduPilot master),
 * AP_VisualOdom_MAV.cpp ``AP_VisualOdom_MAV::handle_pose_estimate``,
 * AP_NavEKF3_Measurements.cpp ``NavEKF3_core::writeExtNavData``.
+
+``file:N`` is an absolute line, ``function +n`` the n-th line after the function's signature line,
+in the versions docs/design.md names.
 """
 
 from __future__ import annotations
@@ -95,7 +98,7 @@ def test_mavlink2_packets(live: Live) -> None:
 
 
 def test_frames_are_local_frd_and_body_frd(live: Live) -> None:
-    """GCS_Common.cpp handle_odometry, handle_odometry +10..+14: ``if (m.frame_id !=
+    """GCS_Common.cpp handle_odometry +10..+14: ``if (m.frame_id !=
     MAV_FRAME_LOCAL_FRD || m.child_frame_id != MAV_FRAME_BODY_FRD) { return; }`` — anything else
     is dropped before it reaches the visual-odometry library."""
     assert {(m.frame_id, m.child_frame_id) for m in live.odometry} == {
@@ -103,7 +106,7 @@ def test_frames_are_local_frd_and_body_frd(live: Live) -> None:
 
 
 def test_covariance_is_read_because_its_first_element_is_not_nan(live: Live) -> None:
-    """GCS_Common.cpp handle_odometry +18..+22: ``if (!isnan(m.pose_covariance[0])) { posErr = …;
+    """GCS_Common.cpp handle_odometry, after the frame check: ``if (!isnan(m.pose_covariance[0])) { posErr = …;
     angErr = cbrtf(sq(m.pose_covariance[15])+sq(m.pose_covariance[18])+sq(m.pose_covariance[20])); }``
     — with [0] NaN both errors stay 0 and our variances are ignored."""
     for m in live.odometry:
@@ -114,7 +117,7 @@ def test_covariance_is_read_because_its_first_element_is_not_nan(live: Live) -> 
 
 
 def test_position_is_finite_so_the_sample_is_not_dropped(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +3..+6: ``if (pos.is_nan() || isnan(posErr))
+    """AP_NavEKF3_Measurements.cpp writeExtNavData +4..+5: ``if (pos.is_nan() || isnan(posErr))
     { return; }`` — a NaN position drops the whole sample, yaw included.  posErr = cbrtf of the
     squared position variances (finite), constrained to [VISO_POS_M_NSE, 100] by
     AP_VisualOdom_MAV.cpp:33."""
@@ -125,8 +128,8 @@ def test_position_is_finite_so_the_sample_is_not_dropped(live: Live) -> None:
 
 
 def test_quaternion_and_angle_error_are_not_nan_so_yaw_is_fused(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +36: ``if (!quat.is_nan() && !isnan(angErr))``
-    the yaw of ``quat.to_euler`` is stored with ``yawAngErr = MAX(angErr, radians(5.0f))`` (+41).
+    """AP_NavEKF3_Measurements.cpp writeExtNavData +40: ``if (!quat.is_nan() && !isnan(angErr))``
+    the yaw of ``quat.to_euler`` (+43) is stored with ``yawAngErr = MAX(angErr, radians(5.0f))`` (+46).
     The quaternion is a unit q_nb (body FRD → NED), scalar first, as MAVLink defines ODOMETRY.q."""
     for m in live.odometry:
         q = np.asarray(m.q, dtype=float)
@@ -134,7 +137,7 @@ def test_quaternion_and_angle_error_are_not_nan_so_yaw_is_fused(live: Live) -> N
 
 
 def test_heading_is_ours_and_within_three_sigma_of_the_truth(live: Live) -> None:
-    """The yaw ArduPilot takes (3-2-1 Euler yaw of q, writeExtNavData +39..+40) is the truth's to
+    """The yaw ArduPilot takes (3-2-1 Euler yaw of q, writeExtNavData +43..+47) is the truth's to
     within 3 σ of the variance we put in pose_covariance[20]."""
     ok = 0
     for m in live.odometry:
@@ -155,7 +158,7 @@ def test_quality_passes_viso_qual_min(live: Live) -> None:
 def test_angle_error_within_the_range_kept(live: Live) -> None:
     """AP_VisualOdom_MAV.cpp:34: ``angErr = constrain_float(angErr, _frontend.get_yaw_noise(),
     1.5f);`` — our angErr is below 1.5 rad, so what is fused is max(VISO_YAW_M_NSE, 5 deg)
-    (writeExtNavData +41), never more than our own σ_yaw would allow."""
+    (writeExtNavData +46), never more than our own σ_yaw would allow."""
     for m in live.odometry:
         ang = _ardupilot_ang_err(m)
         assert ang < 1.5
@@ -172,7 +175,7 @@ def test_stamps_are_at_least_20_ms_apart(live: Live) -> None:
 
 
 def test_stamps_are_in_the_flight_controllers_time_base(live: Live) -> None:
-    """GCS_Common.cpp handle_odometry +16: ``correct_offboard_timestamp_usec_to_ms(m.time_usec,
+    """GCS_Common.cpp handle_odometry: ``correct_offboard_timestamp_usec_to_ms(m.time_usec,
     …)`` maps the sender's clock to ArduPilot's with a jitter filter that expects a steadily
     increasing µs clock; ours is the flight controller's own HIGHRES_IMU time_usec."""
     t = np.asarray([int(m.time_usec) for m in live.odometry])
@@ -181,7 +184,7 @@ def test_stamps_are_in_the_flight_controllers_time_base(live: Live) -> None:
 
 
 def test_reset_counter_steady_without_realignment(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +16..+21: a new reset time (from
+    """AP_NavEKF3_Measurements.cpp writeExtNavData +18..+23: a new reset time (from
     get_reset_timestamp_ms(reset_counter), AP_VisualOdom_MAV.cpp:42) marks the sample as a reset;
     the counter changes only on a re-alignment or an attitude jump, none of which happen here."""
     assert {m.reset_counter for m in live.odometry} == {0}
