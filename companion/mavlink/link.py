@@ -227,6 +227,17 @@ class Link:
         if self._tlog is not None:
             self._tlog.write(_now_tlog_us(), msg.get_msgbuf())
 
+    def forward(self, msg: Any) -> None:
+        """Send a received message on, byte for byte (its sender's ids and signature kept)."""
+        data = bytes(msg.get_msgbuf())
+        try:
+            self._conn.write(data)
+        except OSError as exc:
+            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+        self.packets_sent += 1
+        if self._tlog is not None:
+            self._tlog.write(_now_tlog_us(), data)
+
     def fileno(self) -> int:
         """The descriptor to select() on (it changes once a tcpin: client connects)."""
         fd = self._conn.fd

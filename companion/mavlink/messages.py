@@ -17,6 +17,7 @@ is any ``MAVLink`` instance of our generated dialect (``Link.mav`` or ``dialect.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -175,6 +176,7 @@ class ParamValue:
     value: float
     index: int
     count: int
+    param_type: int = dialect.MAV_PARAM_TYPE_REAL32
 
 
 @dataclass(frozen=True, slots=True)
@@ -428,7 +430,7 @@ def _decode_statustext(msg: Any) -> StatusText:
 
 def _decode_param_value(msg: Any) -> ParamValue:
     return ParamValue(msg.get_srcSystem(), msg.get_srcComponent(), _text(msg.param_id),
-                      float(msg.param_value), int(msg.param_index), int(msg.param_count))
+                      float(msg.param_value), int(msg.param_index), int(msg.param_count), int(msg.param_type))
 
 
 def _decode_param_request_list(msg: Any) -> ParamRequestList:
@@ -671,6 +673,31 @@ def encode_param_set(mav: Any, target_system: int, target_component: int, name: 
         raise MessageError("parameter name must not be empty")
     return mav.param_set_encode(target_system, target_component, _param_id(name), float(value),
                                 dialect.MAV_PARAM_TYPE_REAL32)
+
+
+def encode_param_set_typed(mav: Any, target_system: int, target_component: int, name: str, value: float,
+                           integer: bool) -> Any:
+    """PARAM_SET of an autopilot parameter: REAL32, or INT32 carried bytewise (PX4's encoding;
+    ArduPilot reads every value as a float and accepts either)."""
+    if not integer:
+        return encode_param_set(mav, target_system, target_component, name, value)
+    raw = struct.unpack("<f", struct.pack("<i", round(value)))[0]
+    return mav.param_set_encode(target_system, target_component, _param_id(name), raw,
+                                dialect.MAV_PARAM_TYPE_INT32)
+
+
+def param_value_number(value: float, param_type: int, bytewise: bool) -> float:
+    """The number in a PARAM_VALUE: INT32 values sent bytewise (PX4) are unpacked."""
+    if bytewise and param_type == dialect.MAV_PARAM_TYPE_INT32:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+def encode_set_message_interval(mav: Any, target_system: int, target_component: int, message_id: int,
+                                interval_us: int) -> Any:
+    """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: stream ``message_id`` every ``interval_us``."""
+    return mav.command_long_encode(target_system, target_component, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   float(message_id), float(interval_us), 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def encode_accel_array(mav: Any, t_us: int, interval_us: int, samples: Sequence[Sequence[float]]) -> Any:
