@@ -31,6 +31,9 @@ from companion.sim.scenario import load_scenario
 
 ACCEPTANCE_SCENARIOS = ("aggressive_misaligned", "aggressive", "paper_rest", "level", "static")
 TARGET = 0.99
+# Outputs an autopilot configured as the README says would fuse: quality ≥ 20, i.e. σ_yaw ≤ 5 deg
+# (ArduPilot VISO_QUAL_MIN = 20).
+FUSED_SIGMA_RAD = np.radians(5.0)
 
 
 def coverage(scenario: str, seed: int, duration_s: float | None = None) -> dict[str, Any]:
@@ -64,8 +67,11 @@ def coverage(scenario: str, seed: int, duration_s: float | None = None) -> dict[
         sigma[i] = np.sqrt(max(yaw_var, 0.0))
         t_s[i] = run.truth.t_s[k]
     z = np.abs(err) / sigma
+    fused = sigma <= FUSED_SIGMA_RAD
     return {"scenario": scenario, "seed": seed, "duration_s": scen.duration_s, "outputs": int(n_out),
             "covered_3sigma": float(np.mean(z <= 3.0)), "covered_2sigma": float(np.mean(z <= 2.0)),
+            "fused_outputs": int(np.count_nonzero(fused)),
+            "fused_covered_3sigma": float(np.mean(z[fused] <= 3.0)) if fused.any() else None,
             "covered_1sigma": float(np.mean(z <= 1.0)), "max_z": float(np.max(z)),
             "final_yaw_error_deg": float(np.rad2deg(err[-1])), "final_yaw_sigma_deg": float(np.rad2deg(sigma[-1])),
             "max_yaw_error_deg": float(np.rad2deg(np.max(np.abs(err)))),
@@ -96,15 +102,22 @@ def main() -> int:
     if args.json:
         print(json.dumps({"runs": rows, "covered_3sigma": covered, "outputs": total}, indent=1))
     else:
-        print("| scenario | seeds | outputs | within 3σ | within 1σ | max \\|e\\|/σ |")
-        print("|---|---|---:|---:|---:|---:|")
+        print("| scenario | seeds | outputs | within 3σ | within 1σ | max \\|e\\|/σ | worst seed within 3σ "
+              "| outputs with σ_yaw ≤ 5° | of those within 3σ |")
+        print("|---|---|---:|---:|---:|---:|---:|---:|---:|")
         for name in dict.fromkeys(r["scenario"] for r in rows):
             rs = [r for r in rows if r["scenario"] == name]
             n = sum(r["outputs"] for r in rs)
             c3 = sum(r["covered_3sigma"] * r["outputs"] for r in rs) / n
             c1 = sum(r["covered_1sigma"] * r["outputs"] for r in rs) / n
+            nf = sum(r["fused_outputs"] for r in rs)
+            cf = (sum((r["fused_covered_3sigma"] or 0.0) * r["fused_outputs"] for r in rs) / nf) if nf else None
+            worst_run = min(rs, key=lambda r: r["covered_3sigma"])
+            cf_text = "–" if cf is None else f"{100 * cf:.2f} %"
             print(f"| `{name}` | {','.join(str(r['seed']) for r in rs)} | {n} | {100 * c3:.2f} % | "
-                  f"{100 * c1:.1f} % | {max(r['max_z'] for r in rs):.2f} |")
+                  f"{100 * c1:.1f} % | {max(r['max_z'] for r in rs):.2f} | "
+                  f"{100 * worst_run['covered_3sigma']:.2f} % (seed {worst_run['seed']}) | "
+                  f"{100 * nf / n:.1f} % | {cf_text} |")
         print(f"\nAll runs: {100 * covered:.2f} % of {total} outputs within 3σ "
               f"(worst run {worst['scenario']} seed {worst['seed']}: {100 * worst['covered_3sigma']:.2f} %).")
     return 0 if all(r["covered_3sigma"] >= TARGET for r in rows) else 1
