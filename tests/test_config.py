@@ -69,6 +69,8 @@ def mutate(path: str, value: object) -> dict:  # type: ignore[type-arg]
     ("array.accelerometers.2.axis_b", [0, 0, 0], "array.accelerometers[2].axis_b: must not be the zero vector"),
     ("array.accelerometers.0.position_b_m", [1, 2], "array.accelerometers[0].position_b_m: must be a list of 3"),
     ("filter.windw_s", 0.01, "filter.windw_s: unknown key"),
+    ("outputs", {"autopilot": "inav"}, "outputs.autopilot: must be one of ardupilot, px4, none"),
+    ("outputs", {"odometry_rate_hz": 60.0}, "outputs.odometry_rate_hz: must be <= 50"),
 ])
 def test_errors_name_the_key(tmp_path: Path, path: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError) as info:

@@ -56,3 +56,35 @@ def test_quality_from_the_yaw_sigma() -> None:
     assert quality_from_yaw_sigma(math.radians(10.0)) == 10
     assert quality_from_yaw_sigma(math.radians(500.0)) == 1
     assert quality_from_yaw_sigma(math.inf) == 1
+
+
+def test_tracker_counts_realignments_and_jumps() -> None:
+    from companion.config import load_config
+    from companion.service.health import Health
+    from companion.service.odometry import OdometryTracker
+    from tests.conftest import ROOT
+
+    cfg = load_config(ROOT / "config" / "default.yaml")
+    tr = OdometryTracker()
+    P = np.eye(3) * 1e-6
+    rate = np.array([0.0, 0.0, 1.0])  # 1 rad/s of yaw
+    q0 = quat.from_euler(0.0, 0.0, 0.0)
+    c = tr.content(cfg, Health.RUNNING, 0, q0, rate, P, 1, 1.0)
+    assert c.reset_counter == 0 and c.quality == 100
+    # 25 ms at 1 rad/s turns 1.4 deg: explained by the rate, no jump.
+    c = tr.content(cfg, Health.RUNNING, 25_000, quat.from_euler(0.0, 0.0, 0.025), rate, P, 1, 1.0)
+    assert c.reset_counter == 0
+    # 10 deg in 25 ms is not: a jump.
+    c = tr.content(cfg, Health.RUNNING, 50_000, quat.from_euler(0.0, 0.0, 0.2), rate, P, 1, 1.0)
+    assert c.reset_counter == 1
+    # A re-alignment.
+    c = tr.content(cfg, Health.DEGRADED, 75_000, quat.from_euler(0.0, 0.0, 0.225), rate, P, 2, 1.0)
+    assert c.reset_counter == 2 and c.quality == 50  # degraded: at most 50
+    # No attitude covariance (paper / off): unknown quality, the prior's growth.
+    c = tr.content(cfg, Health.RUNNING, 100_000, quat.from_euler(0.0, 0.0, 0.25), rate, None, 2, 10.0)
+    g = cfg.sensors.gyro
+    assert c.quality == 0
+    assert c.attitude_var_rpy_rad2[2] == pytest.approx(
+        (g.bias_sigma_rad_s ** 2 + g.markov_sigma_rad_s ** 2) * 100 + g.noise_density_rad_s_rthz ** 2 * 10)
+    f = tr.failed(125_000)
+    assert f is not None and f.quality == -1 and f.q_nb == c.q_nb

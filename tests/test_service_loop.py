@@ -140,6 +140,10 @@ def test_stale_inputs_degrade_then_fail_and_the_service_realigns(default_cfg: Co
     assert h.state() is Health.RUNNING
     assert h.svc.engine.counters.alignments == 2
     assert any("re-aligning" in t for t in h.texts())
+    # ODOMETRY: the last before the failure with counter 0, -1 on failing, then counter 1.
+    odo = h.of("ODOMETRY")
+    assert [m.quality for m in odo].count(-1) == 1
+    assert odo[0].reset_counter == 0 and odo[-1].reset_counter == 1
 
 
 def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, plan: Plan) -> None:
@@ -172,6 +176,15 @@ def test_odometry_by_default_and_off_with_autopilot_none(default_cfg: Config, pl
     h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, autopilot="none")), plan)
     h.run_until(3.0)
     assert h.of("HIGHRES_IMU") and not h.of("ODOMETRY")
+
+
+def test_odometry_for_px4(default_cfg: Config, plan: Plan) -> None:
+    h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, autopilot="px4")), plan)
+    h.run_until(3.0)
+    odo = h.of("ODOMETRY")[-1]
+    assert (odo.frame_id, odo.child_frame_id) == (dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_FRAME_BODY_FRD)
+    assert odo.estimator_type == dialect.MAV_ESTIMATOR_TYPE_VISION and np.isfinite(odo.x)
+    assert 0 < odo.pose_covariance[20] < np.radians(1.0) ** 2  # 1 s after the start: still tight
 
 
 def test_odometry_after_a_failure_says_failed(default_cfg: Config, plan: Plan) -> None:

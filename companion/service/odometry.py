@@ -83,6 +83,7 @@ class OdometryTracker:
         self._last_t_us: int | None = None
         self._last_q: Array | None = None
         self._last_var: tuple[float, float, float] | None = None
+        self._failed_told = False
 
     def spaced(self, t_us: int) -> bool:
         """Whether an output stamped t_us would be far enough from the previous one."""
@@ -92,6 +93,7 @@ class OdometryTracker:
                 attitude_cov_n: Array | None, alignments: int, elapsed_s: float) -> OdometryContent:
         """The next ODOMETRY while running or degraded; records it as sent."""
         q = np.asarray(q_nb, dtype=float)
+        self._failed_told = False
         if self._alignments is not None and alignments != self._alignments:
             self.reset_counter += 1
         elif self._last_q is not None and self._last_t_us is not None:
@@ -116,9 +118,10 @@ class OdometryTracker:
         return OdometryContent(t_us, (w, x, y, z), variances, quality, self.reset_counter)
 
     def failed(self, t_us: int) -> OdometryContent | None:
-        """After a failure: the last attitude with quality -1 (so the autopilot drops it)."""
-        if self._last_q is None or self._last_var is None:
+        """After a failure: the last attitude with quality -1 (so the autopilot drops it), once."""
+        if self._last_q is None or self._last_var is None or self._failed_told:
             return None
+        self._failed_told = True
         w, x, y, z = (float(c) for c in self._last_q)
         self._last_t_us = t_us
         return OdometryContent(t_us, (w, x, y, z), self._last_var, QUALITY_FAILED, self.reset_counter)

@@ -148,11 +148,13 @@ class Publisher:
 
     def _publish_odometry(self, health: Health, engine: Engine, t: int) -> None:
         odo = self.odometry
-        if not odo.spaced(t):
-            return  # stays pending
-        self._odom_pending = False
         content: OdometryContent | None = None
-        if health in (Health.RUNNING, Health.DEGRADED):
+        if health is Health.FAILED:
+            # Told once, at the newest stamp even when the inputs stopped (no new sample).
+            content = odo.failed(t)
+        elif not odo.spaced(t):
+            return  # stays pending
+        else:
             q = engine.head_attitude()
             flt = engine.filter
             if q is None or flt is None:
@@ -162,8 +164,7 @@ class Publisher:
             elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6
             content = odo.content(engine.cfg, health, t, q, engine.corrected_rate(), flt.attitude_cov,
                                   engine.counters.alignments, elapsed_s)
-        elif health is Health.FAILED:
-            content = odo.failed(t)
+        self._odom_pending = False
         if content is not None:
             self._send("ODOMETRY", mm.encode_odometry(
                 self.link.mav, content.t_us, content.q_nb, content.attitude_var_rpy_rad2, content.quality,
