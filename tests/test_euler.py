@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from companion.estimator import quaternion as quat
-from companion.estimator.euler import euler_covariance, euler_from_rotation_jacobian, wrap_pi
+from companion.estimator.euler import euler_covariance, euler_covariance_one, euler_from_rotation_jacobian, wrap_pi
 from companion.service.odometry import quality_from_yaw_sigma
 
 
@@ -27,6 +27,17 @@ def test_jacobian_matches_finite_differences_of_a_ned_rotation() -> None:
             minus = quat.to_euler(quat.multiply(quat.from_rotation_vector(-d), q))
             num[:, k] = wrap_pi(plus - minus) / (2 * h)
         np.testing.assert_allclose(J, num, atol=1e-6)
+
+
+def test_the_scalar_form_matches() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        q = quat.from_euler(*rng.uniform([-1.5, -1.5, -3], [1.5, 1.5, 3]))
+        L = rng.normal(size=(3, 3)) * 0.01
+        P = L @ L.T
+        w, x, y, z = (float(c) for c in q)
+        np.testing.assert_allclose(euler_covariance_one((w, x, y, z), P), euler_covariance(q, P), rtol=1e-10,
+                                   atol=1e-16)
 
 
 def test_level_attitude_keeps_the_axes_and_yaw_swaps_roll_and_pitch() -> None:

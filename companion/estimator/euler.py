@@ -20,6 +20,8 @@ Jacobian is evaluated at a clamped |cos θ|, which gives large but finite varian
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -56,6 +58,22 @@ def euler_covariance(q_nb: Array, attitude_cov_n: Array) -> Array:
     P = np.asarray(attitude_cov_n, dtype=float)
     out: Array = J @ P @ np.swapaxes(J, -1, -2)
     return 0.5 * (out + np.swapaxes(out, -1, -2))
+
+
+def euler_covariance_one(q_nb: tuple[float, float, float, float], attitude_cov_n: Array) -> Array:
+    """``euler_covariance`` for one attitude in plain floats (~20x faster: the service's per-output path)."""
+    w, x, y, z = q_nb
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    sp = max(-1.0, min(1.0, 2.0 * (w * y - z * x)))
+    cp = math.sqrt(max(0.0, 1.0 - sp * sp))
+    if cp < _MIN_COS_PITCH:
+        cp = _MIN_COS_PITCH
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    cy, sy = math.cos(yaw), math.sin(yaw)
+    J = np.array(((cy / cp, sy / cp, 0.0), (-sy, cy, 0.0), (cy * sp / cp, sy * sp / cp, 1.0)))
+    out: Array = J @ np.asarray(attitude_cov_n, dtype=float) @ J.T
+    return 0.5 * (out + out.T)
 
 
 def wrap_pi(angle_rad: Array) -> Array:

@@ -30,8 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.estimator.euler import euler_covariance
-from companion.estimator.quaternion import error_angle_rad
+from companion.estimator.euler import euler_covariance_one
 from companion.service.health import Health
 
 Array = NDArray[np.float64]
@@ -65,6 +64,12 @@ def prior_attitude_variance(cfg: Config, elapsed_s: float) -> float:
     return float(min(var, _MAX_VARIANCE_RAD2))
 
 
+def _angle_between_rad(q_a: Array, q_b: Array) -> float:
+    """Angle of the rotation between two unit quaternions (either sign)."""
+    dot = abs(float(q_a[0] * q_b[0] + q_a[1] * q_b[1] + q_a[2] * q_b[2] + q_a[3] * q_b[3]))
+    return 2.0 * math.acos(min(1.0, dot / math.sqrt(float(q_a @ q_a) * float(q_b @ q_b))))
+
+
 @dataclass(frozen=True, slots=True)
 class OdometryContent:
     t_us: int
@@ -93,17 +98,18 @@ class OdometryTracker:
                 attitude_cov_n: Array | None, alignments: int, elapsed_s: float) -> OdometryContent:
         """The next ODOMETRY while running or degraded; records it as sent."""
         q = np.asarray(q_nb, dtype=float)
+        w, x, y, z = (float(c) for c in q)
         self._failed_told = False
         if self._alignments is not None and alignments != self._alignments:
             self.reset_counter += 1
         elif self._last_q is not None and self._last_t_us is not None:
             dt_s = max(0.0, (t_us - self._last_t_us) * 1e-6)
             allowed = _JUMP_RATE_FACTOR * float(np.linalg.norm(rate_rad_s)) * dt_s + _JUMP_MARGIN_RAD
-            if float(error_angle_rad(q, self._last_q)) > allowed:
+            if _angle_between_rad(q, self._last_q) > allowed:
                 self.reset_counter += 1
         self._alignments = alignments
         if attitude_cov_n is not None and bool(np.all(np.isfinite(attitude_cov_n))):
-            cov = euler_covariance(q, attitude_cov_n)
+            cov = euler_covariance_one((w, x, y, z), attitude_cov_n)
             var = tuple(float(min(max(v, 0.0), _MAX_VARIANCE_RAD2)) for v in np.diag(cov))
             quality = quality_from_yaw_sigma(math.sqrt(var[2]))
         else:
@@ -114,7 +120,6 @@ class OdometryTracker:
             quality = min(quality, QUALITY_DEGRADED_MAX)
         variances = (var[0], var[1], var[2])
         self._last_t_us, self._last_q, self._last_var = t_us, q, variances
-        w, x, y, z = (float(c) for c in q)
         return OdometryContent(t_us, (w, x, y, z), variances, quality, self.reset_counter)
 
     def failed(self, t_us: int) -> OdometryContent | None:
