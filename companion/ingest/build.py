@@ -51,7 +51,8 @@ def build_driver(cfg: Config, q0_nb: Array) -> WindowDriver:
     settings = filter_settings(cfg)
     estimator = make_estimator(settings, layout_model(cfg), q0_nb)
     return WindowDriver(estimator, samples_per_window=settings.samples_per_window,
-                        derivative_half_samples=settings.derivative_half_samples, dt_s=settings.dt_s)
+                        derivative_half_samples=settings.derivative_half_samples, dt_s=settings.dt_s,
+                        gyro_density_rad_s_rthz=settings.gyro.density_rad_s_rthz)
 
 
 def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:

@@ -17,6 +17,7 @@ is any ``MAVLink`` instance of our generated dialect (``Link.mav`` or ``dialect.
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -175,6 +176,7 @@ class ParamValue:
     value: float
     index: int
     count: int
+    param_type: int = dialect.MAV_PARAM_TYPE_REAL32
 
 
 @dataclass(frozen=True, slots=True)
@@ -444,7 +446,7 @@ def _decode_statustext(msg: Any) -> StatusText:
 
 def _decode_param_value(msg: Any) -> ParamValue:
     return ParamValue(msg.get_srcSystem(), msg.get_srcComponent(), _text(msg.param_id),
-                      float(msg.param_value), int(msg.param_index), int(msg.param_count))
+                      float(msg.param_value), int(msg.param_index), int(msg.param_count), int(msg.param_type))
 
 
 def _decode_param_request_list(msg: Any) -> ParamRequestList:
@@ -527,22 +529,91 @@ def encode_drift_estimate(mav: Any, t_us: int, gyro_bias: Sequence[float], gyro_
         _vector3(accel_bias, "accel_bias"), float(nis), method, health)
 
 
-def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float],
-                    quality: int, reset_counter: int = 0) -> Any:
-    """ODOMETRY carrying attitude and body rates only: position, velocity and covariances unknown.
+# ODOMETRY as each autopilot accepts it (docs/design.md, "Autopilot integration (ODOMETRY)").
+# ArduPilot's handle_odometry takes only frame_id LOCAL_FRD with child_frame_id BODY_FRD and reads
+# the quaternion's 3-2-1 yaw as the heading; PX4 sets its pose frame only from a finite position
+# and needs LOCAL_NED for an absolute heading, and estimator_type VISION (or VIO/NAIVE/UNKNOWN).
+ODOMETRY_PRESETS: dict[str, tuple[int, int, int]] = {
+    "ardupilot": (dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_FRAME_BODY_FRD, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN),
+    "px4": (dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_FRAME_BODY_FRD, dialect.MAV_ESTIMATOR_TYPE_VISION),
+}
+# The position we do not measure: a finite placeholder (NaN makes ArduPilot's writeExtNavData
+# drop the whole sample, yaw included) with a variance no filter would fuse (σ = 1 km).
+ODOMETRY_PLACEHOLDER_POSITION_M = (0.0, 0.0, 0.0)
+ODOMETRY_POSITION_VARIANCE_M2 = 1.0e6
+# pose_covariance: row-major upper triangle of the 6×6 covariance of (x, y, z, roll, pitch, yaw);
+# these are the diagonal's indices (MAVLink common.xml, ODOMETRY.pose_covariance).
+POSE_COV_X, POSE_COV_Y, POSE_COV_Z, POSE_COV_ROLL, POSE_COV_PITCH, POSE_COV_YAW = 0, 6, 11, 15, 18, 20
 
-    ``quality`` is the MAVLink percentage: -1 failed, 0 unknown, 1 worst .. 100 best.
+
+def pose_covariance_upper(position_var_m2: Sequence[float], attitude_var_rpy_rad2: Sequence[float]) -> list[float]:
+    """The 21 floats of ODOMETRY.pose_covariance with only the diagonal set (cross terms 0)."""
+    px, py, pz = _vector3(position_var_m2, "position variance")
+    vr, vp, vy = _vector3(attitude_var_rpy_rad2, "attitude variance")
+    cov = [0.0] * 21
+    for index, value in zip((POSE_COV_X, POSE_COV_Y, POSE_COV_Z, POSE_COV_ROLL, POSE_COV_PITCH, POSE_COV_YAW),
+                            (px, py, pz, vr, vp, vy), strict=True):
+        if not (math.isfinite(value) and value >= 0.0):
+            raise MessageError(f"pose covariance: variances must be finite and >= 0, got {value}")
+        cov[index] = value
+    return cov
+
+
+def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], attitude_var_rpy_rad2: Sequence[float],
+                    quality: int, reset_counter: int = 0, autopilot: str = "ardupilot") -> Any:
+    """ODOMETRY carrying our attitude (body→NED) and its roll/pitch/yaw variances (rad²).
+
+    Frames and estimator type follow ``ODOMETRY_PRESETS[autopilot]``; the position is the finite
+    placeholder with a huge variance; velocity, rates and their covariance are unknown (NaN, the
+    first velocity_covariance element NaN).  ``quality`` is the MAVLink percentage: -1 failed,
+    0 unknown, 1 worst .. 100 best.  ``reset_counter`` wraps at 256.
     """
+    if autopilot not in ODOMETRY_PRESETS:
+        raise MessageError(f"autopilot must be one of {sorted(ODOMETRY_PRESETS)}, got {autopilot!r}")
     if not -1 <= quality <= 100:
         raise MessageError(f"quality must be in -1..100, got {quality}")
+    frame, child, estimator = ODOMETRY_PRESETS[autopilot]
     q = _unit_quaternion(q_nb, "q_nb")
-    p, qr, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    pose_cov = pose_covariance_upper((ODOMETRY_POSITION_VARIANCE_M2,) * 3, attitude_var_rpy_rad2)
     nan = math.nan
-    # NaN in the first covariance element means "unknown"; the rest are NaN too for clarity.
-    unknown_cov = [nan] * 21
-    return mav.odometry_encode(_time_usec(t_us), dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_FRAME_BODY_FRD,
-                               nan, nan, nan, q, nan, nan, nan, p, qr, r, unknown_cov, unknown_cov,
-                               reset_counter % 256, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN, quality)
+    x, y, z = ODOMETRY_PLACEHOLDER_POSITION_M
+    return mav.odometry_encode(_time_usec(t_us), frame, child, x, y, z, q, nan, nan, nan, nan, nan, nan,
+                               pose_cov, [nan] * 21, int(reset_counter) % 256, estimator, int(quality))
+
+
+def odometry_time_usec(msg: Any) -> int:
+    """ODOMETRY.time_usec of a received ODOMETRY (the simulator scores its age)."""
+    return int(msg.time_usec)
+
+
+def encode_sim_state(mav: Any, q_nb: Sequence[float], omega_b_rad_s: Sequence[float],
+                     specific_force_b_m_s2: Sequence[float]) -> Any:
+    """SIM_STATE as ArduPilot's SITL sends it: true attitude, body rates and specific force (body
+    FRD); position and velocity not simulated (0)."""
+    w, x, y, z = _unit_quaternion(q_nb, "q_nb")
+    roll, pitch, yaw = q_nb_to_euler((w, x, y, z))
+    p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    fx, fy, fz = _vector3(specific_force_b_m_s2, "specific_force_b_m_s2")
+    return mav.sim_state_encode(w, x, y, z, roll, pitch, yaw, fx, fy, fz, p, q, r, 0.0, 0.0, 0.0, 0.0, 0.0,
+                                0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True, slots=True)
+class SimState:
+    """A SIM_STATE (the simulator's truth), decoded."""
+
+    q_nb: Quaternion
+    omega_b_rad_s: Vector3
+    specific_force_b_m_s2: Vector3
+
+
+def decode_sim_state(msg: Any) -> SimState | None:
+    """The truth in a SIM_STATE, or None for any other message."""
+    if msg.get_type() != "SIM_STATE":
+        return None
+    return SimState(_unit_quaternion((msg.q1, msg.q2, msg.q3, msg.q4), "SIM_STATE"),
+                    (float(msg.xgyro), float(msg.ygyro), float(msg.zgyro)),
+                    (float(msg.xacc), float(msg.yacc), float(msg.zacc)))
 
 
 def encode_heartbeat(mav: Any, state: int) -> Any:
@@ -638,6 +709,31 @@ def encode_timesync(mav: Any, tc1_ns: int, ts1_ns: int) -> Any:
         if not -(2**63) <= v < 2**63:
             raise MessageError(f"TIMESYNC {name} must fit int64 ns, got {v}")
     return mav.timesync_encode(tc1, ts1)
+
+
+def encode_param_set_typed(mav: Any, target_system: int, target_component: int, name: str, value: float,
+                           integer: bool) -> Any:
+    """PARAM_SET of an autopilot parameter: REAL32, or INT32 carried bytewise (PX4's encoding;
+    ArduPilot reads every value as a float and accepts either)."""
+    if not integer:
+        return encode_param_set(mav, target_system, target_component, name, value)
+    raw = struct.unpack("<f", struct.pack("<i", round(value)))[0]
+    return mav.param_set_encode(target_system, target_component, _param_id(name), raw,
+                                dialect.MAV_PARAM_TYPE_INT32)
+
+
+def param_value_number(value: float, param_type: int, bytewise: bool) -> float:
+    """The number in a PARAM_VALUE: INT32 values sent bytewise (PX4) are unpacked."""
+    if bytewise and param_type == dialect.MAV_PARAM_TYPE_INT32:
+        return float(struct.unpack("<i", struct.pack("<f", value))[0])
+    return float(value)
+
+
+def encode_set_message_interval(mav: Any, target_system: int, target_component: int, message_id: int,
+                                interval_us: int) -> Any:
+    """COMMAND_LONG MAV_CMD_SET_MESSAGE_INTERVAL: stream ``message_id`` every ``interval_us``."""
+    return mav.command_long_encode(target_system, target_component, dialect.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                   float(message_id), float(interval_us), 0.0, 0.0, 0.0, 0.0, 0.0)
 
 
 def encode_accel_array(mav: Any, t_us: int, interval_us: int, samples: Sequence[Sequence[float]]) -> Any:

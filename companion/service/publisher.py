@@ -14,14 +14,22 @@ ones):
 * RUNNING / DEGRADED: plus HIGHRES_IMU (gyro − bias at the newest grid sample, under its own
   ``outputs.highres_imu_id``; its accelerometer fields pass the flight controller's newest
   accelerometer through), ATTITUDE_QUATERNION and ATTITUDE (attitude carried to the newest
-  sample, rates = gyro − bias) and optionally ODOMETRY (quality 100 when running, 50 when
-  degraded), as configured;
-* FAILED: GYRO_DRIFT_ESTIMATE with health 3 while samples arrive; never an attitude (the filter
-  is discarded when its estimate is not finite, and re-aligns).
+  sample, rates = gyro − bias), as configured, and ODOMETRY for the autopilot (own rate
+  ``outputs.odometry_rate_hz``, stamps at least 21 ms apart; content from
+  ``service.odometry``) unless ``outputs.autopilot`` is ``none``;
+* FAILED: GYRO_DRIFT_ESTIMATE with health 3 while samples arrive; never a new attitude (the
+  filter is discarded when its estimate is not finite, and re-aligns); ODOMETRY repeats the last
+  attitude with quality -1, which both autopilots drop (VISO_QUAL_MIN / EKF2_EV_QMIN ≥ 0 / 1).
+
+The stamps are grid times: the aligner emits a grid sample only once flight-controller gyro
+samples bracket it, and the accelerometer board shares the flight controller's time base (the
+aligner pairs the two streams by time), so every stamp is in the flight controller's
+``time_usec`` base, the clock ArduPilot's jitter correction and PX4's timesync map from.
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 
 from companion.config import OutputsConfig
@@ -29,8 +37,10 @@ from companion.ingest.engine import Engine
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link
 from companion.service.health import Health
+from companion.service.odometry import OdometryContent, OdometryTracker
 
-_ODOMETRY_QUALITY = {Health.RUNNING: 100, Health.DEGRADED: 50}
+# A pending ODOMETRY (its stamp too close to the previous one) is tried again this much later (s).
+_ODOMETRY_RETRY_S = 0.004
 
 
 class RateTimer:
@@ -56,6 +66,10 @@ class Publisher:
         self.sent: Counter[str] = Counter()
         self._out = RateTimer(outputs.rate_hz, now_s)
         self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
+        self._odom = RateTimer(outputs.odometry_rate_hz, now_s)
+        self._odom_pending = False  # due, waiting for a stamp 21 ms after the previous one
+        self._odom_retry_s = now_s
+        self.odometry = OdometryTracker()
         self._last_out_t: int | None = None
         self._last_drift_t: int | None = None
         self._last_drift_health: Health | None = None
@@ -65,6 +79,8 @@ class Publisher:
             self._out = RateTimer(outputs.rate_hz, now_s)
         if outputs.drift_estimate_rate_hz != self.outputs.drift_estimate_rate_hz:
             self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
+        if outputs.odometry_rate_hz != self.outputs.odometry_rate_hz:
+            self._odom = RateTimer(outputs.odometry_rate_hz, now_s)
         self.outputs = outputs
 
     @staticmethod
@@ -77,11 +93,17 @@ class Publisher:
         """When the next output of the enabled kinds is due (inf when none is enabled)."""
         o = self.outputs
         due = float("inf")
-        if o.highres_imu or o.attitude_quaternion or o.attitude or o.odometry:
+        if o.highres_imu or o.attitude_quaternion or o.attitude:
             due = self._out.next_s
+        if self._odometry_on():
+            # A pending ODOMETRY is retried on the next tick (its stamp was too close).
+            due = min(due, self._odom.next_s, self._odom_retry_s if self._odom_pending else math.inf)
         if o.drift_estimate:
             due = min(due, self._drift.next_s)
         return due
+
+    def _odometry_on(self) -> bool:
+        return self.outputs.odometry and self.outputs.autopilot != "none"
 
     def _send(self, name: str, msg: object) -> None:
         self.link.send(msg)
@@ -91,9 +113,17 @@ class Publisher:
         # The timers run whatever the state, so the output phase (and next_due_s) stays regular.
         out_due = self._out.due(now_s)
         drift_due = self._drift.due(now_s)
+        self._odom_pending = self._odom.due(now_s) or self._odom_pending
         t = engine.newest_t_us
         if t is None:
+            self._odom_pending = False
             return
+        if not self._odometry_on() or health not in (Health.RUNNING, Health.DEGRADED, Health.FAILED):
+            self._odom_pending = False  # nothing to send: no retries
+        elif self._odom_pending or health is Health.FAILED:
+            # A failure is told at once (it may last one tick: the service re-aligns right after).
+            self._publish_odometry(health, engine, t)
+            self._odom_retry_s = now_s + _ODOMETRY_RETRY_S
         o, mav = self.outputs, self.link.mav
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
             q = engine.head_attitude()
@@ -109,8 +139,6 @@ class Publisher:
                     self._send("ATTITUDE_QUATERNION", mm.encode_attitude_quaternion(mav, t, q, rate))
                 if o.attitude:
                     self._send("ATTITUDE", mm.encode_attitude(mav, t, q, rate))
-                if o.odometry:
-                    self._send("ODOMETRY", mm.encode_odometry(mav, t, q, rate, _ODOMETRY_QUALITY[health]))
                 self._last_out_t = t
         # A new estimate, or the same one under a new health (inputs gone stale): a listener's
         # last GYRO_DRIFT_ESTIMATE always carries the current health.
@@ -129,6 +157,29 @@ class Publisher:
             est.accel_bias.tolist(), est.nis, est.method_code, health.code))
         self._last_drift_t = t
         self._last_drift_health = health
+
+    def _publish_odometry(self, health: Health, engine: Engine, t: int) -> None:
+        odo = self.odometry
+        content: OdometryContent | None = None
+        if health is Health.FAILED:
+            # Told once, at the newest stamp even when the inputs stopped (no new sample).
+            content = odo.failed(t)
+        elif not odo.spaced(t):
+            return  # stays pending
+        else:
+            q = engine.head_attitude()
+            if q is None or engine.driver is None:
+                self._odom_pending = False
+                return
+            start = engine.last_start
+            elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6
+            content = odo.content(engine.cfg, health, t, q, engine.corrected_rate(), engine.attitude_cov(),
+                                  engine.counters.alignments, elapsed_s)
+        self._odom_pending = False
+        if content is not None:
+            self._send("ODOMETRY", mm.encode_odometry(
+                self.link.mav, content.t_us, content.q_nb, content.attitude_var_rpy_rad2, content.quality,
+                content.reset_counter, self.outputs.autopilot))
 
     def heartbeat(self, health: Health) -> None:
         self._send("HEARTBEAT", mm.encode_heartbeat(self.link.mav, health.code))
