@@ -29,7 +29,7 @@ from companion.estimator import quaternion as quat
 from companion.estimator.euler import wrap_pi
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.tlog import read_tlog
-from companion.replay import scenario_config, simulate_scenario
+from companion.sim.run import scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 from tests.test_service_live import free_udp_ports, run_sim, start_service, write_config
 
