@@ -158,8 +158,12 @@ class ClockModel:
 
     def summary(self) -> dict[str, Any]:
         rel = self.timebase.relation()
+        at = self._conv_fc_us
         out: dict[str, Any] = {
             "array_offset_ms": None if rel is None else round(rel.offset_us * 1e-3, 4),
+            # Array clock minus FC clock at the newest converted sample (FC µs `at_fc_us`).
+            "at_fc_us": at,
+            "array_offset_at_ms": None if rel is None or at is None else round(rel.offset_at_fc_us(at) * 1e-3, 4),
             "array_drift_ppm": None if rel is None else round(rel.drift_ppm, 3),
             "array_map_std_us": None if rel is None else round(rel.std_us, 2),
             "fc": self.fc.summary(), "array": self.array.summary(),

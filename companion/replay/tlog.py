@@ -85,10 +85,13 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
             sender = (ctl.system_id, ctl.component_id)
             if sender == ours and ctl.is_request:
                 requests.register(ctl.ts1_ns)
-            elif sender == fc and not ctl.is_request:
+            elif not ctl.is_request:
                 rt = requests.on_response(ctl.tc1_ns, ctl.ts1_ns, t_unix_us * 1000)
-                if rt is not None:
+                acc = cfg.inputs.accel
+                if rt is not None and sender == fc:
                     pipe.clock.on_round_trip(rt)
+                elif rt is not None and ctl.system_id == acc.system_id and acc.component_id in (None, ctl.component_id):
+                    pipe.clock.array.on_round_trip(rt)
         if records % _CHUNK_MESSAGES == 0:
             push()
             if progress is not None:

@@ -219,10 +219,14 @@ class Service:
             self.publisher.timesync(*reply)
             return
         rt = self._timesync_requester.on_response(ts.tc1_ns, ts.ts1_ns, arrival_ns)
-        g = self.cfg.inputs.gyro
-        if rt is not None and self.pipe.clock is not None and (ts.system_id, ts.component_id) == (
-                g.system_id, g.component_id):
-            self.pipe.clock.on_round_trip(rt)
+        clock = self.pipe.clock
+        if rt is None or clock is None:
+            return
+        g, a = self.cfg.inputs.gyro, self.cfg.inputs.accel
+        if (ts.system_id, ts.component_id) == (g.system_id, g.component_id):
+            clock.on_round_trip(rt)
+        elif ts.system_id == a.system_id and a.component_id in (None, ts.component_id):
+            clock.array.on_round_trip(rt)  # a board that answers TIMESYNC too
 
     def _process(self, now: float) -> None:
         """Put everything received so far on the grid and advance the estimator over it."""

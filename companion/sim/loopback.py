@@ -518,6 +518,9 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
     end = max((t[-1] for t in rx.arrivals.values() if t), default=0.0)
     out["output_rate_hz_last_5s"] = {name: _rate_hz([t for t in times if t >= end - _TAIL_S])
                                      for name, times in sorted(rx.arrivals.items())}
+    # The longest silence of the attitude outputs once they started (a reboot of a device shows here).
+    att_times = np.asarray(rx.arrivals.get("ATTITUDE_QUATERNION", []), dtype=float)
+    out["max_attitude_gap_s"] = round(float(np.max(np.diff(att_times))), 4) if att_times.size > 1 else None
     lat_imu = _latencies(plan, player.accel_sent_s, rx.imu_t_us, rx.imu_arrival)
     paired = np.asarray(rx.att_paired, dtype=bool)
     lat_att = _latencies(plan, player.accel_sent_s, rx.att_t_us, rx.att_arrival)[paired] if rx.att_t_us else np.empty(0)

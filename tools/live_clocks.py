@@ -1,0 +1,114 @@
+"""The two-clocks figures of the live path: `companion run` fed by `companion sim` over loopback UDP.
+
+For each scenario (default: the board 2 s ahead of the flight controller, +150 ppm, stamps
+jittered ±40 µs and truncated to the µs; the same with a board reboot 60 s in; the same with a
+3 ms transport delay on the array) it runs the service and the simulator as real processes and
+prints: the final attitude error, the output rate, alignments, STATUSTEXT count, the array clock's
+offset and drift against the flight controller's (estimated by the service vs the simulator's
+truth), the residual delay estimate and what was compensated, the longest gap of the outputs.
+
+    python tools/live_clocks.py [--duration 120] [--scenario NAME ...] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ("paper_clocks", "paper_clocks_reboot", "paper_clocks_delay")
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def live_run(scenario: str, duration_s: float, seed: int, config: Path) -> dict[str, Any]:
+    """One service + simulator run; the simulator's score, the service's statistics, figures."""
+    with tempfile.TemporaryDirectory(prefix="companion-clocks-") as tmp:
+        stats_path = Path(tmp) / "stats.json"
+        port = _free_port()
+        service = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--link",
+             f"udpin:127.0.0.1:{port}", "--stats", str(stats_path)],
+            cwd=ROOT, stderr=subprocess.PIPE, text=True)
+        try:
+            assert service.stderr is not None
+            for line in service.stderr:
+                if "running on" in line:
+                    break
+            sim = subprocess.run(
+                [sys.executable, "-m", "companion.cli", "sim", "--scenario", scenario, "--link",
+                 f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--seed", str(seed), "--json"],
+                cwd=ROOT, capture_output=True, text=True, timeout=duration_s + 120)
+            if sim.returncode != 0:
+                raise RuntimeError(f"companion sim failed: {sim.stderr.strip()}")
+            score: dict[str, Any] = json.loads(sim.stdout)
+        finally:
+            service.terminate()
+            service.wait(timeout=30)
+        stats: dict[str, Any] = json.loads(stats_path.read_text())
+    return {"score": score, "stats": stats, "figures": figures(score, stats)}
+
+
+def figures(score: dict[str, Any], stats: dict[str, Any]) -> dict[str, Any]:
+    truth = score["clocks"]
+    clocks = stats.get("clocks") or {}
+    delay = stats.get("delay") or {}
+    out: dict[str, Any] = {
+        "final_attitude_deg": score["attitude_error_deg"]["final"]["angle"],
+        "raw_heading_deg": score["heading_error_deg"]["raw_final"],
+        "attitude_rate_hz": score["output_rate_hz"].get("ATTITUDE_QUATERNION"),
+        "max_attitude_gap_s": score.get("max_attitude_gap_s"),
+        "alignments": stats["alignments"], "restarts": stats["restarts"], "bridges": stats["bridges"],
+        "statustext": len(score["companion"]["statustext"]),
+        "samples_dropped": stats["samples_dropped"], "final_health": score["companion"]["final_health"],
+        "max_tick_ms": stats["max_tick_ms"],
+        "delay_estimate_ms": delay.get("delay_estimate_ms"), "delay_compensated_ms": delay.get("delay_compensated_ms"),
+        "array_reboots": clocks.get("array_reboots"),
+    }
+    at, est = clocks.get("at_fc_us"), clocks.get("array_offset_at_ms")
+    if at is not None and est is not None and truth["array"]["reboot_s"] is None:
+        true_ms = (truth["array_offset_us_at_fc0"] + truth["array_drift_ppm"] * 1e-6 * at) * 1e-3
+        out["offset_error_ms"] = round(est - true_ms - truth["array"]["delay_ms"], 4)
+    if clocks.get("array_drift_ppm") is not None:
+        out["drift_error_ppm"] = round(clocks["array_drift_ppm"] - truth["array_drift_ppm"], 3)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", action="append", help=f"default: {', '.join(SCENARIOS)}")
+    ap.add_argument("--duration", type=float, default=120.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--config", default=str(ROOT / "config" / "default.yaml"))
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args()
+    results = {}
+    for sc in args.scenario or SCENARIOS:
+        t0 = time.perf_counter()
+        r = live_run(sc, args.duration, args.seed, Path(args.config))
+        results[sc] = r["figures"]
+        print(f"{sc}: {r['figures']} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        keys = list(next(iter(results.values())).keys())
+        print("| scenario | " + " | ".join(keys) + " |")
+        print("|---|" + "---:|" * len(keys))
+        for sc, f in results.items():
+            print(f"| `{sc}` | " + " | ".join(str(f.get(k)) for k in keys) + " |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
