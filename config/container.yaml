@@ -52,7 +52,9 @@ outputs:
   highres_imu_id: 9
   drift_estimate: true
   drift_estimate_rate_hz: 10.0
-  odometry: false
+  odometry: true         # ODOMETRY: our attitude and its covariance as external yaw for the autopilot
+  odometry_rate_hz: 40.0 # at most 50 (ArduPilot keeps one sample per 20 ms)
+  autopilot: ardupilot   # ardupilot | px4 | none: frames and fields of ODOMETRY (none: not sent)
 
 service:
   tick_hz: 200.0

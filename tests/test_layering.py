@@ -33,7 +33,7 @@ ALLOWED = {
                "companion.mavlink.messages", "companion.timing"),
     "timing": ("companion.timing",),
     "replay": ("companion.replay", "companion.ingest", "companion.estimator", "companion.config",
-               "companion.errors", "companion.mavlink", "companion.progress", "companion.sim"),
+               "companion.errors", "companion.mavlink", "companion.progress", "companion.sim", "companion.timing"),
     "service": ("companion.service", "companion.ingest", "companion.estimator", "companion.config",
                 "companion.errors", "companion.mavlink", "companion.timing"),
 }

@@ -37,8 +37,10 @@ def test_round_trip_between_two_components() -> None:
     reply = answer(tc1, ts1, t1 + 2_000_000_000 + 300_000)
     assert reply is not None
     rt = req.on_response(*reply, t1 + 800_000)
-    assert rt == RoundTrip(t1, t1 + 2_000_300_000, t1 + 800_000)
-    assert rt.rtt_ns == 800_000
+    # The send time is kept to the µs (what a recording of the request can give back).
+    t1_us = t1 - t1 % 1000
+    assert rt == RoundTrip(t1_us, t1 + 2_000_300_000, t1 + 800_000)
+    assert rt.rtt_ns == 800_000 + (t1 - t1_us)
     # Offset at the midpoint: 2 s minus the 100 µs asymmetry (300 up, 500 down).
     assert rt.offset_ns == pytest.approx(2_000_000_000 - 100_000)
     # A second peer answering the same broadcast request is a round trip too.

@@ -32,7 +32,7 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def live_run(scenario: str, duration_s: float, seed: int, config: Path) -> dict[str, Any]:
+def live_run(scenario: str, duration_s: float, seed: int, config: Path, *sim_args: str) -> dict[str, Any]:
     """One service + simulator run; the simulator's score, the service's statistics, figures."""
     with tempfile.TemporaryDirectory(prefix="companion-clocks-") as tmp:
         stats_path = Path(tmp) / "stats.json"
@@ -48,7 +48,8 @@ def live_run(scenario: str, duration_s: float, seed: int, config: Path) -> dict[
                     break
             sim = subprocess.run(
                 [sys.executable, "-m", "companion.cli", "sim", "--scenario", scenario, "--link",
-                 f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--seed", str(seed), "--json"],
+                 f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--seed", str(seed), "--json",
+                 *sim_args],
                 cwd=ROOT, capture_output=True, text=True, timeout=duration_s + 120)
             if sim.returncode != 0:
                 raise RuntimeError(f"companion sim failed: {sim.stderr.strip()}")
@@ -92,6 +93,7 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--config", default=str(ROOT / "config" / "default.yaml"))
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--readme", action="store_true", help="write the table into README.md (live-clocks markers)")
     args = ap.parse_args()
     results = {}
     for sc in args.scenario or SCENARIOS:
@@ -101,13 +103,35 @@ def main() -> int:
         print(f"{sc}: {r['figures']} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps(results))
-    else:
-        keys = list(next(iter(results.values())).keys())
-        print("| scenario | " + " | ".join(keys) + " |")
-        print("|---|" + "---:|" * len(keys))
-        for sc, f in results.items():
-            print(f"| `{sc}` | " + " | ".join(str(f.get(k)) for k in keys) + " |")
+        return 0
+    table = _table(results, args.duration, args.seed)
+    print(table)
+    if args.readme:
+        readme = ROOT / "README.md"
+        text = readme.read_text(encoding="utf-8")
+        start, end = "<!-- live-clocks:start -->", "<!-- live-clocks:end -->"
+        a, b = text.index(start) + len(start), text.index(end)
+        readme.write_text(text[:a] + "\n" + table + "\n" + text[b:], encoding="utf-8")
     return 0
+
+
+_COLUMNS = (("final_attitude_deg", "final attitude error (deg)"), ("raw_heading_deg", "raw gyro heading (deg)"),
+            ("attitude_rate_hz", "outputs (Hz)"), ("alignments", "alignments"), ("statustext", "STATUSTEXT"),
+            ("offset_error_ms", "offset error (ms)"), ("drift_error_ppm", "drift error (ppm)"),
+            ("delay_compensated_ms", "delay compensated (ms)"), ("max_attitude_gap_s", "longest output gap (s)"),
+            ("samples_dropped", "samples dropped"), ("final_health", "final health"))
+
+
+def _table(results: dict[str, dict[str, Any]], duration_s: float, seed: int) -> str:
+    lines = ["| scenario | " + " | ".join(h for _, h in _COLUMNS) + " |", "|---|" + "---:|" * len(_COLUMNS)]
+    for sc, f in results.items():
+        cells = ("—" if f.get(k) is None else str(f.get(k)) for k, _ in _COLUMNS)
+        lines.append(f"| `{sc}` | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(f"{duration_s:g} s, seed {seed} (`python tools/live_clocks.py --readme`). The offset error is the "
+                 "estimated array-minus-FC clock at the last sample against the simulator's truth (the 3 ms "
+                 "transport delay taken out); final health 0 = ok.")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

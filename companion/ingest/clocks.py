@@ -19,6 +19,7 @@ IMU messages) both streams share one clock and grid time is flight-controller ti
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -36,6 +37,8 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
+# Batches whose grid → FC map is kept (pending grid samples are at most seconds old).
+_PIECES = 4096
 # Gyro stamps observed before the flight controller's sample grid is set from their median step.
 _LEARN_GYRO_SAMPLES = 16
 
@@ -64,10 +67,14 @@ class ClockModel:
         self.counters = ClockCounters()
         self._epoch: int | None = None
         self._base_us: int | None = None  # grid time of sample 0 of the current epoch
-        # The newest grid sample converted to FC time, and that time: the pair a reboot's new
-        # epoch is placed against.
-        self._conv_grid_us: int | None = None
-        self._conv_fc_us: float | None = None
+        # Grid → FC map per received batch (grid time of its first sample, its FC time, FC µs per
+        # grid µs), the newest few seconds; the newest sample's pair places a reboot's new epoch.
+        self._pieces: deque[tuple[int, float, float]] = deque(maxlen=_PIECES)
+        self._newest: tuple[int, float] | None = None
+        self._conv_fc_us: float | None = None  # FC time of the newest converted grid sample
+        self._delay_switch: tuple[float, float] | None = None  # (from FC µs, added delay µs)
+        self._last_gyro_grid: int | None = None
+        self._last_gyro_fc = 0
 
     # -----------------------------------------------------------------------------------------
     # Per message
@@ -75,11 +82,12 @@ class ClockModel:
     def on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None:
         if self._fc_learning is not None:
             self._fc_learning.append((t_fc_us, local_us))
+            self.fc.clock.add_arrival(float(t_fc_us), local_us)  # mapped from the first stamp
             if len(self._fc_learning) < _LEARN_GYRO_SAMPLES:
                 return None
             steps = np.diff([t for t, _ in self._fc_learning])
             interval = float(np.median(steps)) if steps.size else 1000.0
-            self.fc = SourceClock(max(interval, 1.0))
+            self.fc = SourceClock(max(interval, 1.0), clock=self.fc.clock)
             self.timebase.fc = self.fc
             learnt, self._fc_learning = self._fc_learning, None
             v: Verdict | None = None
@@ -117,7 +125,20 @@ class ClockModel:
                 return None
             self._epoch, self._base_us = v.epoch, base
         assert self._base_us is not None
-        return self._base_us + v.index * self.array_interval_us
+        g0 = self._base_us + v.index * self.array_interval_us
+        self._add_piece(g0, v.index, count)
+        return g0
+
+    def _add_piece(self, g0: int, index: int, count: int) -> None:
+        """The grid → FC map over this batch, from the clock maps as they are on its arrival: the
+        same messages give the same stamps whenever they are converted."""
+        ends = self.timebase.array_to_fc_us(np.array([index, index + count], dtype=float))
+        if ends is None:
+            return
+        slope = float(ends[1] - ends[0]) / (count * self.array_interval_us)
+        self._pieces.append((g0, float(ends[0]), slope))
+        self._newest = (g0 + (count - 1) * self.array_interval_us, float(ends[0]) + (count - 1) *
+                        self.array_interval_us * slope)
 
     def _new_epoch_base(self) -> int | None:
         """Grid time of sample 0 of the board's new epoch: its FC time, snapped to the old grid."""
@@ -125,34 +146,53 @@ class ClockModel:
         if t0 is None:
             return None
         t0_fc = float(t0)
-        if self._conv_grid_us is None or self._conv_fc_us is None:
+        if self._newest is None:
             return round(t0_fc)
-        missed = round((t0_fc - self._conv_fc_us) / self.array_interval_us)
-        return self._conv_grid_us + max(1, missed) * self.array_interval_us
+        g_last, t_last = self._newest
+        missed = round((t0_fc - t_last) / self.array_interval_us)
+        return g_last + max(1, missed) * self.array_interval_us
 
     # -----------------------------------------------------------------------------------------
     # Per advance (vectorised, one fit of each map)
 
-    def gyro_to_grid_us(self, t_fc_us: IntArray) -> IntArray | None:
-        if t_fc_us.size == 0:
-            return t_fc_us
+    def gyro_grid_us(self, t_fc_us: int) -> int | None:
+        """Grid time of one gyro sample, with the maps as they are on its arrival (so a replay of
+        the same messages puts it at the same grid time); None before both clocks are mapped."""
         if self._base_us is None:
             return None
-        k = self.timebase.fc_to_array_index(t_fc_us.astype(np.float64))
+        switch = self._delay_switch
+        if switch is not None and t_fc_us >= switch[0]:
+            self.timebase.array_delay_us += switch[1]
+            self._delay_switch = None
+        k = self.timebase.fc_to_array_index(float(t_fc_us))
         if k is None:
             return None
-        return np.asarray(np.round(self._base_us + k * self.array_interval_us), dtype=np.int64)
+        g = round(self._base_us + float(k) * self.array_interval_us)
+        # Never behind the previous gyro sample (a refit of the maps may move the grid by µs):
+        # the resampler has then interpolated every grid sample it emitted from gyro samples no
+        # later arrival can come before, so the same messages give the same grid samples however
+        # often they are taken (the live loop and a replay of its recording).
+        if self._last_gyro_grid is not None and g <= self._last_gyro_grid and t_fc_us > self._last_gyro_fc:
+            g = self._last_gyro_grid + 1
+        self._last_gyro_grid, self._last_gyro_fc = g, t_fc_us
+        return g
+
+    def schedule_delay(self, from_fc_us: float, delta_s: float) -> None:
+        """Move the array's residual delay by `delta_s` for the gyro samples from FC time
+        `from_fc_us` on (a time in the data, not the moment of the decision: deterministic)."""
+        self._delay_switch = (from_fc_us, delta_s * 1e6)
 
     def grid_to_fc_us(self, t_grid_us: IntArray) -> IntArray:
-        """FC time of grid samples (the current epoch's map; the identity before any map)."""
-        if self._base_us is None or t_grid_us.size == 0:
+        """FC time of grid samples: each by the map of the batch it came in (bridged samples by the
+        batch before them); the identity before any map."""
+        if not self._pieces or t_grid_us.size == 0:
             return t_grid_us
-        t = self.timebase.array_to_fc_us((t_grid_us - self._base_us) / self.array_interval_us)
-        if t is None:
-            return t_grid_us
-        out = np.asarray(np.round(t), dtype=np.int64)
-        self._conv_grid_us, self._conv_fc_us = int(t_grid_us[-1]), float(t[-1])
-        return out
+        g0 = np.fromiter((p[0] for p in self._pieces), dtype=np.int64, count=len(self._pieces))
+        i = np.clip(np.searchsorted(g0, t_grid_us, side="right") - 1, 0, None)
+        t0 = np.fromiter((p[1] for p in self._pieces), dtype=float, count=len(self._pieces))[i]
+        slope = np.fromiter((p[2] for p in self._pieces), dtype=float, count=len(self._pieces))[i]
+        self._conv_fc_us = float(t0[-1] + (t_grid_us[-1] - g0[i[-1]]) * slope[-1])
+        return np.asarray(np.round(t0 + (t_grid_us - g0[i]) * slope), dtype=np.int64)
 
     # -----------------------------------------------------------------------------------------
 
@@ -182,6 +222,9 @@ _DELAY_APPLY_MIN_S = 2.5e-4
 # How much data an estimate uses before it may be applied, and how often it is evaluated (s).
 _DELAY_MIN_SPAN_S = 8.0
 _DELAY_EVERY_S = 2.0
+# A decided compensation applies to the gyro from this long after the sample it was decided at:
+# later than any gyro sample already routed (the gyro leads the grid by milliseconds).
+_DELAY_SWITCH_AFTER_S = 0.5
 
 
 class DelayCompensation:
@@ -196,26 +239,41 @@ class DelayCompensation:
         self.applied_s = 0.0  # total moved into the time base
         self._since_eval = 0
         self._span = 0
+        self._every = max(1, round(_DELAY_EVERY_S / dt_s))  # samples between evaluations
 
     def update(self, blocks: list[GridBlock], clock: ClockModel) -> float | None:
-        """Push the new grid samples; returns the delay just compensated (s), if any."""
+        """Push the new grid samples; returns the delay decided on (s), if any.
+
+        The estimate is evaluated at fixed sample counts and a decision applies to the gyro from
+        a fixed time after the sample it was made at, so the live loop and a replay of its
+        recording (which push in other pieces) decide the same thing at the same sample."""
+        decided: float | None = None
         for b in blocks:
             if b.restart:
                 self.tracker.reset()
                 self._span = 0
-            self.tracker.push(b.gyro_rad_s, b.accel_m_s2)
-            self._since_eval += b.t_us.shape[0]
-            self._span += b.t_us.shape[0]
-        if self._since_eval * self.dt_s < _DELAY_EVERY_S:
-            return None
-        self._since_eval = 0
+            n = b.t_us.shape[0]
+            i = 0
+            while i < n:
+                take = min(n - i, self._every - self._since_eval)
+                self.tracker.push(b.gyro_rad_s[i:i + take], b.accel_m_s2[i:i + take])
+                self._since_eval += take
+                self._span += take
+                i += take
+                if self._since_eval == self._every:
+                    self._since_eval = 0
+                    d = self._evaluate(clock, float(b.t_us[i - 1]))
+                    decided = d if d is not None else decided
+        return decided
+
+    def _evaluate(self, clock: ClockModel, t_fc_us: float) -> float | None:
         est = self.tracker.estimate()
         if est is None:
             return None
         self.last = est
         if (self._span * self.dt_s >= _DELAY_MIN_SPAN_S and not est.at_limit and est.std_s < _DELAY_APPLY_STD_S
                 and abs(est.delay_s) >= _DELAY_APPLY_MIN_S):
-            clock.timebase.array_delay_us += est.delay_s * 1e6
+            clock.schedule_delay(t_fc_us + _DELAY_SWITCH_AFTER_S * 1e6, est.delay_s)
             self.applied_s += est.delay_s
             self.tracker.reset()
             self._span = 0

@@ -53,6 +53,8 @@ BoolArray = NDArray[np.bool_]
 
 # A flight-controller attitude this far (µs) outside the alignment buffer is not used.
 _ATTITUDE_REACH_US = 1_000_000
+# Attitudes stamped this close (µs) to the end of the alignment are not used (see _attitude_near).
+_ATTITUDE_SETTLE_US = 250_000
 # Floor of a transferred bias variance ((rad/s)²) so a seeded covariance is never singular.
 _MIN_BIAS_VAR = 1e-12
 
@@ -129,6 +131,8 @@ class Engine:
         self._drv: WindowDriver | None = None
         self._filter_t0_us = 0
         self._filter_samples = 0
+        self._times = np.empty(0, dtype=np.int64)
+        self._times_start = 0  # driver sample index of _times[0]
         self._attitudes: deque[AttitudeSample] = deque(maxlen=32)
         self._clear_alignment()
 
@@ -262,6 +266,8 @@ class Engine:
         self._drv = drv
         self._filter_t0_us = int(t[first]) if first < t.shape[0] else round(float(t[-1]) + self.interval_us)
         self._filter_samples = 0
+        self._times = np.empty(0, dtype=np.int64)
+        self._times_start = 0  # driver sample index of _times[0]
         self._resume = None
         self.phase = Phase.RUNNING
         self.counters.alignments += 1
@@ -280,10 +286,15 @@ class Engine:
         return max(1, round(self.cfg.filter.window_s * self.cfg.filter.sample_rate_hz))
 
     def _attitude_near(self, t0_us: int, t1_us: int) -> AttitudeSample | None:
-        """The newest flight-controller attitude at or before t1 that is not far before t0."""
+        """The newest flight-controller attitude at least _ATTITUDE_SETTLE_US before t1 that is not
+        far before t0.  An attitude stamped later may or may not have arrived yet when the
+        alignment completes (a race with the grid); one that much older always has, so the start
+        does not depend on when the input was processed.  Starting earlier costs nothing: the
+        buffered samples after it are filtered."""
         best: AttitudeSample | None = None
+        latest = t1_us - _ATTITUDE_SETTLE_US
         for sample in self._attitudes:
-            if t0_us - _ATTITUDE_REACH_US <= sample.t_us <= t1_us and (best is None or sample.t_us > best.t_us):
+            if t0_us - _ATTITUDE_REACH_US <= sample.t_us <= latest and (best is None or sample.t_us > best.t_us):
                 best = sample
         if best is not None and best.t_us < t0_us:
             return None  # older than the buffer: no gyro to carry it forward
@@ -298,7 +309,7 @@ class Engine:
     def _run(self, t: IntArray, g: Array, a: Array, filled: BoolArray) -> None:
         limit = max(0, round(self.cfg.service.max_gap_fill_s * self.cfg.filter.sample_rate_hz))
         if not filled.any():
-            self._push(g, a)
+            self._push(t, g, a)
             return
         # Runs of filled samples: [start, stop) pairs.
         edges = np.diff(np.concatenate(([0], filled.astype(np.int8), [0])))
@@ -308,19 +319,21 @@ class Engine:
             if s1 - s0 <= limit:
                 continue  # short: the filter may see the bridged values
             if s0 > i:
-                self._push(g[i:s0], a[i:s0], filled[i:s0])
+                self._push(t[i:s0], g[i:s0], a[i:s0], filled[i:s0])
             self._bridge(t[s0:s1], g[s0:s1])
             i = int(s1)
         if i < t.shape[0]:
-            self._push(g[i:], a[i:], filled[i:])
+            self._push(t[i:], g[i:], a[i:], filled[i:])
 
-    def _push(self, g: Array, a: Array, filled: BoolArray | None = None) -> None:
+    def _push(self, t: IntArray, g: Array, a: Array, filled: BoolArray | None = None) -> None:
         drv = self._drv
         assert drv is not None
         if filled is not None:
             self.counters.filled_samples_filtered += int(np.count_nonzero(filled))
         w = drv.push(g, a)
         self._filter_samples += g.shape[0]
+        # The time stamp of each pushed sample, until its windows are done (window end times).
+        self._times = np.concatenate((self._times, np.asarray(t, dtype=np.int64)))
         n = int(w.end_sample.shape[0])
         if n:
             self.counters.windows += n
@@ -333,10 +346,15 @@ class Engine:
                 ok = np.flatnonzero(accepted)
                 self.rejections_in_a_row = (n - 1 - int(ok[-1])) if ok.size else self.rejections_in_a_row + n
             if self.record:
-                ends = np.round(self._filter_t0_us + (w.end_sample - 1) * self.interval_us).astype(np.int64)
+                ends = self._times[w.end_sample - 1 - self._times_start]
                 self.recorded.append((ends, w))
             if not (np.all(np.isfinite(w.gyro_bias_rad_s[-1])) and np.all(np.isfinite(w.q_nb[-1]))):
                 self._fail()
+        # Later windows end after the samples filtered so far: forget the older times.
+        drop = drv.samples_filtered - self._times_start
+        if drop > 0:
+            self._times = self._times[drop:]
+            self._times_start += drop
 
     def _fail(self) -> None:
         self.finite = False
@@ -365,6 +383,8 @@ class Engine:
         self._drv = drv
         self._filter_t0_us = t0_us
         self._filter_samples = 0
+        self._times = np.empty(0, dtype=np.int64)
+        self._times_start = 0  # driver sample index of _times[0]
 
     # -----------------------------------------------------------------------------------------
     # Output

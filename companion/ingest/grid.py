@@ -105,7 +105,7 @@ class GridResampler:
         self.channels = channels
         self.interval_us = int(interval_us)
         self.max_gap_us = int(max_gap_us)
-        # Count missing gyro samples from the steps between their times (off when another part
+        # Count missing, late and duplicate gyro samples from their times (off when another part
         # counts them on the source's own stamps).
         self.count_gyro_gaps = True
         self.counters = GridCounters()
@@ -143,7 +143,10 @@ class GridResampler:
         if t.size == 0:
             return
         t, w, dup = _sorted_unique(t, w)
-        self.counters.duplicates += dup
+        # With two clocks the gyro's late and duplicate samples are its own counter's (on its
+        # stamps); here a sample's grid time moves with the clock maps' refits.
+        own = self.count_gyro_gaps
+        self.counters.duplicates += dup if own else 0
         if self._g_t.size and int(t[-1]) < int(self._g_t[-1]) - self.max_gap_us:
             # The gyro's clock went back (a reboot): its old samples bracket nothing any more.
             self.counters.discontinuities += 1
@@ -152,9 +155,10 @@ class GridResampler:
             last = int(self._g_t[-1])
             if int(t[0]) <= last:
                 old = t <= last
-                seen = np.isin(t[old], self._g_t)
-                self.counters.duplicates += int(np.count_nonzero(seen))
-                self.counters.late += int(np.count_nonzero(~seen))
+                if own:
+                    seen = np.isin(t[old], self._g_t)
+                    self.counters.duplicates += int(np.count_nonzero(seen))
+                    self.counters.late += int(np.count_nonzero(~seen))
                 t, w = t[~old], w[~old]
                 if t.size == 0:
                     return

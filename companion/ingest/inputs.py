@@ -47,6 +47,7 @@ class TickInputs:
     accel_t_us: IntArray  # (k,)
     accel_m_s2: Array  # (k, m)
     attitudes: list[AttitudeSample]
+    gyro_grid_t_us: IntArray  # (n,) the gyro's times on the grid (= gyro_t_us with one clock; −1: unmapped)
 
 
 @dataclass(slots=True)
@@ -125,6 +126,7 @@ class InputRouter:
 
     def _clear(self) -> None:
         self._g_t: list[int] = []
+        self._g_grid: list[int] = []  # the gyro's grid time (two clocks), −1 before it is mapped
         self._g_w: list[tuple[float, float, float]] = []
         self._g_f: list[tuple[float, float, float]] = []
         self._b_t0: list[int] = []
@@ -141,6 +143,8 @@ class InputRouter:
             if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
                 if self.clock is not None:
                     self.clock.on_gyro(item.t_us, local_us)
+                    grid_t = self.clock.gyro_grid_us(item.t_us)
+                    self._g_grid.append(-1 if grid_t is None else grid_t)
                 self._g_t.append(item.t_us)
                 self._g_w.append(item.omega_b_rad_s)
                 self._g_f.append(item.accel_b_m_s2)
@@ -209,7 +213,8 @@ class InputRouter:
             a = np.asarray(self._b_vals, dtype=float).reshape(-1, m)
         else:
             a_t, a = np.empty(0, dtype=np.int64), np.empty((0, m))
-        out = TickInputs(g_t, g_w, g_f, a_t, a, self._att)
+        grid = np.asarray(self._g_grid, dtype=np.int64) if self.clock is not None else g_t
+        out = TickInputs(g_t, g_w, g_f, a_t, a, self._att, grid)
         self._clear()
         return out
 

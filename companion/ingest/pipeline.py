@@ -7,6 +7,8 @@ the tlog replay every few records, so both filter the very same samples the same
 
 from __future__ import annotations
 
+import numpy as np
+
 from companion.config import Config
 from companion.ingest.build import layout_model
 from companion.ingest.clocks import ClockModel, DelayCompensation
@@ -34,6 +36,7 @@ class IngestPipeline:
             self.clock is not None and cfg.inputs.accel.estimate_delay) else None
         self.notices: list[str] = []  # worth a STATUSTEXT (the service drains it)
         self.unmapped_gyro = 0  # gyro samples before the clocks were mapped (start-up)
+        self._unmapped_seen = 0
 
     def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
         """One decoded input message: `now_s` the service's clock (staleness), `arrival_us` when
@@ -44,15 +47,21 @@ class IngestPipeline:
         """Put everything routed so far on the grid and feed it to the engine; returns the blocks
         (their times in the flight controller's time base)."""
         inp = self.router.collect()
-        gyro_t = inp.gyro_t_us
+        gyro_t = inp.gyro_grid_t_us
         gyro_w = inp.gyro_rad_s
         if self.clock is not None:
-            converted = self.clock.gyro_to_grid_us(gyro_t)
-            if converted is None:
-                self.unmapped_gyro += int(gyro_t.shape[0])
-                gyro_t, gyro_w = gyro_t[:0], gyro_w[:0]
-            else:
-                gyro_t = converted
+            mapped = gyro_t >= 0
+            if not mapped.all():
+                lost = int(np.count_nonzero(~mapped))
+                self.unmapped_gyro += lost  # received before the clocks had a map: skipped
+                self.grid.counters.gyro_samples_in += lost
+                self.grid.counters.skipped += lost
+                gyro_t, gyro_w = gyro_t[mapped], gyro_w[mapped]
+            unmapped = self.clock.counters.unmapped_samples
+            if unmapped > self._unmapped_seen:  # received, before the clocks had a map: skipped
+                self.grid.counters.accel_samples_in += unmapped - self._unmapped_seen
+                self.grid.counters.skipped += unmapped - self._unmapped_seen
+                self._unmapped_seen = unmapped
         self.grid.add_gyro(gyro_t, gyro_w)
         self.grid.add_accel(inp.accel_t_us, inp.accel_m_s2)
         if self.clock is not None:
@@ -61,8 +70,8 @@ class IngestPipeline:
         if self.clock is not None:
             blocks = [b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks]
             if self.delay is not None:
-                applied = self.delay.update(blocks, self.clock)
-                if applied is not None:
-                    self.notices.append(f"array delay {applied * 1e3:+.2f} ms compensated")
+                decided = self.delay.update(blocks, self.clock)
+                if decided is not None:
+                    self.notices.append(f"array delay {decided * 1e3:+.2f} ms compensated")
         self.engine.feed(blocks, inp.gyro_t_us, inp.fc_accel_m_s2, inp.attitudes)
         return blocks

@@ -5,7 +5,8 @@ The tlog of a live run holds the inputs the service received and, interleaved, i
 same inputs; because the start-up and the estimator do not depend on how the samples were
 chunked, the replay's estimate after the same samples must equal the published one:
 
-* GYRO_DRIFT_ESTIMATE stamped t (the newest grid sample at publication) carries the bias after
+* GYRO_DRIFT_ESTIMATE stamped t (the newest grid sample at publication; health ok or degraded,
+  i.e. the filter running) carries the bias after
   every window the service had completed by then: the windows whose last sample is at or before
   t − lag (the filter runs ``lag`` samples behind the newest sample when ω̇ is used);
 * ATTITUDE_QUATERNION (paired with the HIGHRES_IMU of the same tick, which carries its µs stamp)
@@ -30,6 +31,9 @@ from companion.mavlink import messages as mm
 
 Array = NDArray[np.float64]
 
+# GYRO_DRIFT_ESTIMATE.health codes under which the published bias is the running filter's.
+_FILTER_RUNNING = (mm.HEALTH_CODES["ok"], mm.HEALTH_CODES["degraded"])
+
 
 @dataclass(slots=True)
 class LiveOutputs:
@@ -43,6 +47,8 @@ class LiveOutputs:
 
     def add(self, item: mm.Decoded | mm.AccelArrayFlat) -> None:
         if isinstance(item, mm.DriftEstimate):
+            if item.health not in _FILTER_RUNNING:
+                return  # aligning / failed: the prior is published, the filter is not running yet
             self.drift_t_us.append(item.t_us)
             self.drift_bias_rad_s.append(item.gyro_bias_rad_s)
         elif isinstance(item, mm.ImuSample):

@@ -137,7 +137,11 @@ class _WindowedLine:
         if key < self._best_key:
             self._best_key = key
             self._best = (s, loc)
-            self._dirty = True
+            # The open window's best enters the fit only during the fast start (see fit), so later
+            # the map changes only when a window closes: the same arrivals give the same map at any
+            # moment it is read (the live loop and a replay read it at different moments).
+            if len(self._points) < self.min_rate_windows:
+                self._dirty = True
 
     def fit(self) -> ClockFit | None:
         if not self._dirty:

@@ -1,0 +1,42 @@
+"""Two clocks on the live path: `companion run` fed by `companion sim` over real UDP, the board's
+clock 2 s ahead of the flight controller's, +150 ppm, stamps jittered ±40 µs and truncated to the
+µs, the flight controller's stamps truncated too (the `paper_clocks` scenario), shortened to keep
+the suite fast; the full 120 s figures come from tools/live_clocks.py (README)."""
+
+from __future__ import annotations
+
+import pytest
+
+from tools.live_clocks import ROOT, live_run
+
+CONFIG = ROOT / "config" / "default.yaml"
+
+
+def test_board_clock_offset_drift_and_jitter() -> None:
+    r = live_run("paper_clocks", 30.0, 1, CONFIG)
+    f, stats, score = r["figures"], r["stats"], r["score"]
+    assert f["final_attitude_deg"] <= 2.0
+    assert score["attitude_error_deg"]["paired_stamps"] == 1.0  # outputs in the FC's time base
+    assert f["alignments"] == 1 and f["restarts"] == 0  # no re-alignment after the first
+    assert f["statustext"] < 10
+    assert abs(f["offset_error_ms"]) <= 0.2
+    assert abs(f["drift_error_ppm"]) <= 5.0
+    assert stats["discontinuities"] == 0
+
+
+def test_board_reboot_keeps_the_estimate() -> None:
+    r = live_run("paper_clocks_reboot", 30.0, 1, CONFIG, "--array-reboot", "15")
+    f = r["figures"]
+    assert f["array_reboots"] == 1
+    assert f["alignments"] == 1  # the bias estimate was kept: no new alignment
+    assert f["bridges"] >= 1  # the reboot's silence crossed on the gyro
+    assert f["max_attitude_gap_s"] is not None and f["max_attitude_gap_s"] <= 2.0
+    assert f["final_health"] == 0
+    assert f["final_attitude_deg"] <= 2.0
+
+
+@pytest.mark.slow
+def test_array_transport_delay_is_estimated_and_compensated() -> None:
+    r = live_run("paper_clocks_delay", 40.0, 1, CONFIG)
+    f = r["figures"]
+    assert f["delay_compensated_ms"] == pytest.approx(3.0, abs=0.5)
