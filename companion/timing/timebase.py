@@ -134,9 +134,19 @@ class TimeBase:
     def ready(self) -> bool:
         return self.fc.fit() is not None and self.array.fit() is not None
 
+    def _fits(self) -> tuple[ClockFit | None, ClockFit | None]:
+        """(array map, FC map) of one kind: TIMESYNC for both when both answer it, else arrivals
+        for both.  Two arrival maps cancel what the two streams' arrivals share (one link's
+        one-way delay, the sender's scheduling); TIMESYNC for one source only would leave the other
+        link's whole delay in the relation (what the residual-delay estimate then has to absorb)."""
+        a_ts, f_ts = self.array.clock.timesync_fit(), self.fc.clock.timesync_fit()
+        if a_ts is not None and f_ts is not None:
+            return a_ts, f_ts
+        return self.array.clock.arrival_fit(), self.fc.clock.arrival_fit()
+
     def array_to_fc_us(self, array_index: float | NDArray[Any]) -> Array | None:
         """FC-time µs of array sample index/indices of the current epoch (None: not mapped yet)."""
-        fa, ff = self.array.fit(), self.fc.fit()
+        fa, ff = self._fits()
         if fa is None or ff is None:
             return None
         local = fa.to_local_array(self.array.sample_stamp_us(array_index))
@@ -144,7 +154,7 @@ class TimeBase:
 
     def array_to_fc_std_us(self, array_index: float) -> float | None:
         """1σ (µs) of array_to_fc_us at one index: both maps' statistics (not the one-way delay)."""
-        fa, ff = self.array.fit(), self.fc.fit()
+        fa, ff = self._fits()
         if fa is None or ff is None:
             return None
         stamp = float(self.array.sample_stamp_us(array_index))
@@ -154,7 +164,7 @@ class TimeBase:
     def fc_to_array_index(self, t_fc_us: float | NDArray[Any]) -> Array | None:
         """Array sample index (float, current epoch) at FC time(s) `t_fc_us`: the inverse of
         array_to_fc_us, to put the gyro on the array's sample grid."""
-        fa, ff = self.array.fit(), self.fc.fit()
+        fa, ff = self._fits()
         if fa is None or ff is None:
             return None
         local = ff.to_local_array(np.asarray(t_fc_us, dtype=float) + self.array_delay_us)
@@ -164,7 +174,7 @@ class TimeBase:
 
     def relation(self) -> Relation | None:
         """The composed array → FC line with its uncertainty (what STATUSTEXT/stats report)."""
-        fa, ff = self.array.fit(), self.fc.fit()
+        fa, ff = self._fits()
         if fa is None or ff is None:
             return None
         fc_c = ff.to_source_us(fa.local_c_us) - self.array_delay_us
