@@ -33,6 +33,11 @@ class Accelerometer:
     name: str
     position_b_m: tuple[float, float, float]
     axis_b: tuple[float, float, float]  # unit vector (normalised at load)
+    # Reading = scale · axis_bᵀ(specific force at the sensor) + bias_m_s2 (+ turn-on bias, noise):
+    # what `companion calibrate` fits.  The estimator input undoes both
+    # (companion.estimator.calibration.correct_array) before projecting.
+    scale: float = 1.0
+    bias_m_s2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +55,16 @@ class ArrayConfig:
         return np.array([a.axis_b for a in self.accelerometers], dtype=float)
 
     @property
+    def scales(self) -> np.ndarray:
+        """(m,) scale factors (1 = as the axis says)."""
+        return np.array([a.scale for a in self.accelerometers], dtype=float)
+
+    @property
+    def biases_m_s2(self) -> np.ndarray:
+        """(m,) calibrated offsets, m/s²."""
+        return np.array([a.bias_m_s2 for a in self.accelerometers], dtype=float)
+
+    @property
     def names(self) -> tuple[str, ...]:
         return tuple(a.name for a in self.accelerometers)
 
@@ -63,6 +78,12 @@ class GyroModel:
     # Simulation-only imperfections (ignored by the filter).
     quantisation_rad_s: float = 0.0
     saturation_rad_s: float = math.inf
+    # ω_gyro = (I + K) ω_ib + G f + b + n: 1σ of the per-axis scale errors (diagonal of K), of the
+    # cross-axis terms (off-diagonal of K, rad) and of each entry of G (rad/s per m/s²).  The
+    # simulator draws its truth gyro from them; they are the priors of gyro error states.
+    scale_factor_sigma: float = 0.0
+    misalignment_sigma_rad: float = 0.0
+    g_sensitivity_sigma_rad_s_per_m_s2: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,7 +327,7 @@ def parse_array(raw: Any, key: str = "array") -> ArrayConfig:
     for i, item in enumerate(items):
         sub = f"{key}.accelerometers[{i}]"
         entry = _mapping(item, sub)
-        _unknown_keys(entry, sub, {"name", "position_b_m", "axis_b"})
+        _unknown_keys(entry, sub, {"name", "position_b_m", "axis_b", "scale", "bias_m_s2"})
         name = str(entry.get("name", f"ch{i}"))
         if name in names:
             raise ConfigError(f"{sub}.name: duplicate name {name!r}")
@@ -317,7 +338,12 @@ def parse_array(raw: Any, key: str = "array") -> ArrayConfig:
         if norm < 1e-9:
             raise ConfigError(f"{sub}.axis_b: must not be the zero vector")
         unit = axis / norm
-        accels.append(Accelerometer(name, position, (float(unit[0]), float(unit[1]), float(unit[2]))))
+        scale = _number(entry.get("scale", 1.0), f"{sub}.scale", minimum=0.0, strict=True)
+        if not 0.5 <= scale <= 2.0:  # a factor this far from 1 is a wrong axis or unit, not a scale error
+            raise ConfigError(f"{sub}.scale: must be within [0.5, 2], got {scale!r}")
+        bias = _number(entry.get("bias_m_s2", 0.0), f"{sub}.bias_m_s2")
+        accels.append(Accelerometer(name, position, (float(unit[0]), float(unit[1]), float(unit[2])),
+                                    scale, bias))
     return ArrayConfig(tuple(accels))
 
 
@@ -338,7 +364,9 @@ def parse_gyro_model(raw: Any, key: str) -> GyroModel:
     quant = _number(section.get("quantisation_rad_s", 0.0), f"{key}.quantisation_rad_s", minimum=0.0)
     sat = _number(section.get("saturation_rad_s", math.inf), f"{key}.saturation_rad_s",
                   minimum=0.0, strict=True, allow_inf=True)
-    return GyroModel(quantisation_rad_s=quant, saturation_rad_s=sat, **values)
+    errors = {name: _number(section.get(name, 0.0), f"{key}.{name}", minimum=0.0)
+              for name in ("scale_factor_sigma", "misalignment_sigma_rad", "g_sensitivity_sigma_rad_s_per_m_s2")}
+    return GyroModel(quantisation_rad_s=quant, saturation_rad_s=sat, **errors, **values)
 
 
 def parse_accel_model(raw: Any, key: str) -> AccelModel:

@@ -24,8 +24,9 @@ from companion.pipeline import (
 )
 from companion.sim.scenario import Scenario
 from companion.sim.scores import attitude_errors, nees
-from companion.sim.sensors import Measurements, simulate
-from companion.sim.truth import Truth, make_truth
+from companion.sim.sensors import Measurements
+from companion.sim.truth import Truth
+from companion.sim.world import play
 
 Array = NDArray[np.float64]
 
@@ -46,12 +47,7 @@ def scenario_config(scenario: Scenario, config_path: str | None, method: str | N
 
 
 def simulate_scenario(scenario: Scenario, cfg: Config, seed: int) -> SimulatedRun:
-    rng = np.random.default_rng(seed)
-    truth = make_truth(scenario.profile, scenario.duration_s, scenario.sample_rate_hz, rng,
-                       rest_s=scenario.rest_s)
-    array = scenario.truth_array or cfg.array
-    sensors = scenario.truth_sensors or cfg.sensors
-    meas = simulate(truth, array.positions_b_m, array.axes_b, sensors.gyro, sensors.accel, rng)
+    truth, meas = play(scenario, cfg.array, cfg.sensors, seed)
     return SimulatedRun(scenario, truth, meas)
 
 

@@ -1,13 +1,15 @@
 """Scenario files (config/scenarios/*.yaml): what the simulator plays and the sensors' truth.
 
-    profile: paper            # paper | level | static | aggressive
+    profile: paper            # paper | level | static | aggressive | fixed_wing | calibration_poses
     duration_s: 600
     sample_rate_hz: 5000
     start: flight             # flight (attitude from the flight controller, no rest) | rest
     rest_s: 0                 # seconds at rest before the profile starts (start: rest needs > align_s)
     config: null              # filter config for this scenario, relative to this file
+    airspeed_m_s: 15          # fixed_wing only: airspeed along the body x axis
+    latitude_deg: null        # Earth rate on at this latitude (null: the Earth is inertial)
     truth:                    # what the sensors really are (default: what the config says)
-      array: {accelerometers: [...]}
+      array: {accelerometers: [...]}   # per channel also `scale` and `bias_m_s2`
       sensors: {gyro: {...}, accel: {...}}
 """
 
@@ -28,7 +30,7 @@ from companion.config import (
     read_yaml,
 )
 from companion.errors import ConfigError
-from companion.sim.truth import PROFILES
+from companion.sim.truth import DEFAULT_AIRSPEED_M_S, PROFILES
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 
@@ -44,6 +46,8 @@ class Scenario:
     config_path: Path | None
     truth_array: ArrayConfig | None
     truth_sensors: SensorsConfig | None
+    airspeed_m_s: float = DEFAULT_AIRSPEED_M_S
+    latitude_deg: float | None = None
 
 
 def scenario_path(name_or_path: str) -> Path:
@@ -60,7 +64,7 @@ def available_scenarios() -> list[str]:
 def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     top = _mapping(raw, "scenario")
     _unknown_keys(top, "scenario", {"profile", "duration_s", "sample_rate_hz", "start", "rest_s", "config",
-                                    "truth", "description"})
+                                    "truth", "description", "airspeed_m_s", "latitude_deg"})
     profile = top.get("profile", "paper")
     if profile not in PROFILES:
         raise ConfigError(f"profile: must be one of {', '.join(PROFILES)}, got {profile!r}")
@@ -74,13 +78,22 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
         raise ConfigError("rest_s: start: rest needs a rest period > 0")
     if rest >= duration:
         raise ConfigError(f"rest_s: must be shorter than duration_s ({duration:g})")
+    airspeed = _number(top.get("airspeed_m_s", DEFAULT_AIRSPEED_M_S), "airspeed_m_s", minimum=0.0, strict=True)
+    if "airspeed_m_s" in top and profile != "fixed_wing":
+        raise ConfigError(f"airspeed_m_s: only the fixed_wing profile uses it (profile is {profile})")
+    latitude = top.get("latitude_deg")
+    if latitude is not None:
+        latitude = _number(latitude, "latitude_deg")
+        if abs(latitude) > 90.0:
+            raise ConfigError(f"latitude_deg: must be within [-90, 90], got {latitude!r}")
     cfg = top.get("config")
     config_path = None if cfg is None else (base_dir / str(cfg)).resolve()
     truth = _mapping(top.get("truth"), "truth")
     _unknown_keys(truth, "truth", {"array", "sensors"})
     array = parse_array(truth["array"], "truth.array") if "array" in truth else None
     sensors = parse_sensors(truth["sensors"], "truth.sensors") if "sensors" in truth else None
-    return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors)
+    return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors,
+                    airspeed, latitude)
 
 
 def load_scenario(name_or_path: str) -> Scenario:

@@ -31,7 +31,11 @@ class SensorTruth:
     accel_bias_m_s2: FloatArray  # (n, m) total bias per channel, constant + Gauss–Markov
     accel_bias_const_m_s2: FloatArray  # (m,) random-constant accelerometer bias
     axes_true_b: FloatArray  # (m, 3) true unit sensing axes after misalignment
-    scale_factor: FloatArray  # (m,) true scale-factor errors s_i (reading ∝ 1 + s_i)
+    scale_factor: FloatArray  # (m,) drawn scale-factor errors s_i (reading ∝ (1 + s_i)·scale)
+    # (m,) each channel's whole gain (1 + s_i)·scale_i, scale_i from the truth array (default 1)
+    accel_gain: FloatArray
+    gyro_error_matrix: FloatArray  # (3, 3) K: scale errors on the diagonal, cross-axis off it
+    gyro_g_sensitivity: FloatArray  # (3, 3) G, rad/s per m/s²
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,21 +83,43 @@ def _white(shape: tuple[int, int], density: float, sample_rate_hz: float,
     return out
 
 
-def simulate_gyro(truth: Truth, model: GyroModel, rng: np.random.Generator
-                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """(gyro (n,3) rad/s, bias_const (3,), bias_total (n,3)) for ω_g = ω + ε_c + ε_r + white.
+def gyro_errors(model: GyroModel, rng: np.random.Generator) -> tuple[FloatArray, FloatArray]:
+    """(K, G) drawn for one gyro: K_ii ~ N(0, scale σ²), K_ij ~ N(0, misalignment σ²) for i ≠ j,
+    G_ij ~ N(0, g-sensitivity σ²).  Zero σ gives exact zeros."""
+    rng_scale, rng_cross, rng_g = rng.spawn(3)
+    K = model.misalignment_sigma_rad * rng_cross.standard_normal((3, 3))
+    np.fill_diagonal(K, model.scale_factor_sigma * rng_scale.standard_normal(3))
+    G = model.g_sensitivity_sigma_rad_s_per_m_s2 * rng_g.standard_normal((3, 3))
+    return K, G
 
-    The reading is then quantised (rounded to multiples of ``quantisation_rad_s`` when > 0) and
-    saturated (clipped at ±``saturation_rad_s``), in that order.
+
+def simulate_gyro(truth: Truth, model: GyroModel, rng: np.random.Generator, *,
+                  error_matrix: FloatArray | None = None, g_sensitivity: FloatArray | None = None
+                  ) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(gyro (n,3) rad/s, bias_const (3,), bias_total (n,3)) for
+
+        ω_g = (I + K) ω_ib + G f + ε_c + ε_r + white
+
+    with ω_ib the inertial rate (ω_nb plus Earth rate when the truth has it), f the specific force
+    at O and K = ``error_matrix``, G = ``g_sensitivity`` (default 0; `simulate` draws them with
+    `gyro_errors`).  The reading is then quantised (rounded to multiples of ``quantisation_rad_s``
+    when > 0) and saturated (clipped at ±``saturation_rad_s``), in that order.
     """
     n = truth.t_s.shape[0]
     fs = truth.sample_rate_hz
     rng_const, rng_markov, rng_white = rng.spawn(3)
+    K = np.zeros((3, 3)) if error_matrix is None else np.asarray(error_matrix, dtype=np.float64)
+    G = np.zeros((3, 3)) if g_sensitivity is None else np.asarray(g_sensitivity, dtype=np.float64)
     bias_const = model.bias_sigma_rad_s * rng_const.standard_normal(3)
     bias_total = gauss_markov(n, 3, model.markov_sigma_rad_s, model.markov_tau_s, fs, rng_markov)
     bias_total += bias_const
     gyro = _white((n, 3), model.noise_density_rad_s_rthz, fs, rng_white)
-    gyro += truth.omega_b_rad_s
+    omega = truth.inertial_rate()
+    gyro += omega
+    if K.any():
+        gyro += omega @ K.T
+    if G.any():
+        gyro += truth.f_b_m_s2 @ G.T
     gyro += bias_total
     if model.quantisation_rad_s > 0:
         gyro /= model.quantisation_rad_s
@@ -134,15 +160,19 @@ def _check_array(positions_b_m: FloatArray, axes_b: FloatArray) -> FloatArray:
 
 
 def simulate_accels(truth: Truth, positions_b_m: FloatArray, axes_b: FloatArray, model: AccelModel,
-                    rng: np.random.Generator
+                    rng: np.random.Generator, *, scale: FloatArray | None = None,
+                    bias_m_s2: FloatArray | None = None
                     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
     """Single-axis accelerometers at ``positions_b_m`` (m, 3) sensing along ``axes_b`` (m, 3).
 
-    a_i = (1 + s_i)·n_iᵀ(f + ω×(ω×r_i) + ω̇×r_i) + b_c,i + b_r,i + white, with n_i the TRUE axis
-    (configured axis after misalignment).  Returns (accel (n,m) m/s², bias_const (m,),
-    bias_total (n,m), axes_true (m,3), scale_factor (m,)).
+    a_i = k_i·n_iᵀ(f + ω×(ω×r_i) + ω̇×r_i) + β_i + b_c,i + b_r,i + white, with n_i the TRUE axis
+    (given axis after the drawn misalignment), k_i = (1 + s_i)·scale_i (s_i drawn, ``scale``
+    given, default 1), β_i = ``bias_m_s2`` (default 0) and ω the inertial rate.  Returns
+    (accel (n,m) m/s², bias_const (m,) = β + b_c, bias_total (n,m), axes_true (m,3),
+    scale_factor (m,) = s).
     """
     axes_cfg = _check_array(positions_b_m, axes_b)
+    scale_given = None if scale is None else np.asarray(scale, dtype=np.float64)
     r = np.asarray(positions_b_m, dtype=np.float64)
     n: int = truth.t_s.shape[0]
     m: int = r.shape[0]
@@ -151,30 +181,41 @@ def simulate_accels(truth: Truth, positions_b_m: FloatArray, axes_b: FloatArray,
     axes = misaligned_axes(axes_cfg, model.misalignment_sigma_rad, rng_axes)
     scale = model.scale_factor_sigma * rng_scale.standard_normal(m)
     bias_const = model.bias_sigma_m_s2 * rng_const.standard_normal(m)
+    if bias_m_s2 is not None:
+        bias_const += np.asarray(bias_m_s2, dtype=np.float64)
     bias_total = gauss_markov(n, m, model.markov_sigma_m_s2, model.markov_tau_s, fs, rng_markov)
     bias_total += bias_const
-
+    gain = 1.0 + scale
+    if scale_given is not None:
+        gain *= scale_given  # exact no-op for 1.0, so a truth array without `scale` changes nothing
     # n·(ω×(ω×r)) = (n·ω)(r·ω) − (n·r)|ω|²  and  n·(ω̇×r) = ω̇·(r×n)   (DESIGN §3)
-    gain_t = (axes * (1.0 + scale)[:, None]).T  # (3, m): scale factor folded into the axes
+    gain_t = (axes * gain[:, None]).T  # (3, m): scale factor folded into the axes
     r_t = r.T
     n_dot_r = np.einsum("ij,ij->i", axes, r)
-    r_cross_n_t = (np.cross(r, axes) * (1.0 + scale)[:, None]).T
+    r_cross_n_t = (np.cross(r, axes) * gain[:, None]).T
     accel = _white((n, m), model.noise_density_m_s2_rthz, fs, rng_white)
     for k0 in range(0, n, _CHUNK):
         sl = slice(k0, min(k0 + _CHUNK, n))
-        w = truth.omega_b_rad_s[sl]
-        centripetal = (w @ gain_t) * (w @ r_t) - np.einsum("ij,ij->i", w, w)[:, None] * (
-            n_dot_r * (1.0 + scale))
-        accel[sl] += truth.f_b_m_s2[sl] @ gain_t + centripetal + truth.omega_dot_b_rad_s2[sl] @ r_cross_n_t
+        w = truth.inertial_rate(sl)
+        centripetal = (w @ gain_t) * (w @ r_t) - np.einsum("ij,ij->i", w, w)[:, None] * (n_dot_r * gain)
+        accel[sl] += truth.f_b_m_s2[sl] @ gain_t + centripetal + truth.inertial_rate_dot(sl) @ r_cross_n_t
     accel += bias_total
     return accel, bias_const, bias_total, axes, scale
+
+
+def channel_gain(scale_factor: FloatArray, scale: FloatArray | None) -> FloatArray:
+    """(m,) whole gain (1 + s_i)·scale_i of each channel, as simulate_accels applies it."""
+    gain = 1.0 + np.asarray(scale_factor, dtype=np.float64)
+    if scale is not None:
+        gain *= np.asarray(scale, dtype=np.float64)
+    return gain
 
 
 def simulate_fc_accel(truth: Truth, model: AccelModel, rng: np.random.Generator) -> FloatArray:
     """(n, 3) flight-controller accelerometer: f_b at O plus white noise of the array's density.
 
-    No bias or scale factor: it serves only the roll/pitch alignment at rest, and the filter
-    does not model it, so an error here would only show up as an unexplained initial tilt.
+    No bias or scale factor: it serves the roll/pitch alignment at rest and is the reference of
+    the ground calibration (its axes define the body frame the array's axes are fitted in).
     """
     n = truth.t_s.shape[0]
     fc = _white((n, 3), model.noise_density_m_s2_rthz, truth.sample_rate_hz, rng)
@@ -183,12 +224,21 @@ def simulate_fc_accel(truth: Truth, model: AccelModel, rng: np.random.Generator)
 
 
 def simulate(truth: Truth, positions_b_m: FloatArray, axes_b: FloatArray, gyro_model: GyroModel,
-             accel_model: AccelModel, rng: np.random.Generator) -> Measurements:
-    """All sensors for one truth trajectory (independent child generators per sensor)."""
+             accel_model: AccelModel, rng: np.random.Generator, *, scale: FloatArray | None = None,
+             bias_m_s2: FloatArray | None = None) -> Measurements:
+    """All sensors for one truth trajectory (independent child generators per sensor).
+
+    ``scale`` and ``bias_m_s2`` (m,) are the array channels' given gains and offsets (the truth
+    array's `scale` and `bias_m_s2`; default 1 and 0).
+    """
     rng_gyro, rng_accel, rng_fc = rng.spawn(3)
-    gyro, gyro_bias_const, gyro_bias = simulate_gyro(truth, gyro_model, rng_gyro)
-    accel, accel_bias_const, accel_bias, axes_true, scale = simulate_accels(
-        truth, positions_b_m, axes_b, accel_model, rng_accel)
+    # A fourth child, spawned after the others: drawing K and G leaves their realisations as they were.
+    K, G = gyro_errors(gyro_model, rng.spawn(1)[0])
+    gyro, gyro_bias_const, gyro_bias = simulate_gyro(truth, gyro_model, rng_gyro, error_matrix=K,
+                                                     g_sensitivity=G)
+    accel, accel_bias_const, accel_bias, axes_true, sf = simulate_accels(
+        truth, positions_b_m, axes_b, accel_model, rng_accel, scale=scale, bias_m_s2=bias_m_s2)
     fc = simulate_fc_accel(truth, accel_model, rng_fc)
-    sensor_truth = SensorTruth(gyro_bias_const, gyro_bias, accel_bias, accel_bias_const, axes_true, scale)
+    sensor_truth = SensorTruth(gyro_bias_const, gyro_bias, accel_bias, accel_bias_const, axes_true, sf,
+                               channel_gain(sf, scale), K, G)
     return Measurements(truth.t_s, gyro, accel, fc, sensor_truth)

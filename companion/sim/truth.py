@@ -1,11 +1,17 @@
 """Exact, smooth rigid-body truth trajectories for the simulator (DESIGN §5).
 
 The attitude is defined analytically as ZYX Euler angles φ(t), θ(t), ψ(t) built from sums of
-sinusoids (plus, for ``level``, smooth-step turn windows), each with analytic first and second
-derivatives.  Body rate and angular acceleration then follow exactly from the Euler kinematics,
-so ``omega_b`` is the true derivative of ``q_nb`` and ``omega_dot_b`` the true derivative of
-``omega_b`` (no numerical differentiation anywhere).  Body velocity is analytic as well, and the
+sinusoids (plus, for ``level``, smooth-step turn windows; for ``calibration_poses``, smooth steps
+between still poses), each with analytic first and second derivatives.  Body rate and angular
+acceleration then follow exactly from the Euler kinematics, so ``omega_b`` is the true derivative
+of ``q_nb`` and ``omega_dot_b`` the true derivative of ``omega_b`` (no numerical differentiation
+anywhere).  Body velocity is analytic as well, and the
 specific force at O is ``f_b = v̇_b + ω × v_b − C_bn g_n``.
+
+With a latitude φ the Earth turns under the vehicle: the attitude still integrates ω_nb (rate
+relative to NED, taken as fixed to the Earth at one point), but the sensors see inertial rate
+ω_ib = ω_nb + C_bn Ω_ie^n with Ω_ie^n = Ω_E (cos φ, 0, −sin φ), and the specific force gains the
+Coriolis term 2 Ω_ie^b × v_b (the centripetal part of the Earth's rotation is inside g).
 
 Everything is vectorised over samples (in cache-sized chunks, so the peak memory is the output
 arrays); randomness comes only from the generator passed in, and all of it is drawn up front.
@@ -25,7 +31,9 @@ from companion import STANDARD_GRAVITY_M_S2
 FloatArray = NDArray[np.float64]
 
 GRAVITY_M_S2 = STANDARD_GRAVITY_M_S2  # magnitude of g_n = (0, 0, g) in NED
-PROFILES = ("paper", "level", "static", "aggressive")
+PROFILES = ("paper", "level", "static", "aggressive", "fixed_wing", "calibration_poses")
+EARTH_RATE_RAD_S = 7.292115e-5  # Ω_E, WGS-84 sidereal rotation rate
+DEFAULT_AIRSPEED_M_S = 15.0  # fixed_wing: airspeed when the scenario gives none
 
 # After a rest, the Euler-angle deviations are blended in over this long with a quintic
 # smooth step, which is C² so ω and ω̇ stay continuous (and exact).
@@ -46,6 +54,23 @@ class Truth:
     q_nb: FloatArray  # (n, 4) attitude, Hamilton scalar first, unit norm
     f_b_m_s2: FloatArray  # (n, 3) specific force at the reference point O, body frame
     sample_rate_hz: float  # the grid's rate fs (kept exact, not re-derived from t_s)
+    # (n, 3) Earth rate in body axes C_bn Ω_ie^n, or None when the Earth is taken as inertial.
+    earth_rate_b_rad_s: FloatArray | None = None
+
+    def inertial_rate(self, sl: slice = slice(None)) -> FloatArray:
+        """ω_ib = ω_nb + Ω^b on a slice of the grid: what the gyro and the array sense.
+
+        Without Earth rate this is the stored ω_nb itself (a view, no copy).
+        """
+        w = self.omega_b_rad_s[sl]
+        return w if self.earth_rate_b_rad_s is None else w + self.earth_rate_b_rad_s[sl]
+
+    def inertial_rate_dot(self, sl: slice = slice(None)) -> FloatArray:
+        """ω̇_ib on a slice: d/dt C_bn = −[ω_nb]× C_bn, so ω̇_ib = ω̇_nb − ω_nb × Ω^b."""
+        wd = self.omega_dot_b_rad_s2[sl]
+        if self.earth_rate_b_rad_s is None:
+            return wd
+        return wd - np.cross(self.omega_b_rad_s[sl], self.earth_rate_b_rad_s[sl])
 
 
 # --------------------------------------------------------------------------------------------
@@ -220,6 +245,23 @@ def _add_turn(roll: _Signal, yaw: _Signal, grid: _Grid, turn: _Turn) -> None:
     yaw.x[i1:] += turn.yaw_rate_rad_s * (T + turn.hold_s)
 
 
+class _Step(NamedTuple):
+    start_s: float  # profile time the move begins
+    length_s: float  # the move takes this long
+    delta_rad: tuple[float, float, float]  # change of (φ, θ, ψ)
+
+
+def _add_step(sig: _Signal, grid: _Grid, start_s: float, length_s: float, delta: float) -> None:
+    """In place: x += delta · S((τ − start)/T), with its exact derivatives (a C² move)."""
+    i0, i1 = grid.first_at(start_s), grid.first_at(start_s + length_s)
+    if i0 < i1:
+        _, S, dS, ddS = _smoothstep((grid.taus(i0, i1) - start_s) / length_s)
+        sig.x[i0:i1] += delta * S
+        sig.dx[i0:i1] += (delta / length_s) * dS
+        sig.ddx[i0:i1] += (delta / length_s**2) * ddS
+    sig.x[i1:] += delta
+
+
 # --------------------------------------------------------------------------------------------
 # Profiles
 
@@ -287,6 +329,38 @@ _SPECS: dict[str, _Spec] = {
 _STATIC_TILT_RAD = 5 * _DEG  # static: roll and pitch uniform in ±5 deg
 _TURN_TRANSITION_S = 3.0
 
+# fixed_wing: a small aeroplane at constant airspeed, velocity along the body x axis (no
+# sideslip, no angle of attack), so every rate shows in the specific force as ω × v: pitch rate q
+# gives f_z = −q V, yaw rate r gives f_y = r V.  Banks are slow and large, with faster
+# corrections; the heading follows the bank as in a coordinated turn to first order
+# (ψ̇ = g φ / V: the lateral specific force g (φ cos φ − sin φ) stays under 0.05 g up to 30 deg).
+_FIXED_WING = _Spec(
+    roll=(_Band(20 * _DEG, 35 * _DEG, 20.0, 60.0), _Band(5 * _DEG, 12 * _DEG, 3.0, 8.0),
+          _Band(0.02, 0.05, 0.5, 3.0, True)),
+    pitch=(_Band(4 * _DEG, 8 * _DEG, 4.0, 10.0), _Band(2 * _DEG, 4 * _DEG, 1.5, 3.0),
+           _Band(0.02, 0.05, 0.5, 3.0, True)),
+    yaw=(_Band(0.01, 0.03, 0.5, 5.0, True), _Band(0.01, 0.03, 0.5, 5.0, True)),
+    pitch_trim_rad=(2 * _DEG, 5 * _DEG),
+    yaw_mean_rate_rad_s=(0.0, 0.0),
+    speed_m_s=(0.0, 0.0),  # the airspeed comes from the scenario
+    surge=(_Band(0.2, 0.6, 5.0, 30.0),),
+    sway=(),
+    heave=(),
+)
+_FIXED_WING_BANK_OFFSET_RAD = 10 * _DEG  # a mean bank in ±10 deg: slow circling on average
+
+# calibration_poses: the vehicle set down still in each of these (roll, pitch) attitudes in turn
+# (deg; roll is not wrapped so each move is the short hand turn), as for an autopilot's
+# accelerometer calibration: the six faces, two with the nose swung while on a side (so the body z
+# axis turns while horizontal) and four oblique poses.  Each is perturbed by up to ±8 deg and the
+# heading changes by up to ±45 deg between poses.
+_POSES_DEG = ((0, 0), (90, 0), (90, 70), (180, 0), (270, 0), (270, -70), (360, 0), (360, 90),
+              (360, -90), (405, 45), (315, -35), (225, 30), (135, -30))
+_POSE_JITTER_RAD = 8 * _DEG
+_POSE_HEADING_STEP_RAD = 45 * _DEG
+_POSE_HOLD_S = (3.0, 5.0)  # still this long (uniform)
+_POSE_MOVE_S = (2.0, 3.0)  # the turn to the next pose takes this long (uniform)
+
 
 @dataclass(frozen=True, slots=True)
 class _Profile:
@@ -295,11 +369,15 @@ class _Profile:
     euler: tuple[_Sines, _Sines, _Sines]  # φ, θ, ψ in rad
     velocity: tuple[_Sines, _Sines, _Sines]  # v_b in m/s
     turns: tuple[_Turn, ...]
+    steps: tuple[_Step, ...] = ()
 
     def evaluate(self, grid: _Grid) -> tuple[list[_Signal], list[_Signal]]:
         euler = [sines.evaluate(grid) for sines in self.euler]
         for turn in self.turns:
             _add_turn(euler[0], euler[2], grid, turn)
+        for step in self.steps:
+            for sig, delta in zip(euler, step.delta_rad, strict=True):
+                _add_step(sig, grid, step.start_s, step.length_s, delta)
         return euler, [sines.evaluate(grid) for sines in self.velocity]
 
 
@@ -307,10 +385,55 @@ def _sign(rng: np.random.Generator) -> float:
     return 1.0 if rng.random() < 0.5 else -1.0
 
 
-def _draw_profile(profile: str, motion_s: float, rng: np.random.Generator) -> _Profile:
+def _draw_fixed_wing(heading_rad: float, airspeed_m_s: float, rng: np.random.Generator) -> _Profile:
+    spec = _FIXED_WING
+    trim_rad = float(rng.uniform(*spec.pitch_trim_rad))
+    bank_rad = float(rng.uniform(-_FIXED_WING_BANK_OFFSET_RAD, _FIXED_WING_BANK_OFFSET_RAD))
+    roll = _draw_sines(spec.roll, rng, offset=bank_rad)
+    pitch = _draw_sines(spec.pitch, rng, offset=trim_rad)
+    turbulence = _draw_sines(spec.yaw, rng)
+    # ψ = ψ0 + (g/V) ∫ φ dτ + turbulence; ∫ a sin(wτ + p) dτ = (a/w) sin(wτ + p − π/2).
+    k = GRAVITY_M_S2 / airspeed_m_s
+    yaw = _Sines(heading_rad, k * bank_rad,
+                 tuple(k * a / w for a, w in zip(roll.amp, roll.w_rad_s, strict=True)) + turbulence.amp,
+                 roll.w_rad_s + turbulence.w_rad_s,
+                 tuple(p - 0.5 * math.pi for p in roll.phase_rad) + turbulence.phase_rad)
+    velocity = (_draw_sines(spec.surge, rng, offset=airspeed_m_s), _constant(0.0), _constant(0.0))
+    return _Profile((roll, pitch, yaw), velocity, ())
+
+
+def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator) -> _Profile:
+    def pose(i: int) -> tuple[float, float]:
+        roll_deg, pitch_deg = _POSES_DEG[i % len(_POSES_DEG)]
+        jitter = rng.uniform(-_POSE_JITTER_RAD, _POSE_JITTER_RAD, 2)
+        return roll_deg * _DEG + float(jitter[0]), pitch_deg * _DEG + float(jitter[1])
+
+    roll0, pitch0 = pose(0)
+    prev = (roll0, pitch0, heading_rad)
+    steps: list[_Step] = []
+    t_s = float(rng.uniform(*_POSE_HOLD_S))
+    i = 1
+    while t_s < motion_s:
+        roll, pitch = pose(i)
+        heading = prev[2] + float(rng.uniform(-_POSE_HEADING_STEP_RAD, _POSE_HEADING_STEP_RAD))
+        move_s = float(rng.uniform(*_POSE_MOVE_S))
+        steps.append(_Step(t_s, move_s, (roll - prev[0], pitch - prev[1], heading - prev[2])))
+        prev = (roll, pitch, heading)
+        t_s += move_s + float(rng.uniform(*_POSE_HOLD_S))
+        i += 1
+    still = (_constant(0.0), _constant(0.0), _constant(0.0))
+    return _Profile((_constant(roll0), _constant(pitch0), _constant(heading_rad)), still, (), tuple(steps))
+
+
+def _draw_profile(profile: str, motion_s: float, rng: np.random.Generator,
+                  airspeed_m_s: float = DEFAULT_AIRSPEED_M_S) -> _Profile:
     """Draw a profile's random parameters; ``motion_s`` is how long it must run."""
     heading_rad = float(rng.uniform(-math.pi, math.pi))
     still = (_constant(0.0), _constant(0.0), _constant(0.0))
+    if profile == "fixed_wing":
+        return _draw_fixed_wing(heading_rad, airspeed_m_s, rng)
+    if profile == "calibration_poses":
+        return _draw_poses(heading_rad, motion_s, rng)
     if profile == "static":
         roll_rad, pitch_rad = (float(a) for a in rng.uniform(-_STATIC_TILT_RAD, _STATIC_TILT_RAD, 2))
         return _Profile((_constant(roll_rad), _constant(pitch_rad), _constant(heading_rad)), still, ())
@@ -374,14 +497,17 @@ def _euler_zyx_kinematics(phi: _Signal, theta: _Signal, psi: _Signal
 
 
 def make_truth(profile: str, duration_s: float, sample_rate_hz: float, rng: np.random.Generator,
-               *, rest_s: float = 0.0) -> Truth:
+               *, rest_s: float = 0.0, airspeed_m_s: float | None = None,
+               latitude_deg: float | None = None) -> Truth:
     """Truth for a named profile over ``duration_s`` (rest included) at ``sample_rate_hz``.
 
     ``n = round(duration_s · fs)`` samples at ``t = k / fs``.  With ``rest_s > 0`` the vehicle
     stands still (ω = ω̇ = 0, v = 0, attitude = the profile's attitude at the start of motion)
     for ``t <= rest_s``; then the profile's Euler-angle deviations ramp in over
     ``ATTITUDE_RAMP_S`` and the speed over ``SPEED_RAMP_S`` with C² windows, so ω and ω̇ are
-    continuous and still exact.  Raises ValueError for an unknown profile or a bad argument.
+    continuous and still exact.  ``airspeed_m_s`` is the fixed_wing profile's airspeed (default
+    15 m/s; only that profile uses it).  ``latitude_deg`` turns Earth rate on (module docstring).
+    Raises ValueError for an unknown profile or a bad argument.
     """
     if profile not in PROFILES:
         raise ValueError(f"unknown profile {profile!r}: must be one of {', '.join(PROFILES)}")
@@ -391,29 +517,53 @@ def make_truth(profile: str, duration_s: float, sample_rate_hz: float, rng: np.r
         raise ValueError(f"duration_s: must be a finite number > 0, got {duration_s!r}")
     if not (math.isfinite(rest_s) and rest_s >= 0):
         raise ValueError(f"rest_s: must be a finite number >= 0, got {rest_s!r}")
+    speed = DEFAULT_AIRSPEED_M_S if airspeed_m_s is None else airspeed_m_s
+    if not (math.isfinite(speed) and speed > 0):
+        raise ValueError(f"airspeed_m_s: must be a finite number > 0, got {airspeed_m_s!r}")
+    earth_n = None
+    if latitude_deg is not None:
+        if not (math.isfinite(latitude_deg) and abs(latitude_deg) <= 90.0):
+            raise ValueError(f"latitude_deg: must be within [-90, 90], got {latitude_deg!r}")
+        lat = math.radians(latitude_deg)
+        earth_n = EARTH_RATE_RAD_S * np.array([math.cos(lat), 0.0, -math.sin(lat)])
     n = round(duration_s * sample_rate_hz)
     if n < 2:
         raise ValueError(f"duration_s: {duration_s:g} s at {sample_rate_hz:g} Hz is fewer than 2 samples")
 
-    drawn = _draw_profile(profile, duration_s - rest_s, rng)
+    drawn = _draw_profile(profile, duration_s - rest_s, rng, speed)
     euler_start = [float(sig.x[0]) for sig in drawn.evaluate(_Grid(0.0, 1.0, 1))[0]]
     step_s = 1.0 / sample_rate_hz
     t_s = np.arange(n, dtype=np.float64) / sample_rate_hz
     q_nb, omega, omega_dot, f_b = np.empty((n, 4)), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    earth_b = None if earth_n is None else np.empty((n, 3))
     # Every sample is independent, so work through cache-sized chunks: the temporaries stay
     # small (fast, and the peak memory is the outputs alone).
     for k0 in range(0, n, _CHUNK):
         k1 = min(k0 + _CHUNK, n)
         grid = _Grid(k0 * step_s - rest_s, step_s, k1 - k0)  # profile time τ = t − rest_s
-        q_nb[k0:k1], omega[k0:k1], omega_dot[k0:k1], f_b[k0:k1] = _truth_on_grid(
-            drawn, grid, euler_start if rest_s > 0 else None)
-    return Truth(t_s, omega, omega_dot, q_nb, f_b, float(sample_rate_hz))
+        q_nb[k0:k1], omega[k0:k1], omega_dot[k0:k1], f_b[k0:k1], earth = _truth_on_grid(
+            drawn, grid, euler_start if rest_s > 0 else None, earth_n)
+        if earth_b is not None and earth is not None:
+            earth_b[k0:k1] = earth
+    return Truth(t_s, omega, omega_dot, q_nb, f_b, float(sample_rate_hz), earth_b)
 
 
-def _truth_on_grid(drawn: _Profile, grid: _Grid, euler_start: list[float] | None
-                   ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """(q_nb, ω_b, ω̇_b, f_b) on one grid; ``euler_start`` (the attitude at τ = 0) enables the
-    rest before τ = 0 and the ramps after it."""
+def _ned_to_body(q: FloatArray, v_n: FloatArray) -> FloatArray:
+    """(n, 3) C_bn v_n for one NED vector: C_bn = C_nbᵀ, so component j is Σ_i C_nb[i, j] v_i."""
+    w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    out = np.empty((q.shape[0], 3))
+    out[:, 0] = (1 - 2 * (y * y + z * z)) * v_n[0] + 2 * (x * y + w * z) * v_n[1] + 2 * (x * z - w * y) * v_n[2]
+    out[:, 1] = 2 * (x * y - w * z) * v_n[0] + (1 - 2 * (x * x + z * z)) * v_n[1] + 2 * (y * z + w * x) * v_n[2]
+    out[:, 2] = 2 * (x * z + w * y) * v_n[0] + 2 * (y * z - w * x) * v_n[1] + (1 - 2 * (x * x + y * y)) * v_n[2]
+    return out
+
+
+def _truth_on_grid(drawn: _Profile, grid: _Grid, euler_start: list[float] | None,
+                   earth_n: FloatArray | None = None
+                   ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray | None]:
+    """(q_nb, ω_b, ω̇_b, f_b, Ω_ie^b or None) on one grid; ``euler_start`` (the attitude at τ = 0)
+    enables the rest before τ = 0 and the ramps after it; ``earth_n`` is Ω_ie^n (None: no Earth
+    rate)."""
     euler, velocity = drawn.evaluate(grid)
     if euler_start is not None:
         for sig, x0 in zip(euler, euler_start, strict=True):
@@ -422,8 +572,13 @@ def _truth_on_grid(drawn: _Profile, grid: _Grid, euler_start: list[float] | None
             _ramp_in(sig, grid, SPEED_RAMP_S, 0.0)
     q_nb, omega, omega_dot, g_b = _euler_zyx_kinematics(euler[0], euler[1], euler[2])
     # a_b = v̇_b + ω × v_b (transport theorem in the rotating body frame); f_b = a_b − C_bn g_n.
-    f_b = np.cross(omega, np.stack([sig.x for sig in velocity], axis=1))
+    v_b = np.stack([sig.x for sig in velocity], axis=1)
+    f_b = np.cross(omega, v_b)
     for axis, sig in enumerate(velocity):
         f_b[:, axis] += sig.dx
     f_b -= GRAVITY_M_S2 * g_b
-    return q_nb, omega, omega_dot, f_b
+    if earth_n is None:
+        return q_nb, omega, omega_dot, f_b, None
+    earth_b = _ned_to_body(q_nb, earth_n)
+    f_b += 2.0 * np.cross(earth_b, v_b)  # Coriolis: v_b is velocity relative to the Earth
+    return q_nb, omega, omega_dot, f_b, earth_b

@@ -1,0 +1,30 @@
+"""One simulated run of a scenario: its truth trajectory and every sensor's output.
+
+The truth array and sensors are the scenario's `truth` section where it has one, else what the
+filter config says (the filter then knows its sensors exactly).  One generator per seed: the
+trajectory draws from it first, then each sensor from its own spawned child (sensors.py), so a
+key a scenario does not use leaves every other realisation unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from companion.config import ArrayConfig, SensorsConfig
+from companion.sim.scenario import Scenario
+from companion.sim.sensors import Measurements, simulate
+from companion.sim.truth import Truth, make_truth
+
+
+def play(scenario: Scenario, array: ArrayConfig, sensors: SensorsConfig, seed: int) -> tuple[Truth, Measurements]:
+    """(truth, measurements) of `scenario` for `seed`; `array` and `sensors` are the config's,
+    used where the scenario's truth gives none."""
+    rng = np.random.default_rng(seed)
+    truth = make_truth(scenario.profile, scenario.duration_s, scenario.sample_rate_hz, rng,
+                       rest_s=scenario.rest_s, airspeed_m_s=scenario.airspeed_m_s,
+                       latitude_deg=scenario.latitude_deg)
+    true_array = scenario.truth_array or array
+    true_sensors = scenario.truth_sensors or sensors
+    meas = simulate(truth, true_array.positions_b_m, true_array.axes_b, true_sensors.gyro, true_sensors.accel,
+                    rng, scale=true_array.scales, bias_m_s2=true_array.biases_m_s2)
+    return truth, meas
