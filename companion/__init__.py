@@ -13,11 +13,14 @@ Conventions (stated once here; every module follows them):
   rate ``fs`` is ``density * sqrt(fs)``.
 * Specific force ``f`` is what an accelerometer measures: ``f = a - g`` (at rest in NED,
   ``f_n = (0, 0, -9.81)``).
-* Earth rate (7.3e-5 rad/s) is below the bias resolution of MEMS gyros and is neglected
-  throughout: the navigation frame is treated as inertial.
+* Earth rate (7.3e-5 rad/s) is below the bias resolution of MEMS gyros and the estimator
+  neglects it: the navigation frame is treated as inertial.  The simulator can include it
+  (scenario `latitude_deg`): its sensors then measure inertial rate.
 """
 
 __version__ = "0.1.0"
 
 # Standard gravity (m/s²): |g_n|, and the mG of RAW_IMU/SCALED_IMU.
 STANDARD_GRAVITY_M_S2 = 9.80665
+# The Earth's sidereal rotation rate Ω_E (rad/s, WGS-84).
+EARTH_RATE_RAD_S = 7.292115e-5

@@ -1,4 +1,4 @@
-"""`companion run | sim | replay | bench | check`: the command line.
+"""`companion run | sim | replay | bench | check | calibrate | sim-record`: the command line.
 
 User errors (bad config, bad input file, unusable link) print one line to stderr and exit with
 status 2; nothing a user can cause ends in a traceback.
@@ -154,6 +154,12 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true", help="shorter runs (for a smoke test)")
     b.add_argument("--no-live", action="store_true", help="skip the live loopback benchmark")
     b.set_defaults(func=cmd_bench)
+
+    from companion.calibration import cli as calibration_cli
+    from companion.sim import record
+
+    calibration_cli.add_parser(sub)
+    record.add_parser(sub)
 
     c = sub.add_parser("check", help="validate a config and its accelerometer layout")
     c.add_argument("--config", required=True)

@@ -26,13 +26,12 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
-from companion import STANDARD_GRAVITY_M_S2
+from companion import EARTH_RATE_RAD_S, STANDARD_GRAVITY_M_S2
 
 FloatArray = NDArray[np.float64]
 
 GRAVITY_M_S2 = STANDARD_GRAVITY_M_S2  # magnitude of g_n = (0, 0, g) in NED
 PROFILES = ("paper", "level", "static", "aggressive", "fixed_wing", "calibration_poses")
-EARTH_RATE_RAD_S = 7.292115e-5  # Ω_E, WGS-84 sidereal rotation rate
 DEFAULT_AIRSPEED_M_S = 15.0  # fixed_wing: airspeed when the scenario gives none
 
 # After a rest, the Euler-angle deviations are blended in over this long with a quintic
@@ -351,15 +350,18 @@ _FIXED_WING_BANK_OFFSET_RAD = 10 * _DEG  # a mean bank in ±10 deg: slow circlin
 
 # calibration_poses: the vehicle set down still in each of these (roll, pitch) attitudes in turn
 # (deg; roll is not wrapped so each move is the short hand turn), as for an autopilot's
-# accelerometer calibration: the six faces, two with the nose swung while on a side (so the body z
-# axis turns while horizontal) and four oblique poses.  Each is perturbed by up to ±8 deg and the
-# heading changes by up to ±45 deg between poses.
-_POSES_DEG = ((0, 0), (90, 0), (90, 70), (180, 0), (270, 0), (270, -70), (360, 0), (360, 90),
-              (360, -90), (405, 45), (315, -35), (225, 30), (135, -30))
+# accelerometer calibration: the six faces and three oblique poses, each followed by its opposite
+# (gravity reversed: (φ + 180, −θ)), since the change of gravity between successive poses is what
+# the calibration measures against the accelerometers' drift; (270, 60) is reached by swinging the
+# nose while on the left side, so the body z axis also turns while horizontal.  Each pose is
+# perturbed by up to ±8 deg and the heading changes by up to ±45 deg between poses.  The
+# sequence repeats (one more roll turn each time round) for as long as the scenario lasts.
+_POSES_DEG = ((0, 0), (180, 0), (90, 0), (270, 0), (270, 60), (90, -60), (90, -90), (90, 90),
+              (45, 35), (225, -35), (135, 35), (315, -35))
 _POSE_JITTER_RAD = 8 * _DEG
 _POSE_HEADING_STEP_RAD = 45 * _DEG
-_POSE_HOLD_S = (3.0, 5.0)  # still this long (uniform)
-_POSE_MOVE_S = (2.0, 3.0)  # the turn to the next pose takes this long (uniform)
+_POSE_HOLD_S = (2.5, 3.5)  # still this long (uniform)
+_POSE_MOVE_S = (1.5, 2.5)  # the turn to the next pose takes this long (uniform)
 
 
 @dataclass(frozen=True, slots=True)
@@ -405,6 +407,7 @@ def _draw_fixed_wing(heading_rad: float, airspeed_m_s: float, rng: np.random.Gen
 def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator) -> _Profile:
     def pose(i: int) -> tuple[float, float]:
         roll_deg, pitch_deg = _POSES_DEG[i % len(_POSES_DEG)]
+        roll_deg += 360 * (i // len(_POSES_DEG))
         jitter = rng.uniform(-_POSE_JITTER_RAD, _POSE_JITTER_RAD, 2)
         return roll_deg * _DEG + float(jitter[0]), pitch_deg * _DEG + float(jitter[1])
 
