@@ -1,0 +1,82 @@
+"""Ground calibration, then flight: how much `companion calibrate` gives back on a miscalibrated array.
+
+    python tools/calibration_chain.py [--seeds 1,2,3,4,5] [--flight fixed_wing_miscalibrated]
+                                      [--poses calibration_poses_fixed_wing] [--pose-seed-offset 100]
+
+For each seed: record the vehicle's pose scenario (seed + offset, so the calibration sees other
+turn-on biases, drift and noise than the flight), calibrate it against the flight scenario's
+config, compare the fitted axes and scale factors with the truth array, then replay the flight
+with the calibrated config twice: as `companion replay --config calibrated.yaml` does (the
+calibrated axes only) and with the readings corrected first by
+`companion.estimator.calibration.correct_array` (axes, scale factors and offsets).  Prints one
+JSON object per seed and the medians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.calibration.tool import calibrate
+from companion.estimator.calibration import correct_array
+from companion.replay import replay_scenario, scenario_config
+from companion.sim.record import record
+from companion.sim.scenario import load_scenario
+
+
+def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path) -> dict[str, Any]:
+    sc = load_scenario(flight)
+    if sc.truth_array is None or sc.config_path is None:
+        raise SystemExit(f"{flight}: needs an explicit truth array and a config")
+    cal_npz, cal_yaml = workdir / f"cal_{seed}.npz", workdir / f"calibrated_{seed}.yaml"
+    record(poses, str(cal_npz), config_path=str(sc.config_path), seed=pose_seed)
+    report = calibrate(str(cal_npz), str(sc.config_path), str(cal_yaml))
+    truth = sc.truth_array
+    axis_err = [1e3 * float(np.arccos(np.clip(np.dot(c["axis_b"], a.axis_b), -1.0, 1.0)))
+                for c, a in zip(report["channels"], truth.accelerometers, strict=True)]
+    scale_err = [100.0 * (c["scale"] - a.scale) for c, a in zip(report["channels"], truth.accelerometers, strict=True)]
+    cfg = scenario_config(sc, str(cal_yaml), "ekf")
+    axes_only, run, _ = replay_scenario(sc, cfg, seed)
+    corrected = dataclasses.replace(run.meas, accel_m_s2=correct_array(run.meas.accel_m_s2, cfg.array.scales,
+                                                                       cfg.array.biases_m_s2))
+    full, _, _ = replay_scenario(sc, cfg, seed, run=dataclasses.replace(run, meas=corrected))
+    # The same simulated flight (the truth array is the scenario's), filtered with the nominal config.
+    raw, _, _ = replay_scenario(sc, scenario_config(sc, None, "ekf"), seed, run=run)
+    return {"seed": seed, "pose_seed": pose_seed, "poses": report["poses"],
+            "axis_error_mrad_max": max(axis_err), "axis_error_mrad_rms": float(np.sqrt(np.mean(np.square(axis_err)))),
+            "scale_error_pct_max": max(abs(v) for v in scale_err),
+            "angle_deg_uncalibrated": raw["attitude_error_deg"]["final"]["angle"],
+            "angle_deg_axes_only": axes_only["attitude_error_deg"]["final"]["angle"],
+            "angle_deg_calibrated": full["attitude_error_deg"]["final"]["angle"],
+            "nis_mean_calibrated": full["nis_mean"]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="1,2,3,4,5")
+    ap.add_argument("--flight", default="fixed_wing_miscalibrated")
+    ap.add_argument("--poses", default="calibration_poses_fixed_wing")
+    ap.add_argument("--pose-seed-offset", type=int, default=100)
+    args = ap.parse_args()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for seed in (int(s) for s in args.seeds.split(",")):
+            row = one_seed(args.flight, args.poses, seed, seed + args.pose_seed_offset, Path(tmp))
+            print(json.dumps(row), flush=True)
+            rows.append(row)
+    keys = [k for k in rows[0] if k not in ("seed", "pose_seed")]
+    medians = {k: float(np.median([r[k] for r in rows])) for k in keys}
+    print(json.dumps({"medians": medians}))
+    print(" ".join(f"{k}={v:.3g}" for k, v in medians.items()), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
