@@ -23,6 +23,8 @@ RECORDING_KEYS = ("t_s", "gyro_rad_s", "accel_m_s2", "fc_accel_m_s2")
 # A gyro term group is written as a prior only when every entry's σ is below this.
 DETERMINED_SIGMA = {"scale_factor_sigma": 1e-3, "misalignment_sigma_rad": 1e-3,
                     "g_sensitivity_sigma_rad_s_per_m_s2": 5e-5}
+# At rest the gyro reads its bias: more than this many σ of the config's bias is a rotation.
+STILL_BIAS_K = 5.0
 # A fitted axis this far from the configured one is reported (wrong axis, sign or channel order?).
 AXIS_WARNING_RAD = math.radians(5.0)
 ASSUMPTIONS = (
@@ -84,7 +86,9 @@ def calibrate(input_path: str, config_path: str, output_path: str | None) -> dic
     gyro_m, accel_m = cfg.sensors.gyro, cfg.sensors.accel
     ranges = cal.still_segments(data["gyro_rad_s"], data["fc_accel_m_s2"], fs,
                                 gyro_noise_density=gyro_m.noise_density_rad_s_rthz,
-                                accel_noise_density=accel_m.noise_density_m_s2_rthz)
+                                accel_noise_density=accel_m.noise_density_m_s2_rthz,
+                                gyro_bias_bound_rad_s=STILL_BIAS_K * math.hypot(gyro_m.bias_sigma_rad_s,
+                                                                               gyro_m.markov_sigma_rad_s))
     segments = cal.segment_means(t, data["gyro_rad_s"], data["accel_m_s2"], data["fc_accel_m_s2"], ranges)
     f = np.array([s.f_b_m_s2 for s in segments]).reshape(-1, 3)
     poses = cal.distinct_poses(f) if segments else 0

@@ -154,11 +154,14 @@ def _quiet_blocks(means: Array, window: int, threshold: float) -> NDArray[np.boo
 
 
 def still_segments(gyro_rad_s: Array, fc_accel_m_s2: Array, sample_rate_hz: float, *,
-                   gyro_noise_density: float, accel_noise_density: float) -> list[tuple[int, int]]:
+                   gyro_noise_density: float, accel_noise_density: float,
+                   gyro_bias_bound_rad_s: float = np.inf) -> list[tuple[int, int]]:
     """[start, stop) sample ranges where gyro and flight-controller accelerometer are both still.
 
-    The thresholds follow from the sensors' white-noise densities (per-sample σ = density·√fs),
-    so a rest is recognised whatever the bias; each stretch loses STILL_MARGIN_S at both ends.
+    The spread thresholds follow from the sensors' white-noise densities (per-sample σ =
+    density·√fs), so a rest is recognised whatever the bias; a steady rotation (no spread) is told
+    apart by its rate exceeding ``gyro_bias_bound_rad_s`` on some axis.  Each stretch loses
+    STILL_MARGIN_S at both ends.
     """
     fs = float(sample_rate_hz)
     block = max(1, round(STILL_BLOCK_S * fs))
@@ -166,8 +169,10 @@ def still_segments(gyro_rad_s: Array, fc_accel_m_s2: Array, sample_rate_hz: floa
     block_s = block / fs
     thr_g = max(STILL_K_SIGMA * gyro_noise_density / np.sqrt(block_s), STILL_GYRO_FLOOR_RAD_S)
     thr_a = max(STILL_K_SIGMA * accel_noise_density / np.sqrt(block_s), STILL_ACCEL_FLOOR_M_S2)
-    quiet = (_quiet_blocks(_block_means(gyro_rad_s, block), window, thr_g)
-             & _quiet_blocks(_block_means(fc_accel_m_s2, block), window, thr_a))
+    gyro_blocks = _block_means(gyro_rad_s, block)
+    quiet = (_quiet_blocks(gyro_blocks, window, thr_g)
+             & _quiet_blocks(_block_means(fc_accel_m_s2, block), window, thr_a)
+             & np.all(np.abs(gyro_blocks) <= gyro_bias_bound_rad_s, axis=1))
     edges = np.diff(np.concatenate(([0], quiet.astype(np.int8), [0])))
     starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     margin = round(STILL_MARGIN_S * fs)
