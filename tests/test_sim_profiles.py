@@ -11,7 +11,7 @@ import pytest
 from companion import EARTH_RATE_RAD_S
 from companion.errors import ConfigError
 from companion.sim.scenario import parse_scenario
-from companion.sim.truth import GRAVITY_M_S2, PROFILES, _draw_profile, _Grid, make_truth
+from companion.sim.truth import PROFILES, _draw_profile, _Grid, make_truth
 from tests.test_sim_truth import c_nb, central_4, gravity_only_f_b
 
 
@@ -32,13 +32,13 @@ def test_fixed_wing_velocity_is_along_x_at_the_airspeed_and_f_carries_omega_cros
                                                    -tr.omega_b_rad_s[:, 1] * v], axis=1), atol=1e-9)
 
 
-def test_fixed_wing_turns_are_nearly_coordinated_and_the_rates_flight_like() -> None:
+def test_fixed_wing_manoeuvres_like_aggressive_and_the_rates_load_the_specific_force() -> None:
     for seed in range(3):
-        tr = make_truth("fixed_wing", 300.0, 100.0, np.random.default_rng(seed))
-        lateral = np.sqrt(np.mean(tr.f_b_m_s2[:, 1] ** 2))
-        assert lateral < 0.15 * GRAVITY_M_S2  # ψ̇ = g φ / V keeps the side force small
-        assert np.abs(tr.omega_b_rad_s).max() < 1.5
-        assert np.sqrt(np.mean(tr.omega_b_rad_s[:, 1] ** 2)) > 0.05  # it does pitch (q V in f_z)
+        tr = make_truth("fixed_wing", 120.0, 100.0, np.random.default_rng(seed))
+        rms = np.sqrt(np.mean(tr.omega_b_rad_s**2, axis=0))
+        assert np.all(rms > 0.3) and np.abs(tr.omega_b_rad_s).max() < 3.0
+        # ω × v at 15 m/s: the lateral and normal specific force swing by several m/s²
+        assert np.std(tr.f_b_m_s2[:, 1]) > 3.0 and np.std(tr.f_b_m_s2[:, 2]) > 3.0
 
 
 def test_calibration_poses_hold_still_in_every_face() -> None:

@@ -19,6 +19,7 @@ arrays); randomness comes only from the generator passed in, and all of it is dr
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -250,11 +251,23 @@ class _Step(NamedTuple):
     delta_rad: tuple[float, float, float]  # change of (φ, θ, ψ)
 
 
+def _septic_step(u: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """S(u) = 35u⁴ − 84u⁵ + 70u⁶ − 20u⁷ on [0, 1], with S' and S'': C³, so a move that starts from
+    rest has continuous angular jerk too (a hand turn starts gently)."""
+    v = np.clip(u, 0.0, 1.0)
+    w = 1.0 - v
+    v2 = v * v
+    s = v2 * v2 * (35.0 - 84.0 * v + 70.0 * v2 - 20.0 * v2 * v)
+    ds = 140.0 * v2 * v * w * w * w
+    dds = 420.0 * v2 * w * w * (1.0 - 2.0 * v)
+    return s, ds, dds
+
+
 def _add_step(sig: _Signal, grid: _Grid, start_s: float, length_s: float, delta: float) -> None:
-    """In place: x += delta · S((τ − start)/T), with its exact derivatives (a C² move)."""
+    """In place: x += delta · S((τ − start)/T), with its exact derivatives (a C³ move)."""
     i0, i1 = grid.first_at(start_s), grid.first_at(start_s + length_s)
     if i0 < i1:
-        _, S, dS, ddS = _smoothstep((grid.taus(i0, i1) - start_s) / length_s)
+        S, dS, ddS = _septic_step((grid.taus(i0, i1) - start_s) / length_s)
         sig.x[i0:i1] += delta * S
         sig.dx[i0:i1] += (delta / length_s) * dS
         sig.ddx[i0:i1] += (delta / length_s**2) * ddS
@@ -328,25 +341,13 @@ _SPECS: dict[str, _Spec] = {
 _STATIC_TILT_RAD = 5 * _DEG  # static: roll and pitch uniform in ±5 deg
 _TURN_TRANSITION_S = 3.0
 
-# fixed_wing: a small aeroplane at constant airspeed, velocity along the body x axis (no
-# sideslip, no angle of attack), so every rate shows in the specific force as ω × v: pitch rate q
-# gives f_z = −q V, yaw rate r gives f_y = r V.  Banks are slow and large, with faster
-# corrections; the heading follows the bank as in a coordinated turn to first order
-# (ψ̇ = g φ / V: the lateral specific force g (φ cos φ − sin φ) stays under 0.05 g up to 30 deg).
-_FIXED_WING = _Spec(
-    roll=(_Band(20 * _DEG, 35 * _DEG, 20.0, 60.0), _Band(5 * _DEG, 12 * _DEG, 3.0, 8.0),
-          _Band(0.02, 0.05, 0.5, 3.0, True)),
-    pitch=(_Band(4 * _DEG, 8 * _DEG, 4.0, 10.0), _Band(2 * _DEG, 4 * _DEG, 1.5, 3.0),
-           _Band(0.02, 0.05, 0.5, 3.0, True)),
-    yaw=(_Band(0.01, 0.03, 0.5, 5.0, True), _Band(0.01, 0.03, 0.5, 5.0, True)),
-    pitch_trim_rad=(2 * _DEG, 5 * _DEG),
-    yaw_mean_rate_rad_s=(0.0, 0.0),
-    speed_m_s=(0.0, 0.0),  # the airspeed comes from the scenario
-    surge=(_Band(0.2, 0.6, 5.0, 30.0),),
-    sway=(),
-    heave=(),
-)
-_FIXED_WING_BANK_OFFSET_RAD = 10 * _DEG  # a mean bank in ±10 deg: slow circling on average
+# fixed_wing: a small aerobatic aeroplane: the attitude moves as in `aggressive` (0.5–1.5 rad/s
+# on every axis), but the velocity stays along the body x axis at the airspeed (no sideslip, no
+# angle of attack), so every rate shows in the specific force as ω × v: pitch rate q gives
+# f_z = −q V, yaw rate r gives f_y = r V (tens of m/s² at 15 m/s).
+_FIXED_WING = dataclasses.replace(
+    _SPECS["aggressive"], speed_m_s=(0.0, 0.0),  # the airspeed comes from the scenario
+    surge=(_Band(0.2, 0.6, 5.0, 30.0),), sway=(), heave=())
 
 # calibration_poses: the vehicle set down still in each of these (roll, pitch) attitudes in turn
 # (deg; roll is not wrapped so each move is the short hand turn), as for an autopilot's
@@ -361,7 +362,7 @@ _POSES_DEG = ((0, 0), (180, 0), (90, 0), (270, 0), (270, 60), (90, -60), (90, -9
 _POSE_JITTER_RAD = 8 * _DEG
 _POSE_HEADING_STEP_RAD = 45 * _DEG
 _POSE_HOLD_S = (2.5, 3.5)  # still this long (uniform)
-_POSE_MOVE_S = (1.5, 2.5)  # the turn to the next pose takes this long (uniform)
+_POSE_MOVE_S = (2.0, 3.0)  # the turn to the next pose takes this long (uniform)
 
 
 @dataclass(frozen=True, slots=True)
@@ -390,18 +391,11 @@ def _sign(rng: np.random.Generator) -> float:
 def _draw_fixed_wing(heading_rad: float, airspeed_m_s: float, rng: np.random.Generator) -> _Profile:
     spec = _FIXED_WING
     trim_rad = float(rng.uniform(*spec.pitch_trim_rad))
-    bank_rad = float(rng.uniform(-_FIXED_WING_BANK_OFFSET_RAD, _FIXED_WING_BANK_OFFSET_RAD))
-    roll = _draw_sines(spec.roll, rng, offset=bank_rad)
-    pitch = _draw_sines(spec.pitch, rng, offset=trim_rad)
-    turbulence = _draw_sines(spec.yaw, rng)
-    # ψ = ψ0 + (g/V) ∫ φ dτ + turbulence; ∫ a sin(wτ + p) dτ = (a/w) sin(wτ + p − π/2).
-    k = GRAVITY_M_S2 / airspeed_m_s
-    yaw = _Sines(heading_rad, k * bank_rad,
-                 tuple(k * a / w for a, w in zip(roll.amp, roll.w_rad_s, strict=True)) + turbulence.amp,
-                 roll.w_rad_s + turbulence.w_rad_s,
-                 tuple(p - 0.5 * math.pi for p in roll.phase_rad) + turbulence.phase_rad)
+    mean_rate_rad_s = float(rng.uniform(*spec.yaw_mean_rate_rad_s)) * _sign(rng)
+    euler = (_draw_sines(spec.roll, rng), _draw_sines(spec.pitch, rng, offset=trim_rad),
+             _draw_sines(spec.yaw, rng, offset=heading_rad, slope=mean_rate_rad_s))
     velocity = (_draw_sines(spec.surge, rng, offset=airspeed_m_s), _constant(0.0), _constant(0.0))
-    return _Profile((roll, pitch, yaw), velocity, ())
+    return _Profile(euler, velocity, ())
 
 
 def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator) -> _Profile:
