@@ -193,3 +193,11 @@ def test_refuses_poses_that_miss_a_direction(tmp_path: Path) -> None:
     np.savez(path, t_s=t, gyro_rad_s=gyro, accel_m_s2=accel, fc_accel_m_s2=fc)
     with pytest.raises(InputDataError, match=r"mostly z: poses level / upside down"):
         calibrate(str(path), str(default_config_path()), None)
+
+
+def test_the_pose_scenario_is_the_same_vehicle_as_its_flight() -> None:
+    flight, poses = load_scenario("fixed_wing_miscalibrated"), load_scenario("calibration_poses_fixed_wing")
+    assert flight.truth_array == poses.truth_array and flight.truth_sensors == poses.truth_sensors
+    assert flight.config_path == poses.config_path and flight.latitude_deg == poses.latitude_deg
+    assert flight.truth_array is not None
+    assert np.abs(flight.truth_array.scales - 1.0).max() == pytest.approx(0.01)

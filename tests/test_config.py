@@ -106,9 +106,10 @@ def test_cli_bad_config_exits_2_with_one_line(tmp_path: Path) -> None:
 
 def test_shipped_scenarios_load() -> None:
     from companion.sim.scenario import available_scenarios, load_scenario
+    from companion.sim.truth import PROFILES
 
     names = available_scenarios()
     assert {"paper", "level", "static", "aggressive", "aggressive_misaligned", "paper_rest"} <= set(names)
     for name in names:
         sc = load_scenario(name)
-        assert sc.duration_s > 0 and sc.profile in ("paper", "level", "static", "aggressive")
+        assert sc.duration_s > 0 and sc.profile in PROFILES
