@@ -2,6 +2,7 @@
 
     python tools/calibration_chain.py [--seeds 1,2,3,4,5] [--flight fixed_wing_miscalibrated]
                                       [--poses calibration_poses_fixed_wing] [--pose-seed-offset 100]
+                                      [--no-earth-rate]
 
 For each seed: record the vehicle's pose scenario (seed + offset, so the calibration sees other
 turn-on biases, drift and noise than the flight), calibrate it against the flight scenario's
@@ -9,7 +10,8 @@ config, compare the fitted axes and scale factors with the truth array, then rep
 with the calibrated config twice: as `companion replay --config calibrated.yaml` does (the
 calibrated axes only) and with the readings corrected first by
 `companion.estimator.calibration.correct_array` (axes, scale factors and offsets).  Prints one
-JSON object per seed and the medians.
+JSON object per seed and the medians.  `--no-earth-rate` flies the same case with the Earth taken
+as inertial (the calibration recording keeps it), to tell the two error sources apart.
 """
 
 from __future__ import annotations
@@ -31,8 +33,11 @@ from companion.sim.record import record
 from companion.sim.scenario import load_scenario
 
 
-def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path) -> dict[str, Any]:
+def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path,
+             earth_rate: bool = True) -> dict[str, Any]:
     sc = load_scenario(flight)
+    if not earth_rate:
+        sc = dataclasses.replace(sc, latitude_deg=None)
     if sc.truth_array is None or sc.config_path is None:
         raise SystemExit(f"{flight}: needs an explicit truth array and a config")
     cal_npz, cal_yaml = workdir / f"cal_{seed}.npz", workdir / f"calibrated_{seed}.yaml"
@@ -64,11 +69,13 @@ def main() -> int:
     ap.add_argument("--flight", default="fixed_wing_miscalibrated")
     ap.add_argument("--poses", default="calibration_poses_fixed_wing")
     ap.add_argument("--pose-seed-offset", type=int, default=100)
+    ap.add_argument("--no-earth-rate", action="store_true", help="fly without Earth rate")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for seed in (int(s) for s in args.seeds.split(",")):
-            row = one_seed(args.flight, args.poses, seed, seed + args.pose_seed_offset, Path(tmp))
+            row = one_seed(args.flight, args.poses, seed, seed + args.pose_seed_offset, Path(tmp),
+                           earth_rate=not args.no_earth_rate)
             print(json.dumps(row), flush=True)
             rows.append(row)
     keys = [k for k in rows[0] if k not in ("seed", "pose_seed")]
