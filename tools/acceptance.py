@@ -31,6 +31,13 @@ CASES = (
     ("paper_rest", "paper profile starting with 10 s at rest: bias seeded by the alignment"),
     ("level", "mostly straight flight with occasional turns, 600 s: little rotation, little information"),
     ("static", "at rest for 300 s: the array carries almost no information"),
+    ("fixed_wing", "aerobatic fixed wing at 15 m/s (ω × v in the specific force), misaligned layout given "
+                   "truthfully, 300 s"),
+    ("fixed_wing_miscalibrated", "the same with every axis 10 mrad and scale factor 1 % off the config and Earth "
+                                 "rate at 47.4 deg N, no calibration"),
+    ("fixed_wing_array_errors", "fixed wing, axes 1 mrad and scale factors 0.1 % off the config (1σ), no calibration"),
+    ("paper_earth_rate", "the paper case with Earth rate at 47.4 deg N in the sensors, 600 s"),
+    ("aggressive_misaligned_gyro_errors", "aggressive_misaligned with gyro scale 1 % and cross-axis 2 mrad (1σ)"),
 )
 
 
