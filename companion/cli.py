@@ -9,37 +9,21 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 from companion import __version__
 from companion.errors import CompanionError
+from companion.estimator.methods import labels
 
 EXIT_USER_ERROR = 2
 
 
-def _progress_printer(label: str, enabled: bool) -> Callable[[float], None] | None:
-    """A progress line on stderr (only on a terminal, so pipes and JSON stay clean)."""
-    if not enabled:
-        return None
-    last = [-1]
-
-    def show(fraction: float) -> None:
-        pct = int(100 * min(max(fraction, 0.0), 1.0))
-        if pct != last[0]:
-            last[0] = pct
-            sys.stderr.write(f"\r{label}: {pct:3d} %")
-            if pct == 100:
-                sys.stderr.write("\n")
-            sys.stderr.flush()
-
-    return show
-
-
 def cmd_replay(args: argparse.Namespace) -> int:
-    from companion import replay_cli
+    from companion.progress import terminal_progress
+    from companion.replay import cli as replay_cli
 
-    result = replay_cli.main(args, _progress_printer("replay", sys.stderr.isatty() and not args.quiet))
+    result = replay_cli.main(args, terminal_progress("replay", args.quiet))
     _emit(result, args.json)
     return 0
 
@@ -51,11 +35,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from companion.sim.clock_cli import clock_overrides
     from companion.sim.loopback import run_loopback
 
     result = run_loopback(args.scenario, link_url=args.link, duration_s=args.duration, seed=args.seed,
                           score_path=args.score, config_path=args.config, gyro_rate_hz=args.gyro_rate,
-                          accel_batch=args.accel_batch)
+                          accel_batch=args.accel_batch, clock_overrides=clock_overrides(args),
+                          timesync=args.timesync)
     _emit(result, args.json)
     return 0
 
@@ -120,12 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--input", help=".npz with t_s, gyro_rad_s, accel_m_s2 on one time grid")
     src.add_argument("--tlog", help=".tlog recording of a live run")
     r.add_argument("--config", help="filter config (default: the scenario's, else config/default.yaml)")
-    r.add_argument("--method", choices=("ekf", "paper", "off"), help="override filter.method")
+    r.add_argument("--method", choices=labels(), help="override filter.method")
     r.add_argument("--seed", type=int, default=1, help="simulation seed (scenario only)")
     r.add_argument("--duration", type=float, help="shorten the scenario to this many seconds")
     r.add_argument("--output", help="write the estimate at each filter update to this .npz")
     r.add_argument("--rest", action="store_true",
                    help="input starts at rest: seed the bias from the mean gyro over filter.align_s")
+    r.add_argument("--check-live", action="store_true",
+                   help="--tlog: also compare the replayed attitude with the one the service published")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=cmd_replay)
@@ -147,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gyro-rate", type=float, default=1000.0, help="HIGHRES_IMU rate, Hz")
     s.add_argument("--accel-batch", type=int, default=10, help="samples per ACCEL_ARRAY message")
     s.add_argument("--json", action="store_true")
+    from companion.sim.clock_cli import add_clock_options
+
+    add_clock_options(s)
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bench", help="measure replay speed, the filterpy baseline and the live loop")

@@ -16,8 +16,8 @@ import numpy as np
 import yaml
 
 from companion.errors import ConfigError
+from companion.estimator.methods import Method
 
-METHODS = ("ekf", "paper", "off")
 GYRO_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 ACCEL_MESSAGES = ("ACCEL_ARRAY", "HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 
@@ -105,9 +105,9 @@ class SensorsConfig:
 
 @dataclass(frozen=True, slots=True)
 class FilterConfig:
-    method: str = "ekf"
+    method: Method = Method.EKF
     sample_rate_hz: float = 5000.0
-    # Length of one batched update (DESIGN §4): the filter linearises once per window.
+    # Length of one batched update (docs/design.md §4.6): the filter linearises once per window.
     window_s: float = 0.05
     # Half width of the centred least-squares derivative of the gyro used for ω̇ (zero phase).
     derivative_half_window_s: float = 0.025
@@ -152,6 +152,11 @@ class AccelSource:
     system_id: int = 1
     component_id: int | None = None  # None = any component
     channels: tuple[ChannelSource, ...] = ()  # only for standard IMU messages
+    # Residual delay of the array's samples against the gyro's, s (positive: the array's stamps
+    # are late): subtracted when the array is put into the flight controller's time base.
+    delay_s: float = 0.0
+    # Estimate that delay from the data and compensate it once it is known (docs/design.md §7.5).
+    estimate_delay: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -208,9 +213,11 @@ class Config:
     service: ServiceConfig = field(default_factory=ServiceConfig)
 
     def with_method(self, method: str) -> Config:
-        if method not in METHODS:
-            raise ConfigError(f"filter.method: must be one of {', '.join(METHODS)}, got {method!r}")
-        return replace(self, filter=replace(self.filter, method=method))
+        try:
+            m = Method.parse(method)
+        except ValueError as exc:
+            raise ConfigError(f"filter.method: {exc}") from None
+        return replace(self, filter=replace(self.filter, method=m))
 
 
 # --------------------------------------------------------------------------------------------
@@ -389,7 +396,10 @@ def parse_sensors(raw: Any, key: str = "sensors") -> SensorsConfig:
 
 def parse_filter(raw: Any, key: str = "filter") -> FilterConfig:
     section = dict(_mapping(raw, key))
-    method = _choice(section.pop("method", "ekf"), f"{key}.method", METHODS)
+    try:
+        method = Method.parse(section.pop("method", "ekf"))
+    except ValueError as exc:
+        raise ConfigError(f"{key}.method: {exc}") from None
     cfg: FilterConfig = _scalar_section(FilterConfig, section, key)
     if cfg.nis_gate_probability >= 1.0:
         raise ConfigError(f"{key}.nis_gate_probability: must be < 1, got {cfg.nis_gate_probability}")
@@ -422,7 +432,8 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
     comp = asec.pop("component_id", None)
     comp_id = None if comp is None else _integer(comp, f"{key}.accel.component_id", 0, 255)
     raw_channels = asec.pop("channels", None)
-    base = _scalar_section(AccelSource, asec, f"{key}.accel")
+    delay_s = _number(asec.pop("delay_s", 0.0), f"{key}.accel.delay_s")  # either sign
+    base = replace(_scalar_section(AccelSource, asec, f"{key}.accel"), delay_s=delay_s)
     channels: list[ChannelSource] = []
     if raw_channels is not None:
         if not isinstance(raw_channels, list):
@@ -438,6 +449,8 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
     if amsg != "ACCEL_ARRAY" and not channels:
         raise ConfigError(f"{key}.accel.channels: required when accel.message is {amsg}")
     accel = replace(base, message=amsg, component_id=comp_id, channels=tuple(channels))
+    if not abs(accel.delay_s) <= 0.05:
+        raise ConfigError(f"{key}.accel.delay_s: must be within ±0.05 s, got {accel.delay_s:g}")
     return InputsConfig(gyro, accel)
 
 
@@ -455,7 +468,7 @@ SECTIONS = {"array", "sensors", "filter", "link", "inputs", "outputs", "service"
 
 
 def parse_config(raw: Any) -> Config:
-    """Validate a parsed YAML document and run the layout check (DESIGN §3)."""
+    """Validate a parsed YAML document and run the layout check (docs/design.md §3.5)."""
     from companion.estimator.geometry import check_layout  # local: geometry imports nothing of ours
 
     top = _mapping(raw, "config")

@@ -16,8 +16,8 @@ from companion.cli import main
 from companion.config import default_config_path, load_config
 from companion.errors import InputDataError
 from companion.estimator import calibration as cal
+from companion.sim.run import play
 from companion.sim.scenario import load_scenario
-from companion.sim.world import play
 
 CFG = load_config(default_config_path())
 FACES = np.vstack((np.eye(3), -np.eye(3))) * -9.80665  # f at rest on each face

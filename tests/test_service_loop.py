@@ -19,10 +19,10 @@ import pytest
 from companion.config import Config
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
-from companion.replay import scenario_config, simulate_scenario
 from companion.service.health import Health
 from companion.service.loop import Service
 from companion.sim.loopback import Plan, make_plan
+from companion.sim.run import scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 from tests.test_service_params import FakeLink, wire
 
@@ -113,7 +113,9 @@ def test_states_and_what_each_publishes(default_cfg: Config, plan: Plan) -> None
     assert len(imu) == len(attq) == len(att) > 50
     assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in h.sent)
     assert {m.id for m in imu} == {default_cfg.outputs.highres_imu_id}
-    assert all(m.time_usec % 200 == 0 for m in imu)  # on the 200 µs grid
+    # In the flight controller's time base (the array's samples mapped through the two clocks;
+    # with these ideal clocks that is within a few µs of the 200 µs grid).
+    assert all(abs((m.time_usec + 100) % 200 - 100) <= 50 for m in imu)
     assert [m.time_usec // 1000 for m in imu] == [m.time_boot_ms for m in attq]
     newest = h.svc.engine.newest_t_us
     assert newest is not None and 0 <= newest - imu[-1].time_usec <= 20_000
@@ -148,7 +150,7 @@ def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, p
     h = Harness(default_cfg, plan, skip={lost})
     h.run_until(3.1)
     assert h.state() is Health.DEGRADED
-    assert h.svc.aligner.counters.accel_dropped == 10
+    assert h.svc.pipe.grid.counters.accel_dropped == 10
     h.run_until(4.5)
     assert h.state() is Health.RUNNING  # recovered after service.recover_s
     status = h.of("SYS_STATUS")[-1]

@@ -11,10 +11,10 @@ import pytest
 
 from companion.config import ArrayConfig, GyroModel, SensorsConfig, parse_array, parse_gyro_model
 from companion.errors import ConfigError
+from companion.sim.run import play
 from companion.sim.scenario import Scenario
 from companion.sim.sensors import gyro_errors, simulate, simulate_gyro
 from companion.sim.truth import make_truth
-from companion.sim.world import play
 from tests.test_sim_sensors import (
     ACCEL,
     AXES_B,

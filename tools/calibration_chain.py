@@ -28,8 +28,9 @@ import numpy as np
 
 from companion.calibration.tool import calibrate
 from companion.estimator.calibration import correct_array
-from companion.replay import replay_scenario, scenario_config
+from companion.replay.scenario import replay_scenario
 from companion.sim.record import record
+from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 
 
@@ -48,12 +49,13 @@ def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path,
                 for c, a in zip(report["channels"], truth.accelerometers, strict=True)]
     scale_err = [100.0 * (c["scale"] - a.scale) for c, a in zip(report["channels"], truth.accelerometers, strict=True)]
     cfg = scenario_config(sc, str(cal_yaml), "ekf")
-    axes_only, run, _ = replay_scenario(sc, cfg, seed)
+    first = replay_scenario(sc, cfg, seed)
+    axes_only, run = first.summary, first.run
     corrected = dataclasses.replace(run.meas, accel_m_s2=correct_array(run.meas.accel_m_s2, cfg.array.scales,
                                                                        cfg.array.biases_m_s2))
-    full, _, _ = replay_scenario(sc, cfg, seed, run=dataclasses.replace(run, meas=corrected))
+    full = replay_scenario(sc, cfg, seed, run=dataclasses.replace(run, meas=corrected)).summary
     # The same simulated flight (the truth array is the scenario's), filtered with the nominal config.
-    raw, _, _ = replay_scenario(sc, scenario_config(sc, None, "ekf"), seed, run=run)
+    raw = replay_scenario(sc, scenario_config(sc, None, "ekf"), seed, run=run).summary
     return {"seed": seed, "pose_seed": pose_seed, "poses": report["poses"],
             "axis_error_mrad_max": max(axis_err), "axis_error_mrad_rms": float(np.sqrt(np.mean(np.square(axis_err)))),
             "scale_error_pct_max": max(abs(v) for v in scale_err),

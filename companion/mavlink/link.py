@@ -26,6 +26,7 @@ which ``recv_all`` drops and counts in ``Link.bad_packets``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import socket
@@ -135,8 +136,20 @@ def signing_timestamp_now() -> int:
     return max(0, int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000))
 
 
+# The link's clock: monotonic, expressed as Unix µs from the wall clock when the process started
+# (a tlog's record stamps are Unix µs).  Arrivals, TIMESYNC round trips and tlog records all use
+# it, so a replay of the recording sees the very times the live clock maps saw, and a wall clock
+# stepped by NTP (a computer without RTC at boot) moves none of them.
+_LINK_EPOCH_US = time.time_ns() // 1000 - time.monotonic_ns() // 1000
+
+
+def link_time_us() -> int:
+    """Now on the link's clock (µs; the tlog's record stamp of a packet received now)."""
+    return (time.monotonic_ns() // 1000 + _LINK_EPOCH_US) & ~_TLOG_LINK_BITS
+
+
 def _now_tlog_us() -> int:
-    return (time.time_ns() // 1000) & ~_TLOG_LINK_BITS
+    return link_time_us()
 
 
 class Link:
@@ -189,8 +202,10 @@ class Link:
                     self.bad_packets += 1
                     continue
                 out.append(msg)
+                t_rx = link_time_us()
+                msg._link_rx_us = t_rx  # arrival on the link's clock (messages.arrival_us)
                 if tlog is not None:
-                    tlog.write(_now_tlog_us(), msg.get_msgbuf())
+                    tlog.write(t_rx, msg.get_msgbuf())
         except OSError as exc:
             raise LinkError(f"{self.url}: receive failed ({_one_line(exc)})") from None
         self.packets_received += len(out)
@@ -269,6 +284,20 @@ class Link:
         self.close()
 
 
+# Receive buffer asked of the kernel for a network link (bytes): at 1 kHz gyro + 5 kHz array
+# (~0.25 MB/s) the default ~208 KiB overflows after a scheduling stall of under a second, and the
+# samples in the lost datagrams would be counted as dropped.  Linux caps it at net.core.rmem_max.
+_RECEIVE_BUFFER_BYTES = 4 << 20
+
+
+def _enlarge_receive_buffer(conn: object) -> None:
+    sock = getattr(conn, "port", None)
+    if isinstance(sock, socket.socket):
+        # The default buffer still works when refused; only a long stall then loses datagrams.
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RECEIVE_BUFFER_BYTES)
+
+
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
               tlog_path: str | None = None, input: bool = True) -> Link:
     """Open a pymavlink connection string as a Link of our dialect; failures raise LinkError.
@@ -292,6 +321,7 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         # optional transport package (websockets) that is not installed.
         raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
 
+    _enlarge_receive_buffer(conn)
     mav = dialect.MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True  # corrupt bytes become BAD_DATA instead of exceptions
     conn.mav = mav

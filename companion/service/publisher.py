@@ -25,9 +25,9 @@ from __future__ import annotations
 from collections import Counter
 
 from companion.config import OutputsConfig
+from companion.ingest.engine import Engine
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link
-from companion.service.engine import Engine
 from companion.service.health import Health
 
 _ODOMETRY_QUALITY = {Health.RUNNING: 100, Health.DEGRADED: 50}
@@ -58,6 +58,7 @@ class Publisher:
         self._drift = RateTimer(outputs.drift_estimate_rate_hz, self._drift_phase(outputs, now_s))
         self._last_out_t: int | None = None
         self._last_drift_t: int | None = None
+        self._last_drift_health: Health | None = None
 
     def reconfigure(self, outputs: OutputsConfig, now_s: float) -> None:
         if outputs.rate_hz != self.outputs.rate_hz:
@@ -111,12 +112,23 @@ class Publisher:
                 if o.odometry:
                     self._send("ODOMETRY", mm.encode_odometry(mav, t, q, rate, _ODOMETRY_QUALITY[health]))
                 self._last_out_t = t
-        if o.drift_estimate and health is not Health.WAITING and drift_due and t != self._last_drift_t:
-            est = engine.estimate()
-            self._send("GYRO_DRIFT_ESTIMATE", mm.encode_drift_estimate(
-                mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
-                est.accel_bias.tolist(), est.nis, est.method_code, health.code))
-            self._last_drift_t = t
+        # A new estimate, or the same one under a new health (inputs gone stale): a listener's
+        # last GYRO_DRIFT_ESTIMATE always carries the current health.
+        fresh = t != self._last_drift_t or health is not self._last_drift_health
+        if o.drift_estimate and health is not Health.WAITING and drift_due and fresh:
+            self.drift_estimate(health, engine)
+
+    def drift_estimate(self, health: Health, engine: Engine) -> None:
+        """Send GYRO_DRIFT_ESTIMATE now (also on stop, so the last one carries the final health)."""
+        t = engine.newest_t_us
+        if t is None or not self.outputs.drift_estimate:
+            return
+        est = engine.estimate()
+        self._send("GYRO_DRIFT_ESTIMATE", mm.encode_drift_estimate(
+            self.link.mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
+            est.accel_bias.tolist(), est.nis, est.method_code, health.code))
+        self._last_drift_t = t
+        self._last_drift_health = health
 
     def heartbeat(self, health: Health) -> None:
         self._send("HEARTBEAT", mm.encode_heartbeat(self.link.mav, health.code))
@@ -127,6 +139,9 @@ class Publisher:
             self.link.mav, gyro_ok=gyro_ok, accel_ok=accel_ok, estimate_ok=estimate_ok,
             load_fraction=load_fraction, drop_rate_fraction=drop_rate_fraction,
             errors_comm=self.link.bad_packets, errors_count=errors_count))
+
+    def timesync(self, tc1_ns: int, ts1_ns: int) -> None:
+        self._send("TIMESYNC", mm.encode_timesync(self.link.mav, tc1_ns, ts1_ns))
 
     def statustext(self, severity: int, text: str) -> None:
         self._send("STATUSTEXT", mm.encode_statustext(self.link.mav, severity, text))

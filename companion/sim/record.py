@@ -41,8 +41,8 @@ def record(scenario_name: str, output: str, *, config_path: str | None = None, s
 
     from companion.config import default_config_path, load_config
     from companion.errors import ConfigError, InputDataError
+    from companion.sim.run import play
     from companion.sim.scenario import load_scenario
-    from companion.sim.world import play
 
     scenario = load_scenario(scenario_name)
     if duration_s is not None:

@@ -1,4 +1,4 @@
-"""One simulated run of a scenario: its truth trajectory and every sensor's output.
+"""One simulated run of a scenario: the truth and what the sensors measured.
 
 The truth array and sensors are the scenario's `truth` section where it has one, else what the
 filter config says (the filter then knows its sensors exactly).  One generator per seed: the
@@ -8,12 +8,29 @@ key a scenario does not use leaves every other realisation unchanged.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import numpy as np
 
-from companion.config import ArrayConfig, SensorsConfig
+from companion.config import ArrayConfig, Config, SensorsConfig, default_config_path, load_config
 from companion.sim.scenario import Scenario
 from companion.sim.sensors import Measurements, simulate
 from companion.sim.truth import Truth, make_truth
+
+
+@dataclass(frozen=True, slots=True)
+class SimulatedRun:
+    scenario: Scenario
+    truth: Truth
+    meas: Measurements
+
+
+def scenario_config(scenario: Scenario, config_path: str | None, method: str | None) -> Config:
+    path = config_path or scenario.config_path or default_config_path()
+    cfg = load_config(path)
+    if cfg.filter.sample_rate_hz != scenario.sample_rate_hz:
+        cfg = replace(cfg, filter=replace(cfg.filter, sample_rate_hz=scenario.sample_rate_hz))
+    return cfg.with_method(method) if method else cfg
 
 
 def play(scenario: Scenario, array: ArrayConfig, sensors: SensorsConfig, seed: int) -> tuple[Truth, Measurements]:
@@ -28,3 +45,8 @@ def play(scenario: Scenario, array: ArrayConfig, sensors: SensorsConfig, seed: i
     meas = simulate(truth, true_array.positions_b_m, true_array.axes_b, true_sensors.gyro, true_sensors.accel,
                     rng, scale=true_array.scales, bias_m_s2=true_array.biases_m_s2)
     return truth, meas
+
+
+def simulate_scenario(scenario: Scenario, cfg: Config, seed: int) -> SimulatedRun:
+    truth, meas = play(scenario, cfg.array, cfg.sensors, seed)
+    return SimulatedRun(scenario, truth, meas)
