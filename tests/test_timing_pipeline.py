@@ -20,7 +20,6 @@ from companion.sim.reception import receive
 from companion.sim.run import scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
 
-
 # The FC's minimum arrival lag in the simulator's reception model: the 60 µs link floor plus the
 # 400 µs between the stamped centre of a gyro sample's averaging and its sending.
 FC_ARRIVAL_LAG_US = 460.0

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
 from companion.estimator.base import Estimator, Windows, empty_windows
+from companion.estimator.calibration import correct_array
 from companion.estimator.derivative import centred_slope
 
 Array = NDArray[np.float64]
@@ -24,8 +25,15 @@ class WindowDriver:
     """Buffers samples on the filter grid and feeds complete windows to one estimator."""
 
     def __init__(self, estimator: Estimator, *, samples_per_window: int, derivative_half_samples: int,
-                 dt_s: float, gyro_density_rad_s_rthz: float = 0.0) -> None:
+                 dt_s: float, gyro_density_rad_s_rthz: float = 0.0,
+                 accel_scale: Array | None = None, accel_bias_m_s2: Array | None = None) -> None:
         self.estimator = estimator
+        # Ground calibration of each channel (config `scale`, `bias_m_s2`): readings are made
+        # unit-gain and offset-free before the estimator sees them (None: as they are).
+        calibrated = accel_scale is not None and accel_bias_m_s2 is not None and (
+            np.any(np.asarray(accel_scale) != 1.0) or np.any(np.asarray(accel_bias_m_s2) != 0.0))
+        self._accel_cal = (np.asarray(accel_scale, dtype=float), np.asarray(accel_bias_m_s2, dtype=float)) \
+            if calibrated else None
         self.gyro_density_rad_s_rthz = gyro_density_rad_s_rthz  # grows the attitude σ over the lag
         self.dt_s = dt_s
         self.samples_per_window = samples_per_window
@@ -51,6 +59,8 @@ class WindowDriver:
         M, K = self.samples_per_window, self.lag_samples
         gyro = np.asarray(gyro_rad_s, dtype=float).reshape(-1, 3)
         accel = np.asarray(accel_m_s2, dtype=float).reshape(gyro.shape[0], -1)
+        if self._accel_cal is not None:
+            accel = correct_array(accel, *self._accel_cal)
         if not self._history_padded and gyro.shape[0] and K:
             # Before the first sample there is no history: repeat it, so ω̇ starts at 0.
             self._gyro = np.repeat(gyro[:1], K, axis=0)

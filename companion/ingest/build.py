@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.estimator.base import AccelNoise, FilterSettings, GyroNoise
+from companion.estimator.calibration import correct_array
 from companion.estimator.driver import WindowDriver
 from companion.estimator.geometry import ArrayModel, array_model, quadratic_form
 from companion.estimator.registry import make_estimator
@@ -46,13 +47,19 @@ def layout_model(cfg: Config) -> ArrayModel:
     return array_model(cfg.array.positions_b_m, cfg.array.axes_b)
 
 
+def calibrated_accel(cfg: Config, accel_m_s2: Array) -> Array:
+    """Array readings with the ground calibration of the config applied (`scale`, `bias_m_s2`)."""
+    return correct_array(accel_m_s2, cfg.array.scales, cfg.array.biases_m_s2)
+
+
 def build_driver(cfg: Config, q0_nb: Array) -> WindowDriver:
     """A new estimator of the configured method, in its windowing driver, at attitude q0_nb."""
     settings = filter_settings(cfg)
     estimator = make_estimator(settings, layout_model(cfg), q0_nb)
     return WindowDriver(estimator, samples_per_window=settings.samples_per_window,
                         derivative_half_samples=settings.derivative_half_samples, dt_s=settings.dt_s,
-                        gyro_density_rad_s_rthz=settings.gyro.density_rad_s_rthz)
+                        gyro_density_rad_s_rthz=settings.gyro.density_rad_s_rthz,
+                        accel_scale=cfg.array.scales, accel_bias_m_s2=cfg.array.biases_m_s2)
 
 
 def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:

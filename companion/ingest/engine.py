@@ -41,7 +41,14 @@ from companion.estimator import startup
 from companion.estimator.base import Windows
 from companion.estimator.driver import WindowDriver
 from companion.estimator.registry import estimates_bias
-from companion.ingest.build import align_at_rest_cfg, build_driver, gyro_noise, layout_model, start_driver
+from companion.ingest.build import (
+    align_at_rest_cfg,
+    build_driver,
+    calibrated_accel,
+    gyro_noise,
+    layout_model,
+    start_driver,
+)
 from companion.ingest.grid import GridBlock
 from companion.ingest.phase import Phase
 from companion.ingest.state_file import SavedState, now_unix_s
@@ -234,7 +241,8 @@ class Engine:
         fc_f = np.concatenate(self._fc_force) if self._fc_force else np.empty((0, 3))
         in_span = (fc_t >= t[0]) & (fc_t <= t[-1])
         measured = bool(np.any(in_span))
-        f_b = fc_f[in_span] if measured else startup.array_specific_force(layout_model(cfg), a)[None, :]
+        f_b = fc_f[in_span] if measured else startup.array_specific_force(layout_model(cfg),
+                                                                                  calibrated_accel(cfg, a))[None, :]
         self._clear_alignment()
         resume = self._resume
         still = startup.is_still(gyro_noise(cfg), cfg.filter.sample_rate_hz, g, f_b, force_measured=measured)

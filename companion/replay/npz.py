@@ -12,7 +12,7 @@ from numpy.typing import NDArray
 from companion.errors import InputDataError
 from companion.estimator.attitude import gravity_alignment
 from companion.estimator.startup import array_specific_force, in_flight
-from companion.ingest.build import align_at_rest_cfg, layout_model, start_driver
+from companion.ingest.build import align_at_rest_cfg, calibrated_accel, layout_model, start_driver
 from companion.progress import Progress
 from companion.replay.npzstream import NpzStream
 from companion.replay.output import write_estimate
@@ -49,7 +49,7 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         # Specific force for alignment: the flight controller's accelerometer if recorded, else the
         # array's least-squares force over the first filter.align_s (valid at rest).
         f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
-               else array_specific_force(layout_model(cfg), head_a)[None, :])
+               else array_specific_force(layout_model(cfg), calibrated_accel(cfg, head_a))[None, :])
         if rest:
             alignment = align_at_rest_cfg(cfg, head_g, f_b, q0)
         elif q0 is not None:
