@@ -59,7 +59,7 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         inp = router.collect()
         aligner.add_gyro(inp.gyro_t_us, inp.gyro_rad_s)
         aligner.add_accel(inp.accel_t_us, inp.accel_m_s2)
-        engine.feed(aligner.take(), inp.gyro_t_us, inp.fc_accel_m_s2, inp.attitudes)
+        engine.feed(aligner.take(), *inp.fc_accel(), inp.attitudes)  # fc_accel(): measured rows only
         if not engine.finite:
             engine.reset(keep_state=False)
 

@@ -48,17 +48,47 @@ HEALTH_TO_MAV_STATE = {
     dialect.COMPANION_HEALTH_FAILED: dialect.MAV_STATE_EMERGENCY,
 }
 
+_HIGHRES_ACCEL_UPDATED = (
+    dialect.HIGHRES_IMU_UPDATED_XACC | dialect.HIGHRES_IMU_UPDATED_YACC | dialect.HIGHRES_IMU_UPDATED_ZACC)
 _HIGHRES_GYRO_ACCEL_UPDATED = (
-    dialect.HIGHRES_IMU_UPDATED_XACC | dialect.HIGHRES_IMU_UPDATED_YACC
-    | dialect.HIGHRES_IMU_UPDATED_ZACC | dialect.HIGHRES_IMU_UPDATED_XGYRO
+    _HIGHRES_ACCEL_UPDATED | dialect.HIGHRES_IMU_UPDATED_XGYRO
     | dialect.HIGHRES_IMU_UPDATED_YGYRO | dialect.HIGHRES_IMU_UPDATED_ZGYRO)
 # SCALED_IMU2/3 carry the instance in their name; the others in an `id` extension field.
 _SCALED_IMU_INSTANCE = {"SCALED_IMU2": 1, "SCALED_IMU3": 2}
 _UINT32_WRAP = 2**32
 
 
+# Sensor times at or above this are refused: 2^62 µs is ~146,000 years, so no real clock gets
+# there, and sums of a time and a batch span (< 2^22 µs) stay far inside int64 for numpy.
+TIME_LIMIT_US = 2**62
+
+
 class MessageError(CompanionError):
-    """A MAVLink message is malformed or a value cannot be encoded."""
+    """A MAVLink message is malformed or a value cannot be encoded.
+
+    ``reason`` is a short stable code for counting (``non_finite``, ``time_range``, ``shape``,
+    ``encode``, ``malformed``); the text says which message and field.
+    """
+
+    def __init__(self, text: str, reason: str = "malformed") -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+class MalformedCounter:
+    """Counts MessageErrors by reason and keeps the first few texts (for STATUSTEXT / stats)."""
+
+    def __init__(self, keep: int = 8) -> None:
+        self.total = 0
+        self.by_reason: dict[str, int] = {}
+        self.first: list[str] = []
+        self._keep = keep
+
+    def add(self, exc: MessageError) -> None:
+        self.total += 1
+        self.by_reason[exc.reason] = self.by_reason.get(exc.reason, 0) + 1
+        if len(self.first) < self._keep:
+            self.first.append(str(exc))
 
 
 # --------------------------------------------------------------------------------------------
@@ -74,8 +104,11 @@ class ImuSample:
     component_id: int
     imu_id: int  # instance: HIGHRES_IMU/RAW_IMU `id`, SCALED_IMU2 → 1, SCALED_IMU3 → 2
     omega_b_rad_s: Vector3
-    accel_b_m_s2: Vector3  # specific force
+    accel_b_m_s2: Vector3  # specific force (NaN when the sender did not measure it)
     message: str = "HIGHRES_IMU"  # source message type, for matching the configured input
+    # False when the accelerometer fields are not a measurement (HIGHRES_IMU fields_updated
+    # without the accel bits, or a non-finite value): they must not be used.
+    accel_valid: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -204,6 +237,7 @@ class ParamSet:
     name: str
     value: float  # the REAL32 value as sent
     param_type: int  # MAV_PARAM_TYPE the sender claims
+    signed: bool = False  # arrived with a valid MAVLink 2 signature
 
 
 Control = Heartbeat | SysStatus | StatusText | ParamValue | ParamRequestList | ParamRequestRead | ParamSet
@@ -245,10 +279,12 @@ def q_nb_to_euler(q_nb: Sequence[float]) -> Vector3:
 
 def _unit_quaternion(q: Sequence[float], what: str) -> Quaternion:
     if len(q) != 4:
-        raise MessageError(f"{what}: quaternion must have 4 elements, got {len(q)}")
-    norm = math.sqrt(sum(float(c) * float(c) for c in q))
+        raise MessageError(f"{what}: quaternion must have 4 elements, got {len(q)}", "shape")
+    if not all(map(math.isfinite, q)):
+        raise MessageError(f"{what}: quaternion not finite {tuple(q)}", "non_finite")
+    norm = math.hypot(*q)  # no overflow for |components| near the float max
     if not math.isfinite(norm) or norm < 1e-6:
-        raise MessageError(f"{what}: invalid quaternion {tuple(q)}")
+        raise MessageError(f"{what}: invalid quaternion {tuple(q)}", "non_finite")
     w, x, y, z = (float(c) / norm for c in q)
     return (w, x, y, z)
 
@@ -266,6 +302,21 @@ def _time_usec(t_us: int) -> int:
     return t
 
 
+def _sensor_time_us(msg: Any, t_us: int) -> int:
+    """A received sensor time (µs), refused when it is at or beyond TIME_LIMIT_US."""
+    t = int(t_us)
+    if not 0 <= t < TIME_LIMIT_US:
+        raise MessageError(f"{msg.get_type()} from {msg.get_srcSystem()}/{msg.get_srcComponent()}: "
+                           f"time {t} us out of range", "time_range")
+    return t
+
+
+def _finite(msg: Any, values: Sequence[float], what: str) -> None:
+    if not all(map(math.isfinite, values)):
+        raise MessageError(f"{msg.get_type()} from {msg.get_srcSystem()}/{msg.get_srcComponent()}: "
+                           f"{what} not finite", "non_finite")
+
+
 def _time_boot_ms(t_us: int) -> int:
     # time_boot_ms is uint32 ms and wraps after 49.7 days by definition.
     return (_time_usec(t_us) // 1000) % _UINT32_WRAP
@@ -281,17 +332,24 @@ def _has_field(msg: Any, name: str) -> bool:
     return name in msg.get_fieldnames()
 
 
-def _imu(msg: Any, t_us: int, imu_id: int, gyro_scale: float, accel_scale: float) -> ImuSample:
+def _imu(msg: Any, t_us: int, imu_id: int, gyro_scale: float, accel_scale: float,
+         accel_valid: bool = True) -> ImuSample:
+    gyro = (msg.xgyro * gyro_scale, msg.ygyro * gyro_scale, msg.zgyro * gyro_scale)
+    _finite(msg, gyro, "gyro")
+    accel = (msg.xacc * accel_scale, msg.yacc * accel_scale, msg.zacc * accel_scale)
+    if not (accel_valid and all(map(math.isfinite, accel))):
+        accel, accel_valid = (math.nan, math.nan, math.nan), False
     return ImuSample(
-        t_us=t_us, system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(), imu_id=imu_id,
-        omega_b_rad_s=(msg.xgyro * gyro_scale, msg.ygyro * gyro_scale, msg.zgyro * gyro_scale),
-        accel_b_m_s2=(msg.xacc * accel_scale, msg.yacc * accel_scale, msg.zacc * accel_scale),
-        message=msg.get_type())
+        t_us=_sensor_time_us(msg, t_us), system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
+        imu_id=imu_id, omega_b_rad_s=gyro, accel_b_m_s2=accel, message=msg.get_type(), accel_valid=accel_valid)
 
 
 def _decode_highres_imu(msg: Any) -> ImuSample:
     imu_id = int(msg.id) if _has_field(msg, "id") else 0
-    return _imu(msg, int(msg.time_usec), imu_id, 1.0, 1.0)
+    # fields_updated says which fields are measurements; the others may be NaN or stale.  Only
+    # the accelerometer needs it: the gyro is required, so NaN there refuses the message.
+    accel_flagged = (int(msg.fields_updated) & _HIGHRES_ACCEL_UPDATED) == _HIGHRES_ACCEL_UPDATED
+    return _imu(msg, int(msg.time_usec), imu_id, 1.0, 1.0, accel_flagged)
 
 
 def _decode_raw_imu(msg: Any) -> ImuSample:
@@ -311,17 +369,19 @@ def _accel_array_shape(msg: Any) -> tuple[int, int]:
             and channels * count <= ACCEL_ARRAY_CAPACITY):
         where = f"ACCEL_ARRAY from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
         if not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS:
-            raise MessageError(f"{where}: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}")
+            raise MessageError(f"{where}: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}",
+                               "shape")
         if count < 1:
-            raise MessageError(f"{where}: count must be >= 1, got {count}")
+            raise MessageError(f"{where}: count must be >= 1, got {count}", "shape")
         raise MessageError(
-            f"{where}: channels*count must be <= {ACCEL_ARRAY_CAPACITY}, got {channels}*{count}")
+            f"{where}: channels*count must be <= {ACCEL_ARRAY_CAPACITY}, got {channels}*{count}", "shape")
     return channels, count
 
 
 def _decode_accel_array_flat(msg: Any) -> AccelArrayFlat:
     channels, count = _accel_array_shape(msg)
-    return AccelArrayFlat(int(msg.time_usec), int(msg.sample_interval_us), msg.get_srcSystem(),
+    # Non-finite accelerations are kept: the aligner drops (and counts) them sample by sample.
+    return AccelArrayFlat(_sensor_time_us(msg, msg.time_usec), int(msg.sample_interval_us), msg.get_srcSystem(),
                           msg.get_srcComponent(), channels, count, list(msg.accel[:channels * count]))
 
 
@@ -329,12 +389,13 @@ def _decode_accel_array(msg: Any) -> AccelArrayBatch:
     channels, count = _accel_array_shape(msg)
     flat = msg.accel
     samples = tuple(tuple(float(a) for a in flat[s * channels:(s + 1) * channels]) for s in range(count))
-    return AccelArrayBatch(t_us=int(msg.time_usec), sample_interval_us=int(msg.sample_interval_us),
+    return AccelArrayBatch(t_us=_sensor_time_us(msg, msg.time_usec), sample_interval_us=int(msg.sample_interval_us),
                            system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
                            samples_m_s2=samples)
 
 
 def _decode_attitude(msg: Any) -> AttitudeSample:
+    _finite(msg, (msg.roll, msg.pitch, msg.yaw), "angles")  # math.cos(inf) would raise
     q = euler_to_q_nb(msg.roll, msg.pitch, msg.yaw)
     return AttitudeSample(int(msg.time_boot_ms) * 1000, _unit_quaternion(q, "ATTITUDE"),
                           msg.get_srcSystem(), msg.get_srcComponent())
@@ -349,7 +410,7 @@ def _decode_attitude_quaternion(msg: Any) -> AttitudeSample:
 
 def _decode_drift_estimate(msg: Any) -> DriftEstimate:
     return DriftEstimate(
-        t_us=int(msg.time_usec), system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
+        t_us=_sensor_time_us(msg, msg.time_usec), system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
         gyro_bias_rad_s=_vector3(msg.gyro_bias, "gyro_bias"),
         gyro_bias_std_rad_s=_vector3(msg.gyro_bias_std, "gyro_bias_std"),
         accel_bias_m_s2=_vector3(msg.accel_bias, "accel_bias"), nis=float(msg.nis),
@@ -444,7 +505,7 @@ def _decode_param_request_read(msg: Any) -> ParamRequestRead:
 def _decode_param_set(msg: Any) -> ParamSet:
     return ParamSet(msg.get_srcSystem(), msg.get_srcComponent(), int(msg.target_system),
                     int(msg.target_component), _text(msg.param_id), float(msg.param_value),
-                    int(msg.param_type))
+                    int(msg.param_type), bool(msg.get_signed()))
 
 
 _CONTROL_DECODERS: dict[str, Callable[[Any], Control]] = {

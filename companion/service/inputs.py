@@ -33,6 +33,11 @@ _INTERVAL_TOLERANCE_US = 0.5
 # Stock-hardware channels: incomplete samples older than this behind the newest complete one
 # are given up (µs); they become a gap on the grid.
 _CHANNEL_HORIZON_US = 50_000
+# At most this many incomplete stock-hardware samples are kept (oldest given up first): a
+# channel that never arrives must not make memory and CPU grow (~0.2 s of samples at 5 kHz).
+_CHANNEL_MAX_PENDING = 1024
+# Distinct rejection reasons announced at most (a sender varying its numbers cannot flood).
+_MAX_ANNOUNCED = 16
 _FIELDS = {"xacc": 0, "yacc": 1, "zacc": 2}
 
 
@@ -42,10 +47,21 @@ class TickInputs:
 
     gyro_t_us: IntArray  # (n,)
     gyro_rad_s: Array  # (n, 3)
-    fc_accel_m_s2: Array  # (n, 3) the gyro message's own accelerometer (for gravity alignment)
+    fc_accel_m_s2: Array  # (n, 3) the gyro message's own accelerometer (NaN rows: not measured)
     accel_t_us: IntArray  # (k,)
     accel_m_s2: Array  # (k, m)
     attitudes: list[AttitudeSample]
+
+    def fc_accel(self) -> tuple[IntArray, Array]:
+        """(times, specific force) of the gyro samples whose accelerometer was measured.
+
+        HIGHRES_IMU without the accel bits in fields_updated (or NaN values) gives NaN rows in
+        ``fc_accel_m_s2``; a NaN there would make every comparison of the stillness test false.
+        """
+        ok = np.all(np.isfinite(self.fc_accel_m_s2), axis=1)
+        if bool(np.all(ok)):
+            return self.gyro_t_us, self.fc_accel_m_s2
+        return self.gyro_t_us[ok], self.fc_accel_m_s2[ok]
 
 
 @dataclass(slots=True)
@@ -72,6 +88,10 @@ class ChannelCombiner:
             return  # late for a sample already completed or given up
         row = self._rows.get(t_us)
         if row is None:
+            if len(self._rows) >= _CHANNEL_MAX_PENDING:
+                oldest = min(self._rows)  # dicts keep arrival order, not time order
+                del self._rows[oldest], self._have[oldest]
+                self.incomplete_dropped += 1
             row = np.full(self.channels, np.nan)
             self._rows[t_us] = row
             self._have[t_us] = 0
@@ -115,6 +135,8 @@ class InputRouter:
             self._channel_map.setdefault((ch.message, ch.imu_id), []).append((i, _FIELDS[ch.field]))
         self._combiner = None if self._array_mode else ChannelCombiner(self.channels)
         self.counters = RouterCounters()
+        self._announced: set[str] = set()
+        self._unannounced: list[str] = []
         self.last_gyro_s: float | None = None  # monotonic arrival of the newest gyro sample
         self.last_accel_s: float | None = None
         self._clear()
@@ -141,7 +163,7 @@ class InputRouter:
             if self._combiner is not None and item.system_id == self._accel_system and (
                     self._accel_component is None or item.component_id == self._accel_component):
                 targets = self._channel_map.get((item.message, item.imu_id))
-                if targets:
+                if targets and item.accel_valid:
                     for channel, axis in targets:
                         self._combiner.add(channel, item.t_us, item.accel_b_m_s2[axis])
                     self.counters.accel_messages += 1
@@ -175,6 +197,17 @@ class InputRouter:
         self.counters.rejected_batches += 1
         if len(self.counters.rejected_reasons) < 8:
             self.counters.rejected_reasons.append(reason)
+        if reason not in self._announced and len(self._announced) < _MAX_ANNOUNCED:
+            self._announced.add(reason)
+            self._unannounced.append(reason)
+
+    def take_new_reasons(self) -> list[str]:
+        """Rejection reasons not reported yet (each distinct one once), to say by STATUSTEXT.
+
+        Without them a wrong channel count leaves the service WAITING with no word why.
+        """
+        out, self._unannounced = self._unannounced, []
+        return out
 
     def collect(self) -> TickInputs:
         """Everything routed since the last call, as arrays (empty arrays when nothing came)."""

@@ -212,7 +212,7 @@ class Service:
         self.aligner.add_gyro(inp.gyro_t_us, inp.gyro_rad_s)
         self.aligner.add_accel(inp.accel_t_us, inp.accel_m_s2)
         blocks = self.aligner.take()
-        self.engine.feed(blocks, inp.gyro_t_us, inp.fc_accel_m_s2, inp.attitudes)
+        self.engine.feed(blocks, *inp.fc_accel(), inp.attitudes)  # fc_accel(): measured rows only
         self._last_process_s = now
         if blocks:
             self._last_grid_s = now
