@@ -105,7 +105,13 @@ class LinkConfig:
     system_id: int = 1
     component_id: int = 191
     signing_key_hex: str | None = None  # 64 hex characters = 32-byte MAVLink 2 signing key
+    signing_key_file: str | None = None  # file of 64 hex characters or 32 bytes, mode 600
+    signing_passphrase: str | None = None  # hashed with SHA-256 into the key, as MAVProxy does
+    # Where the signing timestamp is kept across restarts (written at least once a minute).
+    signing_timestamp_file: str | None = None
     tlog: str | None = None
+    # Without signing, PARAM_SET is obeyed only from these system ids (255: MAVProxy, QGC).
+    gcs_system_ids: tuple[int, ...] = (255,)
 
 
 @dataclass(frozen=True, slots=True)
@@ -371,14 +377,28 @@ def parse_filter(raw: Any, key: str = "filter") -> FilterConfig:
 
 
 def parse_link(raw: Any, key: str = "link") -> LinkConfig:
-    cfg: LinkConfig = _scalar_section(LinkConfig, raw, key)
+    from companion.mavlink.signing import resolve_key  # local: keeps config free of the link package
+
+    section = dict(_mapping(raw, key))
+    raw_ids = section.pop("gcs_system_ids", None)
+    cfg: LinkConfig = _scalar_section(LinkConfig, section, key)
     _integer(cfg.system_id, f"{key}.system_id", 1, 255)
     _integer(cfg.component_id, f"{key}.component_id", 1, 255)
-    if cfg.signing_key_hex is not None:
-        text = str(cfg.signing_key_hex)
-        if len(text) != 64 or any(c not in "0123456789abcdefABCDEF" for c in text):
-            raise ConfigError(f"{key}.signing_key_hex: must be 64 hexadecimal characters (32 bytes)")
+    # Checks the key now (file permissions included), so a bad one stops the start with its name.
+    resolve_key(cfg.signing_key_hex, cfg.signing_key_file, cfg.signing_passphrase, key)
+    if raw_ids is not None:
+        if not isinstance(raw_ids, list):
+            raise ConfigError(f"{key}.gcs_system_ids: must be a list of system ids, got {raw_ids!r}")
+        ids = tuple(_integer(v, f"{key}.gcs_system_ids[{i}]", 1, 255) for i, v in enumerate(raw_ids))
+        cfg = replace(cfg, gcs_system_ids=ids)
     return cfg
+
+
+def signing_key(link: LinkConfig) -> bytes | None:
+    """The MAVLink 2 signing key the link settings give (None: signing off); ConfigError if bad."""
+    from companion.mavlink.signing import resolve_key
+
+    return resolve_key(link.signing_key_hex, link.signing_key_file, link.signing_passphrase)
 
 
 def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:

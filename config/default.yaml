@@ -36,7 +36,11 @@ link:
   baud: 921600
   system_id: 1           # the vehicle's system id (outputs are sent from it)
   component_id: 191      # MAV_COMP_ID_ONBOARD_COMPUTER
-  signing_key_hex: null  # 64 hex chars enables MAVLink 2 signing
+  signing_key_hex: null  # 64 hex chars (quoted) enables MAVLink 2 signing
+  signing_key_file: null # or: a file of 64 hex chars / 32 bytes, chmod 600
+  signing_passphrase: null  # or: a passphrase, hashed as MAVProxy's "signing setup" does
+  signing_timestamp_file: null  # keeps the signing timestamp across restarts (saved every 30 s)
+  gcs_system_ids: [255]  # without signing, PARAM_SET only from these systems (255: MAVProxy/QGC)
   tlog: null             # path of a .tlog recording of everything in and out
 
 inputs:

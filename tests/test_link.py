@@ -204,8 +204,9 @@ def test_import_does_not_touch_mavutil_and_env_is_ignored() -> None:
         from companion.mavlink.link import open_link
         link = open_link("udpin:127.0.0.1:0", baud=0, system_id=1, component_id=191)
         from pymavlink import mavutil
+        from companion.mavlink.dialect import companion as dialect
         print(os.environ.get("MAVLINK_DIALECT"), os.environ.get("MAVLINK20"),
-              mavutil.mavlink.__name__, type(link.mav).__module__, link.mav.signing.secret_key)
+              mavutil.mavlink.__name__, isinstance(link.mav, dialect.MAVLink), link.mav.signing.secret_key)
         link.close()
     """)
     env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
@@ -213,5 +214,4 @@ def test_import_does_not_touch_mavutil_and_env_is_ignored() -> None:
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                             env=env, check=False)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["bogus", "None", "pymavlink.dialects.v20.common",
-                                     "companion.mavlink.dialect.companion", "None"]
+    assert result.stdout.split() == ["bogus", "None", "pymavlink.dialects.v20.common", "True", "None"]

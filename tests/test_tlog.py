@@ -67,7 +67,7 @@ def test_read_tlog_errors(tmp_path: Path, tlog: Path) -> None:
     cut = tmp_path / "cut.tlog"
     cut.write_bytes(tlog.read_bytes()[:-5])
     with pytest.raises(InputDataError, match="truncated"):
-        list(read_tlog(cut))
+        list(read_tlog(cut, strict=True))
     garbage = tmp_path / "garbage.tlog"
     garbage.write_bytes(b"\x00" * 8 + b"\x42" * 20)
     with pytest.raises(InputDataError, match="magic 0x42"):

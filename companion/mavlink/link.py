@@ -21,11 +21,23 @@ dominates all three).
 
 Signing (MAVLink 2): with a key, every packet we send is signed and only correctly signed packets
 are accepted; pymavlink turns the others (unsigned, wrong key, replayed timestamp) into BAD_DATA,
-which ``recv_all`` drops and counts in ``Link.bad_packets``.
+which ``recv_all`` drops and counts in ``Link.bad_packets``.  The signature check is ours
+(``companion.mavlink.signing.check_signature``: HMAC before timestamp, bounded stream table),
+installed by subclassing the generated ``MAVLink`` class, not by editing it.  With
+``signing_timestamp_file`` the timestamp is restored on open (the larger of it and the clock) and
+saved every ``signing.SAVE_INTERVAL_S`` and on close.
+
+UDP server (``udpin:``): mavutil sends every packet to every address it ever heard from.  Here a
+peer silent for ``udp_peer_timeout_s`` is forgotten and at most ``max_udp_peers`` are kept (the
+most recently heard), so spoofed source ports cannot multiply our sends.
+
+Problems that must not end the service (a full disk under the tlog, an unwritable timestamp
+file) are put in ``Link.notices`` once each, for the service to log and announce.
 """
 
 from __future__ import annotations
 
+import math
 import os
 import select
 import socket
@@ -36,9 +48,14 @@ from types import ModuleType, TracebackType
 from typing import Any
 
 from companion.errors import LinkError
+from companion.mavlink import signing as sig
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import MessageError
 from companion.mavlink.tlog import TlogWriter
+
+# A udpin: peer silent this long stops receiving our packets (s); a GCS heartbeats at 1 Hz.
+UDP_PEER_TIMEOUT_S = 10.0
+MAX_UDP_PEERS = 8
 
 # MAVLink 2 signing timestamps count 10 µs units since 2015-01-01T00:00:00Z (mavlink.io signing).
 _SIGNING_EPOCH_UNIX_S = 1420070400
@@ -139,13 +156,32 @@ def _now_tlog_us() -> int:
     return (time.time_ns() // 1000) & ~_TLOG_LINK_BITS
 
 
+class _MAVLink(dialect.MAVLink):  # type: ignore[misc]
+    """Our dialect's parser with the signature check done in the right order (see signing)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        return sig.check_signature(self.signing, msgbuf, srcSystem, srcComponent)
+
+
 class Link:
     """One open MAVLink connection.  Not thread safe; use from one thread."""
 
-    def __init__(self, conn: Any, mav: Any, url: str, tlog: TlogWriter | None = None) -> None:
+    def __init__(self, conn: Any, mav: Any, url: str, tlog: TlogWriter | None = None, *,
+                 timestamp_store: sig.TimestampStore | None = None,
+                 udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS) -> None:
         self._conn = conn
         self._mav = mav
         self._tlog = tlog
+        self.notices: list[str] = []  # problems the service should log and announce (each once)
+        self._noticed: set[str] = set()
+        if tlog is not None:
+            tlog.on_error = self._notice
+        self._ts_store = timestamp_store
+        self._ts_saved_s = time.monotonic()
+        self._udp_server = bool(getattr(conn, "udp_server", False)) and hasattr(conn, "clients_last_alive")
+        self._peer_timeout_s = udp_peer_timeout_s
+        self._max_peers = max_udp_peers
+        self._peers_checked_s = -math.inf
         self._pending = False  # recv_all stopped at max_messages: parsed data may be waiting
         self._closed = False
         # mavutil's tcpin: never notices a client hanging up (see _drop_tcp_client).
@@ -163,6 +199,44 @@ class Link:
     @property
     def signing(self) -> bool:
         return self._mav.signing.secret_key is not None
+
+    def _notice(self, text: str) -> None:
+        if text not in self._noticed:
+            self._noticed.add(text)
+            self.notices.append(text)
+
+    def save_signing_timestamp(self) -> None:
+        """Write the signing timestamp now (also done every SAVE_INTERVAL_S by send/recv and on close)."""
+        self._ts_saved_s = time.monotonic()
+        if self._ts_store is None:
+            return
+        try:
+            self._ts_store.save(self._mav.signing.timestamp)
+        except OSError as exc:
+            self._notice(f"cannot save signing timestamp to {self._ts_store.path} ({_one_line(exc)})")
+
+    def _timestamp_due(self) -> None:
+        if self._ts_store is not None and time.monotonic() - self._ts_saved_s >= sig.SAVE_INTERVAL_S:
+            self.save_signing_timestamp()
+
+    @property
+    def udp_peers(self) -> int:
+        """Addresses a udpin: link sends to (0 for other transports)."""
+        return len(self._conn.clients) if self._udp_server else 0
+
+    def _prune_udp_peers(self) -> None:
+        """Forget silent udpin: peers and keep at most max_udp_peers (the most recently heard)."""
+        conn = self._conn
+        alive: dict[Any, float] = conn.clients_last_alive
+        now = time.time()  # mavutil stamps peers with the wall clock
+        self._peers_checked_s = time.monotonic()
+        keep = [a for a in conn.clients if now - alive.get(a, -math.inf) <= self._peer_timeout_s]
+        if len(keep) > self._max_peers:
+            keep = sorted(keep, key=lambda a: alive[a])[-self._max_peers:]
+        if len(keep) != len(conn.clients):
+            conn.clients = set(keep)
+            for a in [a for a in alive if a not in conn.clients]:
+                del alive[a]
 
     def recv_all(self, max_messages: int) -> list[Any]:
         """Every message received so far, up to ``max_messages``; never blocks."""
@@ -195,6 +269,9 @@ class Link:
             raise LinkError(f"{self.url}: receive failed ({_one_line(exc)})") from None
         self.packets_received += len(out)
         self._pending = len(out) >= max_messages
+        if self._udp_server and len(self._conn.clients) > self._max_peers:
+            self._prune_udp_peers()
+        self._timestamp_due()
         return out
 
     def _drop_tcp_client(self) -> None:
@@ -217,6 +294,9 @@ class Link:
             # pymavlink only adds 1 per packet; the spec wants the stamp to follow real time,
             # or after a while a peer seeing our stream anew rejects it as > 1 min old.
             signing.timestamp = max(signing.timestamp, signing_timestamp_now())
+            self._timestamp_due()
+        if self._udp_server and time.monotonic() - self._peers_checked_s >= 0.5:
+            self._prune_udp_peers()
         try:
             self._mav.send(msg)
         except struct.error as exc:
@@ -253,6 +333,8 @@ class Link:
         if self._closed:
             return
         self._closed = True
+        if self._ts_store is not None:
+            self.save_signing_timestamp()
         try:
             self._conn.close()
         except OSError:
@@ -270,12 +352,16 @@ class Link:
 
 
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
-              tlog_path: str | None = None, input: bool = True) -> Link:
+              tlog_path: str | None = None, input: bool = True, signing_timestamp_file: str | None = None,
+              udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS) -> Link:
     """Open a pymavlink connection string as a Link of our dialect; failures raise LinkError.
 
     ``input`` only matters for ``udp:`` and bare ``host:port`` (True: listen, False: send to).
-    A ``tcp:`` client tries to connect once.
+    A ``tcp:`` client tries to connect once.  ``signing_timestamp_file`` (with a key) keeps the
+    signing timestamp across restarts.
     """
+    if not udp_peer_timeout_s > 0 or max_udp_peers < 1:
+        raise LinkError(f"{url}: udp_peer_timeout_s must be > 0 and max_udp_peers >= 1")
     if not 1 <= system_id <= 255 or not 0 <= component_id <= 255:
         raise LinkError(f"{url}: system_id must be 1..255 and component_id 0..255")
     if signing_key is not None and len(signing_key) != _SIGNING_KEY_BYTES:
@@ -292,7 +378,7 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         # optional transport package (websockets) that is not installed.
         raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
 
-    mav = dialect.MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
+    mav = _MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
     mav.robust_parsing = True  # corrupt bytes become BAD_DATA instead of exceptions
     conn.mav = mav
     conn.first_byte = False
@@ -303,6 +389,13 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         mav.signing.timestamp = signing_timestamp_now()
         mav.signing.sign_outgoing = True
         mav.signing.allow_unsigned_callback = None  # reject every unsigned packet
+    store = None
+    if signing_key is not None and signing_timestamp_file is not None:
+        store = sig.TimestampStore(signing_timestamp_file)
+        stored = store.load()
+        if stored is not None:
+            # Spec: start from the larger of the stored timestamp and the clock.
+            mav.signing.timestamp = max(mav.signing.timestamp, stored + 1)
 
     tlog = None
     if tlog_path is not None:
@@ -311,4 +404,5 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         except LinkError:
             conn.close()
             raise
-    return Link(conn, mav, url, tlog)
+    return Link(conn, mav, url, tlog, timestamp_store=store, udp_peer_timeout_s=udp_peer_timeout_s,
+                max_udp_peers=max_udp_peers)

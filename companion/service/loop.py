@@ -55,7 +55,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import Config, load_config
+from companion.config import Config, load_config, signing_key
 from companion.errors import CompanionError, InputDataError
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
@@ -447,9 +447,9 @@ def run_service(config_path: str, *, link_url: str | None = None, duration_s: fl
         raise CompanionError(f"--duration: must be > 0, got {duration_s:g}")
     resume = _resume(cfg, log)
     url = link_url or cfg.link.url
-    key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
-    link = open_link(url, baud=cfg.link.baud, system_id=cfg.link.system_id,
-                     component_id=cfg.link.component_id, signing_key=key, tlog_path=cfg.link.tlog)
+    key = signing_key(cfg.link)  # hex, key file or passphrase (companion.mavlink.signing)
+    link = open_link(url, baud=cfg.link.baud, system_id=cfg.link.system_id, component_id=cfg.link.component_id,
+                     signing_key=key, tlog_path=cfg.link.tlog, signing_timestamp_file=cfg.link.signing_timestamp_file)
     try:
         service = Service(cfg, link, resume=resume, log=log)
         with _stop_on_signals(service):

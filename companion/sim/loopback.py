@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.config import signing_key
 from companion.errors import ConfigError, InputDataError, LinkError
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
@@ -443,7 +444,7 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
     run = simulate_scenario(scen, cfg, seed)
     plan = make_plan(run, gyro_rate_hz, accel_batch)
     generate_s = time.perf_counter() - wall0
-    key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
+    key = signing_key(cfg.link)
     link = open_link(link_url, baud=cfg.link.baud, system_id=SYSTEM_ID, component_id=FC_COMPONENT,
                      signing_key=key, input=False)
     try:
