@@ -28,6 +28,21 @@ when their time bases disagree or a sensor rebooted):
 7. FAILED -> ALIGNING when both streams are fresh again and the estimator is re-aligning (the
    service restarts the estimator on entering FAILED, keeping the bias when it is finite).
 
+Escalation (``Escalation``, like an autopilot's EKF failsafe), checked in RUNNING and DEGRADED
+before rule 4's DEGRADED conditions:
+
+* the NIS gate rejected at least ``max_reject_fraction`` of the last ``window_count`` filter
+  windows (a sliding window over windows, so alternating rejections count, not only a run);
+* the gyro bias 1-sigma grew beyond ``max_bias_std_rad_s`` (the filter has lost the bias);
+
+-> FAILED with ``Transition.reacquire`` set: the outputs are the raw gyro's (no corrected
+attitude), and the service restarts the estimator keeping its state with the covariance
+inflated by ``inflate_factor`` (``inflate_state``), so a real bias step can be re-acquired
+instead of being rejected for ever.
+
+``HealthInputs.method`` "off" (raw gyro published, e.g. after ``CMP_METHOD 2``) keeps the
+service DEGRADED ("method off: raw gyro"): a consumer must not take it for a corrected gyro.
+
 What is published in each state is the service's decision (see ``companion.service.loop``).
 """
 
@@ -35,10 +50,18 @@ from __future__ import annotations
 
 import enum
 import math
-from dataclasses import dataclass
+from collections import deque
+from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
+
+import numpy as np
 
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import HEALTH_CODES
+
+if TYPE_CHECKING:
+    from companion.config import Config
+    from companion.service.state_file import SavedState
 
 # Silence for this multiple of the stale timeout makes the service fail.
 FAIL_FACTOR = 10.0
@@ -88,6 +111,11 @@ class HealthInputs:
     finite: bool  # the estimate (bias, attitude) is finite
     rejections_in_a_row: int  # NIS-gate rejected windows since the last accepted one
     dropped: int  # samples dropped since the last update
+    # For escalation (cumulative counters of the estimator; 0 when not tracked):
+    windows_total: int = 0  # filter windows processed
+    rejected_total: int = 0  # of which the NIS gate rejected
+    gyro_bias_std_rad_s: float = 0.0  # largest 1-sigma of the gyro bias estimate
+    method: str = "ekf"  # the estimator in use ("off" publishes the raw gyro)
 
 
 @dataclass(frozen=True, slots=True)
@@ -95,18 +123,114 @@ class Transition:
     old: Health
     new: Health
     reason: str
+    # Escalation: restart the estimator keeping its state with inflate_state(saved, factor).
+    reacquire: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Escalation:
+    """When sustained trouble turns DEGRADED into FAILED (see the module docstring)."""
+
+    window_count: int = 100  # filter windows in the sliding window (5 s at 50 ms windows)
+    max_reject_fraction: float = 0.5
+    max_bias_std_rad_s: float = math.inf
+    inflate_factor: float = 100.0  # covariance multiplier on re-acquisition (10x the sigma)
+
+    @staticmethod
+    def for_config(cfg: Config) -> Escalation:
+        """Defaults for a config: the bias sigma may not grow past twice its prior."""
+        g = cfg.sensors.gyro
+        return Escalation(max_bias_std_rad_s=2.0 * float(math.hypot(g.bias_sigma_rad_s, g.markov_sigma_rad_s)))
+
+
+class RejectionWindow:
+    """Fraction of NIS-rejected filter windows among the last ``size``, from cumulative counters.
+
+    Fed once per tick with the totals; each tick's (windows, rejected) chunk is kept until the
+    newer chunks cover ``size`` windows.  Memory: at most ``size`` chunks.
+    """
+
+    def __init__(self, size: int) -> None:
+        if size < 1:
+            raise ValueError(f"size must be >= 1, got {size}")
+        self.size = size
+        self._chunks: deque[tuple[int, int]] = deque()
+        self._windows = 0
+        self._rejected = 0
+        self._last: tuple[int, int] | None = None
+
+    def update(self, windows_total: int, rejected_total: int) -> None:
+        last = self._last
+        self._last = (windows_total, rejected_total)
+        if last is None or windows_total < last[0] or rejected_total < last[1]:
+            return  # first sample, or the counters were reset
+        n, r = windows_total - last[0], rejected_total - last[1]
+        if n <= 0:
+            return
+        if n >= self.size:  # one chunk covers the whole window: keep its proportion
+            r = round(r * self.size / n)
+            n = self.size
+            self._chunks.clear()
+            self._windows = self._rejected = 0
+        self._chunks.append((n, r))
+        self._windows += n
+        self._rejected += r
+        while self._chunks and self._windows - self._chunks[0][0] >= self.size:
+            n0, r0 = self._chunks.popleft()
+            self._windows -= n0
+            self._rejected -= r0
+
+    def clear(self) -> None:
+        self._chunks.clear()
+        self._windows = self._rejected = 0
+
+    @property
+    def windows(self) -> int:
+        return self._windows
+
+    @property
+    def fraction(self) -> float:
+        """Rejected share once the window is full (0 before: too few windows to judge)."""
+        return self._rejected / self._windows if self._windows >= self.size else 0.0
+
+
+def inflate_covariance(P: np.ndarray, factor: float) -> np.ndarray:
+    """``factor`` × P, symmetrised (the state is kept; only its uncertainty is widened)."""
+    if not factor >= 1.0:
+        raise ValueError(f"factor must be >= 1, got {factor}")
+    out: np.ndarray = 0.5 * (P + P.T) * factor
+    return out
+
+
+def inflate_state(saved: SavedState, factor: float) -> SavedState:
+    """A saved estimate with its covariance (and bias sigma) inflated, to re-acquire after FAILED."""
+    return replace(saved, P=inflate_covariance(saved.P, factor),
+                   gyro_bias_std_rad_s=saved.gyro_bias_std_rad_s * math.sqrt(factor))
 
 
 class HealthMonitor:
     """Pure state machine: inputs in, a Transition out when the state changes."""
 
-    def __init__(self, stale_timeout_s: float, max_rejections: int, recover_s: float) -> None:
+    def __init__(self, stale_timeout_s: float, max_rejections: int, recover_s: float,
+                 escalation: Escalation | None = None) -> None:
         self.stale_timeout_s = stale_timeout_s
         self.max_rejections = max_rejections
         self.recover_s = recover_s
+        self.escalation = escalation or Escalation()
         self.state = Health.WAITING
         self._last_bad_s = -math.inf
         self.transitions = 0
+        self._rejections = RejectionWindow(self.escalation.window_count)
+        self._escalated = False
+
+    def _escalation_reason(self, inp: HealthInputs) -> str | None:
+        e = self.escalation
+        fraction = self._rejections.fraction
+        if fraction >= e.max_reject_fraction:
+            return f"NIS rejected {fraction:.0%} of {self._rejections.windows} windows"
+        if inp.gyro_bias_std_rad_s > e.max_bias_std_rad_s:
+            return f"bias sigma {math.degrees(inp.gyro_bias_std_rad_s):.3f} deg/s: estimate lost"
+        return None
 
     def _degraded_reason(self, inp: HealthInputs) -> str | None:
         if inp.gyro_age_s > self.stale_timeout_s:
@@ -119,16 +243,23 @@ class HealthMonitor:
             return f"{inp.rejections_in_a_row} NIS rejections"
         if inp.dropped > 0:
             return f"{inp.dropped} samples dropped"
+        if inp.method == "off":
+            return "method off: raw gyro"
         return None
 
     def update(self, inp: HealthInputs) -> Transition | None:
         old = self.state
+        self._rejections.update(inp.windows_total, inp.rejected_total)
+        self._escalated = False
         new, reason = self._next(inp)
         if new is old:
             return None
         self.state = new
         self.transitions += 1
-        return Transition(old, new, reason)
+        reacquire = new is Health.FAILED and self._escalated
+        if new is Health.FAILED:
+            self._rejections.clear()  # judge the re-acquired filter on its own windows
+        return Transition(old, new, reason, reacquire)
 
     def _next(self, inp: HealthInputs) -> tuple[Health, str]:
         s, T = self.state, self.stale_timeout_s
@@ -156,6 +287,10 @@ class HealthMonitor:
             return Health.FAILED, f"input silent {oldest:.1f} s"
         if inp.phase is not Phase.RUNNING:
             return Health.ALIGNING, "input time jumped: re-aligning"
+        escalate = self._escalation_reason(inp)
+        if escalate is not None:
+            self._escalated = True
+            return Health.FAILED, escalate
         reason = self._degraded_reason(inp)
         if reason is not None:
             self._last_bad_s = inp.now_s
