@@ -177,8 +177,11 @@ def test_read_by_name_and_by_index(default_cfg: Config) -> None:
 
 def test_set_replies_with_the_new_value_and_applies_it(default_cfg: Config) -> None:
     svc, link = _service(default_cfg)
-    (reply,) = _exchange(svc, link, mm.encode_param_set(_gcs(), 1, 191, "CMP_OUT_HZ", 25.0))
+    out = _exchange(svc, link, mm.encode_param_set(_gcs(), 1, 191, "CMP_OUT_HZ", 25.0))
+    (reply,) = [m for m in out if m.get_type() == "PARAM_VALUE"]
     assert (reply.param_id, reply.param_value) == ("CMP_OUT_HZ", 25.0)
+    # Every accepted change is announced.
+    assert [m.text for m in out if m.get_type() == "STATUSTEXT"] == ["CMP: CMP_OUT_HZ 50 -> 25 by 255/190"]
     assert svc.publisher.outputs.rate_hz == 25.0 and svc.cfg.outputs.rate_hz == 25.0
     assert svc.publisher._out.period_s == pytest.approx(0.04)
 

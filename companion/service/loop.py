@@ -295,14 +295,14 @@ class Service:
                 continue
             self.stats.param_requests += 1
             if isinstance(req, mm.ParamRequestList):
-                for i in range(self.params.count):
+                for i in range(self.params.count if self.params.admit_list(now) else 0):  # rate limited
                     self._send_param(i)
             elif isinstance(req, mm.ParamRequestRead):
                 index = req.index if req.index >= 0 else self.params.index_of(req.name)
                 if index is not None and 0 <= index < self.params.count:
                     self._send_param(index)
             else:
-                result = self.params.set(req.name, req.value)
+                result = self.params.request(req, now)  # write policy, rate limit, change announced
                 if result is None:
                     continue  # unknown name: the protocol says stay silent
                 if result.message is not None:

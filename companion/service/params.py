@@ -13,6 +13,18 @@ A value outside the range (or not an integer where one is needed, or a combinati
 would reject, e.g. a window shorter than one sample or the paper method on a layout without
 radial pairs) is refused: the table keeps the old value, the service replies with it and a
 STATUSTEXT saying why.
+
+Who may write (``WritePolicy``, applied by ``ParamTable.request``): with MAVLink 2 signing on,
+only PARAM_SETs that arrived signed; without signing, only those from a system id listed in
+``link.gcs_system_ids``.  Other writes get no reply at all (nothing to learn from, nothing to
+flood with).  Every accepted change comes back with a STATUSTEXT text naming the parameter, the
+old and new value and the sender, so the pilot sees it.
+
+Rate limits (``TokenBucket``, time passed in by the caller, no clock here): PARAM_REQUEST_LIST
+costs one PARAM_VALUE per parameter, so lists are answered at most ``LIST_BURST`` at once and
+``LIST_RATE_PER_S`` on average; PARAM_SETs that rebuild the filter (``Effect.FILTER``) at most
+``REBUILD_BURST`` at once and ``REBUILD_RATE_PER_S`` on average (a refused one is answered with
+the old value and says "rate limited").
 """
 
 from __future__ import annotations
@@ -25,9 +37,15 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import METHODS, Config
+from companion.config import METHODS, Config, LinkConfig
 from companion.errors import ConfigError
 from companion.estimator.geometry import check_layout
+from companion.mavlink.messages import ParamSet
+
+LIST_RATE_PER_S = 0.2
+LIST_BURST = 3.0
+REBUILD_RATE_PER_S = 1.0
+REBUILD_BURST = 5.0
 
 
 class Effect(enum.Enum):
@@ -141,21 +159,79 @@ def _check(cfg: Config) -> str | None:
     return None
 
 
+class TokenBucket:
+    """``burst`` tokens, refilled at ``rate_per_s``; full at the first call.  Time is passed in."""
+
+    def __init__(self, rate_per_s: float, burst: float) -> None:
+        if not (rate_per_s > 0 and burst >= 1):
+            raise ValueError(f"need rate_per_s > 0 and burst >= 1, got {rate_per_s}, {burst}")
+        self.rate_per_s = rate_per_s
+        self.burst = burst
+        self._tokens = burst
+        self._t_s: float | None = None
+
+    def take(self, now_s: float, cost: float = 1.0) -> bool:
+        if self._t_s is not None and now_s > self._t_s:
+            self._tokens = min(self.burst, self._tokens + (now_s - self._t_s) * self.rate_per_s)
+        if self._t_s is None or now_s > self._t_s:
+            self._t_s = now_s
+        if self._tokens >= cost:
+            self._tokens -= cost
+            return True
+        return False
+
+
+@dataclass(frozen=True, slots=True)
+class WritePolicy:
+    """Who may change parameters (see the module docstring)."""
+
+    signing: bool
+    gcs_system_ids: tuple[int, ...]
+
+    @staticmethod
+    def for_link(link: LinkConfig) -> WritePolicy:
+        signing = any(v is not None for v in (link.signing_key_hex, link.signing_key_file, link.signing_passphrase))
+        return WritePolicy(signing, tuple(link.gcs_system_ids))
+
+    def refusal(self, req: ParamSet) -> str | None:
+        """Why ``req`` may not write (None: it may)."""
+        if self.signing:
+            return None if req.signed else "unsigned"
+        if req.system_id not in self.gcs_system_ids:
+            return f"system {req.system_id} not in link.gcs_system_ids"
+        return None
+
+
+@dataclass(slots=True)
+class PolicyCounters:
+    refused_writes: int = 0  # by WritePolicy (no reply)
+    rate_limited_sets: int = 0
+    rate_limited_lists: int = 0
+
+
 @dataclass(frozen=True, slots=True)
 class SetResult:
     accepted: bool
     index: int
     value: float  # the value in force afterwards (REAL32)
     effect: Effect | None  # None when refused or unchanged
-    message: str | None  # why it was refused
+    message: str | None  # why it was refused, or (request) the announcement of the change
 
 
 class ParamTable:
-    """The parameters over a Config: read by name or index, set with validation."""
+    """The parameters over a Config: read by name or index, set with validation.
 
-    def __init__(self, cfg: Config) -> None:
+    ``set`` is the validated write itself; ``request`` is a received PARAM_SET, which also goes
+    through the write policy and the rate limits and announces what it changed.
+    """
+
+    def __init__(self, cfg: Config, policy: WritePolicy | None = None) -> None:
         self.cfg = cfg
         self._index = {p.name: i for i, p in enumerate(PARAMS)}
+        self.policy = policy or WritePolicy.for_link(cfg.link)
+        self.policy_counters = PolicyCounters()
+        self._lists = TokenBucket(LIST_RATE_PER_S, LIST_BURST)
+        self._rebuilds = TokenBucket(REBUILD_RATE_PER_S, REBUILD_BURST)
 
     @property
     def count(self) -> int:
@@ -193,3 +269,31 @@ class ParamTable:
             return SetResult(True, index, self.value(index), None, None)
         self.cfg = new_cfg
         return SetResult(True, index, self.value(index), spec.effect, None)
+
+    def admit_list(self, now_s: float) -> bool:
+        """Whether to answer a PARAM_REQUEST_LIST now (one reply per parameter)."""
+        if self._lists.take(now_s):
+            return True
+        self.policy_counters.rate_limited_lists += 1
+        return False
+
+    def request(self, req: ParamSet, now_s: float) -> SetResult | None:
+        """A PARAM_SET as received: None means stay silent (unknown name, or a sender not allowed)."""
+        index = self.index_of(req.name)
+        if index is None:
+            return None
+        if self.policy.refusal(req) is not None:
+            self.policy_counters.refused_writes += 1
+            return None
+        spec = PARAMS[index]
+        old = self.value(index)
+        if spec.effect is Effect.FILTER and float32(req.value) != old and not self._rebuilds.take(now_s):
+            self.policy_counters.rate_limited_sets += 1
+            return SetResult(False, index, old, None, f"{spec.name} {req.value:g}: rate limited")
+        result = self.set(req.name, req.value)
+        if result is None or not result.accepted or result.effect is None:
+            return result
+        text = f"{spec.name} {old:g} -> {result.value:g} by {req.system_id}/{req.component_id}"
+        if spec.name == "CMP_METHOD":
+            text += f" ({METHODS[int(result.value)]})"
+        return replace(result, message=text)
