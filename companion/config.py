@@ -164,6 +164,8 @@ class ServiceConfig:
     stale_timeout_s: float = 0.5
     state_file: str | None = None
     state_save_interval_s: float = 10.0
+    # A state file older than this is not resumed (s; the bias drifts with time and temperature).
+    state_max_age_s: float = 7 * 86400.0
     # This many NIS-gate rejections in a row (one per filter window) make the service degraded.
     max_rejections: int = 25
     # DEGRADED returns to RUNNING after this long without a degrading condition.

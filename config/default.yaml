@@ -62,6 +62,7 @@ service:
   stale_timeout_s: 0.5
   state_file: null           # path of the saved drift estimate (resumed on restart)
   state_save_interval_s: 10.0
+  state_max_age_s: 604800.0   # a saved estimate older than this (7 days) is not resumed
   max_rejections: 25         # NIS-gate rejections in a row before DEGRADED
   recover_s: 1.0             # DEGRADED -> RUNNING after this long without a problem
   max_gap_fill_s: 0.02       # accel gaps up to this are bridged; longer: gyro only across them

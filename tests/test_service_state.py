@@ -11,6 +11,7 @@ import pytest
 
 from companion.errors import ConfigError, InputDataError
 from companion.service import state_file as sf
+from companion.service.health import Health
 
 
 def _state(method: str = "ekf", n: int = 15) -> sf.SavedState:
@@ -23,7 +24,7 @@ def _state(method: str = "ekf", n: int = 15) -> sf.SavedState:
 def test_roundtrip(tmp_path: Path) -> None:
     path = tmp_path / "state.json"
     saved = _state()
-    sf.save_state(path, saved)
+    sf.save_state(path, saved, health=Health.RUNNING)
     back = sf.load_state(path)
     assert back is not None and back.method == "ekf"
     for name in ("x", "P", "gyro_bias_rad_s", "gyro_bias_std_rad_s", "accel_bias"):
@@ -37,7 +38,7 @@ def test_missing_file_is_none(tmp_path: Path) -> None:
 
 def test_save_is_atomic_replace_and_leaves_no_temporary(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     path = tmp_path / "state.json"
-    sf.save_state(path, _state())
+    sf.save_state(path, _state(), health=Health.RUNNING)
     old = path.read_text()
     calls: list[tuple[str, str]] = []
     real_replace = os.replace
@@ -48,12 +49,12 @@ def test_save_is_atomic_replace_and_leaves_no_temporary(tmp_path: Path, monkeypa
 
     monkeypatch.setattr(os, "replace", failing_replace)
     with pytest.raises(OSError):
-        sf.save_state(path, _state(n=9))
+        sf.save_state(path, _state(n=9), health=Health.RUNNING)
     assert path.read_text() == old  # the old file is untouched
     assert len(calls) == 1 and Path(calls[0][0]).parent == tmp_path and calls[0][1] == str(path)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]  # temp removed
     monkeypatch.setattr(os, "replace", real_replace)
-    sf.save_state(path, _state(n=9))
+    sf.save_state(path, _state(n=9), health=Health.RUNNING)
     back = sf.load_state(path)
     assert back is not None and back.x.shape == (9,)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["state.json"]
@@ -71,7 +72,7 @@ def test_bad_files_raise_input_data_error(tmp_path: Path, text: str) -> None:
 
 def test_non_finite_values_are_refused(tmp_path: Path) -> None:
     path = tmp_path / "state.json"
-    sf.save_state(path, _state())
+    sf.save_state(path, _state(), health=Health.RUNNING)
     doc = json.loads(path.read_text())
     doc["x"][0] = float("nan")
     path.write_text(json.dumps(doc))

@@ -360,7 +360,7 @@ class Service:
         if path is None or saved is None:
             return
         try:
-            save_state(path, saved)
+            save_state(path, saved, health=self.health, cfg=self.cfg)  # not while DEGRADED/FAILED
             self._save_error = None
         except OSError as exc:
             text = f"cannot save state to {path} ({exc.strerror or exc})"
@@ -427,7 +427,7 @@ def _resume(cfg: Config, log: Callable[[str], None]) -> SavedState | None:
         return None
     check_writable(path)
     try:
-        saved = load_state(path)
+        saved = load_state(path, cfg=cfg, max_age_s=cfg.service.state_max_age_s)  # layout, age checked
     except InputDataError as exc:
         log(f"warning: {exc}; starting without it")  # a bad file must not ground the vehicle
         return None
