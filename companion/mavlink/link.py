@@ -351,6 +351,23 @@ class Link:
         self.close()
 
 
+def make_parser(conn: Any, *, system_id: int, component_id: int, signing_key: bytes | None = None) -> Any:
+    """Our dialect's MAVLink parser/packer for ``conn``, set up as every Link uses it.
+
+    ``conn`` is a mavutil connection (or anything with its ``write``); ``open_link`` installs the
+    result as ``conn.mav``.  Public so tools (the input fuzzer) parse exactly as the service does.
+    """
+    mav = _MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
+    mav.robust_parsing = True  # corrupt bytes become BAD_DATA instead of exceptions
+    if signing_key is not None:
+        mav.signing.secret_key = bytes(signing_key)
+        mav.signing.link_id = 0
+        mav.signing.timestamp = signing_timestamp_now()
+        mav.signing.sign_outgoing = True
+        mav.signing.allow_unsigned_callback = None  # reject every unsigned packet
+    return mav
+
+
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
               tlog_path: str | None = None, input: bool = True, signing_timestamp_file: str | None = None,
               udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS) -> Link:
@@ -378,17 +395,10 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         # optional transport package (websockets) that is not installed.
         raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
 
-    mav = _MAVLink(conn, srcSystem=system_id, srcComponent=component_id)
-    mav.robust_parsing = True  # corrupt bytes become BAD_DATA instead of exceptions
+    mav = make_parser(conn, system_id=system_id, component_id=component_id, signing_key=signing_key)
     conn.mav = mav
     conn.first_byte = False
     conn.WIRE_PROTOCOL_VERSION = dialect.WIRE_PROTOCOL_VERSION  # "2.0": always pack MAVLink 2
-    if signing_key is not None:
-        mav.signing.secret_key = bytes(signing_key)
-        mav.signing.link_id = 0
-        mav.signing.timestamp = signing_timestamp_now()
-        mav.signing.sign_outgoing = True
-        mav.signing.allow_unsigned_callback = None  # reject every unsigned packet
     store = None
     if signing_key is not None and signing_timestamp_file is not None:
         store = sig.TimestampStore(signing_timestamp_file)
