@@ -236,3 +236,15 @@ def test_kill_9_during_recording_leaves_a_readable_tlog(tmp_path: Path) -> None:
     assert len(records) >= 2000
     assert whole_records_length(path) == size
     assert [cm.decode(m).t_us for _, m in records[:3]] == [1000, 1001, 1002]  # type: ignore[union-attr]
+
+
+def test_tlog_records_reach_the_file_when_the_link_goes_quiet(tmp_path: Path) -> None:
+    path = tmp_path / "quiet.tlog"
+    port = free_port()
+    with _open(f"udpin:127.0.0.1:{port}", tlog_path=str(path)) as server, \
+            _open(f"udpout:127.0.0.1:{port}", component_id=42, input=False) as client:
+        client.send(cm.encode_heartbeat(client.mav, 0))
+        assert len(_receive(server, 1)) == 1
+        time.sleep(0.15)
+        assert server.recv_all(10) == []  # an idle drain, as every tick makes
+        assert len(list(read_tlog(path, strict=True))) == 1  # on disk before close (kill -9 safe)

@@ -272,6 +272,8 @@ class Link:
         if self._udp_server and len(self._conn.clients) > self._max_peers:
             self._prune_udp_peers()
         self._timestamp_due()
+        if tlog is not None:
+            tlog.flush_due()  # records of a link gone quiet reach the file too
         return out
 
     def _drop_tcp_client(self) -> None:

@@ -122,6 +122,11 @@ class TlogWriter:
         if len(self._buf) >= _FLUSH_BYTES or time.monotonic() - self._last_flush_s >= self._interval_s:
             self.flush()
 
+    def flush_due(self) -> None:
+        """Flush if records have waited ``flush_interval_s`` (call it when idle, e.g. per drain)."""
+        if self._buf and time.monotonic() - self._last_flush_s >= self._interval_s:
+            self.flush()
+
     def flush(self) -> None:
         """Hand every waiting record to the OS in one write (whole records only)."""
         self._last_flush_s = time.monotonic()

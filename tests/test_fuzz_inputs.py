@@ -1,0 +1,41 @@
+"""A short run of tools/fuzz_inputs.py (the long one, >= 100,000 inputs, is in the README)."""
+
+from __future__ import annotations
+
+import sys
+
+from companion.config import Config
+from tests.conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "tools"))
+import fuzz_inputs  # tools/ is not a package: imported from its directory
+
+SHORT_RUN = 2000
+
+
+def test_fuzz_short_run_finds_nothing(default_cfg: Config) -> None:
+    tally, _ = fuzz_inputs.fuzz(fuzz_inputs.fuzz_config(default_cfg), SHORT_RUN)
+    assert tally.cases >= SHORT_RUN
+    # The run reached every stage, not only the parser.
+    assert tally.messages > 0 and tally.bad_packets > 0 and tally.grid_samples > 0 and tally.filter_runs > 0
+    assert {"non_finite", "time_range", "shape"} <= set(tally.malformed)
+
+
+def test_generated_cases_are_reproducible() -> None:
+    for kind in fuzz_inputs.KINDS:
+        assert fuzz_inputs.make_case(kind, 7, 5) == fuzz_inputs.make_case(kind, 7, 5)
+
+
+def test_fix_crc_makes_a_mutated_frame_decodable() -> None:
+    from companion.mavlink.dialect import companion as dialect
+
+    mav = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+    frame = bytearray(mav.attitude_encode(10, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(mav))
+    frame[14] ^= 0x40  # a payload byte: the CRC no longer matches
+    rx = dialect.MAVLink(None)
+    rx.robust_parsing = True
+    bad = rx.parse_char(bytes(frame))
+    assert bad is not None and bad.get_type() == "BAD_DATA"
+    fuzz_inputs._fix_crc(frame)
+    msg = dialect.MAVLink(None).parse_char(bytes(frame))
+    assert msg is not None and msg.get_type() == "ATTITUDE"
