@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 
 from companion.config import Config
 from tests.conftest import ROOT
 
-sys.path.insert(0, str(ROOT / "tools"))
-import fuzz_inputs  # tools/ is not a package: imported from its directory
+# tools/ is not a package: load the script as a module (registered, for its dataclasses).
+_spec = importlib.util.spec_from_file_location("fuzz_inputs", ROOT / "tools" / "fuzz_inputs.py")
+assert _spec is not None and _spec.loader is not None
+fuzz_inputs = importlib.util.module_from_spec(_spec)
+sys.modules["fuzz_inputs"] = fuzz_inputs
+_spec.loader.exec_module(fuzz_inputs)
 
 SHORT_RUN = 2000
 
