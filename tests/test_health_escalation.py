@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
+from companion.ingest.state_file import SavedState
 from companion.service.health import (
     Escalation,
     Health,
@@ -19,7 +20,6 @@ from companion.service.health import (
     inflate_covariance,
     inflate_state,
 )
-from companion.service.state_file import SavedState
 
 T = 0.5
 

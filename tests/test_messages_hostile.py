@@ -11,10 +11,10 @@ import pytest
 
 from companion.config import Config
 from companion.errors import InputDataError
+from companion.ingest.inputs import InputRouter
 from companion.mavlink import messages as cm
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.tlog import TlogWriter
-from companion.service.inputs import InputRouter
 
 INF, NAN = math.inf, math.nan
 ALL_UPDATED = 0x3F  # x/y/z acc and x/y/z gyro
@@ -103,7 +103,7 @@ def test_router_keeps_unmeasured_fc_accel_out_of_alignment(default_cfg: Config) 
 
 
 def test_replay_tlog_survives_hostile_packets(tmp_path: Path) -> None:
-    from companion.tlog_replay import replay_tlog
+    from companion.replay.tlog import replay_tlog
 
     path = tmp_path / "hostile.tlog"
     tx = dialect.MAVLink(None, srcSystem=1, srcComponent=1)

@@ -12,7 +12,7 @@ import pytest
 
 from companion.config import ArrayConfig, Config
 from companion.errors import InputDataError
-from companion.service import state_file as sf
+from companion.ingest import state_file as sf
 from companion.service.health import Health
 
 DAY_S = 86400.0
@@ -28,15 +28,15 @@ def _state(n: int = 15, saved_unix_s: float = 1.8e9, method: str = "ekf") -> sf.
 @pytest.mark.parametrize("health", [Health.DEGRADED, Health.FAILED])
 def test_no_save_while_degraded_or_failed(tmp_path: Path, default_cfg: Config, health: Health) -> None:
     path = tmp_path / "s.json"
-    assert sf.save_state(path, _state(), health=Health.RUNNING, cfg=default_cfg)
+    assert sf.save_state(path, _state(), health=Health.RUNNING.value, cfg=default_cfg)
     before = path.read_bytes()
-    assert sf.save_state(path, _state(n=9), health=health, cfg=default_cfg) is False
+    assert sf.save_state(path, _state(n=9), health=health.value, cfg=default_cfg) is False
     assert path.read_bytes() == before  # the last healthy estimate is kept
 
 
 def test_fingerprint_refuses_another_layout_or_method(tmp_path: Path, default_cfg: Config) -> None:
     path = tmp_path / "s.json"
-    sf.save_state(path, _state(), health=Health.RUNNING, cfg=default_cfg)
+    sf.save_state(path, _state(), health=Health.RUNNING.value, cfg=default_cfg)
     back = sf.load_state(path, cfg=default_cfg)
     assert back is not None and back.x.shape == (15,)
     acc = default_cfg.array.accelerometers
@@ -46,7 +46,7 @@ def test_fingerprint_refuses_another_layout_or_method(tmp_path: Path, default_cf
     moved = replace(default_cfg, array=ArrayConfig((replace(acc[0], position_b_m=(0.0, 0.11, 0.0)), *acc[1:])))
     with pytest.raises(InputDataError, match="another array layout"):
         sf.load_state(path, cfg=moved)
-    sf.save_state(path, _state(method="paper", n=9), health=Health.RUNNING, cfg=default_cfg)
+    sf.save_state(path, _state(method="paper", n=9), health=Health.RUNNING.value, cfg=default_cfg)
     assert sf.load_state(path, cfg=default_cfg) is not None  # fingerprint of the saved method
     doc = path.read_text().replace('"method": "paper"', '"method": "ekf"')
     path.write_text(doc)
@@ -56,7 +56,7 @@ def test_fingerprint_refuses_another_layout_or_method(tmp_path: Path, default_cf
 
 def test_file_without_fingerprint_is_refused_with_a_config(tmp_path: Path, default_cfg: Config) -> None:
     path = tmp_path / "s.json"
-    sf.save_state(path, _state(), health=Health.RUNNING)
+    sf.save_state(path, _state(), health=Health.RUNNING.value)
     assert sf.load_state(path) is not None
     with pytest.raises(InputDataError, match="fingerprint None"):
         sf.load_state(path, cfg=default_cfg)
@@ -65,7 +65,7 @@ def test_file_without_fingerprint_is_refused_with_a_config(tmp_path: Path, defau
 def test_age_limit(tmp_path: Path) -> None:
     path = tmp_path / "s.json"
     t0 = 1.8e9
-    sf.save_state(path, _state(saved_unix_s=t0), health=Health.RUNNING)
+    sf.save_state(path, _state(saved_unix_s=t0), health=Health.RUNNING.value)
     assert sf.load_state(path, max_age_s=7 * DAY_S, now_unix_s=t0 + 6 * DAY_S) is not None
     with pytest.raises(InputDataError, match=r"8\.0 days old"):
         sf.load_state(path, max_age_s=7 * DAY_S, now_unix_s=t0 + 8 * DAY_S)
@@ -88,5 +88,5 @@ def test_directory_is_fsynced_after_the_rename(tmp_path: Path, monkeypatch: pyte
 
     monkeypatch.setattr(os, "fsync", fsync)
     monkeypatch.setattr(os, "replace", replace_)
-    sf.save_state(path, _state(), health=Health.RUNNING)
+    sf.save_state(path, _state(), health=Health.RUNNING.value)
     assert events == ["fsync file", "rename", "fsync dir"]

@@ -8,12 +8,11 @@ exactly as the service builds it:
   go to a link with a signing key, and some frames are signed with it so they get through;
 * ``messages.decode_stream`` / ``decode_control`` (a ``MessageError`` is the expected answer to
   bad content and is counted, anything else is a crash);
-* ``InputRouter.route`` / ``collect`` / ``fc_accel`` / ``take_new_reasons``;
-* the time-grid aligner (``add_gyro``, ``add_accel``, ``take``), whose blocks must be finite,
-  strictly increasing in time and of consistent shapes;
-* the estimator (``Engine.feed``, with a 20 ms alignment so the short streams reach the
-  filter): its bias must stay finite, or the engine must say so (then it is reset, as the
-  service does);
+* ``IngestPipeline`` (``companion.ingest``: input router → time grid → estimator, the very
+  path of the service and of ``replay --tlog``), with a 20 ms alignment so the short streams
+  reach the filter: the grid blocks must be finite, strictly increasing in time and of
+  consistent shapes, the bias finite or the engine must say it is not (then it is reset, as
+  the service does);
 * PARAM requests through ``ParamTable.request`` / ``admit_list`` (the write policy).
 
 Inputs are either coherent flight-controller streams (1 kHz HIGHRES_IMU + 5 kHz ACCEL_ARRAY, so
@@ -46,12 +45,10 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from companion.config import Config, load_config
+from companion.ingest.pipeline import IngestPipeline
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.link import Link, make_parser
-from companion.service.aligner import aligner_for
-from companion.service.engine import Engine
-from companion.service.inputs import InputRouter
 from companion.service.params import ParamTable
 
 KEY = bytes(range(32))
@@ -304,15 +301,13 @@ class Tally:
 class Pipeline:
     """A fresh service input path (one per generated input)."""
 
-    def __init__(self, cfg: Config, signing: bool, estimator: bool = True) -> None:
+    def __init__(self, cfg: Config, signing: bool) -> None:
         self.transport = _MemoryTransport()
         mav = make_parser(self.transport, system_id=cfg.link.system_id, component_id=cfg.link.component_id,
                           signing_key=KEY if signing else None)
         self.link = Link(self.transport, mav, "fuzz")
-        self.router = InputRouter(cfg)
-        self.aligner = aligner_for(cfg)
+        self.pipe = IngestPipeline(cfg)  # router -> grid -> engine, as the service and replay --tlog
         self.params = ParamTable(cfg)
-        self.engine = Engine(cfg) if estimator else None
         self.channels = len(cfg.array.accelerometers)
         self.last_t_us: int | None = None
 
@@ -332,7 +327,7 @@ class Pipeline:
                     tally.malformed[exc.reason] = tally.malformed.get(exc.reason, 0) + 1
                     continue
                 if item is not None:
-                    self.router.route(item, now)
+                    self.pipe.route(item, now)
                 elif isinstance(ctl, mm.ParamSet):
                     r = self.params.request(ctl, now)
                     tally.param_changes += int(r is not None and r.effect is not None)
@@ -344,13 +339,8 @@ class Pipeline:
         tally.bad_packets += self.link.bad_packets
 
     def _step(self, tally: Tally) -> None:
-        inp = self.router.collect()
-        fc_t, fc_f = inp.fc_accel()
-        assert fc_t.shape[0] == fc_f.shape[0] and np.all(np.isfinite(fc_f))
-        self.router.take_new_reasons()
-        self.aligner.add_gyro(inp.gyro_t_us, inp.gyro_rad_s)
-        self.aligner.add_accel(inp.accel_t_us, inp.accel_m_s2)
-        blocks = self.aligner.take()
+        blocks = self.pipe.advance()
+        self.pipe.router.take_new_reasons()
         for block in blocks:
             n = block.t_us.shape[0]
             assert n > 0 and block.gyro_rad_s.shape == (n, 3) and block.accel_m_s2.shape == (n, self.channels)
@@ -361,15 +351,14 @@ class Pipeline:
                 assert block.t_us[0] > self.last_t_us
             self.last_t_us = int(block.t_us[-1])
             tally.grid_samples += n
-        if self.engine is not None:
-            self.engine.feed(blocks, fc_t, fc_f, inp.attitudes)
-            est = self.engine.estimate()
-            if not self.engine.finite:
-                tally.estimator_resets += 1
-                self.engine.reset(keep_state=False)  # what the service does on FAILED
-            elif self.engine.filter is not None:
-                tally.filter_runs += 1
-                assert np.all(np.isfinite(est.gyro_bias_rad_s))
+        engine = self.pipe.engine
+        est = engine.estimate()
+        if not engine.finite:
+            tally.estimator_resets += 1
+            engine.reset(keep_state=False)  # what the service does on FAILED
+        elif engine.driver is not None:
+            tally.filter_runs += 1
+            assert np.all(np.isfinite(est.gyro_bias_rad_s))
 
 
 def fuzz_config(cfg: Config) -> Config:

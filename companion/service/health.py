@@ -56,23 +56,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from companion.ingest.phase import FAIL_FACTOR, Phase
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import HEALTH_CODES
 
 if TYPE_CHECKING:
     from companion.config import Config
-    from companion.service.state_file import SavedState
+    from companion.ingest.state_file import SavedState
 
-# Silence for this multiple of the stale timeout makes the service fail.
-FAIL_FACTOR = 10.0
-
-
-class Phase(enum.Enum):
-    """Where the estimator is (reported by ``companion.service.engine.Engine``)."""
-
-    IDLE = "idle"  # no grid sample since the (re)start
-    ALIGNING = "aligning"  # collecting the alignment samples
-    RUNNING = "running"  # filter running
+__all__ = ["FAIL_FACTOR", "Escalation", "Health", "HealthInputs", "HealthMonitor", "Phase", "RejectionWindow",
+           "Transition", "inflate_covariance", "inflate_state"]
 
 
 class Health(enum.Enum):

@@ -34,7 +34,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import ConfigError, InputDataError
-from companion.service.health import Health
 
 if TYPE_CHECKING:
     from companion.config import Config
@@ -43,7 +42,8 @@ Array = NDArray[np.float64]
 FORMAT_VERSION = 2  # 2: layout fingerprint
 # A file stamped this far ahead of the clock is not believed (s): the clock or the file is wrong.
 _FUTURE_TOLERANCE_S = 3600.0
-_UNHEALTHY = (Health.DEGRADED, Health.FAILED)
+# Health states (``companion.service.health.Health`` values) in which nothing is saved.
+UNHEALTHY = ("degraded", "failed")
 
 
 @dataclass(frozen=True, slots=True)
@@ -78,13 +78,13 @@ def check_writable(path: str) -> None:
         raise ConfigError(f"service.state_file: directory {directory} is not writable")
 
 
-def save_state(path: str | Path, state: SavedState, *, health: Health, cfg: Config | None = None) -> bool:
-    """Write atomically unless ``health`` is DEGRADED or FAILED (then False: nothing written).
+def save_state(path: str | Path, state: SavedState, *, health: str, cfg: Config | None = None) -> bool:
+    """Write atomically unless ``health`` (a ``Health`` value) is degraded or failed (then False).
 
     ``cfg`` gives the layout fingerprint (without it the file has none and ``load_state`` with a
     config refuses it).  Raises OSError (the caller reports it and keeps running).
     """
-    if health in _UNHEALTHY:
+    if health in UNHEALTHY:
         return False
     p = Path(path)
     fingerprint = None if cfg is None else fingerprint_for(cfg, state.method, state.x.shape[0])
