@@ -56,6 +56,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from companion.estimator.methods import Method
 from companion.ingest.phase import FAIL_FACTOR, Phase
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import HEALTH_CODES
@@ -108,7 +109,7 @@ class HealthInputs:
     windows_total: int = 0  # filter windows processed
     rejected_total: int = 0  # of which the NIS gate rejected
     gyro_bias_std_rad_s: float = 0.0  # largest 1-sigma of the gyro bias estimate
-    method: str = "ekf"  # the estimator in use ("off" publishes the raw gyro)
+    method: str = Method.EKF  # the estimator in use (Method.OFF publishes the raw gyro)
 
 
 @dataclass(frozen=True, slots=True)
@@ -236,7 +237,7 @@ class HealthMonitor:
             return f"{inp.rejections_in_a_row} NIS rejections"
         if inp.dropped > 0:
             return f"{inp.dropped} samples dropped"
-        if inp.method == "off":
+        if inp.method == Method.OFF:
             return "method off: raw gyro"
         return None
 

@@ -210,7 +210,8 @@ class Service:
             now_s=now, gyro_age_s=age_s(router.last_gyro_s, now), accel_age_s=age_s(router.last_accel_s, now),
             grid_age_s=age_s(self._last_grid_s, now), phase=self.engine.phase,
             finite=self.engine.finite, rejections_in_a_row=self.engine.rejections_in_a_row,
-            dropped=dropped_now))
+            dropped=dropped_now, method=self.cfg.filter.method, windows_total=self.engine.counters.windows,
+            rejected_total=self.engine.counters.rejected_windows))  # escalation inputs (health.py)
         if transition is not None:
             self._on_transition(transition)
         if self._requests:
