@@ -174,7 +174,8 @@ def test_full_disk_stops_recording_not_the_link() -> None:
     if not Path("/dev/full").exists():
         pytest.skip("needs /dev/full")
     port = free_port()
-    with _open(f"udpin:127.0.0.1:{port}", tlog_path="/dev/full") as server, \
+    told: list[str] = []
+    with _open(f"udpin:127.0.0.1:{port}", tlog_path="/dev/full", on_notice=told.append) as server, \
             _open(f"udpout:127.0.0.1:{port}", component_id=42, input=False) as client:
         for i in range(50):
             client.send(cm.encode_heartbeat(client.mav, 0))
@@ -183,6 +184,7 @@ def test_full_disk_stops_recording_not_the_link() -> None:
         assert len(_receive(server, 50)) == 50
         server.send(cm.encode_heartbeat(server.mav, 0))
         assert len(server.notices) == 1 and "No space left" in server.notices[0]
+        assert told == server.notices  # said once, when it happened
 
 
 def test_tlog_appends_and_cuts_a_torn_tail(tmp_path: Path) -> None:
@@ -248,3 +250,25 @@ def test_tlog_records_reach_the_file_when_the_link_goes_quiet(tmp_path: Path) ->
         time.sleep(0.15)
         assert server.recv_all(10) == []  # an idle drain, as every tick makes
         assert len(list(read_tlog(path, strict=True))) == 1  # on disk before close (kill -9 safe)
+
+
+def test_service_process_survives_a_full_disk_under_its_tlog(tmp_path: Path) -> None:
+    if not Path("/dev/full").exists():
+        pytest.skip("needs /dev/full")
+    from tests.test_service_live import free_udp_ports, start_service, write_config
+
+    cfg = write_config(tmp_path / "c.yaml", link={"tlog": "/dev/full"})
+    (port,) = free_udp_ports()
+    service = start_service(cfg, f"udpin:127.0.0.1:{port}")
+    try:
+        with _open(f"udpout:127.0.0.1:{port}", component_id=42, input=False) as client:
+            for _ in range(30):
+                client.send(cm.encode_heartbeat(client.mav, 0))
+                time.sleep(0.02)
+            assert service.wait_for("recording stopped", 5.0)
+            client.send(cm.encode_heartbeat(client.mav, 0))
+            assert len(_receive(client, 1)) >= 1  # still answering (its heartbeat)
+    finally:
+        rc, _ = service.stop()
+    assert rc == 0
+    assert sum("recording stopped" in line for line in service.stderr) == 1

@@ -44,6 +44,7 @@ import socket
 import struct
 import sys
 import time
+from collections.abc import Callable
 from types import ModuleType, TracebackType
 from typing import Any
 
@@ -168,8 +169,10 @@ class Link:
 
     def __init__(self, conn: Any, mav: Any, url: str, tlog: TlogWriter | None = None, *,
                  timestamp_store: sig.TimestampStore | None = None,
-                 udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS) -> None:
+                 udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS,
+                 on_notice: Callable[[str], None] | None = None) -> None:
         self._conn = conn
+        self._on_notice = on_notice
         self._mav = mav
         self._tlog = tlog
         self.notices: list[str] = []  # problems the service should log and announce (each once)
@@ -204,6 +207,8 @@ class Link:
         if text not in self._noticed:
             self._noticed.add(text)
             self.notices.append(text)
+            if self._on_notice is not None:
+                self._on_notice(text)
 
     def save_signing_timestamp(self) -> None:
         """Write the signing timestamp now (also done every SAVE_INTERVAL_S by send/recv and on close)."""
@@ -372,12 +377,14 @@ def make_parser(conn: Any, *, system_id: int, component_id: int, signing_key: by
 
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
               tlog_path: str | None = None, input: bool = True, signing_timestamp_file: str | None = None,
-              udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS) -> Link:
+              udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS,
+              on_notice: Callable[[str], None] | None = None) -> Link:
     """Open a pymavlink connection string as a Link of our dialect; failures raise LinkError.
 
     ``input`` only matters for ``udp:`` and bare ``host:port`` (True: listen, False: send to).
     A ``tcp:`` client tries to connect once.  ``signing_timestamp_file`` (with a key) keeps the
-    signing timestamp across restarts.
+    signing timestamp across restarts.  ``on_notice`` is told each problem that does not stop the
+    link (tlog write error, timestamp file) once, as it happens (they are also kept in ``notices``).
     """
     if not udp_peer_timeout_s > 0 or max_udp_peers < 1:
         raise LinkError(f"{url}: udp_peer_timeout_s must be > 0 and max_udp_peers >= 1")
@@ -417,4 +424,4 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
             conn.close()
             raise
     return Link(conn, mav, url, tlog, timestamp_store=store, udp_peer_timeout_s=udp_peer_timeout_s,
-                max_udp_peers=max_udp_peers)
+                max_udp_peers=max_udp_peers, on_notice=on_notice)

@@ -72,7 +72,8 @@ def run_service(config_path: str, *, link_url: str | None = None, duration_s: fl
     url = link_url or cfg.link.url
     key = signing_key(cfg.link)  # hex, key file or passphrase (companion.mavlink.signing)
     link = open_link(url, baud=cfg.link.baud, system_id=cfg.link.system_id, component_id=cfg.link.component_id,
-                     signing_key=key, tlog_path=cfg.link.tlog, signing_timestamp_file=cfg.link.signing_timestamp_file)
+                     signing_key=key, tlog_path=cfg.link.tlog, signing_timestamp_file=cfg.link.signing_timestamp_file,
+                     on_notice=lambda text: log(f"warning: {text}"))  # e.g. disk full: recording stopped
     try:
         service = Service(cfg, link, resume=resume, log=log)
         with stop_on_signals(service):
