@@ -35,11 +35,13 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_sim(args: argparse.Namespace) -> int:
+    from companion.sim.clock_cli import clock_overrides
     from companion.sim.loopback import run_loopback
 
     result = run_loopback(args.scenario, link_url=args.link, duration_s=args.duration, seed=args.seed,
                           score_path=args.score, config_path=args.config, gyro_rate_hz=args.gyro_rate,
-                          accel_batch=args.accel_batch)
+                          accel_batch=args.accel_batch, clock_overrides=clock_overrides(args),
+                          timesync=args.timesync)
     _emit(result, args.json)
     return 0
 
@@ -110,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--output", help="write the estimate at each filter update to this .npz")
     r.add_argument("--rest", action="store_true",
                    help="input starts at rest: seed the bias from the mean gyro over filter.align_s")
+    r.add_argument("--check-live", action="store_true",
+                   help="--tlog: also compare the replayed attitude with the one the service published")
     r.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=cmd_replay)
@@ -131,6 +135,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--gyro-rate", type=float, default=1000.0, help="HIGHRES_IMU rate, Hz")
     s.add_argument("--accel-batch", type=int, default=10, help="samples per ACCEL_ARRAY message")
     s.add_argument("--json", action="store_true")
+    from companion.sim.clock_cli import add_clock_options
+
+    add_clock_options(s)
     s.set_defaults(func=cmd_sim)
 
     b = sub.add_parser("bench", help="measure replay speed, the filterpy baseline and the live loop")

@@ -55,7 +55,7 @@ KEY = bytes(range(32))
 # The messages the service reads (sensor inputs and the link-management ones).
 MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3", "ACCEL_ARRAY", "ATTITUDE",
             "ATTITUDE_QUATERNION", "GYRO_DRIFT_ESTIMATE", "HEARTBEAT", "SYS_STATUS", "STATUSTEXT",
-            "PARAM_VALUE", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET")
+            "PARAM_VALUE", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET", "TIMESYNC")
 _CLASSES = {name: dialect.mavlink_map[next(i for i, c in dialect.mavlink_map.items() if c.msgname == name)]
             for name in MESSAGES}
 _INT_RANGES = {"uint8_t": (0, 2**8 - 1), "int8_t": (-(2**7), 2**7 - 1), "uint16_t": (0, 2**16 - 1),

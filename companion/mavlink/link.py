@@ -37,6 +37,7 @@ file) are put in ``Link.notices`` once each, for the service to log and announce
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import select
@@ -375,6 +376,20 @@ def make_parser(conn: Any, *, system_id: int, component_id: int, signing_key: by
     return mav
 
 
+# Receive buffer asked of the kernel for a network link (bytes): at 1 kHz gyro + 5 kHz array
+# (~0.25 MB/s) the default ~208 KiB overflows after a scheduling stall of under a second, and the
+# samples in the lost datagrams would be counted as dropped.  Linux caps it at net.core.rmem_max.
+_RECEIVE_BUFFER_BYTES = 4 << 20
+
+
+def _enlarge_receive_buffer(conn: object) -> None:
+    sock = getattr(conn, "port", None)
+    if isinstance(sock, socket.socket):
+        # The default buffer still works when refused; only a long stall then loses datagrams.
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RECEIVE_BUFFER_BYTES)
+
+
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
               tlog_path: str | None = None, input: bool = True, signing_timestamp_file: str | None = None,
               udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS,
@@ -404,6 +419,7 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         # optional transport package (websockets) that is not installed.
         raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
 
+    _enlarge_receive_buffer(conn)
     mav = make_parser(conn, system_id=system_id, component_id=component_id, signing_key=signing_key)
     conn.mav = mav
     conn.first_byte = False
