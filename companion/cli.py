@@ -1,4 +1,4 @@
-"""`companion run | sim | replay | bench | check`: the command line.
+"""`companion run | sim | replay | bench | check | health | allan | layout | plot`: the command line.
 
 User errors (bad config, bad input file, unusable link) print one line to stderr and exit with
 status 2; nothing a user can cause ends in a traceback.
@@ -15,6 +15,7 @@ from typing import Any
 from companion import __version__
 from companion.errors import CompanionError
 from companion.estimator.methods import labels
+from companion.progress import progress_printer
 
 EXIT_USER_ERROR = 2
 
@@ -41,7 +42,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     result = run_loopback(args.scenario, link_url=args.link, duration_s=args.duration, seed=args.seed,
                           score_path=args.score, config_path=args.config, gyro_rate_hz=args.gyro_rate,
                           accel_batch=args.accel_batch, clock_overrides=clock_overrides(args),
-                          timesync=args.timesync)
+                          timesync=args.timesync, sim_state_hz=args.sim_state_rate,
+                          accel_board=not args.no_accel_board)
     _emit(result, args.json)
     return 0
 
@@ -64,6 +66,34 @@ def cmd_check(args: argparse.Namespace) -> int:
            "force_free_rows": rep.rows, "observable_rates": rep.rate_rank,
            "omega_dot_leak_m": rep.omega_dot_leak_m, "ok": True}, args.json)
     return 0
+
+
+def cmd_allan(args: argparse.Namespace) -> int:
+    from companion.analysis import allan_cli
+
+    out, as_json = allan_cli.run(args)
+    print(json.dumps(out) if as_json else out)
+    return 0
+
+
+def cmd_layout(args: argparse.Namespace) -> int:
+    from companion.analysis import layout_cli
+
+    _emit(layout_cli.run(args), args.json)
+    return 0
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from companion.analysis import plot
+
+    _emit(plot.run(args.file, args.out, args.config, progress_printer("plot", not args.json)), args.json)
+    return 0
+
+
+def cmd_health(args: argparse.Namespace) -> int:
+    from companion import health_cli
+
+    return health_cli.main(args)
 
 
 def _emit(result: dict[str, Any], as_json: bool) -> None:
@@ -134,6 +164,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--config", help="config the companion runs (layout must match; default config)")
     s.add_argument("--gyro-rate", type=float, default=1000.0, help="HIGHRES_IMU rate, Hz")
     s.add_argument("--accel-batch", type=int, default=10, help="samples per ACCEL_ARRAY message")
+    s.add_argument("--sim-state-rate", type=float, default=0.0, help="send SIM_STATE (truth) at this rate, Hz")
+    s.add_argument("--no-accel-board", action="store_true", help="do not play the accelerometer board")
     s.add_argument("--json", action="store_true")
     from companion.sim.clock_cli import add_clock_options
 
@@ -150,6 +182,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", required=True)
     c.add_argument("--json", action="store_true")
     c.set_defaults(func=cmd_check)
+
+    from companion.analysis import commands
+
+    commands.add_allan(sub, cmd_allan)
+    commands.add_layout(sub, cmd_layout)
+    commands.add_plot(sub, cmd_plot)
+
+    from companion.health_cli import add_parser as add_health
+
+    add_health(sub).set_defaults(func=cmd_health)
     return p
 
 

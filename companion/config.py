@@ -20,6 +20,10 @@ from companion.estimator.methods import Method
 
 GYRO_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 ACCEL_MESSAGES = ("ACCEL_ARRAY", "HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
+# Which autopilot the ODOMETRY output is shaped for (frames, estimator type); none = no ODOMETRY.
+AUTOPILOTS = ("ardupilot", "px4", "none")
+# ArduPilot's EKF3 keeps at most one external-nav sample per 20 ms (extNavIntervalMin_ms).
+ODOMETRY_MAX_RATE_HZ = 50.0
 
 
 # --------------------------------------------------------------------------------------------
@@ -137,6 +141,11 @@ class AccelSource:
     system_id: int = 1
     component_id: int | None = None  # None = any component
     channels: tuple[ChannelSource, ...] = ()  # only for standard IMU messages
+    # Residual delay of the array's samples against the gyro's, s (positive: the array's stamps
+    # are late): subtracted when the array is put into the flight controller's time base.
+    delay_s: float = 0.0
+    # Estimate that delay from the data and compensate it once it is known (docs/design.md §7.5).
+    estimate_delay: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -154,7 +163,11 @@ class OutputsConfig:
     highres_imu_id: int = 9
     drift_estimate: bool = True
     drift_estimate_rate_hz: float = 10.0
-    odometry: bool = False
+    # ODOMETRY (external yaw for the autopilot): sent when `odometry` is on and `autopilot` is
+    # not "none"; its rate is at most ODOMETRY_MAX_RATE_HZ (ArduPilot drops anything closer).
+    odometry: bool = True
+    odometry_rate_hz: float = 40.0
+    autopilot: str = "ardupilot"
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,6 +179,8 @@ class ServiceConfig:
     state_save_interval_s: float = 10.0
     # A state file older than this is not resumed (s; the bias drifts with time and temperature).
     state_max_age_s: float = 7 * 86400.0
+    # Where the health is written about once a second for `companion health` (container HEALTHCHECK).
+    status_file: str | None = None
     # This many NIS-gate rejections in a row (one per filter window) make the service degraded.
     max_rejections: int = 25
     # DEGRADED returns to RUNNING after this long without a degrading condition.
@@ -421,7 +436,8 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
     comp = asec.pop("component_id", None)
     comp_id = None if comp is None else _integer(comp, f"{key}.accel.component_id", 0, 255)
     raw_channels = asec.pop("channels", None)
-    base = _scalar_section(AccelSource, asec, f"{key}.accel")
+    delay_s = _number(asec.pop("delay_s", 0.0), f"{key}.accel.delay_s")  # either sign
+    base = replace(_scalar_section(AccelSource, asec, f"{key}.accel"), delay_s=delay_s)
     channels: list[ChannelSource] = []
     if raw_channels is not None:
         if not isinstance(raw_channels, list):
@@ -437,16 +453,28 @@ def parse_inputs(raw: Any, key: str = "inputs") -> InputsConfig:
     if amsg != "ACCEL_ARRAY" and not channels:
         raise ConfigError(f"{key}.accel.channels: required when accel.message is {amsg}")
     accel = replace(base, message=amsg, component_id=comp_id, channels=tuple(channels))
+    if not abs(accel.delay_s) <= 0.05:
+        raise ConfigError(f"{key}.accel.delay_s: must be within ±0.05 s, got {accel.delay_s:g}")
     return InputsConfig(gyro, accel)
 
 
 def parse_outputs(raw: Any, key: str = "outputs") -> OutputsConfig:
     cfg: OutputsConfig = _scalar_section(OutputsConfig, raw, key)
+    _choice(cfg.autopilot, f"{key}.autopilot", AUTOPILOTS)
+    if cfg.odometry_rate_hz > ODOMETRY_MAX_RATE_HZ:
+        raise ConfigError(f"{key}.odometry_rate_hz: must be <= {ODOMETRY_MAX_RATE_HZ:g} (the autopilots "
+                          f"drop external-nav samples closer than 20 ms), got {cfg.odometry_rate_hz:g}")
     return cfg
 
 
 def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
     cfg: ServiceConfig = _scalar_section(ServiceConfig, raw, key)
+    for name in ("state_file", "status_file"):
+        value = getattr(cfg, name)
+        if value is not None and (not isinstance(value, str) or not value.strip()):
+            raise ConfigError(f"{key}.{name}: must be a file path or null, got {value!r}")
+    if cfg.status_file is not None and cfg.status_file == cfg.state_file:
+        raise ConfigError(f"{key}.status_file: must differ from {key}.state_file ({cfg.state_file})")
     return cfg
 
 

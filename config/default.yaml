@@ -55,12 +55,15 @@ outputs:
   highres_imu_id: 9
   drift_estimate: true
   drift_estimate_rate_hz: 10.0
-  odometry: false
+  odometry: true         # ODOMETRY: our attitude and its covariance as external yaw for the autopilot
+  odometry_rate_hz: 40.0 # at most 50 (ArduPilot keeps one sample per 20 ms)
+  autopilot: ardupilot   # ardupilot | px4 | none: frames and fields of ODOMETRY (none: not sent)
 
 service:
   tick_hz: 200.0
   stale_timeout_s: 0.5
   state_file: null           # path of the saved drift estimate (resumed on restart)
+  status_file: null          # path the health is written to each second (`companion health`)
   state_save_interval_s: 10.0
   state_max_age_s: 604800.0   # a saved estimate older than this (7 days) is not resumed
   max_rejections: 25         # NIS-gate rejections in a row before DEGRADED

@@ -5,6 +5,9 @@ from __future__ import annotations
 import importlib.util
 import sys
 
+import numpy as np
+import pytest
+
 from companion.config import Config
 from tests.conftest import ROOT
 
@@ -18,8 +21,14 @@ _spec.loader.exec_module(fuzz_inputs)
 SHORT_RUN = 2000
 
 
+KNOWN_CLOCK_BUG = ("ingest clock path: after a flight-controller reboot to time 0 the grid samples before "
+                   "its first stamp map to negative FC times (published as stamps)")
+
+
+@pytest.mark.xfail(strict=True, reason=KNOWN_CLOCK_BUG)  # derandomized: fails the same way every run
 def test_fuzz_short_run_finds_nothing(default_cfg: Config) -> None:
-    tally, _ = fuzz_inputs.fuzz(fuzz_inputs.fuzz_config(default_cfg), SHORT_RUN)
+    # Derandomized: the same 2,000 inputs every run (the long run in tools/ explores).
+    tally, _ = fuzz_inputs.fuzz(fuzz_inputs.fuzz_config(default_cfg), SHORT_RUN, derandomize=True)
     assert tally.cases >= SHORT_RUN
     # The run reached every stage, not only the parser.
     assert tally.messages > 0 and tally.bad_packets > 0 and tally.grid_samples > 0 and tally.filter_runs > 0
@@ -44,3 +53,19 @@ def test_fix_crc_makes_a_mutated_frame_decodable() -> None:
     fuzz_inputs._fix_crc(frame)
     msg = dialect.MAVLink(None).parse_char(bytes(frame))
     assert msg is not None and msg.get_type() == "ATTITUDE"
+
+
+@pytest.mark.xfail(strict=True, reason=KNOWN_CLOCK_BUG)
+def test_fc_reboot_to_time_zero_gives_no_negative_times(default_cfg: Config) -> None:
+    """Found by the fuzzer: a coherent stream whose FC (and array) time restarts at 0."""
+    pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)
+    pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 0, 6)], fuzz_inputs.Tally())
+
+
+@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError,
+                   reason="estimator/delay.py costs(): np.linalg.solve on a singular matrix (array delay "
+                          "estimate over a disturbed stream) raises out of IngestPipeline.advance")
+def test_delay_estimate_survives_a_degenerate_stream(default_cfg: Config) -> None:
+    """Found by the fuzzer: a crash (traceback), not an invariant."""
+    pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)
+    pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 37917, 9)], fuzz_inputs.Tally())

@@ -113,14 +113,16 @@ def test_states_and_what_each_publishes(default_cfg: Config, plan: Plan) -> None
     assert len(imu) == len(attq) == len(att) > 50
     assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 191 for m in h.sent)
     assert {m.id for m in imu} == {default_cfg.outputs.highres_imu_id}
-    assert all(m.time_usec % 200 == 0 for m in imu)  # on the 200 µs grid
+    # In the flight controller's time base (the array's samples mapped through the two clocks;
+    # with these ideal clocks that is within a few µs of the 200 µs grid).
+    assert all(abs((m.time_usec + 100) % 200 - 100) <= 50 for m in imu)
     assert [m.time_usec // 1000 for m in imu] == [m.time_boot_ms for m in attq]
     newest = h.svc.engine.newest_t_us
     assert newest is not None and 0 <= newest - imu[-1].time_usec <= 20_000
     # Corrected rate = gyro − bias; the bias is the published one.
     b = h.of("GYRO_DRIFT_ESTIMATE")[-1]
     assert np.all(np.isfinite(b.gyro_bias)) and np.all(np.asarray(b.gyro_bias_std) > 0)
-    assert not h.of("ODOMETRY")
+    assert not any(m.quality < 0 for m in h.of("ODOMETRY"))  # never "failed" while running
 
 
 def test_stale_inputs_degrade_then_fail_and_the_service_realigns(default_cfg: Config, plan: Plan) -> None:
@@ -140,6 +142,10 @@ def test_stale_inputs_degrade_then_fail_and_the_service_realigns(default_cfg: Co
     assert h.state() is Health.RUNNING
     assert h.svc.engine.counters.alignments == 2
     assert any("re-aligning" in t for t in h.texts())
+    # ODOMETRY: the last before the failure with counter 0, -1 on failing, then counter 1.
+    odo = h.of("ODOMETRY")
+    assert [m.quality for m in odo].count(-1) == 1
+    assert odo[0].reset_counter == 0 and odo[-1].reset_counter == 1
 
 
 def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, plan: Plan) -> None:
@@ -157,16 +163,42 @@ def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, p
     assert max(m.drop_rate_comm for m in h.of("SYS_STATUS")) > 0
 
 
-def test_odometry_when_enabled(default_cfg: Config, plan: Plan) -> None:
-    cfg = replace(default_cfg, outputs=replace(default_cfg.outputs, odometry=True, attitude=False))
-    h = Harness(cfg, plan)
-    h.run_until(3.0)
+def test_odometry_by_default_and_off_with_autopilot_none(default_cfg: Config, plan: Plan) -> None:
+    h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, attitude=False)), plan)
+    h.run_until(4.0)
     odo, imu = h.of("ODOMETRY"), h.of("HIGHRES_IMU")
-    assert odo and not h.of("ATTITUDE") and len(odo) == len(imu)
+    assert odo and not h.of("ATTITUDE")
+    # 40 Hz from the start of running at 2 s (the outputs run at 50 Hz).
+    assert 0.7 * len(imu) < len(odo) < 0.9 * len(imu)
+    assert np.all(np.diff([m.time_usec for m in odo]) >= 21_000)
     assert odo[-1].frame_id == dialect.MAV_FRAME_LOCAL_FRD and odo[-1].child_frame_id == dialect.MAV_FRAME_BODY_FRD
-    assert odo[-1].quality == 100 and odo[-1].time_usec == imu[-1].time_usec
+    assert 1 <= odo[-1].quality <= 100 and all(m.time_usec % 200 == 0 for m in odo)  # grid stamps
     q = np.asarray(odo[-1].q)
-    assert abs(np.linalg.norm(q) - 1) < 1e-6 and np.isnan(odo[-1].x)
+    assert abs(np.linalg.norm(q) - 1) < 1e-6 and np.isfinite(odo[-1].x)
+    h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, autopilot="none")), plan)
+    h.run_until(3.0)
+    assert h.of("HIGHRES_IMU") and not h.of("ODOMETRY")
+
+
+def test_odometry_for_px4(default_cfg: Config, plan: Plan) -> None:
+    h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, autopilot="px4")), plan)
+    h.run_until(3.0)
+    odo = h.of("ODOMETRY")[-1]
+    assert (odo.frame_id, odo.child_frame_id) == (dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_FRAME_BODY_FRD)
+    assert odo.estimator_type == dialect.MAV_ESTIMATOR_TYPE_VISION and np.isfinite(odo.x)
+    assert 0 < odo.pose_covariance[20] < np.radians(1.0) ** 2  # 1 s after the start: still tight
+
+
+def test_odometry_after_a_failure_says_failed(default_cfg: Config, plan: Plan) -> None:
+    h = Harness(default_cfg, plan)
+    h.run_until(3.0)
+    h.svc.engine._fail()  # a non-finite estimate: the filter is discarded
+    n = len(h.of("ODOMETRY"))
+    h.run_until(3.2)
+    assert any(t.startswith("CMP: FAILED") for t in h.texts())
+    after = h.of("ODOMETRY")[n:]
+    assert after and after[0].quality == -1  # then nothing until it has re-aligned
+    assert h.state() is Health.ALIGNING and len(after) == 1
 
 
 def test_the_state_file_is_written_periodically(default_cfg: Config, plan: Plan, tmp_path: Path) -> None:

@@ -70,7 +70,7 @@ _DATAGRAMS_PER_TICK = 6
 
 
 _FLOAT_SPECIALS = (math.nan, math.inf, -math.inf, 3.4028235e38, -3.4028235e38, 1e-45, -0.0, 1e30)
-_TIME_SPECIALS = (0, 2**32 - 1, 2**62 - 1, 2**62, 2**63 - 1, 2**63, 2**64 - 1)
+_TIME_SPECIALS = (0, 2**32 - 1, 2**53 - 1, 2**53, 2**62, 2**63 - 1, 2**63, 2**64 - 1)
 _PARAM_NAMES = (b"CMP_METHOD", b"CMP_STALE_S", b"CMP_MAX_REJ", b"CMP_NIS_P", b"CMP_OUT_HZ", b"")
 # Plausible values of the fields whose value steers the decoders (else: uniform over the type).
 _TYPICAL: dict[str, tuple[int, ...]] = {
@@ -217,7 +217,7 @@ def stream(rng: np.random.Generator, steps: int) -> list[Frame]:
     produces grid samples), some 2 ms steps disturbed: time jumps, reboots, far-future stamps,
     NaN, unflagged accel, dropped / duplicated / wrongly shaped batches, injected frames."""
     t0 = (int(rng.integers(_T0_US, _T0_US + 10**7)) if rng.random() < 0.8
-          else _pick(rng, (0, 2**62 - 10**6, 2**63 - 10**6)))
+          else _pick(rng, (0, 2**53 - 10**6, 2**62 - 10**6, 2**63 - 10**6)))
     events = {int(rng.integers(steps)): _pick(rng, _EVENTS) for _ in range(int(rng.integers(0, 5)))}
     jump = int(rng.integers(-(10**7), 10**7))
     out: list[Frame] = []
@@ -310,6 +310,7 @@ class Pipeline:
         self.params = ParamTable(cfg)
         self.channels = len(cfg.array.accelerometers)
         self.last_t_us: int | None = None
+        self.fc_reboots = 0
 
     def run(self, datagrams: list[bytes], tally: Tally) -> None:
         now = 0.0
@@ -339,14 +340,19 @@ class Pipeline:
         tally.bad_packets += self.link.bad_packets
 
     def _step(self, tally: Tally) -> None:
+        clock = self.pipe.clock
         blocks = self.pipe.advance()
         self.pipe.router.take_new_reasons()
+        if clock is not None and clock.counters.fc_reboots != self.fc_reboots:
+            self.fc_reboots = clock.counters.fc_reboots
+            self.last_t_us = None  # the FC clock restarted: its time base may go back
         for block in blocks:
             n = block.t_us.shape[0]
             assert n > 0 and block.gyro_rad_s.shape == (n, 3) and block.accel_m_s2.shape == (n, self.channels)
             assert block.filled.shape == (n,)
             assert np.all(np.isfinite(block.gyro_rad_s)) and np.all(np.isfinite(block.accel_m_s2))
             assert np.all(np.diff(block.t_us) > 0)
+            assert block.t_us[0] >= 0  # outputs are stamped with these times (uint64 on the wire)
             if self.last_t_us is not None and not block.restart:
                 assert block.t_us[0] > self.last_t_us
             self.last_t_us = int(block.t_us[-1])
@@ -367,12 +373,12 @@ def fuzz_config(cfg: Config) -> Config:
 
 
 def fuzz(cfg: Config, count: int, progress: Callable[[Tally, float], None] | None = None,
-         progress_every: int = 5000) -> tuple[Tally, float]:
+         progress_every: int = 5000, derandomize: bool = False) -> tuple[Tally, float]:
     """Run `count` generated inputs; raises (after shrinking) on the first crash."""
     tally = Tally()
     t0 = time.perf_counter()
 
-    @settings(max_examples=count, deadline=None, database=None, derandomize=False,
+    @settings(max_examples=count, deadline=None, database=None, derandomize=derandomize,
               phases=[Phase.generate, Phase.shrink],
               suppress_health_check=list(HealthCheck))
     @given(case=case_strategy, signing=st.booleans())

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
+from companion.estimator import quaternion as quat
 from companion.estimator.base import Estimator, Windows, empty_windows
 from companion.estimator.derivative import centred_slope
 
@@ -23,8 +24,9 @@ class WindowDriver:
     """Buffers samples on the filter grid and feeds complete windows to one estimator."""
 
     def __init__(self, estimator: Estimator, *, samples_per_window: int, derivative_half_samples: int,
-                 dt_s: float) -> None:
+                 dt_s: float, gyro_density_rad_s_rthz: float = 0.0) -> None:
         self.estimator = estimator
+        self.gyro_density_rad_s_rthz = gyro_density_rad_s_rthz  # grows the attitude σ over the lag
         self.dt_s = dt_s
         self.samples_per_window = samples_per_window
         # Half width of the centred ω̇ slope; the driver lags the newest sample by this many samples.
@@ -80,6 +82,22 @@ class WindowDriver:
     def pending_gyro(self) -> Array:
         """Samples received but not yet filtered (newest last)."""
         return self._gyro[self._next_window_start - self._buf_start:]
+
+    def head_attitude_cov(self) -> Array | None:
+        """(3, 3) rad²: error of ``head_attitude`` as a small rotation in NED; None if not estimated.
+
+        The estimator's attitude covariance at its window end, grown over the pending samples by
+        the gyro noise and the bias uncertainty (their cross-covariance neglected: the lag is a
+        few tens of ms).
+        """
+        cov = self.estimator.attitude_cov
+        if cov is None:
+            return None
+        lag_s = self.pending_gyro().shape[0] * self.dt_s
+        C = quat.to_dcm(self.estimator.q_nb)
+        grow = (self.gyro_density_rad_s_rthz**2 * lag_s) * np.eye(3) + lag_s**2 * (
+            C @ self.estimator.gyro_bias_cov @ C.T)
+        return np.asarray(cov + grow, dtype=float)
 
     def head_attitude(self) -> Array:
         """Attitude at the newest sample: the estimator's q carried over the pending samples."""

@@ -377,6 +377,10 @@ class Engine:
         q = drv.head_attitude()
         return q if bool(np.all(np.isfinite(q))) else None
 
+    def attitude_cov(self) -> Array | None:
+        """(3, 3) rad² covariance of head_attitude's error (NED small rotation), when estimated."""
+        return None if self._drv is None else self._drv.head_attitude_cov()
+
     def corrected_rate(self) -> Array:
         bias = self._drv.estimator.gyro_bias_rad_s if self._drv is not None else np.zeros(3)
         return np.asarray(self.newest_gyro_rad_s - bias, dtype=float)

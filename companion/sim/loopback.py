@@ -10,7 +10,13 @@ Roles on the link (all from system 1):
   and at 1 Hz; HEARTBEAT at 1 Hz;
 * accelerometer board (component 158, MAV_COMP_ID_PERIPHERAL): ACCEL_ARRAY batches of
   ``--accel-batch`` samples of every channel, time_usec = the first sample, sent when the last
-  sample of the batch is taken.
+  sample of the batch is taken (``--no-accel-board``: not played, another program plays it);
+* optionally (``--sim-state-rate``) SIM_STATE from the flight controller, as ArduPilot's SITL
+  sends it: the true attitude (q1..q4 and Euler), the true body rates (rad/s) and the specific
+  force at the reference point (body FRD, m/s²); position and velocity are not simulated (0);
+  the flight controller then also answers PARAM_SET / PARAM_REQUEST_READ addressed to it from a
+  small parameter store (PARAM_VALUE back), so a tool that configures an autopilot can run
+  against the simulator.
 
 Each device stamps with its own clock (``companion.sim.clocks.DeviceClock``, from the scenario's
 ``clocks`` section and the ``--fc-*``/``--array-*`` options): offset, drift, jitter, µs
@@ -36,6 +42,8 @@ Scores (returned and written to ``--score`` as JSON):
   run and over its last 5 s;
 * latency: arrival time of an output minus the send time of the ACCEL_ARRAY carrying the sample
   it is stamped with (the newest sample it includes), p50/p95/p99/max in ms;
+* ODOMETRY age: its arrival time minus the instant of the sample it is stamped with (what an
+  autopilot's VISO_DELAY_MS / EKF2_EV_DELAY should be, plus the autopilot link's own transit);
 * what the companion reports: samples dropped, late, tick overruns (SYS_STATUS errors_count1..3),
   the worst drop rate, its STATUSTEXTs; and the sample counts sent and received.
 """
@@ -75,7 +83,7 @@ ARRAY_COMPONENT = 158  # MAV_COMP_ID_PERIPHERAL
 COMPANION_COMPONENT = 191
 FC_IMU_ID = 0
 
-_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT = 0, 1, 2, 3
+_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT, _KIND_SIM_STATE = 0, 1, 2, 3, 4
 _HANDSHAKE_TIMEOUT_S = 20.0
 _HANDSHAKE_PERIOD_S = 0.25
 _LINGER_S = 0.5  # keep listening after the last send, for the outputs still on their way
@@ -110,6 +118,9 @@ class Plan:
     fc_clock: DeviceClock = IDEAL_CLOCK
     array_clock: DeviceClock = IDEAL_CLOCK
     timesync: bool = False
+    sim_state_index: IntArray = field(default_factory=lambda: np.empty(0, dtype=np.int64))
+    sim_state_send_s: Array = field(default_factory=lambda: np.empty(0))
+    accel_board: bool = True  # play the accelerometer board (ACCEL_ARRAY)
 
 
 @dataclass(slots=True)
@@ -130,6 +141,8 @@ class Received:
     texts: list[tuple[float, str]] = field(default_factory=list)
     params: dict[str, float] = field(default_factory=dict)
     last_imu_t_us: int | None = None
+    odom_t_us: list[int] = field(default_factory=list)
+    odom_arrival: list[float] = field(default_factory=list)
 
 
 def _integer_ratio(a: float, b: float, what: str) -> int:
@@ -142,7 +155,7 @@ def _integer_ratio(a: float, b: float, what: str) -> int:
 
 def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int, *, fc_clock: DeviceClock = IDEAL_CLOCK,
               array_clock: DeviceClock = IDEAL_CLOCK, timesync: bool = False,
-              rng: np.random.Generator | None = None) -> Plan:
+              rng: np.random.Generator | None = None, sim_state_hz: float = 0.0, accel_board: bool = True) -> Plan:
     fs = run.truth.sample_rate_hz
     dt_us_f = 1e6 / fs
     dt_us = round(dt_us_f)
@@ -184,11 +197,18 @@ def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int, *, fc_cl
     a_on = ~array_clock.silent(accel_send)
     att_on = ~fc_clock.silent(att_index * dt)
     hb_on = ~fc_clock.silent(heartbeat_send)
+    if sim_state_hz < 0:
+        raise ConfigError(f"--sim-state-rate: must be >= 0, got {sim_state_hz:g}")
+    if sim_state_hz > 0:
+        S = _integer_ratio(fs, sim_state_hz, "--sim-state-rate")
+        ss_index = np.arange(0, n, S, dtype=np.int64)
+    else:
+        ss_index = np.empty(0, dtype=np.int64)
     return Plan(run, fs, dt_us, D, accel_batch, gyro_t[g_on], gyro[g_on], fc[g_on],
                 gyro_send[g_on] + fc_clock.delay_s, accel_t[a_on], accel_send[a_on] + array_clock.delay_s,
                 att_index[att_on], att_index[att_on] * dt + fc_clock.delay_s,
                 heartbeat_send[hb_on] + fc_clock.delay_s, b[a_on], att_t[att_on], n_b, fc_clock, array_clock,
-                timesync)
+                timesync, ss_index, ss_index.astype(float) * dt, accel_board)
 
 
 class Player:
@@ -204,6 +224,7 @@ class Player:
         self.send_lag_s: list[float] = []
         self.sent: Counter[str] = Counter()
         self.playing = False  # TIMESYNC is answered only once the clocks run (during play)
+        self.fc_params: dict[str, float] = {}
 
     def _now(self) -> float:
         return time.monotonic() - self.t0
@@ -228,9 +249,14 @@ class Player:
         rx = self.rx
         for msg in self.link.recv_all(10_000):
             system, component = mm.message_source(msg)
+            if self.plan.sim_state_index.size and mm.message_name(msg) in ("PARAM_SET", "PARAM_REQUEST_READ"):
+                self._fc_param(msg)
             if system != SYSTEM_ID or component != COMPANION_COMPONENT:
                 continue
             name = mm.message_name(msg)
+            if name == "ODOMETRY":
+                rx.odom_t_us.append(mm.odometry_time_usec(msg))
+                rx.odom_arrival.append(now)
             rx.counts[name] += 1
             if name == "TIMESYNC":
                 self._timesync(msg)
@@ -283,6 +309,23 @@ class Player:
             return  # not booted yet: its clock does not run
         self._send(mm.encode_timesync(self.link.mav, fc_us * 1000, ts.ts1_ns), "TIMESYNC")
 
+    def _fc_param(self, msg: Any) -> None:
+        """The flight controller's parameter store: PARAM_SET / PARAM_REQUEST_READ addressed to it."""
+        try:
+            ctl = mm.decode_control(msg)
+        except mm.MessageError:
+            return
+        if not isinstance(ctl, mm.ParamSet | mm.ParamRequestRead):
+            return
+        if ctl.target_system != SYSTEM_ID or ctl.target_component != FC_COMPONENT or not ctl.name:
+            return
+        if isinstance(ctl, mm.ParamSet):
+            self.fc_params[ctl.name] = ctl.value
+        if ctl.name in self.fc_params:
+            names = sorted(self.fc_params)
+            self._send(mm.encode_param_value(self.link.mav, ctl.name, self.fc_params[ctl.name],
+                                             names.index(ctl.name), len(names)), "PARAM_VALUE")
+
     def handshake(self) -> None:
         """Ping the companion until it answers (it then knows where to send its outputs)."""
         deadline = time.monotonic() + _HANDSHAKE_TIMEOUT_S
@@ -302,13 +345,12 @@ class Player:
 
     def play(self) -> None:
         p = self.plan
-        times = np.concatenate((p.attitude_send_s, p.gyro_send_s, p.accel_send_s, p.heartbeat_send_s))
-        kinds = np.concatenate((np.full(p.attitude_send_s.shape[0], _KIND_ATTITUDE),
-                                np.full(p.gyro_send_s.shape[0], _KIND_GYRO),
-                                np.full(p.accel_send_s.shape[0], _KIND_ACCEL),
-                                np.full(p.heartbeat_send_s.shape[0], _KIND_HEARTBEAT)))
-        index = np.concatenate([np.arange(a.shape[0]) for a in
-                                (p.attitude_send_s, p.gyro_send_s, p.accel_send_s, p.heartbeat_send_s)])
+        accel_send = p.accel_send_s if p.accel_board else np.empty(0)
+        streams = (p.attitude_send_s, p.gyro_send_s, accel_send, p.heartbeat_send_s, p.sim_state_send_s)
+        times = np.concatenate(streams)
+        kinds = np.concatenate([np.full(a.shape[0], kind) for a, kind in zip(
+            streams, (_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT, _KIND_SIM_STATE), strict=True)])
+        index = np.concatenate([np.arange(a.shape[0]) for a in streams])
         order = np.lexsort((kinds, times))
         mav = self.link.mav
         truth, run = p.run.truth, p.run
@@ -339,6 +381,10 @@ class Player:
                 t_att = int(p.attitude_t_us[i]) if p.attitude_t_us.size else k * p.dt_us
                 self._send(mm.encode_attitude(mav, t_att, truth.q_nb[k].tolist(),
                                               truth.omega_b_rad_s[k].tolist()), "ATTITUDE")
+            elif kind == _KIND_SIM_STATE:
+                k = int(p.sim_state_index[i])
+                self._send(mm.encode_sim_state(mav, truth.q_nb[k].tolist(), truth.omega_b_rad_s[k].tolist(),
+                                               truth.f_b_m_s2[k].tolist()), "SIM_STATE")
             else:
                 self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
             self.send_lag_s.append(self._now() - target)
@@ -473,6 +519,9 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
     end = max((t[-1] for t in rx.arrivals.values() if t), default=0.0)
     out["output_rate_hz_last_5s"] = {name: _rate_hz([t for t in times if t >= end - _TAIL_S])
                                      for name, times in sorted(rx.arrivals.items())}
+    # The longest silence of the attitude outputs once they started (a reboot of a device shows here).
+    att_times = np.asarray(rx.arrivals.get("ATTITUDE_QUATERNION", []), dtype=float)
+    out["max_attitude_gap_s"] = round(float(np.max(np.diff(att_times))), 4) if att_times.size > 1 else None
     lat_imu = _latencies(plan, player.accel_sent_s, rx.imu_t_us, rx.imu_arrival)
     paired = np.asarray(rx.att_paired, dtype=bool)
     lat_att = _latencies(plan, player.accel_sent_s, rx.att_t_us, rx.att_arrival)[paired] if rx.att_t_us else np.empty(0)
@@ -480,6 +529,8 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
     out["latency_ms"] = {"all": _percentiles_ms(np.concatenate((lat_imu, lat_att, lat_drift))),
                          "HIGHRES_IMU": _percentiles_ms(lat_imu), "ATTITUDE_QUATERNION": _percentiles_ms(lat_att),
                          "GYRO_DRIFT_ESTIMATE": _percentiles_ms(lat_drift)}
+    out["odometry_age_ms"] = _percentiles_ms(np.asarray(rx.odom_arrival, dtype=float)
+                                             - np.asarray(rx.odom_t_us, dtype=float) * 1e-6)
     last = rx.status[-1] if rx.status else None
     out["companion"] = {
         "samples_dropped": last.errors_count[0] if last else None,
@@ -504,7 +555,8 @@ def score(plan: Plan, player: Player) -> dict[str, Any]:
 def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = None, seed: int = 1,
                  score_path: str | None = None, config_path: str | None = None, gyro_rate_hz: float = 1000.0,
                  accel_batch: int = 10, clock_overrides: Mapping[str, Mapping[str, Any]] | None = None,
-                 timesync: bool | None = None) -> dict[str, Any]:
+                 timesync: bool | None = None, sim_state_hz: float = 0.0,
+                 accel_board: bool = True) -> dict[str, Any]:
     """Play `scenario` to a companion on `link_url` in real time and score its outputs.
 
     `clock_overrides` maps "flight_controller"/"array" to DeviceClock keys over the scenario's
@@ -525,7 +577,8 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
     wall0 = time.perf_counter()
     run = simulate_scenario(scen, cfg, seed)
     plan = make_plan(run, gyro_rate_hz, accel_batch, fc_clock=fc_clock, array_clock=array_clock,
-                     timesync=answer_timesync, rng=np.random.default_rng((seed, _CLOCK_SEED)))
+                     timesync=answer_timesync, rng=np.random.default_rng((seed, _CLOCK_SEED)),
+                     sim_state_hz=sim_state_hz, accel_board=accel_board)
     generate_s = time.perf_counter() - wall0
     key = signing_key(cfg.link)
     link = open_link(link_url, baud=cfg.link.baud, system_id=SYSTEM_ID, component_id=FC_COMPONENT,
