@@ -21,11 +21,12 @@ _spec.loader.exec_module(fuzz_inputs)
 SHORT_RUN = 2000
 
 
-KNOWN_CLOCK_BUG = ("ingest clock path: after a flight-controller reboot to time 0 the grid samples before "
-                   "its first stamp map to negative FC times (published as stamps)")
+KNOWN_CLOCK_BUGS = ("ingest two-clock path: across a flight-controller and array reboot a grid block goes back "
+                    "in FC time without restart (make_case('stream', 0, 8)), and the array delay estimate "
+                    "raises LinAlgError (test below)")
 
 
-@pytest.mark.xfail(strict=True, reason=KNOWN_CLOCK_BUG)  # derandomized: fails the same way every run
+@pytest.mark.xfail(strict=True, reason=KNOWN_CLOCK_BUGS)  # derandomized: fails the same way every run
 def test_fuzz_short_run_finds_nothing(default_cfg: Config) -> None:
     # Derandomized: the same 2,000 inputs every run (the long run in tools/ explores).
     tally, _ = fuzz_inputs.fuzz(fuzz_inputs.fuzz_config(default_cfg), SHORT_RUN, derandomize=True)
@@ -55,9 +56,9 @@ def test_fix_crc_makes_a_mutated_frame_decodable() -> None:
     assert msg is not None and msg.get_type() == "ATTITUDE"
 
 
-@pytest.mark.xfail(strict=True, reason=KNOWN_CLOCK_BUG)
 def test_fc_reboot_to_time_zero_gives_no_negative_times(default_cfg: Config) -> None:
-    """Found by the fuzzer: a coherent stream whose FC (and array) time restarts at 0."""
+    """Found by the fuzzer: a coherent stream whose FC (and array) time restarts at 0 gave
+    negative output times (fixed in the clock path; kept as a regression case)."""
     pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)
     pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 0, 6)], fuzz_inputs.Tally())
 
@@ -66,6 +67,7 @@ def test_fc_reboot_to_time_zero_gives_no_negative_times(default_cfg: Config) -> 
                    reason="estimator/delay.py costs(): np.linalg.solve on a singular matrix (array delay "
                           "estimate over a disturbed stream) raises out of IngestPipeline.advance")
 def test_delay_estimate_survives_a_degenerate_stream(default_cfg: Config) -> None:
-    """Found by the fuzzer: a crash (traceback), not an invariant."""
+    """Found by the fuzzer: a crash (traceback), whatever the fuzzer's own invariants say."""
     pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)
+    pipeline._step = lambda tally: pipeline.pipe.advance()  # type: ignore[method-assign,assignment,return-value]
     pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 37917, 9)], fuzz_inputs.Tally())
