@@ -36,7 +36,11 @@ link:
   baud: 921600
   system_id: 1           # the vehicle's system id (outputs are sent from it)
   component_id: 191      # MAV_COMP_ID_ONBOARD_COMPUTER
-  signing_key_hex: null  # 64 hex chars enables MAVLink 2 signing
+  signing_key_hex: null  # 64 hex chars (quoted) enables MAVLink 2 signing
+  signing_key_file: null # or: a file of 64 hex chars / 32 bytes, chmod 600
+  signing_passphrase: null  # or: a passphrase, hashed as MAVProxy's "signing setup" does
+  signing_timestamp_file: null  # keeps the signing timestamp across restarts (saved every 30 s)
+  gcs_system_ids: [255]  # without signing, PARAM_SET only from these systems (255: MAVProxy/QGC)
   tlog: null             # path of a .tlog recording of everything in and out
 
 inputs:
@@ -61,6 +65,7 @@ service:
   state_file: null           # path of the saved drift estimate (resumed on restart)
   status_file: null          # path the health is written to each second (`companion health`)
   state_save_interval_s: 10.0
+  state_max_age_s: 604800.0   # a saved estimate older than this (7 days) is not resumed
   max_rejections: 25         # NIS-gate rejections in a row before DEGRADED
   recover_s: 1.0             # DEGRADED -> RUNNING after this long without a problem
   max_gap_fill_s: 0.02       # accel gaps up to this are bridged; longer: gyro only across them

@@ -73,5 +73,5 @@ class IngestPipeline:
                 decided = self.delay.update(blocks, self.clock)
                 if decided is not None:
                     self.notices.append(f"array delay {decided * 1e3:+.2f} ms compensated")
-        self.engine.feed(blocks, inp.gyro_t_us, inp.fc_accel_m_s2, inp.attitudes)
+        self.engine.feed(blocks, *inp.fc_accel(), inp.attitudes)  # fc_accel(): measured rows only
         return blocks

@@ -247,12 +247,13 @@ class Service:
             now_s=now, gyro_age_s=age_s(router.last_gyro_s, now), accel_age_s=age_s(router.last_accel_s, now),
             grid_age_s=age_s(self._last_grid_s, now), phase=self.engine.phase,
             finite=self.engine.finite, rejections_in_a_row=self.engine.rejections_in_a_row,
-            dropped=dropped_now))
+            dropped=dropped_now, method=self.cfg.filter.method, windows_total=self.engine.counters.windows,
+            rejected_total=self.engine.counters.rejected_windows))  # escalation inputs (health.py)
         if transition is not None:
             self._on_transition(transition)
         if self._requests:
             requests, self._requests = self._requests, []
-            self.param_protocol.answer(requests, lambda effect: self._apply(effect, now))
+            self.param_protocol.answer(requests, lambda effect: self._apply(effect, now), now)
         for text in self.engine.notices:
             self._pending_text.append((dialect.MAV_SEVERITY_WARNING, f"CMP: {text}"))
         self.engine.notices.clear()
@@ -321,7 +322,7 @@ class Service:
         if path is None or saved is None:
             return
         try:
-            save_state(path, saved)
+            save_state(path, saved, health=self.health.value, cfg=self.cfg)  # not while DEGRADED/FAILED
             self._save_error = None
         except OSError as exc:
             text = f"cannot save state to {path} ({exc.strerror or exc})"

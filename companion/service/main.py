@@ -17,7 +17,7 @@ from types import FrameType
 
 import numpy as np
 
-from companion.config import Config, load_config
+from companion.config import Config, load_config, signing_key
 from companion.errors import CompanionError, InputDataError
 from companion.ingest.state_file import SavedState, check_writable, load_state
 from companion.mavlink.link import open_link
@@ -53,7 +53,7 @@ def saved_estimate(cfg: Config) -> SavedState | None:
         return None
     check_writable(path)
     try:
-        saved = load_state(path)
+        saved = load_state(path, cfg=cfg, max_age_s=cfg.service.state_max_age_s)  # layout, age checked
     except InputDataError as exc:
         log(f"warning: {exc}; starting without it")  # a bad file must not ground the vehicle
         return None
@@ -70,9 +70,10 @@ def run_service(config_path: str, *, link_url: str | None = None, duration_s: fl
         raise CompanionError(f"--duration: must be > 0, got {duration_s:g}")
     resume = saved_estimate(cfg)
     url = link_url or cfg.link.url
-    key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
-    link = open_link(url, baud=cfg.link.baud, system_id=cfg.link.system_id,
-                     component_id=cfg.link.component_id, signing_key=key, tlog_path=cfg.link.tlog)
+    key = signing_key(cfg.link)  # hex, key file or passphrase (companion.mavlink.signing)
+    link = open_link(url, baud=cfg.link.baud, system_id=cfg.link.system_id, component_id=cfg.link.component_id,
+                     signing_key=key, tlog_path=cfg.link.tlog, signing_timestamp_file=cfg.link.signing_timestamp_file,
+                     on_notice=lambda text: log(f"warning: {text}"))  # e.g. disk full: recording stopped
     try:
         service = Service(cfg, link, resume=resume, log=log)
         with stop_on_signals(service):

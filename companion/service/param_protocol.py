@@ -39,21 +39,25 @@ class ParamProtocol:
         t = self.table
         self.publisher.param_value(t.name(index), t.value(index), index, t.count)
 
-    def answer(self, requests: list[ParamRequest], apply: Callable[[Effect], None]) -> None:
-        """Answer every request addressed to us; call `apply` with the effect of each accepted set."""
+    def answer(self, requests: list[ParamRequest], apply: Callable[[Effect], None], now_s: float) -> None:
+        """Answer every request addressed to us; call `apply` with the effect of each accepted set.
+
+        ``now_s`` (monotonic) drives the rate limits of ``ParamTable.admit_list`` / ``request``.
+        """
         for req in requests:
             if not self.address.addressed(req.target_system, req.target_component):
                 continue
             self.requests_answered += 1
             if isinstance(req, mm.ParamRequestList):
-                for i in range(self.table.count):
+                for i in range(self.table.count if self.table.admit_list(now_s) else 0):  # rate limited
                     self._send(i)
             elif isinstance(req, mm.ParamRequestRead):
                 index = req.index if req.index >= 0 else self.table.index_of(req.name)
                 if index is not None and 0 <= index < self.table.count:
                     self._send(index)
             else:
-                result = self.table.set(req.name, req.value)
+                # Write policy (signed / gcs_system_ids), rate limit; an accepted change is announced.
+                result = self.table.request(req, now_s)
                 if result is None:
                     continue  # unknown name: the protocol says stay silent
                 if result.message is not None:

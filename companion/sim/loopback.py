@@ -62,6 +62,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.config import signing_key
 from companion.errors import ConfigError, InputDataError, LinkError
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
@@ -579,7 +580,7 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
                      timesync=answer_timesync, rng=np.random.default_rng((seed, _CLOCK_SEED)),
                      sim_state_hz=sim_state_hz, accel_board=accel_board)
     generate_s = time.perf_counter() - wall0
-    key = bytes.fromhex(cfg.link.signing_key_hex) if cfg.link.signing_key_hex else None
+    key = signing_key(cfg.link)
     link = open_link(link_url, baud=cfg.link.baud, system_id=SYSTEM_ID, component_id=FC_COMPONENT,
                      signing_key=key, input=False)
     try:
