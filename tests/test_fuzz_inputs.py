@@ -5,9 +5,6 @@ from __future__ import annotations
 import importlib.util
 import sys
 
-import numpy as np
-import pytest
-
 from companion.config import Config
 from tests.conftest import ROOT
 
@@ -21,12 +18,7 @@ _spec.loader.exec_module(fuzz_inputs)
 SHORT_RUN = 2000
 
 
-KNOWN_CLOCK_BUGS = ("ingest two-clock path: across a flight-controller and array reboot a grid block goes back "
-                    "in FC time without restart (make_case('stream', 0, 8)), and the array delay estimate "
-                    "raises LinAlgError (test below)")
 
-
-@pytest.mark.xfail(strict=True, reason=KNOWN_CLOCK_BUGS)  # derandomized: fails the same way every run
 def test_fuzz_short_run_finds_nothing(default_cfg: Config) -> None:
     # Derandomized: the same 2,000 inputs every run (the long run in tools/ explores).
     tally, _ = fuzz_inputs.fuzz(fuzz_inputs.fuzz_config(default_cfg), SHORT_RUN, derandomize=True)
@@ -63,9 +55,6 @@ def test_fc_reboot_to_time_zero_gives_no_negative_times(default_cfg: Config) -> 
     pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 0, 6)], fuzz_inputs.Tally())
 
 
-@pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError,
-                   reason="estimator/delay.py costs(): np.linalg.solve on a singular matrix (array delay "
-                          "estimate over a disturbed stream) raises out of IngestPipeline.advance")
 def test_delay_estimate_survives_a_degenerate_stream(default_cfg: Config) -> None:
     """Found by the fuzzer: a crash (traceback), whatever the fuzzer's own invariants say."""
     pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)

@@ -156,7 +156,9 @@ class DelayTracker:
         A[:, 3:, :3] = np.transpose(self._A_bc, (0, 2, 1))
         A[:, 3:, 3:] = self._wsum * np.eye(k)
         rhs = np.concatenate((self._rhs_b, self._rhs_c), axis=1)
-        theta = np.linalg.solve(A, rhs[:, :, None])[:, :, 0]
+        # The pseudo-inverse: a motion that does not excite every rate (or a degenerate stream)
+        # leaves A singular; the cost is then the best fit in the excited directions.
+        theta = np.einsum("spq,sq->sp", np.linalg.pinv(A, hermitian=True), rhs)
         return np.asarray(self._rr - np.einsum("sp,sp->s", theta, rhs), dtype=float)
 
     def estimate(self) -> DelayEstimate | None:

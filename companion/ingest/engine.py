@@ -158,6 +158,15 @@ class Engine:
     def driver(self) -> WindowDriver | None:
         return self._drv
 
+    @property
+    def resume(self) -> SavedState | None:
+        """The estimate the next alignment resumes (None: a fresh start)."""
+        return self._resume
+
+    @resume.setter
+    def resume(self, saved: SavedState | None) -> None:
+        self._resume = saved
+
     def reconfigure(self, cfg: Config) -> None:
         """New settings; a running filter is rebuilt keeping its estimate."""
         self.cfg = cfg

@@ -37,11 +37,30 @@ class IngestPipeline:
         self.notices: list[str] = []  # worth a STATUSTEXT (the service drains it)
         self.unmapped_gyro = 0  # gyro samples before the clocks were mapped (start-up)
         self._unmapped_seen = 0
+        self._last_fc_us: int | None = None  # FC time of the newest sample handed to the engine
 
     def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
         """One decoded input message: `now_s` the service's clock (staleness), `arrival_us` when
         the link received it (its clock maps; default `now_s`)."""
         self.router.route(item, now_s, round(now_s * 1e6) if arrival_us is None else arrival_us)
+
+    def _in_fc_time(self, blocks: list[GridBlock]) -> list[GridBlock]:
+        """The blocks as the engine needs them: FC time increasing within a block, and across blocks
+        unless a block restarts.  The FC's time base jumps back when it reboots (its clock map then
+        restarts): the samples from there on start a new block with `restart` (re-align, keeping
+        the estimate)."""
+        out: list[GridBlock] = []
+        for b in blocks:
+            t = b.t_us
+            cuts = np.flatnonzero(np.diff(t) <= 0) + 1
+            first_back = self._last_fc_us is not None and int(t[0]) <= self._last_fc_us
+            edges = [0, *cuts.tolist(), t.shape[0]]
+            for k in range(len(edges) - 1):
+                lo, hi = edges[k], edges[k + 1]
+                restart = b.restart if k == 0 and not first_back else True
+                out.append(GridBlock(t[lo:hi], b.gyro_rad_s[lo:hi], b.accel_m_s2[lo:hi], b.filled[lo:hi], restart))
+            self._last_fc_us = int(t[-1])
+        return out
 
     def advance(self) -> list[GridBlock]:
         """Put everything routed so far on the grid and feed it to the engine; returns the blocks
@@ -68,7 +87,7 @@ class IngestPipeline:
             self.grid.counters.gyro_dropped = self.clock.gyro_missing
         blocks = self.grid.take()
         if self.clock is not None:
-            blocks = [b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks]
+            blocks = self._in_fc_time([b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks])
             if self.delay is not None:
                 decided = self.delay.update(blocks, self.clock)
                 if decided is not None:

@@ -34,6 +34,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from companion.config import Config
 from companion.errors import CompanionError
 from companion.ingest.build import warm_up
@@ -42,7 +44,7 @@ from companion.ingest.state_file import SavedState, save_state
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.link import Link, link_time_us
-from companion.service.health import Health, HealthInputs, HealthMonitor, Transition
+from companion.service.health import Escalation, Health, HealthInputs, HealthMonitor, Transition, inflate_state
 from companion.service.param_protocol import Address, ParamProtocol, ParamRequest
 from companion.service.params import Effect, ParamTable
 from companion.service.publisher import Publisher, RateTimer
@@ -86,7 +88,8 @@ class Service:
         self.pipe = IngestPipeline(cfg, resume=resume)
         self.engine = self.pipe.engine
         self.monitor = HealthMonitor(cfg.service.stale_timeout_s, cfg.service.max_rejections,
-                                     cfg.service.recover_s)
+                                     cfg.service.recover_s, Escalation.for_config(cfg))
+        self.malformed = mm.MalformedCounter()
         self.publisher = Publisher(link, cfg.outputs, now)
         self.param_protocol = ParamProtocol(self.params, self.publisher,
                                             Address(cfg.link.system_id, cfg.link.component_id))
@@ -201,8 +204,9 @@ class Service:
                     route(item, now, mm.arrival_us(msg, now_us))
                     continue
                 ctl = mm.decode_control(msg)
-            except mm.MessageError:
+            except mm.MessageError as exc:
                 self.stats.malformed += 1
+                self.malformed.add(exc)
                 continue
             if isinstance(ctl, mm.ParamRequestList | mm.ParamRequestRead | mm.ParamSet):
                 self._requests.append(ctl)
@@ -248,7 +252,8 @@ class Service:
             grid_age_s=age_s(self._last_grid_s, now), phase=self.engine.phase,
             finite=self.engine.finite, rejections_in_a_row=self.engine.rejections_in_a_row,
             dropped=dropped_now, method=self.cfg.filter.method, windows_total=self.engine.counters.windows,
-            rejected_total=self.engine.counters.rejected_windows))  # escalation inputs (health.py)
+            rejected_total=self.engine.counters.rejected_windows,  # escalation inputs (health.py)
+            gyro_bias_std_rad_s=float(np.max(self.engine.estimate().gyro_bias_std_rad_s))))
         if transition is not None:
             self._on_transition(transition)
         if self._requests:
@@ -271,6 +276,11 @@ class Service:
         for text in self.pipe.notices:
             self.publisher.statustext(dialect.MAV_SEVERITY_INFO, f"CMP: {text}")
         self.pipe.notices.clear()
+        # Problems that do not stop the link (tlog write error, timestamp file) and refused
+        # ACCEL_ARRAY batches (wrong channel count, interval): said once each.
+        for text in [*self.link.notices, *self.pipe.router.take_new_reasons()]:
+            self.publisher.statustext(dialect.MAV_SEVERITY_WARNING, f"CMP: {text}"[:50])
+        self.link.notices.clear()
         if self._heartbeat.due(now):
             self.publisher.heartbeat(self.health)
             self.status_writer.write(self.health)  # service.status_file, with each HEARTBEAT
@@ -288,8 +298,11 @@ class Service:
 
     def _on_transition(self, tr: Transition) -> None:
         if tr.new is Health.FAILED:
-            # The attitude cannot be trusted any more: re-align; keep a finite bias.
+            # The attitude cannot be trusted any more: re-align; keep a finite bias, its covariance
+            # widened when the estimate itself was lost (escalation), so it is re-acquired.
             self.engine.reset(keep_state=self.engine.finite)
+            if tr.reacquire and self.engine.resume is not None:
+                self.engine.resume = inflate_state(self.engine.resume, self.monitor.escalation.inflate_factor)
         elif tr.new is Health.WAITING and tr.old is Health.ALIGNING:
             self.engine.reset(keep_state=True)
         text = f"CMP: {tr.new.name}"
@@ -339,4 +352,5 @@ class Service:
         wall = self._wall_s or (self.clock() - self._started_s)
         return final_stats(wall_s=wall, cpu_s=time.process_time() - self._cpu_start, stats=self.stats,
                            link=self.link, pipe=self.pipe, monitor=self.monitor, publisher=self.publisher,
-                           param_requests=self.param_protocol.requests_answered, startup_s=self.startup_s)
+                           param_requests=self.param_protocol.requests_answered, startup_s=self.startup_s,
+                           malformed_by_reason=dict(self.malformed.by_reason))

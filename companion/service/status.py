@@ -77,7 +77,7 @@ class StatusReporter:
 
 def final_stats(*, wall_s: float, cpu_s: float, stats: LoopStats, link: Link, pipe: IngestPipeline,
                 monitor: HealthMonitor, publisher: Publisher, param_requests: int,
-                startup_s: float | None) -> dict[str, Any]:
+                startup_s: float | None, malformed_by_reason: dict[str, int] | None = None) -> dict[str, Any]:
     """The statistics printed (and written to --stats) when the service stops."""
     c = pipe.grid.counters
     est = pipe.engine.estimate()
@@ -91,6 +91,7 @@ def final_stats(*, wall_s: float, cpu_s: float, stats: LoopStats, link: Link, pi
         "max_tick_ms": round(stats.max_tick_ms, 3), "drains": stats.drains,
         "packets_in": link.packets_received, "packets_out": link.packets_sent,
         "bad_packets": link.bad_packets, "malformed": stats.malformed,
+        "malformed_by_reason": malformed_by_reason or {},
         "gyro_samples": c.gyro_samples_in, "accel_samples": c.accel_samples_in,
         "grid_samples": c.grid_samples, "samples_dropped": c.accel_dropped + c.gyro_dropped,
         "accel_dropped": c.accel_dropped, "gyro_dropped": c.gyro_dropped, "late": c.late,
