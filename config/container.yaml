@@ -37,7 +37,11 @@ link:
   baud: 921600
   system_id: 1           # the vehicle's system id (outputs are sent from it)
   component_id: 191      # MAV_COMP_ID_ONBOARD_COMPUTER
-  signing_key_hex: null  # 64 hex chars enables MAVLink 2 signing
+  signing_key_hex: null  # 64 hex chars (quoted) enables MAVLink 2 signing
+  signing_key_file: null # or: a file of 64 hex chars / 32 bytes, chmod 600
+  signing_passphrase: null  # or: a passphrase, hashed as MAVProxy's "signing setup" does
+  signing_timestamp_file: /var/lib/companion/signing_timestamp  # kept across restarts
+  gcs_system_ids: [255]  # without signing, PARAM_SET only from these systems (255: MAVProxy/QGC)
   tlog: /var/lib/companion/companion.tlog   # everything in and out (rewritten at each start)
 
 inputs:
@@ -61,6 +65,7 @@ service:
   stale_timeout_s: 0.5
   state_file: /var/lib/companion/state.json    # the drift estimate, resumed on restart
   status_file: /var/lib/companion/status.json  # health for `companion health` (HEALTHCHECK)
+  state_max_age_s: 604800.0   # a saved estimate older than this (7 days) is not resumed
   state_save_interval_s: 10.0
   max_rejections: 25         # NIS-gate rejections in a row before DEGRADED
   recover_s: 1.0             # DEGRADED -> RUNNING after this long without a problem

@@ -20,7 +20,8 @@ from tests.conftest import ROOT
 # Paths a build context holds that are not in the repository: tools/wheelhouse.sh makes them.
 GENERATED = ("wheels/",)
 # The keys in which the image's config (config/container.yaml) may differ from config/default.yaml.
-CONTAINER_KEYS = {("link", "tlog"), ("service", "state_file"), ("service", "status_file")}
+CONTAINER_KEYS = {("link", "tlog"), ("link", "signing_timestamp_file"), ("service", "state_file"),
+                  ("service", "status_file")}
 
 
 def commands() -> list[dockerfile.Command]:

@@ -8,6 +8,7 @@ the tlog replay every few records, so both filter the very same samples the same
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.ingest.build import layout_model
@@ -17,6 +18,18 @@ from companion.ingest.grid import GridBlock, GridResampler, resampler_for
 from companion.ingest.inputs import InputRouter
 from companion.ingest.state_file import SavedState
 from companion.mavlink.messages import AccelArrayFlat, Decoded
+
+# A step back of the FC time base larger than this (µs) is a reboot of the flight controller.
+_TIME_BASE_JUMP_US = 100_000
+
+
+def _increasing(t: NDArray[np.int64], floor: int | None) -> NDArray[np.int64]:
+    """t with every element at least 1 more than the one before (and the first at least `floor`)."""
+    idx = np.arange(t.shape[0], dtype=np.int64)
+    u = t - idx
+    if floor is not None:
+        u = np.maximum(u, floor)
+    return np.asarray(np.maximum.accumulate(u) + idx, dtype=np.int64)
 
 
 class IngestPipeline:
@@ -48,18 +61,21 @@ class IngestPipeline:
         """The blocks as the engine needs them: FC time increasing within a block, and across blocks
         unless a block restarts.  The FC's time base jumps back when it reboots (its clock map then
         restarts): the samples from there on start a new block with `restart` (re-align, keeping
-        the estimate)."""
+        the estimate).  A refit of the clock maps moves the time base by µs; such a step back is
+        taken out (each sample at least 1 µs after the one before)."""
         out: list[GridBlock] = []
         for b in blocks:
             t = b.t_us
-            cuts = np.flatnonzero(np.diff(t) <= 0) + 1
-            first_back = self._last_fc_us is not None and int(t[0]) <= self._last_fc_us
-            edges = [0, *cuts.tolist(), t.shape[0]]
+            back = np.flatnonzero(np.diff(t) < -_TIME_BASE_JUMP_US) + 1
+            first_jump = self._last_fc_us is not None and int(t[0]) < self._last_fc_us - _TIME_BASE_JUMP_US
+            edges = [0, *back.tolist(), t.shape[0]]
             for k in range(len(edges) - 1):
                 lo, hi = edges[k], edges[k + 1]
-                restart = b.restart if k == 0 and not first_back else True
-                out.append(GridBlock(t[lo:hi], b.gyro_rad_s[lo:hi], b.accel_m_s2[lo:hi], b.filled[lo:hi], restart))
-            self._last_fc_us = int(t[-1])
+                restart = True if (k > 0 or first_jump) else b.restart
+                floor = None if restart or self._last_fc_us is None else self._last_fc_us + 1
+                seg = _increasing(t[lo:hi], floor)
+                out.append(GridBlock(seg, b.gyro_rad_s[lo:hi], b.accel_m_s2[lo:hi], b.filled[lo:hi], restart))
+                self._last_fc_us = int(seg[-1])
         return out
 
     def advance(self) -> list[GridBlock]:
