@@ -235,9 +235,12 @@ def test_replay_of_the_recording_matches_the_live_estimate(e2e: E2E, tmp_path: P
     assert summary["samples"] == e2e.stats["grid_samples"]
     assert summary["samples_dropped"] == 0 and summary["alignments"] == 1
     assert summary["windows"] == e2e.stats["windows"]
-    # The live run's final bias (saved at shutdown) is what the offline run ends with.
-    live = json.loads(e2e.state.read_text())["gyro_bias_rad_s"]
-    np.testing.assert_allclose(summary["final_gyro_bias_rad_s"], live, atol=2e-5)
+    # The saved estimate (the last save while the service was running: nothing is saved once the
+    # inputs went stale at the end) is one the replay passed through.
+    live = np.asarray(json.loads(e2e.state.read_text())["gyro_bias_rad_s"])
+    with np.load(out) as npz:
+        nearest = np.min(np.max(np.abs(npz["bias_rad_s"] - live), axis=1))
+    assert nearest < 1e-6
     with np.load(out) as npz:
         assert {"t_s", "q_nb", "rate_rad_s", "bias_rad_s"} <= set(npz.files)
         assert npz["q_nb"].shape == (summary["windows"], 4)

@@ -217,8 +217,8 @@ class ClockModel:
 
 
 # The residual delay is compensated once it is known this well (s), if it is at least this large.
-_DELAY_APPLY_STD_S = 1.5e-4
-_DELAY_APPLY_MIN_S = 2.5e-4
+_DELAY_APPLY_STD_S = 2.5e-4
+_DELAY_APPLY_MIN_S = 2.0e-4
 # How much data an estimate uses before it may be applied, and how often it is evaluated (s).
 _DELAY_MIN_SPAN_S = 8.0
 _DELAY_EVERY_S = 2.0
