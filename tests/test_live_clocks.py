@@ -13,7 +13,7 @@ CONFIG = ROOT / "config" / "default.yaml"
 
 
 def test_board_clock_offset_drift_and_jitter() -> None:
-    r = live_run("paper_clocks", 30.0, 1, CONFIG)
+    r = live_run("paper_clocks", 60.0, 1, CONFIG)
     f, stats, score = r["figures"], r["stats"], r["score"]
     assert f["final_attitude_deg"] <= 2.0
     assert score["attitude_error_deg"]["paired_stamps"] == 1.0  # outputs in the FC's time base

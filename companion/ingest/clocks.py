@@ -217,8 +217,10 @@ class ClockModel:
 
 
 # The residual delay is compensated once it is known this well (s), if it is at least this large.
-_DELAY_APPLY_STD_S = 2.5e-4
+_DELAY_APPLY_STD_S = 2.0e-4
 _DELAY_APPLY_MIN_S = 2.0e-4
+# ... and only when it stands this many σ clear of zero (noise is not chased).
+_DELAY_APPLY_SIGMAS = 2.5
 # How much data an estimate uses before it may be applied, and how often it is evaluated (s).
 _DELAY_MIN_SPAN_S = 8.0
 _DELAY_EVERY_S = 2.0
@@ -233,7 +235,7 @@ class DelayCompensation:
     inside either device becomes a rate error ≈ ω̇·δt otherwise."""
 
     def __init__(self, model: ArrayModel, dt_s: float) -> None:
-        self.tracker = DelayTracker(model, dt_s, memory_s=30.0)
+        self.tracker = DelayTracker(model, dt_s, memory_s=60.0)
         self.dt_s = dt_s
         self.last: DelayEstimate | None = None
         self.applied_s = 0.0  # total moved into the time base
@@ -272,7 +274,7 @@ class DelayCompensation:
             return None
         self.last = est
         if (self._span * self.dt_s >= _DELAY_MIN_SPAN_S and not est.at_limit and est.std_s < _DELAY_APPLY_STD_S
-                and abs(est.delay_s) >= _DELAY_APPLY_MIN_S):
+                and abs(est.delay_s) >= max(_DELAY_APPLY_MIN_S, _DELAY_APPLY_SIGMAS * est.std_s)):
             clock.schedule_delay(t_fc_us + _DELAY_SWITCH_AFTER_S * 1e6, est.delay_s)
             self.applied_s += est.delay_s
             self.tracker.reset()
