@@ -78,9 +78,11 @@ def figures(score: dict[str, Any], stats: dict[str, Any]) -> dict[str, Any]:
         "array_reboots": clocks.get("array_reboots"),
     }
     at, est = clocks.get("at_fc_us"), clocks.get("array_offset_at_ms")
-    if at is not None and est is not None and truth["array"]["reboot_s"] is None:
+    # The clock offset's truth (no reboot, no transport delay: with one, what the time base should
+    # hold is the clock offset plus the delay, which is the delay figure's business).
+    if at is not None and est is not None and truth["array"]["reboot_s"] is None and not truth["array"]["delay_ms"]:
         true_ms = (truth["array_offset_us_at_fc0"] + truth["array_drift_ppm"] * 1e-6 * at) * 1e-3
-        out["offset_error_ms"] = round(est - true_ms - truth["array"]["delay_ms"], 4)
+        out["offset_error_ms"] = round(est - true_ms, 4)
     if clocks.get("array_drift_ppm") is not None:
         out["drift_error_ppm"] = round(clocks["array_drift_ppm"] - truth["array_drift_ppm"], 3)
     return out
@@ -94,9 +96,15 @@ def main() -> int:
     ap.add_argument("--config", default=str(ROOT / "config" / "default.yaml"))
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--readme", action="store_true", help="write the table into README.md (live-clocks markers)")
+    ap.add_argument("--from-json", help="render the figures of an earlier --json run instead of running")
     args = ap.parse_args()
-    results = {}
-    for sc in args.scenario or SCENARIOS:
+    results: dict[str, dict[str, Any]] = {}
+    if args.from_json:
+        results = json.loads(Path(args.from_json).read_text())
+        for sc, f in results.items():
+            if "delay" in sc:  # see figures(): no clock-offset truth with a transport delay
+                f["offset_error_ms"] = None
+    for sc in [] if args.from_json else (args.scenario or SCENARIOS):
         t0 = time.perf_counter()
         r = live_run(sc, args.duration, args.seed, Path(args.config))
         results[sc] = r["figures"]
@@ -129,8 +137,9 @@ def _table(results: dict[str, dict[str, Any]], duration_s: float, seed: int) -> 
         lines.append(f"| `{sc}` | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append(f"{duration_s:g} s, seed {seed} (`python tools/live_clocks.py --readme`). The offset error is the "
-                 "estimated array-minus-FC clock at the last sample against the simulator's truth (the 3 ms "
-                 "transport delay taken out); final health 0 = ok.")
+                 "estimated array-minus-FC clock at the last sample against the simulator's truth (not defined "
+                 "across a reboot or with a transport delay, whose figure is the delay compensated: 3 ms in "
+                 "truth); the reboot's dropped samples are its 0.5 s of silence; final health 0 = ok.")
     return "\n".join(lines)
 
 
