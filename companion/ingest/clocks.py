@@ -19,7 +19,6 @@ IMU messages) both streams share one clock and grid time is flight-controller ti
 
 from __future__ import annotations
 
-from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,7 +36,7 @@ Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
-# Batches whose grid → FC map is kept (pending grid samples are at most seconds old).
+# Batches whose grid → FC map is kept (8 s at 500 batches/s: pending grid samples are younger).
 _PIECES = 4096
 # Gyro stamps observed before the flight controller's sample grid is set from their median step.
 _LEARN_GYRO_SAMPLES = 16
@@ -69,7 +68,8 @@ class ClockModel:
         self._base_us: int | None = None  # grid time of sample 0 of the current epoch
         # Grid → FC map per received batch (grid time of its first sample, its FC time, FC µs per
         # grid µs), the newest few seconds; the newest sample's pair places a reboot's new epoch.
-        self._pieces: deque[tuple[int, float, float]] = deque(maxlen=_PIECES)
+        self._pieces = np.zeros((_PIECES, 3))  # ring: grid µs of the first sample, its FC µs, slope
+        self._n_pieces = 0
         self._newest: tuple[int, float] | None = None
         self._conv_fc_us: float | None = None  # FC time of the newest converted grid sample
         self._delay_switch: tuple[float, float] | None = None  # (from FC µs, added delay µs)
@@ -136,7 +136,8 @@ class ClockModel:
         if ends is None:
             return
         slope = float(ends[1] - ends[0]) / (count * self.array_interval_us)
-        self._pieces.append((g0, float(ends[0]), slope))
+        self._pieces[self._n_pieces % _PIECES] = (g0, float(ends[0]), slope)
+        self._n_pieces += 1
         self._newest = (g0 + (count - 1) * self.array_interval_us, float(ends[0]) + (count - 1) *
                         self.array_interval_us * slope)
 
@@ -185,12 +186,15 @@ class ClockModel:
     def grid_to_fc_us(self, t_grid_us: IntArray) -> IntArray:
         """FC time of grid samples: each by the map of the batch it came in (bridged samples by the
         batch before them); the identity before any map."""
-        if not self._pieces or t_grid_us.size == 0:
+        if self._n_pieces == 0 or t_grid_us.size == 0:
             return t_grid_us
-        g0 = np.fromiter((p[0] for p in self._pieces), dtype=np.int64, count=len(self._pieces))
+        n, k = min(self._n_pieces, _PIECES), self._n_pieces % _PIECES
+        pieces = self._pieces[:n] if self._n_pieces <= _PIECES else np.concatenate(
+            (self._pieces[k:], self._pieces[:k]))  # oldest first
+        g0 = pieces[:, 0].astype(np.int64)
         i = np.clip(np.searchsorted(g0, t_grid_us, side="right") - 1, 0, None)
-        t0 = np.fromiter((p[1] for p in self._pieces), dtype=float, count=len(self._pieces))[i]
-        slope = np.fromiter((p[2] for p in self._pieces), dtype=float, count=len(self._pieces))[i]
+        t0 = pieces[i, 1]
+        slope = pieces[i, 2]
         self._conv_fc_us = float(t0[-1] + (t_grid_us[-1] - g0[i[-1]]) * slope[-1])
         return np.asarray(np.round(t0 + (t_grid_us - g0[i]) * slope), dtype=np.int64)
 
