@@ -26,6 +26,7 @@ class FakeLink:
         self.outbox: list[Any] = []
         self.packets_received = self.packets_sent = self.bad_packets = 0
         self.url = "fake"
+        self.notices: list[str] = []  # problems that do not stop the link (as Link.notices)
 
     def send(self, msg: Any) -> None:
         msg.pack(self.mav)

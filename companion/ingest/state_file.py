@@ -69,13 +69,14 @@ def fingerprint_for(cfg: Config, method: str, state_size: int) -> str:
     return layout_fingerprint(cfg.array.positions_b_m, cfg.array.axes_b, method, state_size)
 
 
-def check_writable(path: str) -> None:
-    """At start-up: the state file's directory must exist and be writable (ConfigError if not)."""
+def check_writable(path: str, key: str = "service.state_file") -> None:
+    """At start-up: the directory of the file at `path` (config key `key`) must exist and be
+    writable (ConfigError naming the key if not)."""
     directory = Path(path).resolve().parent
     if not directory.is_dir():
-        raise ConfigError(f"service.state_file: directory {directory} does not exist")
+        raise ConfigError(f"{key}: directory {directory} does not exist")
     if not os.access(directory, os.W_OK):
-        raise ConfigError(f"service.state_file: directory {directory} is not writable")
+        raise ConfigError(f"{key}: directory {directory} is not writable")
 
 
 def save_state(path: str | Path, state: SavedState, *, health: str, cfg: Config | None = None) -> bool:

@@ -278,10 +278,9 @@ class Service:
         self.pipe.notices.clear()
         # Problems that do not stop the link (tlog write error, timestamp file) and refused
         # ACCEL_ARRAY batches (wrong channel count, interval): said once each.
-        link_notices: list[str] = getattr(self.link, "notices", [])
-        for text in [*link_notices, *self.pipe.router.take_new_reasons()]:
+        for text in [*self.link.notices, *self.pipe.router.take_new_reasons()]:
             self.publisher.statustext(dialect.MAV_SEVERITY_WARNING, f"CMP: {text}"[:50])
-        link_notices.clear()
+        self.link.notices.clear()
         if self._heartbeat.due(now):
             self.publisher.heartbeat(self.health)
             self.status_writer.write(self.health)  # service.status_file, with each HEARTBEAT

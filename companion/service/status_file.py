@@ -23,7 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from companion.errors import ConfigError, InputDataError
+from companion.errors import InputDataError
 
 if TYPE_CHECKING:
     from companion.service.health import Health
@@ -47,11 +47,10 @@ class Status:
 
 def check_writable(path: str) -> None:
     """At start-up: the status file's directory must exist and be writable (ConfigError if not)."""
-    directory = Path(path).resolve().parent
-    if not directory.is_dir():
-        raise ConfigError(f"service.status_file: directory {directory} does not exist")
-    if not os.access(directory, os.W_OK):
-        raise ConfigError(f"service.status_file: directory {directory} is not writable")
+    # Imported here: `companion health` reads status files and must not load numpy.
+    from companion.ingest.state_file import check_writable as check_directory
+
+    check_directory(path, "service.status_file")
 
 
 def write_status(path: str | Path, status: Status) -> None:
