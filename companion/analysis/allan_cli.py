@@ -230,8 +230,13 @@ def save_plot(res: AllanResult, path: str) -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
     fig.suptitle(f"companion allan {os.path.basename(res.recording.source)}")
+    save_figure(plt, fig, path, dpi=110)
+
+
+def save_figure(plt: Any, fig: Any, path: str, *, dpi: int) -> None:
+    """Write `fig` to `path` and close it; a one-line InputDataError when the file cannot be written."""
     try:
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=dpi)
     except OSError as exc:
         raise InputDataError(f"{path}: cannot write the plot ({exc.strerror})") from None
     finally:

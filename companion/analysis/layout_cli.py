@@ -181,7 +181,7 @@ def analyse(cfg: Config, motion: Motion, what_if: bool = True,
 
 
 def save_plot(b: lb.Bound, title: str, path: str) -> None:
-    from companion.analysis.allan_cli import require_matplotlib
+    from companion.analysis.allan_cli import require_matplotlib, save_figure
 
     plt = require_matplotlib()
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.5), constrained_layout=True)
@@ -197,12 +197,7 @@ def save_plot(b: lb.Bound, title: str, path: str) -> None:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(title)
-    try:
-        fig.savefig(path, dpi=110)
-    except OSError as exc:
-        raise InputDataError(f"{path}: cannot write the plot ({exc.strerror})") from None
-    finally:
-        plt.close(fig)
+    save_figure(plt, fig, path, dpi=110)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:

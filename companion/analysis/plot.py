@@ -177,7 +177,7 @@ def _unwrap_yaw(track: Track) -> Track:
 
 def draw(s: RunSeries, out: str) -> None:
     """Save the four panels to `out` (.png)."""
-    from companion.analysis.allan_cli import require_matplotlib
+    from companion.analysis.allan_cli import require_matplotlib, save_figure
 
     plt = require_matplotlib()
     nis_all = s.nis
@@ -231,12 +231,7 @@ def draw(s: RunSeries, out: str) -> None:
         if a.get_legend_handles_labels()[0]:
             a.legend(fontsize=7, ncol=3, loc="upper right")
     fig.suptitle(f"companion plot {os.path.basename(s.source)}")
-    try:
-        fig.savefig(out, dpi=100)
-    except OSError as exc:
-        raise InputDataError(f"{out}: cannot write the plot ({exc.strerror})") from None
-    finally:
-        plt.close(fig)
+    save_figure(plt, fig, out, dpi=100)
 
 
 def run(path: str, out: str | None, config_path: str | None = None, progress: Progress | None = None
