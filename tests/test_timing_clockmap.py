@@ -193,6 +193,14 @@ def test_array_in_the_flight_controllers_time_base() -> None:
     back = tb.fc_to_array_index(t_fc)
     assert back is not None
     np.testing.assert_allclose(back, k, atol=1e-6)
+    # The per-message scalar forms are the same arithmetic: equal to the bit.
+    tb.array_delay_us = 123.25
+    t_fc = tb.array_to_fc_us(k)
+    back = tb.fc_to_array_index(t_fc)
+    assert t_fc is not None and back is not None
+    assert [tb.array_index_to_fc_us(float(i)) for i in k] == t_fc.tolist()
+    assert [tb.fc_us_to_array_index(float(t)) for t in t_fc] == back.tolist()
+    tb.array_delay_us = 0.0
     std = tb.array_to_fc_std_us(300_000.0)
     assert std is not None and 0 < std < 20.0
     assert status_text("array", rel, "arrival").startswith("clock array +20")
@@ -231,3 +239,4 @@ def test_flight_controller_reboot_moves_the_time_base() -> None:
 def test_no_map_before_data() -> None:
     tb = TimeBase(SourceClock(1000.0), SourceClock(200.0))
     assert not tb.ready() and tb.array_to_fc_us(0) is None and tb.relation() is None
+    assert tb.array_index_to_fc_us(0.0) is None and tb.fc_us_to_array_index(0.0) is None

@@ -132,13 +132,15 @@ class ClockModel:
     def _add_piece(self, g0: int, index: int, count: int) -> None:
         """The grid → FC map over this batch, from the clock maps as they are on its arrival: the
         same messages give the same stamps whenever they are converted."""
-        ends = self.timebase.array_to_fc_us(np.array([index, index + count], dtype=float))
-        if ends is None:
+        tb = self.timebase
+        start = tb.array_index_to_fc_us(float(index))
+        end = tb.array_index_to_fc_us(float(index + count))
+        if start is None or end is None:
             return
-        slope = float(ends[1] - ends[0]) / (count * self.array_interval_us)
-        self._pieces[self._n_pieces % _PIECES] = (g0, float(ends[0]), slope)
+        slope = (end - start) / (count * self.array_interval_us)
+        self._pieces[self._n_pieces % _PIECES] = (g0, start, slope)
         self._n_pieces += 1
-        self._newest = (g0 + (count - 1) * self.array_interval_us, float(ends[0]) + (count - 1) *
+        self._newest = (g0 + (count - 1) * self.array_interval_us, start + (count - 1) *
                         self.array_interval_us * slope)
 
     def _new_epoch_base(self) -> int | None:
@@ -165,10 +167,10 @@ class ClockModel:
         if switch is not None and t_fc_us >= switch[0]:
             self.timebase.array_delay_us += switch[1]
             self._delay_switch = None
-        k = self.timebase.fc_to_array_index(float(t_fc_us))
+        k = self.timebase.fc_us_to_array_index(float(t_fc_us))
         if k is None:
             return None
-        g = round(self._base_us + float(k) * self.array_interval_us)
+        g = round(self._base_us + k * self.array_interval_us)
         # Never behind the previous gyro sample (a refit of the maps may move the grid by µs):
         # the resampler has then interpolated every grid sample it emitted from gyro samples no
         # later arrival can come before, so the same messages give the same grid samples however
@@ -246,6 +248,13 @@ class DelayCompensation:
         self._since_eval = 0
         self._span = 0
         self._every = max(1, round(_DELAY_EVERY_S / dt_s))  # samples between evaluations
+        # The tracker is pushed in pieces of fixed sample counts (an eighth of the evaluation
+        # interval): its per-push cost is mostly fixed, and fixed pieces make the live loop and a
+        # replay of its recording push (and so round) alike.
+        self._piece = max(1, self._every // 8)
+        self._held_w: list[Array] = []
+        self._held_a: list[Array] = []
+        self._held = 0
 
     def update(self, blocks: list[GridBlock], clock: ClockModel) -> float | None:
         """Push the new grid samples; returns the delay decided on (s), if any.
@@ -256,21 +265,37 @@ class DelayCompensation:
         decided: float | None = None
         for b in blocks:
             if b.restart:
+                self._drop_held()
                 self.tracker.reset()
                 self._span = 0
             n = b.t_us.shape[0]
             i = 0
             while i < n:
-                take = min(n - i, self._every - self._since_eval)
-                self.tracker.push(b.gyro_rad_s[i:i + take], b.accel_m_s2[i:i + take])
+                # Up to the next piece boundary (every evaluation point is one).
+                take = min(n - i, self._piece - self._since_eval % self._piece)
+                self._held_w.append(b.gyro_rad_s[i:i + take])
+                self._held_a.append(b.accel_m_s2[i:i + take])
+                self._held += take
                 self._since_eval += take
                 self._span += take
                 i += take
+                if self._since_eval % self._piece == 0:
+                    self._push_held()
                 if self._since_eval == self._every:
                     self._since_eval = 0
                     d = self._evaluate(clock, float(b.t_us[i - 1]))
                     decided = d if d is not None else decided
         return decided
+
+    def _push_held(self) -> None:
+        if self._held:
+            self.tracker.push(np.concatenate(self._held_w), np.concatenate(self._held_a))
+        self._drop_held()
+
+    def _drop_held(self) -> None:
+        self._held_w.clear()
+        self._held_a.clear()
+        self._held = 0
 
     def _evaluate(self, clock: ClockModel, t_fc_us: float) -> float | None:
         est = self.tracker.estimate()

@@ -152,6 +152,18 @@ class TimeBase:
         local = fa.to_local_array(self.array.sample_stamp_us(array_index))
         return np.asarray(ff.source_c_us + (local - ff.local_c_us) / ff.rate - self.array_delay_us, dtype=float)
 
+    def array_index_to_fc_us(self, array_index: float) -> float | None:
+        """``array_to_fc_us`` of one index in plain float arithmetic (the per-message path: the
+        same operations in the same order, so the same result to the bit, without numpy's
+        per-call cost)."""
+        fa, ff = self._fits()
+        if fa is None or ff is None:
+            return None
+        c = self.array.counter
+        stamp = c.stamp_us(0.0) + float(array_index) * c.interval_us
+        local = fa.local_c_us + fa.rate * (stamp - fa.source_c_us)
+        return ff.source_c_us + (local - ff.local_c_us) / ff.rate - self.array_delay_us
+
     def array_to_fc_std_us(self, array_index: float) -> float | None:
         """1σ (µs) of array_to_fc_us at one index: both maps' statistics (not the one-way delay)."""
         fa, ff = self._fits()
@@ -171,6 +183,17 @@ class TimeBase:
         stamp = fa.source_c_us + (local - fa.local_c_us) / fa.rate
         c = self.array.counter
         return np.asarray((stamp - c.stamp_us(0.0)) / c.interval_us, dtype=float)
+
+    def fc_us_to_array_index(self, t_fc_us: float) -> float | None:
+        """``fc_to_array_index`` of one time in plain float arithmetic (bit-identical, see
+        ``array_index_to_fc_us``)."""
+        fa, ff = self._fits()
+        if fa is None or ff is None:
+            return None
+        local = ff.local_c_us + ff.rate * ((float(t_fc_us) + self.array_delay_us) - ff.source_c_us)
+        stamp = fa.source_c_us + (local - fa.local_c_us) / fa.rate
+        c = self.array.counter
+        return (stamp - c.stamp_us(0.0)) / c.interval_us
 
     def relation(self) -> Relation | None:
         """The composed array → FC line with its uncertainty (what STATUSTEXT/stats report)."""
