@@ -92,9 +92,14 @@ def measure(tlog: str, config: str, profile: str | None = None) -> dict[str, Any
     fake_time = types.SimpleNamespace(**{k: getattr(time, k) for k in dir(time) if not k.startswith("_")})
     fake_time.monotonic = clock.monotonic
     fake_time.sleep = clock.sleep
-    saved = (loop_mod.time, loop_mod.link_time_us, link_mod.link_time_us)
-    loop_mod.time = fake_time  # type: ignore[assignment]
-    loop_mod.link_time_us = link_mod.link_time_us = lambda: round(clock.now_s * 1e6)  # type: ignore[assignment]
+    def sim_link_time_us() -> int:
+        return round(clock.now_s * 1e6)
+
+    patches = [(loop_mod, "time", fake_time), (loop_mod, "link_time_us", sim_link_time_us),
+               (link_mod, "link_time_us", sim_link_time_us)]
+    saved = [(mod, name, getattr(mod, name)) for mod, name, _ in patches]
+    for mod, name, value in patches:
+        setattr(mod, name, value)
     try:
         service = loop_mod.Service(cfg, link, clock=clock.monotonic, log=lambda text: None)
         duration_s = packets[-1][0] - t0_s + 0.2
@@ -103,12 +108,13 @@ def measure(tlog: str, config: str, profile: str | None = None) -> dict[str, Any
         if prof is not None:
             prof.enable()
         stats = service.run(duration_s)
-        if prof is not None:
+        if prof is not None and profile is not None:
             prof.disable()
             prof.dump_stats(profile)
         cpu_s = time.process_time() - cpu0
     finally:
-        loop_mod.time, loop_mod.link_time_us, link_mod.link_time_us = saved
+        for mod, name, value in saved:
+            setattr(mod, name, value)
     recorded_s = packets[-1][0] - packets[0][0]
     return {
         "tlog": tlog, "packets_in": len(packets), "recorded_s": round(recorded_s, 3),
