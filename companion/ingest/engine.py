@@ -29,6 +29,7 @@ gyro bias from the fresh mean.
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from dataclasses import dataclass, fields
 
@@ -124,6 +125,8 @@ class Engine:
     def __init__(self, cfg: Config, resume: SavedState | None = None, record: bool = False) -> None:
         self.cfg = cfg
         self.phase = Phase.IDLE
+        self._std_key: tuple[WindowDriver, int] | None = None  # gyro_bias_std_max_rad_s's cache
+        self._std_max = math.nan
         self.counters = EngineCounters()
         self.record = record
         self.recorded: list[tuple[IntArray, Windows]] = []  # (window end times, windows) when recording
@@ -421,6 +424,18 @@ class Engine:
     def corrected_rate(self) -> Array:
         bias = self._drv.estimator.gyro_bias_rad_s if self._drv is not None else np.zeros(3)
         return np.asarray(self.newest_gyro_rad_s - bias, dtype=float)
+
+    def gyro_bias_std_max_rad_s(self) -> float:
+        """The largest 1σ of the gyro bias (what the health monitor watches on every tick).
+
+        Cached while the filter has not moved (same driver, same windows filtered), so a tick
+        with no new window costs no covariance reduction."""
+        drv = self._drv
+        key = None if drv is None else (drv, drv.windows_total)
+        if key is None or self._std_key is None or key[0] is not self._std_key[0] or key[1] != self._std_key[1]:
+            self._std_max = float(np.max(self.estimate().gyro_bias_std_rad_s))
+            self._std_key = key
+        return self._std_max
 
     def estimate(self) -> EstimateView:
         drv = self._drv

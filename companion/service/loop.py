@@ -34,8 +34,6 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-import numpy as np
-
 from companion.config import Config
 from companion.errors import CompanionError
 from companion.ingest.build import warm_up
@@ -253,7 +251,7 @@ class Service:
             finite=self.engine.finite, rejections_in_a_row=self.engine.rejections_in_a_row,
             dropped=dropped_now, method=self.cfg.filter.method, windows_total=self.engine.counters.windows,
             rejected_total=self.engine.counters.rejected_windows,  # escalation inputs (health.py)
-            gyro_bias_std_rad_s=float(np.max(self.engine.estimate().gyro_bias_std_rad_s))))
+            gyro_bias_std_rad_s=self.engine.gyro_bias_std_max_rad_s()))
         if transition is not None:
             self._on_transition(transition)
         if self._requests:

@@ -94,6 +94,10 @@ class OdometryTracker:
         """Whether an output stamped t_us would be far enough from the previous one."""
         return self._last_t_us is None or t_us - self._last_t_us >= MIN_SPACING_US
 
+    def spacing_wait_us(self, t_us: int) -> int:
+        """Sensor µs until a stamp would be spaced from the previous one (0: it is now)."""
+        return 0 if self._last_t_us is None else max(0, self._last_t_us + MIN_SPACING_US - t_us)
+
     def content(self, cfg: Config, health: Health, t_us: int, q_nb: Array, rate_rad_s: Array,
                 attitude_cov_n: Array | None, alignments: int, elapsed_s: float) -> OdometryContent:
         """The next ODOMETRY while running or degraded; records it as sent."""

@@ -39,8 +39,10 @@ from companion.mavlink.link import Link
 from companion.service.health import Health
 from companion.service.odometry import OdometryContent, OdometryTracker
 
-# A pending ODOMETRY (its stamp too close to the previous one) is tried again this much later (s).
-_ODOMETRY_RETRY_S = 0.004
+# A pending ODOMETRY (its stamp too close to the previous one) is tried again when the newest
+# sample will be far enough from the previous stamp (sensor time runs with ours), at least this
+# much later (s).
+_ODOMETRY_RETRY_MIN_S = 0.001
 
 
 class RateTimer:
@@ -85,9 +87,9 @@ class Publisher:
 
     @staticmethod
     def _drift_phase(outputs: OutputsConfig, now_s: float) -> float:
-        # Half an output period after the attitude outputs: the two never share a tick, which
-        # keeps the longest tick short (the loop's overrun margin).
-        return now_s + 0.5 / outputs.rate_hz
+        # In phase with the attitude outputs: it then rides on their ticks (one wake-up and one
+        # estimator advance fewer each time; it costs a few tens of µs on that tick).
+        return now_s
 
     def next_due_s(self) -> float:
         """When the next output of the enabled kinds is due (inf when none is enabled)."""
@@ -122,8 +124,8 @@ class Publisher:
             self._odom_pending = False  # nothing to send: no retries
         elif self._odom_pending or health is Health.FAILED:
             # A failure is told at once (it may last one tick: the service re-aligns right after).
-            self._publish_odometry(health, engine, t)
-            self._odom_retry_s = now_s + _ODOMETRY_RETRY_S
+            wait_us = self._publish_odometry(health, engine, t)
+            self._odom_retry_s = now_s + max(_ODOMETRY_RETRY_MIN_S, wait_us * 1e-6)
         o, mav = self.outputs, self.link.mav
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
             q = engine.head_attitude()
@@ -158,19 +160,21 @@ class Publisher:
         self._last_drift_t = t
         self._last_drift_health = health
 
-    def _publish_odometry(self, health: Health, engine: Engine, t: int) -> None:
+    def _publish_odometry(self, health: Health, engine: Engine, t: int) -> int:
+        """Send the due ODOMETRY; returns 0, or the µs of sensor time until a stamp would be
+        spaced far enough from the previous one (it then stays pending)."""
         odo = self.odometry
         content: OdometryContent | None = None
         if health is Health.FAILED:
             # Told once, at the newest stamp even when the inputs stopped (no new sample).
             content = odo.failed(t)
         elif not odo.spaced(t):
-            return  # stays pending
+            return odo.spacing_wait_us(t)  # stays pending
         else:
             q = engine.head_attitude()
             if q is None or engine.driver is None:
                 self._odom_pending = False
-                return
+                return 0
             start = engine.last_start
             elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6
             content = odo.content(engine.cfg, health, t, q, engine.corrected_rate(), engine.attitude_cov(),
@@ -180,6 +184,7 @@ class Publisher:
             self._send("ODOMETRY", mm.encode_odometry(
                 self.link.mav, content.t_us, content.q_nb, content.attitude_var_rpy_rad2, content.quality,
                 content.reset_counter, self.outputs.autopilot))
+        return 0
 
     def heartbeat(self, health: Health) -> None:
         self._send("HEARTBEAT", mm.encode_heartbeat(self.link.mav, health.code))
