@@ -344,8 +344,11 @@ class EkfEstimator:
 
     @property
     def gyro_bias_cov(self) -> Array:
-        Tb = self.params.layout.gyro_bias_total()
-        return np.asarray(Tb @ self.state.P @ Tb.T, dtype=float)
+        # Cov(ε_c + ε_r) = T P Tᵀ with T = [0 I I 0]: four blocks of P (no selector matrices
+        # built; the service reads it at its output rate).
+        L = self.params.layout
+        c, m, P = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV, self.state.P
+        return np.asarray(P[c, c] + P[c, m] + P[m, c] + P[m, m], dtype=float)
 
     @property
     def accel_bias_m_s2(self) -> Array:
