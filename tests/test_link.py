@@ -92,6 +92,26 @@ def test_recv_all_limit_and_wait_readable(udp_pair: tuple[Link, Link]) -> None:
         server.recv_all(0)
 
 
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="kernel receive stamps: Linux")
+def test_arrival_is_the_kernels_receive_time_not_the_drain(udp_pair: tuple[Link, Link]) -> None:
+    """The clock maps' envelope needs when a datagram arrived; the loop drains up to a tick later."""
+    from companion.mavlink.link import link_time_us
+
+    server, client = udp_pair
+    sent_us = link_time_us()
+    client.send(cm.encode_heartbeat(client.mav, 0))
+    client.send(cm.encode_heartbeat(client.mav, 1))
+    time.sleep(0.08)
+    drained_us = link_time_us()
+    msgs = server.recv_all(10)
+    assert len(msgs) == 2
+    for msg in msgs:
+        arrival = cm.arrival_us(msg, -1)
+        assert sent_us - 4 <= arrival <= sent_us + 30_000  # loopback: well under the 80 ms wait
+        assert drained_us - arrival >= 50_000
+    assert server.udp_peers == 1  # the sender is still learnt as a peer (answered)
+
+
 def test_mavlink2_frames_on_the_wire() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
         raw.bind(("127.0.0.1", 0))

@@ -66,6 +66,16 @@ _SIGNING_KEY_BYTES = 32
 _READ_SIZE = 4096
 # mavutil reads the two low timestamp bits of a tlog record as a link number; ours is link 0.
 _TLOG_LINK_BITS = 3
+# Kernel receive time stamps of UDP datagrams (Linux SO_TIMESTAMPNS, asm-generic value: x86,
+# ARM, AArch64; Python's socket module does not export it).  The control message carries a
+# native struct timespec of CLOCK_REALTIME.
+_SO_TIMESTAMPNS = 35
+_TIMESPEC = struct.Struct("@ll")
+_ANCILLARY_SIZE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+_UDP_MAX_DATAGRAM = 65535
+# A kernel stamp further than this from the drain is not believed (the wall clock was stepped
+# between the datagram's arrival and now): the drain time is used instead (µs).
+_KERNEL_STAMP_MAX_AGE_US = 1_000_000
 _NETWORK_PREFIXES = ("udpin:", "udpout:", "udpbcast:", "udp:", "tcp:", "tcpin:", "uds:", "unix:",
                      "mcast:", "ws:", "wss:", "wsserver:")
 # mavlink_connection() would open these as log files (or run executables), not as links.
@@ -202,6 +212,8 @@ class Link:
         self._closed = False
         # mavutil's tcpin: never notices a client hanging up (see _drop_tcp_client).
         self._tcp_server = type(conn).__name__ == "mavtcpin"
+        self._kernel_stamps = _enable_kernel_stamps(conn)
+        self._datagram_rx_us: int | None = None  # kernel arrival of the datagram being parsed
         self.url = url
         self.packets_received = 0
         self.packets_sent = 0
@@ -262,6 +274,9 @@ class Link:
             raise ValueError(f"max_messages must be >= 1, got {max_messages}")
         mav, conn, tlog = self._mav, self._conn, self._tlog
         out: list[Any] = []
+        stamped = self._kernel_stamps
+        now_us = link_time_us()
+        wall_minus_link_us = time.time_ns() // 1000 - now_us
         try:
             while len(out) < max_messages:
                 # A packet may be left in the buffer by the last read (stream transports, or a
@@ -269,7 +284,7 @@ class Link:
                 # none: it cost a fifth of the drain time for one-packet datagrams.
                 msg = mav.parse_char(b"") if mav.buf_len() else None
                 if msg is None:
-                    data = conn.recv(_READ_SIZE)
+                    data = self._recv_stamped(now_us, wall_minus_link_us) if stamped else conn.recv(_READ_SIZE)
                     if not data:
                         if self._tcp_server and isinstance(data, bytes):
                             self._drop_tcp_client()
@@ -281,7 +296,10 @@ class Link:
                     self.bad_packets += 1
                     continue
                 out.append(msg)
-                t_rx = link_time_us()
+                # Arrival: the kernel's receive stamp of the datagram where there is one (the
+                # clock maps' minimum-delay envelope needs the arrival, not this drain, which
+                # comes up to a tick later); else now.
+                t_rx = self._datagram_rx_us if stamped and self._datagram_rx_us is not None else link_time_us()
                 msg._link_rx_us = t_rx  # arrival on the link's clock (messages.arrival_us)
                 if tlog is not None:
                     tlog.write(t_rx, msg.get_msgbuf())
@@ -295,6 +313,30 @@ class Link:
         if tlog is not None:
             tlog.flush_due()  # records of a link gone quiet reach the file too
         return out
+
+    def _recv_stamped(self, now_us: int, wall_minus_link_us: int) -> bytes:
+        """One datagram with its kernel receive stamp (``_datagram_rx_us``, link clock), doing
+        the peer bookkeeping of mavutil's ``mavudp.recv`` that it replaces; b"" when none waits."""
+        conn = self._conn
+        try:
+            data, ancillary, _flags, addr = conn.port.recvmsg(_UDP_MAX_DATAGRAM, _ANCILLARY_SIZE)
+        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+            return b""
+        if conn.udp_server:
+            conn.clients.add(addr)
+            conn.clients_last_alive[addr] = time.time()
+        elif conn.broadcast:
+            conn.last_address = addr
+        rx: int | None = None
+        for level, kind, payload in ancillary:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
+                sec, nsec = _TIMESPEC.unpack_from(payload)
+                t = sec * 1_000_000 + nsec // 1000 - wall_minus_link_us
+                # (A datagram may arrive during this drain: up to the age bound after its start.)
+                if abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US:
+                    rx = t & ~_TLOG_LINK_BITS
+        self._datagram_rx_us = rx
+        return bytes(data)
 
     def _drop_tcp_client(self) -> None:
         """After a tcpin: client hung up, go back to accepting the next one.
@@ -405,6 +447,19 @@ def make_parser(conn: Any, *, system_id: int, component_id: int, signing_key: by
 # (~0.25 MB/s) the default ~208 KiB overflows after a scheduling stall of under a second, and the
 # samples in the lost datagrams would be counted as dropped.  Linux caps it at net.core.rmem_max.
 _RECEIVE_BUFFER_BYTES = 4 << 20
+
+
+def _enable_kernel_stamps(conn: object) -> bool:
+    """Ask the kernel to stamp each datagram of a mavutil UDP connection on arrival (Linux)."""
+    sock = getattr(conn, "port", None)
+    if (type(conn).__name__ != "mavudp" or not isinstance(sock, socket.socket) or not sys.platform.startswith("linux")
+            or not _ANCILLARY_SIZE or not hasattr(sock, "recvmsg")):
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
 
 
 def _enlarge_receive_buffer(conn: object) -> None:
