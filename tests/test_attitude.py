@@ -75,3 +75,16 @@ def test_gravity_alignment_hand_case() -> None:
     q = quat.from_euler(roll, pitch, 1.0)
     f_b = -quat.to_dcm(q).T @ np.array([0, 0, g])
     np.testing.assert_allclose(quat.to_euler(att.gravity_alignment(f_b[None, :])), [roll, pitch, 0.0], atol=1e-12)
+
+
+@given(st.integers(0, 10_000), st.floats(1e-12, 3.0))
+@settings(max_examples=200, deadline=None)
+def test_single_attitude_propagation_equals_the_vectorised_form(seed: int, angle: float) -> None:
+    rng = np.random.default_rng(seed)
+    q = quat.normalise(rng.normal(size=4))
+    axis = rng.normal(size=3)
+    phi = angle * axis / np.linalg.norm(axis)
+    one = att.propagate(q, phi)
+    stacked = att.propagate(q[None, :], phi[None, :])[0]  # the quaternion module's path
+    np.testing.assert_allclose(one, stacked, rtol=0, atol=1e-15)
+    assert abs(float(one @ one) - 1.0) < 1e-15 and one[0] >= 0.0

@@ -3,7 +3,8 @@
 For each scenario (default: the board 2 s ahead of the flight controller, +150 ppm, stamps
 jittered ±40 µs and truncated to the µs; the same with a board reboot 60 s in; the same with a
 3 ms transport delay on the array) it runs the service and the simulator as real processes and
-prints: the final attitude error, the output rate, alignments, STATUSTEXT count, the array clock's
+prints: the final attitude error (and `companion replay --scenario` on the same scenario and seed,
+the offline reference of the live path), the output rate, alignments, STATUSTEXT count, the array clock's
 offset and drift against the flight controller's (estimated by the service vs the simulator's
 truth), the residual delay estimate and what was compensated, the longest gap of the outputs.
 
@@ -23,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = ("paper_clocks", "paper_clocks_reboot", "paper_clocks_delay")
+SCENARIOS = ("paper_clocks", "paper_clocks_reboot", "paper_clocks_delay", "aggressive_misaligned_clocks")
 
 
 def _free_port() -> int:
@@ -59,6 +60,24 @@ def live_run(scenario: str, duration_s: float, seed: int, config: Path, *sim_arg
             service.wait(timeout=30)
         stats: dict[str, Any] = json.loads(stats_path.read_text())
     return {"score": score, "stats": stats, "figures": figures(score, stats)}
+
+
+def scenario_config(scenario: str, default: Path) -> Path:
+    """The scenario's own filter config (its layout) when it names one, else `default`."""
+    from companion.sim.scenario import load_scenario
+
+    path = load_scenario(scenario).config_path
+    return default if path is None else path
+
+
+def replay_final_deg(scenario: str, duration_s: float, seed: int) -> float:
+    """`companion replay --scenario` on the same scenario and seed: its final attitude error."""
+    done = subprocess.run(
+        [sys.executable, "-m", "companion.cli", "replay", "--scenario", scenario, "--seed", str(seed),
+         "--duration", str(duration_s), "--json", "--quiet"], cwd=ROOT, capture_output=True, text=True, timeout=600)
+    if done.returncode != 0:
+        raise RuntimeError(f"companion replay failed: {done.stderr.strip()}")
+    return float(json.loads(done.stdout)["attitude_error_deg"]["final"]["angle"])
 
 
 def figures(score: dict[str, Any], stats: dict[str, Any]) -> dict[str, Any]:
@@ -106,8 +125,11 @@ def main() -> int:
                 f["offset_error_ms"] = None
     for sc in [] if args.from_json else (args.scenario or SCENARIOS):
         t0 = time.perf_counter()
-        r = live_run(sc, args.duration, args.seed, Path(args.config))
-        results[sc] = r["figures"]
+        r = live_run(sc, args.duration, args.seed, scenario_config(sc, Path(args.config)))
+        f = r["figures"]
+        f["replay_final_deg"] = round(replay_final_deg(sc, args.duration, args.seed), 4)
+        f["live_vs_replay_pct"] = round(100.0 * (f["final_attitude_deg"] / f["replay_final_deg"] - 1.0), 1)
+        results[sc] = f
         print(f"{sc}: {r['figures']} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
     if args.json:
         print(json.dumps(results))
@@ -123,11 +145,14 @@ def main() -> int:
     return 0
 
 
-_COLUMNS = (("final_attitude_deg", "final attitude error (deg)"), ("raw_heading_deg", "raw gyro heading (deg)"),
+_COLUMNS = (("final_attitude_deg", "final attitude error (deg)"),
+            ("replay_final_deg", "`replay --scenario` (deg)"), ("live_vs_replay_pct", "live vs replay (%)"),
+            ("raw_heading_deg", "raw gyro heading (deg)"),
             ("attitude_rate_hz", "outputs (Hz)"), ("alignments", "alignments"), ("statustext", "STATUSTEXT"),
             ("offset_error_ms", "offset error (ms)"), ("drift_error_ppm", "drift error (ppm)"),
             ("delay_compensated_ms", "delay compensated (ms)"), ("max_attitude_gap_s", "longest output gap (s)"),
-            ("samples_dropped", "samples dropped"), ("final_health", "final health"))
+            ("samples_dropped", "samples dropped"), ("max_tick_ms", "longest tick (ms)"),
+            ("final_health", "final health"))
 
 
 def _table(results: dict[str, dict[str, Any]], duration_s: float, seed: int) -> str:

@@ -16,6 +16,7 @@ Then q ← q ⊗ exp(φ), renormalised.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import numpy as np
@@ -91,7 +92,30 @@ def all_window_rotations(inc: WindowIncrements, bias_b_rad_s: Array, dt_s: float
 
 def propagate(q_nb: Array, rotation_vector_b: Array) -> Array:
     """q ⊗ exp(φ), renormalised."""
-    return quat.normalise(quat.multiply(q_nb, quat.from_rotation_vector(rotation_vector_b)))
+    q = np.asarray(q_nb, dtype=float)
+    phi = np.asarray(rotation_vector_b, dtype=float)
+    if q.shape == (4,) and phi.shape == (3,):
+        return _propagate_one(q, phi)
+    return quat.normalise(quat.multiply(q, quat.from_rotation_vector(phi)))
+
+
+def _propagate_one(q_nb: Array, rotation_vector_b: Array) -> Array:
+    """``propagate`` of one attitude in plain floats (the same formulas as the quaternion module's
+    exp map, product and normalisation; run at the output rate, where numpy's per-call cost on
+    4-vectors is most of the time)."""
+    w, x, y, z = q_nb.tolist()
+    px, py, pz = rotation_vector_b.tolist()
+    angle = math.sqrt(px * px + py * py + pz * pz)
+    k = 0.5 - angle * angle / 48.0 if angle < quat.SMALL_ANGLE_RAD else math.sin(0.5 * angle) / angle
+    ew, ex, ey, ez = math.cos(0.5 * angle), k * px, k * py, k * pz
+    rw = w * ew - x * ex - y * ey - z * ez
+    rx = w * ex + x * ew + y * ez - z * ey
+    ry = w * ey - x * ez + y * ew + z * ex
+    rz = w * ez + x * ey - y * ex + z * ew
+    n = math.sqrt(rw * rw + rx * rx + ry * ry + rz * rz)
+    if rw < 0.0:
+        n = -n  # non-negative scalar part, as quaternion.normalise
+    return np.array((rw / n, rx / n, ry / n, rz / n))
 
 
 def chain(q0_nb: Array, rotation_vectors_b: Array) -> Array:

@@ -14,7 +14,7 @@ Array = NDArray[np.float64]
 
 # Below this rotation angle (rad) the series forms of sin(x)/x are used: they are exact to
 # double precision there and avoid 0/0.
-_SMALL_ANGLE_RAD = 1e-6
+SMALL_ANGLE_RAD = 1e-6
 
 
 def multiply(p: Array, q: Array) -> Array:
@@ -50,7 +50,7 @@ def from_rotation_vector(phi: Array) -> Array:
     phi = np.asarray(phi, dtype=float)
     angle = np.linalg.norm(phi, axis=-1, keepdims=True)
     half = 0.5 * angle
-    small = angle < _SMALL_ANGLE_RAD
+    small = angle < SMALL_ANGLE_RAD
     # sin(θ/2)/θ with its Taylor series 1/2 - θ²/48 near zero.
     safe = np.where(small, 1.0, angle)
     k = np.where(small, 0.5 - angle**2 / 48.0, np.sin(half) / safe)
@@ -64,7 +64,7 @@ def to_rotation_vector(q: Array) -> Array:
     v = q[..., 1:]
     s = np.linalg.norm(v, axis=-1, keepdims=True)
     angle = 2.0 * np.arctan2(s, w)
-    small = s < _SMALL_ANGLE_RAD
+    small = s < SMALL_ANGLE_RAD
     safe = np.where(small, 1.0, s)
     k = np.where(small, 2.0 / np.maximum(w, 1e-300), angle / safe)
     return np.asarray(k * v, dtype=float)
@@ -148,7 +148,7 @@ def _mul_tuple(p: Quat, q: Quat) -> Quat:
 
 def _exp_tuple(x: float, y: float, z: float) -> Quat:
     angle = math.sqrt(x * x + y * y + z * z)
-    if angle < _SMALL_ANGLE_RAD:
+    if angle < SMALL_ANGLE_RAD:
         k = 0.5 - angle * angle / 48.0
         return (math.cos(0.5 * angle), k * x, k * y, k * z)
     k = math.sin(0.5 * angle) / angle
