@@ -14,9 +14,6 @@ BATCH = 10
 LOCAL0_US = 5.0e10  # the service's monotonic clock when the run starts (arbitrary)
 
 
-# The FC's minimum arrival lag in these streams: its 60 µs link floor plus the 400 µs (2 samples)
-# between the stamped centre of a gyro sample's averaging and its sending.
-FC_ARRIVAL_LAG_US = 460.0
 
 
 def _udp_delay_us(n: int, rng: np.random.Generator, floor_us: float) -> np.ndarray:
@@ -179,16 +176,16 @@ def test_array_in_the_flight_controllers_time_base() -> None:
     _feed_fc_and_array(tb, rng, 120.0)
     rel = tb.relation()
     assert rel is not None
-    # The board is 2 s ahead at FC time 0 and gains 150 ppm.  The board does not answer TIMESYNC,
-    # so both maps are arrival maps and the relation carries the difference of their minimum
-    # one-way delays (board 80 µs; FC 60 µs plus the 400 µs its message leaves after the stamped
-    # centre of its averaging): what the residual-delay estimator then measures.
-    assert rel.offset_at_fc_us(0.0) == pytest.approx(2.0e6 - 80.0 + FC_ARRIVAL_LAG_US, abs=200.0)
+    # The board is 2 s ahead at FC time 0 and gains 150 ppm.  The flight controller answers
+    # TIMESYNC (its map carries no delay, not the 400 µs its message leaves after the stamped
+    # centre of its averaging); the board does not, so the relation carries the board's minimum
+    # one-way delay (80 µs): what the residual-delay estimator then measures.
+    assert rel.offset_at_fc_us(0.0) == pytest.approx(2.0e6 - 80.0, abs=40.0)
     assert rel.drift_ppm == pytest.approx(150.0, abs=5.0)
     k = np.array([0, 250_000, 599_990])
     t_fc = tb.array_to_fc_us(k)
     assert t_fc is not None
-    np.testing.assert_allclose(t_fc, k * 200.0 + 80.0 - FC_ARRIVAL_LAG_US, atol=200.0)
+    np.testing.assert_allclose(t_fc, k * 200.0 + 80.0, atol=40.0)
     # The inverse: FC time back to the array's sample index (to put the gyro on its grid).
     back = tb.fc_to_array_index(t_fc)
     assert back is not None
@@ -217,8 +214,7 @@ def test_board_reboot_remaps_within_two_seconds() -> None:
     # Sample 0 of the new epoch is the first batch after the boot (truth 60.2 s).
     t_fc = tb.array_to_fc_us(np.array([0, 4000]))
     assert t_fc is not None
-    np.testing.assert_allclose(t_fc, np.array([60.2e6, 60.2e6 + 4000 * 200.0]) + 80.0 - FC_ARRIVAL_LAG_US,
-                               atol=200.0)
+    np.testing.assert_allclose(t_fc, np.array([60.2e6, 60.2e6 + 4000 * 200.0]) + 80.0, atol=200.0)
     rel = tb.relation()
     assert rel is not None and rel.drift_ppm == pytest.approx(150.0, abs=5.0)
 
@@ -232,7 +228,7 @@ def test_flight_controller_reboot_moves_the_time_base() -> None:
     k = np.array([62.0 * FS], dtype=float)
     t_fc = tb.array_to_fc_us(k)
     assert t_fc is not None
-    np.testing.assert_allclose(t_fc, (62.0 - 60.0) * 1e6 + 80.0 - FC_ARRIVAL_LAG_US, atol=200.0)
+    np.testing.assert_allclose(t_fc, (62.0 - 60.0) * 1e6 + 80.0, atol=200.0)
     assert tb.fc.summary()["clock_source"] == "timesync"
 
 

@@ -224,9 +224,10 @@ class ClockModel:
 
 # The residual delay is compensated once it is known this well (s), if it is at least this large.
 # On a layout that needs ω̇ a 0.1 ms timing error is already a rate error of ω̇·δt ≈ 5e-4 rad/s
-# in an aggressive manoeuvre (5 rad/s²), more than the bias accuracy: both bounds are tight.
-_DELAY_APPLY_STD_S = 1.0e-4
-_DELAY_APPLY_MIN_S = 5.0e-5
+# in an aggressive manoeuvre (5 rad/s²), more than the bias accuracy; in gentle motion the
+# estimate's own error is 0.1-0.2 ms (estimator/delay.py), so smaller steps would chase it.
+_DELAY_APPLY_STD_S = 2.0e-4
+_DELAY_APPLY_MIN_S = 1.0e-4
 # ... and only when it stands this many σ clear of zero (noise is not chased).
 _DELAY_APPLY_SIGMAS = 2.5
 # How much data an estimate uses before it may be applied, and how often it is evaluated (s).

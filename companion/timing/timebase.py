@@ -135,14 +135,13 @@ class TimeBase:
         return self.fc.fit() is not None and self.array.fit() is not None
 
     def _fits(self) -> tuple[ClockFit | None, ClockFit | None]:
-        """(array map, FC map) of one kind: TIMESYNC for both when both answer it, else arrivals
-        for both.  Two arrival maps cancel what the two streams' arrivals share (one link's
-        one-way delay, the sender's scheduling); TIMESYNC for one source only would leave the other
-        link's whole delay in the relation (what the residual-delay estimate then has to absorb)."""
-        a_ts, f_ts = self.array.clock.timesync_fit(), self.fc.clock.timesync_fit()
-        if a_ts is not None and f_ts is not None:
-            return a_ts, f_ts
-        return self.array.clock.arrival_fit(), self.fc.clock.arrival_fit()
+        """(array map, FC map): each source's best, TIMESYNC where it answers, else its arrivals.
+
+        A TIMESYNC map carries no one-way delay; an arrival map carries its link's minimum
+        one-way delay plus the sender's stamp-to-send latency (a flight controller sends its
+        averaged gyro some hundreds of µs after the stamped centre of the average).  Whatever of
+        that remains in the relation is a constant the residual-delay estimate measures."""
+        return self.array.clock.fit(), self.fc.clock.fit()
 
     def array_to_fc_us(self, array_index: float | NDArray[Any]) -> Array | None:
         """FC-time µs of array sample index/indices of the current epoch (None: not mapped yet)."""
