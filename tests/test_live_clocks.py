@@ -19,11 +19,9 @@ def test_board_clock_offset_drift_and_jitter() -> None:
     assert score["attitude_error_deg"]["paired_stamps"] == 1.0  # outputs in the FC's time base
     assert f["alignments"] == 1 and f["restarts"] == 0  # no re-alignment after the first
     assert f["statustext"] < 10
-    # The two arrival maps leave the streams' differing arrival lag (here the gyro's: it is stamped
-    # at the centre of its averaging and sent at its end, ~0.4 ms) until the residual-delay
-    # estimate is clear of its noise and compensated; within 60 s that is not certain, so the
-    # bound is the lag's size (the 120 s figure is in the README).
-    assert abs(f["offset_error_ms"]) <= 0.5
+    # The flight controller on TIMESYNC, the board on its (kernel-stamped) arrivals: what is left
+    # in the offset is the board link's floor and the maps' noise.
+    assert abs(f["offset_error_ms"]) <= 0.2
     assert abs(f["drift_error_ppm"]) <= 5.0
     assert stats["discontinuities"] == 0
 
