@@ -124,6 +124,14 @@ class FilterConfig:
 
 
 @dataclass(frozen=True, slots=True)
+class NavigationConfig:
+    # Latitude of the flight (deg, + north), for the Earth rate the strapdown removes
+    # (7.3e-5 rad/s · (cos φ, 0, −sin φ) in NED).  A GLOBAL_POSITION_INT or GPS_RAW_INT fix from
+    # the autopilot takes precedence.  None: not known, the navigation frame is taken as inertial.
+    latitude_deg: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class LinkConfig:
     url: str = "udpin:0.0.0.0:14550"
     baud: int = 921600
@@ -229,6 +237,7 @@ class Config:
     inputs: InputsConfig = field(default_factory=InputsConfig)
     outputs: OutputsConfig = field(default_factory=OutputsConfig)
     service: ServiceConfig = field(default_factory=ServiceConfig)
+    navigation: NavigationConfig = field(default_factory=NavigationConfig)
 
     def with_method(self, method: str) -> Config:
         try:
@@ -426,6 +435,22 @@ def parse_filter(raw: Any, key: str = "filter") -> FilterConfig:
     return replace(cfg, method=method)
 
 
+def parse_latitude(value: Any, key: str) -> float | None:
+    """A latitude in degrees within [-90, 90], or None (null)."""
+    if value is None:
+        return None
+    lat = _number(value, key)
+    if abs(lat) > 90.0:
+        raise ConfigError(f"{key}: must be within [-90, 90] deg, got {value!r}")
+    return lat
+
+
+def parse_navigation(raw: Any, key: str = "navigation") -> NavigationConfig:
+    section = _mapping(raw, key)
+    _unknown_keys(section, key, _dataclass_fields(NavigationConfig))
+    return NavigationConfig(latitude_deg=parse_latitude(section.get("latitude_deg"), f"{key}.latitude_deg"))
+
+
 def parse_link(raw: Any, key: str = "link") -> LinkConfig:
     from companion.mavlink.signing import resolve_key  # local: keeps config free of the link package
 
@@ -506,7 +531,7 @@ def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
     return cfg
 
 
-SECTIONS = {"array", "sensors", "filter", "link", "inputs", "outputs", "service"}
+SECTIONS = {"array", "sensors", "filter", "link", "inputs", "outputs", "service", "navigation"}
 
 
 def parse_config(raw: Any) -> Config:
@@ -527,7 +552,8 @@ def parse_config(raw: Any) -> Config:
             f"{len(array.accelerometers)} accelerometers in array.accelerometers")
     cfg = Config(
         array=array, sensors=sensors, filter=filt, link=parse_link(top.get("link")), inputs=inputs,
-        outputs=parse_outputs(top.get("outputs")), service=parse_service(top.get("service")))
+        outputs=parse_outputs(top.get("outputs")), service=parse_service(top.get("service")),
+        navigation=parse_navigation(top.get("navigation")))
     check_layout(array.positions_b_m, array.axes_b, method=filt.method)
     return cfg
 

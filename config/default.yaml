@@ -31,6 +31,9 @@ filter:
   align_s: 2.0
   paper_nominal_rate_rad_s: 0.3
 
+navigation:
+  latitude_deg: null     # deg, + north: Earth rate removed there (a GPS fix from the autopilot wins)
+
 link:
   url: "udpin:0.0.0.0:14550"
   baud: 921600

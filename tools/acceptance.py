@@ -37,14 +37,16 @@ CASES = (
     ("fixed_wing_miscalibrated", "the same with every axis 10 mrad and scale factor 1 % off the config and Earth "
                                  "rate at 47.4 deg N, no calibration"),
     ("fixed_wing_array_errors", "fixed wing, axes 1 mrad and scale factors 0.1 % off the config (1σ), no calibration"),
-    ("paper_earth_rate", "the paper case with Earth rate at 47.4 deg N in the sensors, 600 s"),
+    ("paper", "the seed's case, 600 s (the reference of the two Earth-rate rows)"),
+    ("paper_earth_rate", "the paper case with Earth rate at 47.4 deg N in the sensors, 600 s, latitude not given"),
+    ("paper_earth_rate_given", "the same with the latitude given (navigation.latitude_deg): Earth rate removed"),
     ("aggressive_misaligned_gyro_errors", "aggressive_misaligned with gyro scale 1 % and cross-axis 2 mrad (1σ)"),
 )
 
 
 def measure(name: str, seeds: list[int]) -> dict[str, Any]:
     sc = load_scenario(name)
-    angles, yaws, worst_z, first_z, walls = [], [], [], [], []
+    angles, yaws, worst_z, first_z, walls, suspect_at = [], [], [], [], [], []
     for seed in seeds:
         t0 = time.perf_counter()
         cfg = scenario_config(sc, None, "ekf")
@@ -56,9 +58,20 @@ def measure(name: str, seeds: list[int]) -> dict[str, Any]:
         worst_z.append(float(np.max(np.abs(z))))
         first_z.append(float(np.max(np.abs(z[0]))))
         walls.append(summary["wall_s"])
+        check = summary["calibration_check"]
+        suspect_at.append(None if check is None else check["suspect_at_s"])
         print(f"{name} seed {seed}: angle {angles[-1]:.2f} deg, max |bias error|/σ {worst_z[-1]:.2f} "
               f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
-    return {"angle": angles, "yaw": yaws, "z": worst_z, "z0": first_z, "duration": sc.duration_s}
+    return {"angle": angles, "yaw": yaws, "z": worst_z, "z0": first_z, "duration": sc.duration_s,
+            "suspect_at": suspect_at}
+
+
+def suspect_cell(times: list[float | None]) -> str:
+    """Seeds on which the calibration check was raised, and when (s after the filter's start)."""
+    raised = sorted(t for t in times if t is not None)
+    if not raised:
+        return f"0 of {len(times)}"
+    return f"{len(raised)} of {len(times)}, at {raised[0]:.0f}–{raised[-1]:.0f} s"
 
 
 def main() -> int:
@@ -69,15 +82,27 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     rows = [f"`ekf` method, medians over seeds {', '.join(map(str, seeds))} (`python tools/acceptance.py`).",
             "", "| scenario | what it shows | final attitude error (deg) median [min–max] | "
-            "final yaw error (deg) | worst bias error over the run (σ) | worst at the first update (σ) |",
-            "|---|---|---:|---:|---:|---:|"]
+            "final yaw error (deg) | worst bias error over the run (σ) | worst at the first update (σ) | "
+            "array calibration suspect |",
+            "|---|---|---:|---:|---:|---:|---|"]
+    results = {}
     for name, what in CASES:
-        r = measure(name, seeds)
+        r = results[name] = measure(name, seeds)
         rows.append(f"| `{name}` | {what} | {np.median(r['angle']):.2f} [{min(r['angle']):.2f}–"
-                    f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {max(r['z']):.2f} | {max(r['z0']):.2f} |")
+                    f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {max(r['z']):.2f} | {max(r['z0']):.2f} | "
+                    f"{suspect_cell(r['suspect_at'])} |")
     rows += ["", "The bias error is |estimate − truth| / σ per axis, the worst over all windows, axes and seeds. "
              "At the first update it is the prior's own draw (the turn-on bias is drawn from the prior the "
-             "filter is given), so it bounds what any later figure can be measured against."]
+             "filter is given), so it bounds what any later figure can be measured against.",
+             "The last column: on how many seeds the calibration check (innovations against specific force, "
+             "`companion.estimator.leak_check`) was raised, and the earliest and latest first time."]
+    if "paper" in results and "paper_earth_rate_given" in results:
+        ref = float(np.median(results["paper"]["angle"]))
+        given = float(np.median(results["paper_earth_rate_given"]["angle"]))
+        off = float(np.median(results["paper_earth_rate"]["angle"]))
+        rows += ["", f"Earth rate at 47.4 deg N over 600 s: median final error {off:.2f} deg with the latitude "
+                 f"not given, {given:.2f} deg with it given, against {ref:.2f} deg without Earth rate "
+                 f"({100.0 * (given / ref - 1.0):+.1f} %)."]
     md = "\n".join(rows) + "\n"
     (ROOT / "docs").mkdir(exist_ok=True)
     (ROOT / "docs" / "acceptance.md").write_text(md, encoding="utf-8")

@@ -14,6 +14,7 @@ from typing import ClassVar, NamedTuple, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.estimator.leak_check import LeakCheck
 from companion.estimator.methods import Method
 
 Array = NDArray[np.float64]
@@ -52,6 +53,9 @@ class FilterSettings:
     accel: AccelNoise
     nis_gate_probability: float
     paper_nominal_rate_rad_s: float
+    # Where the vehicle is (deg, + north): the strapdown removes Earth rate there.  None: not
+    # known, the navigation frame is taken as inertial (an error of up to 7.3e-5 rad/s).
+    latitude_deg: float | None = None
 
     @property
     def dt_s(self) -> float:
@@ -140,6 +144,14 @@ class Estimator(Protocol):
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,
                        ends: IntArray) -> Windows:
         """Filter W complete windows: gyro (W·M, 3), accel (W·M, m), ω̇ (W·M, 3) or None, ends (W,)."""
+
+    @property
+    def calibration_check(self) -> LeakCheck | None:
+        """The test of the innovations against the specific force (is the array as configured?,
+        companion.estimator.leak_check), or None for a method without one."""
+
+    def set_latitude(self, latitude_deg: float | None) -> None:
+        """Remove Earth rate at this latitude from now on (None: treat NED as inertial)."""
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Alignment at rest: the gyro bias is the mean gyro, known to `mean_var` per axis."""

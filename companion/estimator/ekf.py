@@ -26,12 +26,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
+from companion.estimator import leak_check
 from companion.estimator import quaternion as quat
 from companion.estimator.base import FilterSettings, IntArray, Windows, concat_windows
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.derivative import slope_variance_factor
+from companion.estimator.earth import earth_rate_n
+from companion.estimator.earth import nav_turn as earth_turn
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct_information
+from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
 from companion.estimator.models import StateLayout, ekf_discrete
 
@@ -141,6 +145,11 @@ class WindowInformation(NamedTuple):
     eta: Array  # (W, d) Σ Hᵀ R⁻¹ r
     rho: Array  # (W,) Σ rᵀ R⁻¹ r (the residuals' weighted square sum)
     z0: Array  # (d,)
+    # For the window-mean innovation (calibration check, companion.estimator.leak_check):
+    r_sum: Array  # (W, k) Σ r at z0
+    w_sum: Array  # (W, 3) Σ ω̂ at z0
+    ww_sum: Array  # (W, 3, 3) Σ ω̂ ω̂ᵀ at z0
+    R: Array  # (W, k, k) per-sample measurement noise of the window
 
 
 def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
@@ -194,7 +203,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     eta[:, Z_GYRO] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
     eta[:, Z_ACCEL] = np.einsum("wjl,wl->wj", Wm, rs)
     rho = np.einsum("wjl,wjl->w", Wm, rr)
-    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy())
+    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), rs, m1, R, m2)
 
 
 class WindowOutputs(NamedTuple):
@@ -205,14 +214,19 @@ class WindowOutputs(NamedTuple):
     nis: Array  # (W,) NIS / dof of the window (1 on average when consistent)
     accepted: Array  # (W,) bool: passed the NIS gate
     bias_cov: Array  # (W, 3, 3) covariance of ε_c + ε_r
+    innovation_mean: Array  # (W, k) window mean of y − h at the predicted state
+    innovation_cov: Array  # (W, k, k) its covariance: R/M + H̄ P⁻ H̄ᵀ
 
 
 def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
-                inc: att.WindowIncrements) -> tuple[EkfState, WindowOutputs]:
+                inc: att.WindowIncrements, earth_rate_n_rad_s: Array | None = None
+                ) -> tuple[EkfState, WindowOutputs]:
     """Sequential part: per window propagate attitude and covariance, update, reset δθ.
 
     This loop is the filter's only per-window Python; it works on 15×15 matrices and uses the
     structure of Φ and Q_d (only the attitude rows change with C_nb, see models.rotate_model).
+    With `earth_rate_n_rad_s` (Ω_ie^n) the NED frame turns back by −Ω_ie^n T each window
+    (companion.estimator.earth: exact for a constant Ω_ie^n, one quaternion product per window).
     """
     L = params.layout
     k = params.model.rows
@@ -224,6 +238,8 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     out_nis = np.empty(nw)
     out_ok = np.empty(nw, dtype=bool)
     out_cov = np.empty((nw, 3, 3))
+    out_dz = np.empty((nw, 3 + k))
+    out_pzz = np.empty((nw, 3 + k, 3 + k))
     x, P = state.x.copy(), state.P
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
@@ -237,12 +253,15 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     ac, ar = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
     dt = params.dt_s
     z0 = info.z0
+    earth = None if earth_rate_n_rad_s is None else earth_turn(earth_rate_n_rad_s, params.window_s)
     for i in range(nw):
         bias = x[eb] + x[er]
         phi = att.window_rotation(inc, i, bias, dt)
         # Covariance over the window at the mid-window attitude.
         q_mid = quat.propagate_tuple(q_nb, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
         q_nb = quat.propagate_tuple(q_nb, phi[0], phi[1], phi[2])
+        if earth is not None:
+            q_nb = quat.correct_tuple(q_nb, *earth)
         C = quat.dcm_tuple(q_mid)
         Phi[att_rows, rest] = C @ phi_ab
         cq = C @ q_ab
@@ -254,6 +273,8 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar])) - z0
         PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar]), axis=1)
         Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar]), axis=0)
+        out_dz[i] = dz
+        out_pzz[i] = Pzz
         Lam = info.Lam[i]
         Ldz = Lam @ dz
         eta = info.eta[i] - Ldz
@@ -275,8 +296,30 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         out_ok[i] = accepted
         out_cov[i] = Pb
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
+    e_mean, e_cov = window_innovations(params, info, out_dz, out_pzz)
     return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
-            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov))
+            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, e_mean, e_cov))
+
+
+def window_innovations(params: EkfParams, info: WindowInformation, dz: Array, Pzz: Array
+                       ) -> tuple[Array, Array]:
+    """Mean innovation of each window at its predicted state, and its covariance (vectorised).
+
+    r(ẑ⁻) = r(z0) − H (ẑ⁻ − z0) with H = [−J, I] is linear in ω̂ through J = 2 S ω̂, so its window
+    mean uses H̄ = [−J̄, I], J̄ = 2 S ω̄:  ē = r̄(z0) + J̄ δb − δ∇,  Cov ē = R/M + H̄ P⁻_zz H̄ᵀ.
+    The window's stacked innovation is white from window to window in a consistent filter, so
+    the means are too.
+    """
+    M = params.samples_per_window
+    k = params.model.rows
+    nw = dz.shape[0]
+    J = (2.0 / M) * np.einsum("jab,wb->wja", params.model.S, info.w_sum)  # (W, k, 3)
+    e = info.r_sum / M + np.einsum("wja,wa->wj", J, dz[:, Z_GYRO]) - dz[:, Z_ACCEL]
+    H = np.empty((nw, k, 3 + k))
+    H[:, :, Z_GYRO] = -J
+    H[:, :, Z_ACCEL] = np.eye(k)
+    cov = info.R / M + H @ Pzz @ H.transpose(0, 2, 1)
+    return np.asarray(e, dtype=float), np.asarray(cov, dtype=float)
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,6 +355,9 @@ class EkfEstimator:
         self.settings = settings
         self.model = model
         self.params = params_from_settings(model, settings)
+        self._earth_rate_n = earth_rate_n(settings.latitude_deg)
+        self._force = SpecificForce(model.positions_b_m, model.axes_b)
+        self.calibration_check = LeakCheck(model.rows, leak_check.settings_for(self.params.window_s))
         g, a = settings.gyro, settings.accel
         self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
                                    gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
@@ -370,6 +416,14 @@ class EkfEstimator:
     def clamped_total(self) -> int:
         return 0
 
+    @property
+    def earth_rate_n_rad_s(self) -> Array | None:
+        """Ω_ie^n the strapdown removes (None: the latitude is not known, NED taken as inertial)."""
+        return self._earth_rate_n
+
+    def set_latitude(self, latitude_deg: float | None) -> None:
+        self._earth_rate_n = earth_rate_n(latitude_deg)
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         self.state = seed_gyro_bias(self.state, self.params, mean_gyro_rad_s, mean_var)
 
@@ -409,7 +463,10 @@ class EkfEstimator:
             info = accumulate(params, z0, gyro_rad_s[sl], y[sl],
                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl])
             inc = att.window_increments(gyro_rad_s[sl], params.dt_s, M)
-            self.state, out = run_windows(params, self.state, info, inc)
+            self.state, out = run_windows(params, self.state, info, inc, self._earth_rate_n)
+            f_mean = self._force.window_means(accel_m_s2[sl], info.ww_sum,
+                                              None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
+            self.calibration_check.update(out.innovation_mean, out.innovation_cov, f_mean, out.accepted)
             self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO]))))
             self._chunk_left -= c
             if self._chunk_left == 0:

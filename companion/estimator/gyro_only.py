@@ -63,6 +63,13 @@ class GyroOnlyEstimator:
     def clamped_total(self) -> int:
         return 0
 
+    @property
+    def calibration_check(self) -> None:
+        return None  # no calibration check
+
+    def set_latitude(self, latitude_deg: float | None) -> None:
+        """The raw gyro is integrated as it is: Earth rate stays in, like every other error."""
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Nothing to seed: the raw gyro is published as it is."""
 

@@ -20,7 +20,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
+from companion.estimator import quaternion as quat
 from companion.estimator.base import FilterSettings, IntArray, Windows
+from companion.estimator.earth import earth_rate_n, nav_turn
 from companion.estimator.geometry import ArrayModel, RadialPair, radial_pairs
 from companion.estimator.kalman import correct, discretise, predict
 from companion.estimator.methods import Method
@@ -137,9 +139,10 @@ def window_measurements(params: PaperParams, gyro_rad_s: Array, accel_m_s2: Arra
     return WindowMeasurement(np.asarray(z, dtype=float), sol.clamped)
 
 
-def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array, inc: att.WindowIncrements
-                ) -> tuple[Array, Array, Array, PaperOutputs]:
-    """Filter W windows: one Joseph-form update per window on its z, noise R / M."""
+def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array, inc: att.WindowIncrements,
+                earth_rate_n_rad_s: Array | None = None) -> tuple[Array, Array, Array, PaperOutputs]:
+    """Filter W windows: one Joseph-form update per window on its z, noise R / M (and the NED
+    frame turned back by −Ω_ie^n T per window when the Earth rate is given: estimator.earth)."""
     L = PaperLayout
     M = params.samples_per_window
     R = params.R / M + params.R_turn_on
@@ -148,9 +151,12 @@ def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array,
     out = PaperOutputs(np.empty((nw, 4)), np.empty((nw, 3)), np.empty((nw, 3)), np.empty((nw, 3)),
                        np.empty(nw), np.empty((nw, 3, 3)))
     q = q_nb
+    earth = None if earth_rate_n_rad_s is None else nav_turn(earth_rate_n_rad_s, params.dt_s * M)
     for i in range(nw):
         bias = x[L.GYRO_BIAS_CONST] + x[L.GYRO_BIAS_MARKOV]
         q = att.propagate(q, att.window_rotation(inc, i, bias, params.dt_s))
+        if earth is not None:
+            q = np.asarray(quat.correct_tuple((float(q[0]), float(q[1]), float(q[2]), float(q[3])), *earth))
         x, P = predict(x, P, params.Phi, params.Qd)
         upd = correct(x, P, zw[i], H_PAPER, R)
         x, P = upd.x, upd.P
@@ -190,6 +196,7 @@ class PaperEstimator:
         self._q_nb = np.asarray(q0_nb, dtype=float)
         self._clamped = 0
         self._last_nis = float("nan")
+        self._earth_rate_n = earth_rate_n(settings.latitude_deg)
 
     rows: ClassVar[int] = 3
     needs_omega_dot: ClassVar[bool] = False
@@ -233,6 +240,13 @@ class PaperEstimator:
     def clamped_total(self) -> int:
         return self._clamped
 
+    @property
+    def calibration_check(self) -> None:
+        return None  # no calibration check
+
+    def set_latitude(self, latitude_deg: float | None) -> None:
+        self._earth_rate_n = earth_rate_n(latitude_deg)
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         L = PaperLayout
         self.x[L.GYRO_BIAS_CONST] = mean_gyro_rad_s
@@ -257,7 +271,8 @@ class PaperEstimator:
         inc = att.window_increments(gyro_rad_s, self.params.dt_s, M)
         meas = window_measurements(self.params, gyro_rad_s, accel_m_s2)
         self._clamped += meas.clamped
-        self.x, self.P, self._q_nb, po = run_windows(self.params, self.x, self.P, self._q_nb, meas.z_rad_s, inc)
+        self.x, self.P, self._q_nb, po = run_windows(self.params, self.x, self.P, self._q_nb, meas.z_rad_s, inc,
+                                                     self._earth_rate_n)
         self._last_nis = float(po.nis[-1])
         return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, np.full((nw, 3), np.nan),
                        po.nis, np.ones(nw, dtype=bool), po.bias_cov, gyro_rad_s[M - 1::M].copy(), meas.clamped)

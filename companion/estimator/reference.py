@@ -49,8 +49,10 @@ def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Ar
 def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_m_s2: Array,
                    omega_dot_rad_s2: Array | None, *, sample_rate_hz: float, gyro_density: float,
                    gyro_markov_sigma: float, gyro_tau_s: float, accel_density: float,
-                   accel_markov_sigma: float, accel_tau_s: float, omega_dot_var: float = 0.0
-                   ) -> ReferenceOutputs:
+                   accel_markov_sigma: float, accel_tau_s: float, omega_dot_var: float = 0.0,
+                   earth_rate_n_rad_s: Array | None = None) -> ReferenceOutputs:
+    """The filter sample by sample.  With `earth_rate_n_rad_s` (Ω_ie^n) the Earth rate in body
+    axes, C_bn Ω_ie^n at the current attitude, is subtracted from each sample's corrected rate."""
     layout = StateLayout(model.rows)
     dt = 1.0 / sample_rate_hz
     Phi0, Qd0 = ekf_discrete(layout, dt, gyro_density=gyro_density, gyro_markov_sigma=gyro_markov_sigma,
@@ -69,7 +71,10 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
     decay = np.diag(Phi0).copy()
     for i in range(n):
         b = Tb @ x
-        q = quat.normalise(quat.multiply(q, quat.from_rotation_vector((gyro_rad_s[i] - b) * dt)))
+        w_nb = gyro_rad_s[i] - b
+        if earth_rate_n_rad_s is not None:
+            w_nb = w_nb - quat.to_dcm(q).T @ earth_rate_n_rad_s
+        q = quat.normalise(quat.multiply(q, quat.from_rotation_vector(w_nb * dt)))
         Phi, Qd = rotate_model(layout, Phi0, Qd0, quat.to_dcm(q))
         # The nominal attitude already used the estimated bias, so δθ's mean stays 0: only the
         # Gauss–Markov means decay (Φ's off-diagonal attitude rows act on the error, not the mean).

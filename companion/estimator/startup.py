@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from companion import STANDARD_GRAVITY_M_S2
 from companion.estimator import attitude as att
 from companion.estimator.base import GyroNoise
+from companion.estimator.earth import earth_rate_b, remove_earth_turn
 from companion.estimator.geometry import ArrayModel
 
 Array = NDArray[np.float64]
@@ -60,13 +61,22 @@ def mean_gyro_variance(gyro: GyroNoise, span_s: float) -> float:
 
 
 def align_at_rest(gyro: GyroNoise, sample_rate_hz: float, gyro_rad_s: Array, specific_force_b_m_s2: Array,
-                  q_nb_reference: Array | None = None) -> Alignment:
+                  q_nb_reference: Array | None = None, earth_rate_n_rad_s: Array | None = None) -> Alignment:
     """Alignment while still: bias from the mean gyro, roll/pitch from gravity (yaw 0) unless the
-    flight controller's attitude is known.  The filter starts after these samples."""
+    flight controller's attitude is known.  The filter starts after these samples.
+
+    A still gyro reads its bias plus the Earth rate C_bn Ω_ie^n; with `earth_rate_n_rad_s` given
+    that is taken off the mean at q0.  Its vertical part (Ω_E sin φ) needs only roll and pitch;
+    the horizontal part (Ω_E cos φ, up to 7.3e-5 rad/s) needs the heading, so with yaw 0 from
+    gravity alone it is removed about the wrong axis by the heading error (the MEMS bias, ~100×
+    the Earth rate, rules out finding north from the gyro).
+    """
     n = gyro_rad_s.shape[0]
     mean = np.mean(gyro_rad_s, axis=0)
     var = mean_gyro_variance(gyro, n / sample_rate_hz)
     q0 = q_nb_reference if q_nb_reference is not None else att.gravity_alignment(specific_force_b_m_s2)
+    if earth_rate_n_rad_s is not None:
+        mean = mean - earth_rate_b(np.asarray(q0, dtype=float), earth_rate_n_rad_s)
     return Alignment(np.asarray(q0, dtype=float), n, mean, var)
 
 
@@ -99,8 +109,10 @@ def is_still(gyro: GyroNoise, sample_rate_hz: float, gyro_rad_s: Array, specific
     return not (force_measured and f_b.shape[0] > 1 and np.any(np.std(f_b, axis=0) > REST_ACCEL_SPREAD_M_S2))
 
 
-def propagate_rates(q_nb: Array, omega_rad_s: Array, bias_rad_s: Array, dt_s: float, window: int) -> Array:
-    """Carry q over the rates minus the bias, one rotation vector per `window` samples."""
+def propagate_rates(q_nb: Array, omega_rad_s: Array, bias_rad_s: Array, dt_s: float, window: int,
+                    earth_rate_n_rad_s: Array | None = None) -> Array:
+    """Carry q over the rates minus the bias, one rotation vector per `window` samples (and the
+    NED frame's turn under the Earth's rotation taken out, when Ω_ie^n is given)."""
     q = np.asarray(q_nb, dtype=float)
     g = np.asarray(omega_rad_s, dtype=float).reshape(-1, 3)
     n_win = g.shape[0] // window
@@ -113,7 +125,7 @@ def propagate_rates(q_nb: Array, omega_rad_s: Array, bias_rad_s: Array, dt_s: fl
     if rest.shape[0]:
         inc = att.window_increments(rest, dt_s, rest.shape[0])
         q = att.propagate(q, att.window_rotation(inc, 0, bias_rad_s, dt_s))
-    return q
+    return remove_earth_turn(q, earth_rate_n_rad_s, g.shape[0] * dt_s)
 
 
 def in_flight_from_attitude(t_us: NDArray[np.int64], gyro_rad_s: Array, attitude_t_us: int, attitude_q_nb: Array,

@@ -13,6 +13,7 @@ from companion.config import Config
 from companion.estimator.base import AccelNoise, FilterSettings, GyroNoise
 from companion.estimator.calibration import correct_array
 from companion.estimator.driver import WindowDriver
+from companion.estimator.earth import earth_rate_n
 from companion.estimator.geometry import ArrayModel, array_model, quadratic_form
 from companion.estimator.registry import make_estimator
 from companion.estimator.startup import Alignment, align_at_rest
@@ -40,7 +41,7 @@ def filter_settings(cfg: Config) -> FilterSettings:
         method=f.method, sample_rate_hz=f.sample_rate_hz, samples_per_window=samples_per_window(cfg),
         derivative_half_samples=max(1, round(f.derivative_half_window_s * f.sample_rate_hz)),
         gyro=gyro_noise(cfg), accel=accel_noise(cfg), nis_gate_probability=f.nis_gate_probability,
-        paper_nominal_rate_rad_s=f.paper_nominal_rate_rad_s)
+        paper_nominal_rate_rad_s=f.paper_nominal_rate_rad_s, latitude_deg=cfg.navigation.latitude_deg)
 
 
 def layout_model(cfg: Config) -> ArrayModel:
@@ -72,9 +73,9 @@ def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:
 
 def align_at_rest_cfg(cfg: Config, gyro_rad_s: Array, specific_force_b_m_s2: Array,
                       q_nb_reference: Array | None = None) -> Alignment:
-    """startup.align_at_rest with the configured gyro model and rate."""
+    """startup.align_at_rest with the configured gyro model, rate and latitude."""
     return align_at_rest(gyro_noise(cfg), cfg.filter.sample_rate_hz, gyro_rad_s, specific_force_b_m_s2,
-                         q_nb_reference)
+                         q_nb_reference, earth_rate_n(cfg.navigation.latitude_deg))
 
 
 def warm_up(cfg: Config) -> None:

@@ -22,6 +22,12 @@ RUNNING
     there keeping its state.  A discontinuity (``GridBlock.restart``) restarts the alignment,
     keeping the estimate for resumption.
 
+Earth rate: the strapdown removes it at the latitude of the newest GPS fix from the flight
+controller (``set_fix_latitude``), else at ``navigation.latitude_deg``; with neither it says so
+once ("no latitude: Earth rate not removed").  The filter's calibration check
+(``estimator.leak_check``) is watched here: ``calibration_suspect`` follows its newest test, and
+its rise is said ("array calibration suspect").
+
 A saved estimate (``state_file.SavedState``) is resumed at the end of the alignment: the whole
 state when the method matches, else the gyro bias alone; an alignment at rest then re-seeds the
 gyro bias from the fresh mean.
@@ -30,7 +36,7 @@ gyro bias from the fresh mean.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -40,6 +46,7 @@ from companion.estimator import attitude as att
 from companion.estimator import startup
 from companion.estimator.base import Windows
 from companion.estimator.driver import WindowDriver
+from companion.estimator.earth import earth_rate_n
 from companion.estimator.registry import estimates_bias
 from companion.ingest.build import (
     align_at_rest_cfg,
@@ -64,6 +71,9 @@ _ATTITUDE_REACH_US = 1_000_000
 _ATTITUDE_SETTLE_US = 250_000
 # Floor of a transferred bias variance ((rad/s)²) so a seeded covariance is never singular.
 _MIN_BIAS_VAR = 1e-12
+# A GPS latitude is taken when it moves by more than this (deg): the Earth rate moves by Ω_E·Δφ,
+# 1.3e-7 rad/s per 0.1 deg, and the filter is not touched at every fix.
+_LATITUDE_STEP_DEG = 0.1
 
 
 @dataclass(frozen=True, slots=True)
@@ -141,6 +151,10 @@ class Engine:
         self._times = np.empty(0, dtype=np.int64)
         self._times_start = 0  # driver sample index of _times[0]
         self._attitudes: deque[AttitudeSample] = deque(maxlen=32)
+        self._fix_latitude_deg: float | None = None  # from the flight controller's GPS fix
+        self._latitude_said = False
+        self.calibration_suspect = False  # the running filter's calibration check fails now
+        self.calibration_suspect_count = 0  # times it started to fail
         self._clear_alignment()
 
     # -----------------------------------------------------------------------------------------
@@ -157,6 +171,28 @@ class Engine:
     @property
     def driver(self) -> WindowDriver | None:
         return self._drv
+
+    @property
+    def latitude_deg(self) -> float | None:
+        """Where the Earth rate is removed: the GPS fix, else navigation.latitude_deg (None: not known)."""
+        return self._fix_latitude_deg if self._fix_latitude_deg is not None else self.cfg.navigation.latitude_deg
+
+    def set_fix_latitude(self, latitude_deg: float) -> None:
+        """The latitude of a GPS fix: used from now on when it moved by more than _LATITUDE_STEP_DEG."""
+        old = self._fix_latitude_deg
+        if old is not None and abs(latitude_deg - old) <= _LATITUDE_STEP_DEG:
+            return
+        self._fix_latitude_deg = float(latitude_deg)
+        if old is None:
+            self.notices.append(f"latitude {latitude_deg:.1f} from GPS: Earth rate removed")
+        if self._drv is not None:
+            self._drv.estimator.set_latitude(self._fix_latitude_deg)
+
+    def _filter_cfg(self) -> Config:
+        """The config filters are built from: the GPS latitude, when known, in place of the configured."""
+        if self._fix_latitude_deg is None:
+            return self.cfg
+        return replace(self.cfg, navigation=replace(self.cfg.navigation, latitude_deg=self._fix_latitude_deg))
 
     @property
     def resume(self) -> SavedState | None:
@@ -241,7 +277,7 @@ class Engine:
     # Alignment
 
     def _start(self) -> None:
-        cfg = self.cfg
+        cfg = self._filter_cfg()
         t = np.concatenate(self._align_t_us)
         g = np.concatenate(self._align_gyro)
         a = np.concatenate(self._align_accel)
@@ -290,6 +326,9 @@ class Engine:
         self.counters.alignments += 1
         self.last_start = StartReport(int(t[-1]), still,
                                       "flight controller" if attitude is not None else "gravity", resumed)
+        if self.latitude_deg is None and not self._latitude_said:
+            self._latitude_said = True
+            self.notices.append("no latitude: Earth rate not removed")
         if first < t.shape[0]:
             self._run(t[first:], g[first:], a[first:], filled[first:])
 
@@ -367,11 +406,21 @@ class Engine:
                 self.recorded.append((ends, w))
             if not (np.all(np.isfinite(w.gyro_bias_rad_s[-1])) and np.all(np.isfinite(w.q_nb[-1]))):
                 self._fail()
+            else:
+                self._watch_calibration(drv)
         # Later windows end after the samples filtered so far: forget the older times.
         drop = drv.samples_filtered - self._times_start
         if drop > 0:
             self._times = self._times[drop:]
             self._times_start += drop
+
+    def _watch_calibration(self, drv: WindowDriver) -> None:
+        check = drv.estimator.calibration_check
+        suspect = check is not None and check.suspect
+        if suspect and not self.calibration_suspect:
+            self.calibration_suspect_count += 1
+            self.notices.append("array calibration suspect")
+        self.calibration_suspect = suspect
 
     def _fail(self) -> None:
         self.finite = False
@@ -386,7 +435,7 @@ class Engine:
         drv = self._drv
         assert drv is not None
         q = startup.propagate_rates(drv.head_attitude(), g, drv.estimator.gyro_bias_rad_s, self.dt_s,
-                                    self._window())
+                                    self._window(), earth_rate_n(self.latitude_deg))
         self._rebuild(q, round(float(t[-1]) + self.interval_us))
         self.counters.bridges += 1
 
@@ -394,7 +443,7 @@ class Engine:
         old = self._drv
         assert old is not None
         est = old.estimator
-        drv = build_driver(self.cfg, q_nb)
+        drv = build_driver(self._filter_cfg(), q_nb)
         _transfer(drv, est.method, est.export_state(), est.gyro_bias_rad_s,
                   float(np.mean(np.diag(est.gyro_bias_cov))))
         self._drv = drv

@@ -24,7 +24,14 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.ingest.clocks import ClockModel
-from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
+from companion.mavlink.messages import (
+    AccelArrayBatch,
+    AccelArrayFlat,
+    AttitudeSample,
+    Decoded,
+    ImuSample,
+    PositionFix,
+)
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -156,6 +163,9 @@ class InputRouter:
         self._b_n: list[int] = []
         self._b_vals: list[float] = []  # sample-major values of every batch, in arrival order
         self._att: list[AttitudeSample] = []
+        # Newest latitude (deg) of a valid GLOBAL_POSITION_INT / GPS_RAW_INT from the flight
+        # controller, for the Earth rate; None until one is heard.
+        self.latitude_deg: float | None = None
 
     def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
         """File one decoded message under its stream (or ignore it); `arrival_us` feeds the clock
@@ -210,6 +220,8 @@ class InputRouter:
         elif isinstance(item, AttitudeSample) and (item.system_id, item.component_id) == self._fc:
             self._att.append(item)
             self.counters.attitude_messages += 1
+        elif isinstance(item, PositionFix) and item.valid and (item.system_id, item.component_id) == self._fc:
+            self.latitude_deg = item.latitude_deg
 
     def _reject(self, reason: str) -> None:
         self.counters.rejected_batches += 1

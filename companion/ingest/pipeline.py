@@ -108,5 +108,7 @@ class IngestPipeline:
                 decided = self.delay.update(blocks, self.clock)
                 if decided is not None:
                     self.notices.append(f"array delay {decided * 1e3:+.2f} ms compensated")
+        if self.router.latitude_deg is not None:
+            self.engine.set_fix_latitude(self.router.latitude_deg)  # Earth rate where the GPS says
         self.engine.feed(blocks, *inp.fc_accel(), inp.attitudes)  # fc_accel(): measured rows only
         return blocks

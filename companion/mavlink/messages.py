@@ -4,8 +4,8 @@ This is the only module that reads or builds pymavlink message objects, and the 
 MAVLink units (mG, mrad/s, ms, µs, Euler angles) are converted to and from SI.  Every vector is in
 the body frame FRD and every quaternion is ``q_nb`` scalar first (see ``companion``).
 
-Decoding: ``decode(msg)`` returns an ``ImuSample``, ``AccelArrayBatch``, ``AttitudeSample`` or
-``DriftEstimate``, or None for messages the companion does not use (and BAD_DATA).  A message of
+Decoding: ``decode(msg)`` returns an ``ImuSample``, ``AccelArrayBatch``, ``AttitudeSample``,
+``PositionFix`` or ``DriftEstimate``, or None for messages the companion does not use (and BAD_DATA).  A message of
 a known type with impossible content raises ``MessageError``.  ``decode_control(msg)`` does the
 same for the link-management messages (HEARTBEAT, SYS_STATUS, STATUSTEXT, the PARAM protocol
 and TIMESYNC), which are not sensor inputs; ``message_name``/``message_source`` give any message's type and sender.
@@ -157,6 +157,20 @@ class AttitudeSample:
 
 
 @dataclass(frozen=True, slots=True)
+class PositionFix:
+    """The latitude of a GLOBAL_POSITION_INT or GPS_RAW_INT (for the Earth rate, nothing else).
+
+    ``valid`` is False for a GPS_RAW_INT without a 2D fix and for a GLOBAL_POSITION_INT at exactly
+    0, 0 (what autopilots send before they have a position)."""
+
+    latitude_deg: float
+    valid: bool
+    message: str
+    system_id: int = 0
+    component_id: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class DriftEstimate:
     """A GYRO_DRIFT_ESTIMATE (what the companion publishes), decoded."""
 
@@ -171,7 +185,7 @@ class DriftEstimate:
     health: int  # COMPANION_HEALTH
 
 
-Decoded = ImuSample | AccelArrayBatch | AttitudeSample | DriftEstimate
+Decoded = ImuSample | AccelArrayBatch | AttitudeSample | PositionFix | DriftEstimate
 
 
 @dataclass(frozen=True, slots=True)
@@ -427,6 +441,25 @@ def _decode_attitude_quaternion(msg: Any) -> AttitudeSample:
     return AttitudeSample(int(msg.time_boot_ms) * 1000, q, msg.get_srcSystem(), msg.get_srcComponent())
 
 
+def _latitude_deg(msg: Any) -> float:
+    lat = msg.lat
+    if isinstance(lat, bool) or not isinstance(lat, int) or not -900_000_000 <= lat <= 900_000_000:
+        raise MessageError(f"{msg.get_type()}: latitude {lat!r} degE7 outside ±90 deg")
+    return lat * 1e-7
+
+
+def _decode_global_position_int(msg: Any) -> PositionFix:
+    lat = _latitude_deg(msg)
+    return PositionFix(lat, not (msg.lat == 0 and msg.lon == 0), "GLOBAL_POSITION_INT",
+                       msg.get_srcSystem(), msg.get_srcComponent())
+
+
+def _decode_gps_raw_int(msg: Any) -> PositionFix:
+    lat = _latitude_deg(msg)
+    return PositionFix(lat, int(msg.fix_type) >= dialect.GPS_FIX_TYPE_2D_FIX, "GPS_RAW_INT",
+                       msg.get_srcSystem(), msg.get_srcComponent())
+
+
 def _decode_drift_estimate(msg: Any) -> DriftEstimate:
     return DriftEstimate(
         t_us=_sensor_time_us(msg, msg.time_usec), system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
@@ -445,6 +478,8 @@ _DECODERS: dict[str, Callable[[Any], Decoded]] = {
     "ACCEL_ARRAY": _decode_accel_array,
     "ATTITUDE": _decode_attitude,
     "ATTITUDE_QUATERNION": _decode_attitude_quaternion,
+    "GLOBAL_POSITION_INT": _decode_global_position_int,
+    "GPS_RAW_INT": _decode_gps_raw_int,
     "GYRO_DRIFT_ESTIMATE": _decode_drift_estimate,
 }
 

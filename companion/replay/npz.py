@@ -19,6 +19,7 @@ from companion.replay.output import write_estimate
 from companion.replay.summary import (
     CHUNK_SAMPLES,
     all_windows,
+    calibration_summary,
     estimate_summary,
     peak_rss_mb,
     replay_config,
@@ -68,7 +69,8 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
     return {
         "input": path, "method": cfg.filter.method, "samples": int(n - alignment.start_sample),
         **estimate_summary(win), "rejected_windows": drv.estimator.rejected_total,
-        "clamped_radicands": drv.estimator.clamped_total,
+        "clamped_radicands": drv.estimator.clamped_total, "latitude_deg": cfg.navigation.latitude_deg,
+        **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s),
         "output": output, "wall_s": time.perf_counter() - t_start, "peak_rss_mb": peak_rss_mb(),
     }
 

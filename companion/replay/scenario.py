@@ -13,7 +13,7 @@ from companion.estimator.base import Windows
 from companion.estimator.startup import Alignment, in_flight
 from companion.ingest.build import align_at_rest_cfg, start_driver
 from companion.progress import Progress
-from companion.replay.summary import all_windows, array_chunks, nis_mean, run_chunks
+from companion.replay.summary import all_windows, array_chunks, calibration_summary, nis_mean, run_chunks
 from companion.sim.run import SimulatedRun, simulate_scenario
 from companion.sim.scenario import Scenario
 from companion.sim.scores import attitude_errors, nees
@@ -30,7 +30,7 @@ def scenario_alignment(run: SimulatedRun, cfg: Config) -> Alignment:
 
 
 def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
-               progress: Progress | None = None) -> tuple[Windows, dict[str, int]]:
+               progress: Progress | None = None) -> tuple[Windows, dict[str, Any]]:
     drv = start_driver(cfg, alignment)
     g, a = gyro[alignment.start_sample:], accel[alignment.start_sample:]
     parts: list[Windows] = []
@@ -39,8 +39,11 @@ def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
         parts.append(part)
         if progress is not None:
             progress(float(part.end_sample[-1]) / total)
-    counters = {"windows": drv.windows_total, "rejected_windows": drv.estimator.rejected_total,
-                "clamped_radicands": drv.estimator.clamped_total}
+    counters: dict[str, Any] = {
+        "windows": drv.windows_total, "rejected_windows": drv.estimator.rejected_total,
+        "clamped_radicands": drv.estimator.clamped_total,
+        "latitude_deg": cfg.navigation.latitude_deg,  # None: Earth rate not removed
+        **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s)}
     return all_windows(parts), counters
 
 

@@ -13,6 +13,7 @@ from companion.errors import InputDataError
 from companion.estimator.base import Windows
 from companion.estimator.base import concat_windows as _concat
 from companion.estimator.driver import WindowDriver
+from companion.estimator.leak_check import LeakCheck
 
 Array = NDArray[np.float64]
 
@@ -59,6 +60,27 @@ def estimate_summary(win: Windows) -> dict[str, Any]:
         "final_gyro_bias_rad_s": [float(v) for v in win.gyro_bias_rad_s[-1]],
         "final_gyro_bias_std_rad_s": [float(v) for v in win.gyro_bias_std_rad_s[-1]],
         "nis_mean": nis_mean(win),
+    }
+
+
+def calibration_summary(check: LeakCheck | None, window_s: float) -> dict[str, Any]:
+    """The calibration check's verdict (estimator.leak_check): ``calibration_suspect`` is whether
+    any test over the run failed (None for a method without the check); times from the first
+    filtered sample."""
+    if check is None:
+        return {"calibration_suspect": None, "calibration_check": None}
+    first, worst, last = check.first_suspect, check.worst, check.last
+    return {
+        "calibration_suspect": first is not None,
+        "calibration_check": {
+            "tests": check.tests,
+            "suspect_at_s": None if first is None else first.window * window_s,
+            "suspect_at_end": check.suspect,
+            "chi2_last": None if last is None else last.chi2,
+            "chi2_worst": None if worst is None else worst.chi2,
+            "dof": None if last is None else last.dof,
+            "threshold": None if last is None else last.threshold,
+        },
     }
 
 

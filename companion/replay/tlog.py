@@ -121,6 +121,10 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         "samples": int(c.grid_samples), "samples_dropped": int(c.accel_dropped + c.gyro_dropped),
         **estimate_summary(win), "rejected_windows": engine.counters.rejected_windows,
         "alignments": engine.counters.alignments, "start": None if start is None else start.text(),
+        "latitude_deg": engine.latitude_deg,
+        # Raised at any time (the check restarts with each filter rebuild, so count the rises).
+        "calibration_suspect": engine.calibration_suspect_count > 0 if (
+            drv is not None and drv.estimator.calibration_check is not None) else None,
         "first_window_t_s": float(t_end_us[0]) * 1e-6, "last_window_t_s": float(t_end_us[-1]) * 1e-6,
         "live_agreement": agreement,
         "output": output, "wall_s": time.perf_counter() - t_start,

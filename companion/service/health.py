@@ -21,7 +21,8 @@ when their time bases disagree or a sensor rebooted):
    ALIGNING -> RUNNING when the estimator has finished the alignment;
 4. RUNNING -> FAILED when a stream is older than 10 T;
    RUNNING -> DEGRADED when a stream is older than T, the NIS gate rejected
-   service.max_rejections windows in a row, or samples were dropped;
+   service.max_rejections windows in a row, samples were dropped, or the filter's calibration
+   check finds residuals that follow the specific force ("array calibration suspect");
 5. DEGRADED -> FAILED as RUNNING; DEGRADED -> RUNNING after service.recover_s without any of
    the DEGRADED conditions;
 6. RUNNING/DEGRADED -> ALIGNING when the estimator restarted its alignment (input time jumped);
@@ -110,6 +111,7 @@ class HealthInputs:
     rejected_total: int = 0  # of which the NIS gate rejected
     gyro_bias_std_rad_s: float = 0.0  # largest 1-sigma of the gyro bias estimate
     method: str = Method.EKF  # the estimator in use (Method.OFF publishes the raw gyro)
+    calibration_suspect: bool = False  # the array is not as configured (estimator.leak_check)
 
 
 @dataclass(frozen=True, slots=True)
@@ -237,6 +239,8 @@ class HealthMonitor:
             return f"{inp.rejections_in_a_row} NIS rejections"
         if inp.dropped > 0:
             return f"{inp.dropped} samples dropped"
+        if inp.calibration_suspect:
+            return "array calibration suspect"
         if inp.method == Method.OFF:
             return "method off: raw gyro"
         return None

@@ -253,7 +253,8 @@ class Service:
             finite=self.engine.finite, rejections_in_a_row=self.engine.rejections_in_a_row,
             dropped=dropped_now, method=self.cfg.filter.method, windows_total=self.engine.counters.windows,
             rejected_total=self.engine.counters.rejected_windows,  # escalation inputs (health.py)
-            gyro_bias_std_rad_s=float(np.max(self.engine.estimate().gyro_bias_std_rad_s))))
+            gyro_bias_std_rad_s=float(np.max(self.engine.estimate().gyro_bias_std_rad_s)),
+            calibration_suspect=self.engine.calibration_suspect))
         if transition is not None:
             self._on_transition(transition)
         if self._requests:

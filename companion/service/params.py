@@ -88,6 +88,20 @@ def _s(c: Config, **kw: Any) -> Config:
     return replace(c, service=replace(c.service, **kw))
 
 
+# CMP_LAT above 90 deg: the latitude is not given (navigation.latitude_deg null).  A REAL32 cannot
+# say "null", and NaN is refused like every non-finite value.
+LATITUDE_NOT_GIVEN = 91.0
+
+
+def _get_latitude(c: Config) -> float:
+    lat = c.navigation.latitude_deg
+    return LATITUDE_NOT_GIVEN if lat is None else lat
+
+
+def _put_latitude(c: Config, v: float) -> Config:
+    return replace(c, navigation=replace(c.navigation, latitude_deg=None if v > 90.0 else v))
+
+
 _O, _F, _A, _S = Effect.OUTPUTS, Effect.FILTER, Effect.ALIGNMENT, Effect.SERVICE
 
 PARAMS: tuple[ParamSpec, ...] = (
@@ -132,6 +146,8 @@ PARAMS: tuple[ParamSpec, ...] = (
               lambda c, v: _f(c, nis_gate_probability=v), "NIS outlier gate, chi-square probability"),
     ParamSpec("CMP_PAP_RATE", 0.01, 10.0, False, _F, lambda c: c.filter.paper_nominal_rate_rad_s,
               lambda c, v: _f(c, paper_nominal_rate_rad_s=v), "paper method: nominal rate, rad/s"),
+    ParamSpec("CMP_LAT", -90.0, LATITUDE_NOT_GIVEN, False, _F, _get_latitude, _put_latitude,
+              "latitude for the Earth rate, deg (+ north; 91: not given; a GPS fix wins)"),
     ParamSpec("CMP_ALIGN_S", 0.05, 60.0, False, _A, lambda c: c.filter.align_s,
               lambda c, v: _f(c, align_s=v), "alignment length, s (next alignment)"),
     ParamSpec("CMP_STALE_S", 0.01, 60.0, False, _S, lambda c: c.service.stale_timeout_s,

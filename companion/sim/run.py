@@ -30,6 +30,8 @@ def scenario_config(scenario: Scenario, config_path: str | None, method: str | N
     cfg = load_config(path)
     if cfg.filter.sample_rate_hz != scenario.sample_rate_hz:
         cfg = replace(cfg, filter=replace(cfg.filter, sample_rate_hz=scenario.sample_rate_hz))
+    if scenario.latitude_given:
+        cfg = replace(cfg, navigation=replace(cfg.navigation, latitude_deg=scenario.latitude_deg))
     return cfg.with_method(method) if method else cfg
 
 

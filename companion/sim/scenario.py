@@ -8,6 +8,8 @@
     config: null              # filter config for this scenario, relative to this file
     airspeed_m_s: 15          # fixed_wing only: airspeed along the body x axis
     latitude_deg: null        # Earth rate on at this latitude (null: the Earth is inertial)
+    latitude_given: false     # the filter is told latitude_deg (navigation.latitude_deg), as an
+                              # autopilot's GLOBAL_POSITION_INT would tell it
     truth:                    # what the sensors really are (default: what the config says)
       array: {accelerometers: [...]}   # per channel also `scale` and `bias_m_s2`
       sensors: {gyro: {...}, accel: {...}}
@@ -57,6 +59,7 @@ class Scenario:
     timesync: bool = False
     airspeed_m_s: float = DEFAULT_AIRSPEED_M_S
     latitude_deg: float | None = None
+    latitude_given: bool = False
 
 
 def scenario_path(name_or_path: str) -> Path:
@@ -73,7 +76,8 @@ def available_scenarios() -> list[str]:
 def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     top = _mapping(raw, "scenario")
     _unknown_keys(top, "scenario", {"profile", "duration_s", "sample_rate_hz", "start", "rest_s", "config",
-                                    "truth", "description", "clocks", "airspeed_m_s", "latitude_deg"})
+                                    "truth", "description", "clocks", "airspeed_m_s", "latitude_deg",
+                                    "latitude_given"})
     profile = top.get("profile", "paper")
     if profile not in PROFILES:
         raise ConfigError(f"profile: must be one of {', '.join(PROFILES)}, got {profile!r}")
@@ -95,6 +99,11 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
         latitude = _number(latitude, "latitude_deg")
         if abs(latitude) > 90.0:
             raise ConfigError(f"latitude_deg: must be within [-90, 90], got {latitude!r}")
+    given = top.get("latitude_given", False)
+    if not isinstance(given, bool):
+        raise ConfigError(f"latitude_given: must be true or false, got {given!r}")
+    if given and latitude is None:
+        raise ConfigError("latitude_given: needs latitude_deg")
     cfg = top.get("config")
     config_path = None if cfg is None else (base_dir / str(cfg)).resolve()
     truth = _mapping(top.get("truth"), "truth")
@@ -109,7 +118,7 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     if not isinstance(timesync, bool):
         raise ConfigError(f"clocks.timesync: must be true or false, got {timesync!r}")
     return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors,
-                    fc_clock, array_clock, timesync, airspeed, latitude)
+                    fc_clock, array_clock, timesync, airspeed, latitude, given)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
