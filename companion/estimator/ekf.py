@@ -214,8 +214,8 @@ class WindowOutputs(NamedTuple):
     nis: Array  # (W,) NIS / dof of the window (1 on average when consistent)
     accepted: Array  # (W,) bool: passed the NIS gate
     bias_cov: Array  # (W, 3, 3) covariance of ε_c + ε_r
-    innovation_mean: Array  # (W, k) window mean of y − h at the predicted state
-    innovation_cov: Array  # (W, k, k) its covariance: R/M + H̄ P⁻ H̄ᵀ
+    prior_dz: Array  # (W, d) predicted ẑ⁻ − z0 of each window (for window_innovations)
+    prior_cov_z: Array  # (W, d, d) predicted covariance of z
 
 
 def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
@@ -296,14 +296,14 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         out_ok[i] = accepted
         out_cov[i] = Pb
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
-    e_mean, e_cov = window_innovations(params, info, out_dz, out_pzz)
     return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
-            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, e_mean, e_cov))
+            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz))
 
 
-def window_innovations(params: EkfParams, info: WindowInformation, dz: Array, Pzz: Array
+def window_innovations(params: EkfParams, r_sum: Array, w_sum: Array, R: Array, dz: Array, Pzz: Array
                        ) -> tuple[Array, Array]:
-    """Mean innovation of each window at its predicted state, and its covariance (vectorised).
+    """Mean innovation of each window at its predicted state, and its covariance (vectorised over
+    windows of any chunks: each window's dz and r_sum are at its own chunk's z0).
 
     r(ẑ⁻) = r(z0) − H (ẑ⁻ − z0) with H = [−J, I] is linear in ω̂ through J = 2 S ω̂, so its window
     mean uses H̄ = [−J̄, I], J̄ = 2 S ω̄:  ē = r̄(z0) + J̄ δb − δ∇,  Cov ē = R/M + H̄ P⁻_zz H̄ᵀ.
@@ -313,12 +313,12 @@ def window_innovations(params: EkfParams, info: WindowInformation, dz: Array, Pz
     M = params.samples_per_window
     k = params.model.rows
     nw = dz.shape[0]
-    J = (2.0 / M) * np.einsum("jab,wb->wja", params.model.S, info.w_sum)  # (W, k, 3)
-    e = info.r_sum / M + np.einsum("wja,wa->wj", J, dz[:, Z_GYRO]) - dz[:, Z_ACCEL]
+    J = (2.0 / M) * np.einsum("jab,wb->wja", params.model.S, w_sum)  # (W, k, 3)
+    e = r_sum / M + np.einsum("wja,wa->wj", J, dz[:, Z_GYRO]) - dz[:, Z_ACCEL]
     H = np.empty((nw, k, 3 + k))
     H[:, :, Z_GYRO] = -J
     H[:, :, Z_ACCEL] = np.eye(k)
-    cov = info.R / M + H @ Pzz @ H.transpose(0, 2, 1)
+    cov = R / M + H @ Pzz @ H.transpose(0, 2, 1)
     return np.asarray(e, dtype=float), np.asarray(cov, dtype=float)
 
 
@@ -451,6 +451,7 @@ class EkfEstimator:
         y = accel_m_s2 @ self.model.P.T
         nw = gyro_rad_s.shape[0] // M
         parts: list[Windows] = []
+        checks: list[tuple[Array, ...]] = []  # the calibration check's inputs, per chunk
         i = 0
         while i < nw:
             if self._chunk_left == 0:
@@ -466,7 +467,7 @@ class EkfEstimator:
             self.state, out = run_windows(params, self.state, info, inc, self._earth_rate_n)
             f_mean = self._force.window_means(accel_m_s2[sl], info.ww_sum,
                                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
-            self.calibration_check.update(out.innovation_mean, out.innovation_cov, f_mean, out.accepted)
+            checks.append((info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean, out.accepted))
             self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO]))))
             self._chunk_left -= c
             if self._chunk_left == 0:
@@ -479,6 +480,11 @@ class EkfEstimator:
                                  out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,
                                  gyro_rad_s[sl][M - 1::M].copy(), 0))
             i += c
+        if checks:
+            # One update per push, not per chunk (chunks can be a single window).
+            r_sum, w_sum, R, dz, Pzz, f_mean, accepted = (np.concatenate(c) for c in zip(*checks, strict=True))
+            e_mean, e_cov = window_innovations(params, r_sum, w_sum, R, dz, Pzz)
+            self.calibration_check.update(e_mean, e_cov, f_mean, accepted)
         result = concat_windows(parts, self.rows)
         if result.nis.size:
             self._last_nis = float(result.nis[-1])

@@ -79,14 +79,17 @@ class SpecificForce:
 
     def window_means(self, accel_m_s2: Array, rate_square_sums: Array, omega_dot_rad_s2: Array | None,
                      samples_per_window: int) -> Array:
-        """(W, 3) f̄ per window from the readings (W·M, m), Σ ω̂ω̂ᵀ per window (W, 3, 3) and ω̇."""
+        """(W, 3) f̄ per window from the readings (W·M, m), Σ ω̂ω̂ᵀ per window (W, 3, 3) and ω̇
+        (W·M, 3) or None."""
         M = samples_per_window
         a = np.asarray(accel_m_s2, dtype=float)
         nw = a.shape[0] // M
-        a_sum = a[:nw * M].reshape(nw, M, -1).sum(axis=1)
+        # Window sums as a product with ones: several times faster than .sum(axis=1) on (W, M, m).
+        ones = np.ones(M)
+        a_sum = ones @ a[:nw * M].reshape(nw, M, -1)
         f_sum = a_sum @ self._pinv_t - rate_square_sums.reshape(nw, 9) @ self._S_flat_t
         if omega_dot_rad_s2 is not None:
-            f_sum -= np.asarray(omega_dot_rad_s2)[:nw * M].reshape(nw, M, 3).sum(axis=1) @ self._c_t
+            f_sum -= (ones @ np.asarray(omega_dot_rad_s2)[:nw * M].reshape(nw, M, 3)) @ self._c_t
         return np.asarray(f_sum / M, dtype=float)
 
 
@@ -163,7 +166,7 @@ class LeakCheck:
         A, b = A1 - A0, b1 - b0
         kk = 3 * self.rows
         A_cc = A[kk:, kk:]
-        if not np.all(np.isfinite(A)) or np.linalg.cond(A_cc) > 1e12:
+        if not (np.all(np.isfinite(A)) and np.trace(A_cc) > 0.0):
             return  # no accepted window in the span
         G = np.linalg.solve(A_cc, np.column_stack((A[kk:, :kk], b[kk:])))
         A_t = A[:kk, :kk] - A[:kk, kk:] @ G[:, :kk]

@@ -1,0 +1,181 @@
+"""The array calibration check: innovations tested against the specific force."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from companion.estimator.chi2 import chi2_quantile
+from companion.estimator.geometry import quadratic_form
+from companion.estimator.leak_check import LeakCheck, LeakCheckSettings, SpecificForce, settings_for
+from companion.replay.scenario import replay_scenario
+from companion.service.health import Health, HealthInputs, HealthMonitor, Phase
+from companion.sim.run import scenario_config
+from companion.sim.scenario import load_scenario
+
+K = 3
+
+
+def _synthetic(rng: np.random.Generator, nw: int, leak: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    """Windows with f̄ varying like a manoeuvring vehicle's and innovations of known covariance."""
+    f = np.array([0.0, 0.0, -9.8]) + 4.0 * rng.standard_normal((nw, 3))
+    A = rng.standard_normal((nw, K, K)) * 0.3
+    cov = 1e-5 * (np.eye(K) + A @ A.transpose(0, 2, 1))
+    noise = np.einsum("wjl,wl->wj", np.linalg.cholesky(cov), rng.standard_normal((nw, K)))
+    e = noise + 2e-3 if leak is None else noise + f @ leak.T + 2e-3  # + a constant the bias states own
+    return e, cov, f, np.ones(nw, dtype=bool)
+
+
+def test_chi2_is_the_gls_wald_statistic() -> None:
+    """One span: the statistic equals L̂ᵀ Cov(L̂)⁻¹ L̂ from the explicit GLS fit with an intercept."""
+    rng = np.random.default_rng(1)
+    nw = 200
+    e, cov, f, ok = _synthetic(rng, nw, 1e-4 * rng.standard_normal((K, 3)))
+    check = LeakCheck(K, LeakCheckSettings(block_windows=nw, span_blocks=1, false_alarm_probability=1e-9))
+    check.update(e, cov, f, ok)
+    assert check.last is not None and check.tests == 1
+    # Explicit GLS: e_w = X_w β, X_w = [f_wᵀ ⊗ I, I] (k × 4k), β = [vec(L) column-major, c].
+    X = np.stack([np.hstack([np.kron(f[w][None, :], np.eye(K)), np.eye(K)]) for w in range(nw)])
+    Si = np.linalg.inv(cov)
+    info = np.einsum("wji,wjl,wlm->im", X, Si, X)
+    rhs = np.einsum("wji,wjl,wl->i", X, Si, e)
+    beta = np.linalg.solve(info, rhs)
+    cov_beta = np.linalg.inv(info)
+    kk = 3 * K
+    wald = beta[:kk] @ np.linalg.solve(cov_beta[:kk, :kk], beta[:kk])
+    assert check.last.chi2 == pytest.approx(wald, rel=1e-6)
+    assert check.last.dof == kk and check.last.threshold == pytest.approx(chi2_quantile(1 - 1e-9, kk))
+
+
+def test_consistent_innovations_give_chi2_with_3k_dof_and_no_alarm() -> None:
+    rng = np.random.default_rng(2)
+    check = LeakCheck(K, LeakCheckSettings(block_windows=20, span_blocks=1, false_alarm_probability=1e-9))
+    values = []
+    for _ in range(300):
+        check.update(*_synthetic(rng, 20, None))
+        assert check.last is not None
+        values.append(check.last.chi2)
+    # Mean 9, variance 18: 300 independent tests put the mean within ±0.75 at 3σ.
+    assert np.mean(values) == pytest.approx(3 * K, abs=0.75)
+    assert check.first_suspect is None and not check.suspect
+
+
+def test_a_leak_of_one_mrad_is_raised_and_a_sliding_span_clears() -> None:
+    rng = np.random.default_rng(3)
+    s = LeakCheckSettings(block_windows=20, span_blocks=5, false_alarm_probability=1e-9)
+    check = LeakCheck(K, s)
+    leak = np.zeros((K, 3))
+    leak[1, 0] = 1e-3  # 1 mrad of one row into f_x
+    for _ in range(5):
+        check.update(*_synthetic(rng, 20, leak))
+    assert check.tests == 1 and check.suspect and check.first_suspect is not None
+    assert check.first_suspect.window == 100  # the first full span
+    for _ in range(5):  # fixed: once the leak has left the span the check passes again
+        check.update(*_synthetic(rng, 20, None))
+    assert not check.suspect and check.first_suspect.window == 100
+    # Chunks of any length give the same tests (snapshots at block ends, not at chunk ends).
+    rng_a, rng_b = np.random.default_rng(9), np.random.default_rng(9)
+    data = [_synthetic(rng_a, 37, leak) for _ in range(6)]
+    one, parts = LeakCheck(K, s), LeakCheck(K, s)
+    one.update(*(np.concatenate(x) for x in zip(*data, strict=True)))
+    for d in [_synthetic(rng_b, 37, leak) for _ in range(6)]:
+        for lo in range(0, 37, 10):
+            parts.update(*(x[lo:lo + 10] for x in d))
+    assert one.tests == parts.tests == 222 // 20 - 4 and one.last is not None and parts.last is not None
+    assert parts.last.chi2 == pytest.approx(one.last.chi2, rel=1e-9)
+
+
+def test_rejected_windows_and_unexcited_directions_are_left_out() -> None:
+    rng = np.random.default_rng(4)
+    check = LeakCheck(K, LeakCheckSettings(block_windows=50, span_blocks=1, false_alarm_probability=1e-9))
+    e, cov, f, ok = _synthetic(rng, 50, None)
+    e[7] += 10.0  # an outlier the NIS gate rejected
+    ok[7] = False
+    f[:, 2] = -9.8  # f_z does not vary: L's third column cannot be told from the constant
+    check.update(e, cov, f, ok)
+    assert check.last is not None and check.last.dof == 2 * K and not check.suspect
+
+
+def test_specific_force_of_a_rotating_array() -> None:
+    """The window mean of A⁺(a − S-terms − c·ω̇) is the specific force at O."""
+    rng = np.random.default_rng(5)
+    r = rng.uniform(-1, 1, (6, 3))
+    n = rng.standard_normal((6, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    M, nw = 10, 4
+    w = rng.uniform(-1, 1, (nw * M, 3))
+    wd = rng.uniform(-2, 2, (nw * M, 3))
+    f = rng.uniform(-10, 10, (nw * M, 3))
+    S_i = quadratic_form(r, n)
+    a = f @ n.T + np.einsum("na,mab,nb->nm", w, S_i, w) + wd @ np.cross(r, n).T
+    ww = np.einsum("wka,wkb->wab", w.reshape(nw, M, 3), w.reshape(nw, M, 3))
+    got = SpecificForce(r, n).window_means(a, ww, wd, M)
+    np.testing.assert_allclose(got, f.reshape(nw, M, 3).mean(axis=1), atol=1e-12)
+
+
+def test_settings_for_the_default_window() -> None:
+    s = settings_for(0.05)
+    assert (s.block_windows, s.span_blocks) == (20, 20)
+
+
+def _replay(name: str, seed: int, duration_s: float) -> dict[str, object]:
+    sc = replace(load_scenario(name), duration_s=duration_s)
+    return replay_scenario(sc, scenario_config(sc, None, "ekf"), seed).summary
+
+
+def test_a_miscalibrated_array_is_raised_in_the_first_span_and_an_exact_one_is_not() -> None:
+    """Axes 1 mrad, scale 0.1 % off in a fixed wing: raised at the first test (20 s)."""
+    bad = _replay("fixed_wing_array_errors", 2, 22.0)
+    assert bad["calibration_suspect"] is True
+    check = bad["calibration_check"]
+    assert isinstance(check, dict) and check["suspect_at_s"] == pytest.approx(20.0)
+    good = _replay("aggressive_misaligned", 2, 22.0)
+    assert good["calibration_suspect"] is False
+    check = good["calibration_check"]
+    assert isinstance(check, dict) and check["tests"] == 2 and check["chi2_worst"] < check["threshold"]
+
+
+def test_paper_method_has_no_check() -> None:
+    sc = replace(load_scenario("paper"), duration_s=2.0)
+    summary = replay_scenario(sc, scenario_config(sc, None, "paper"), 1).summary
+    assert summary["calibration_suspect"] is None
+
+
+def test_health_is_degraded_while_the_calibration_is_suspect() -> None:
+    mon = HealthMonitor(0.5, 25, 1.0)
+    base = HealthInputs(now_s=0.0, gyro_age_s=0.0, accel_age_s=0.0, grid_age_s=0.0, phase=Phase.RUNNING,
+                        finite=True, rejections_in_a_row=0, dropped=0)
+    mon.update(base)
+    mon.update(replace(base, now_s=0.1))
+    assert mon.state is Health.RUNNING
+    tr = mon.update(replace(base, now_s=0.2, calibration_suspect=True))
+    assert tr is not None and tr.new is Health.DEGRADED and tr.reason == "array calibration suspect"
+    assert mon.update(replace(base, now_s=0.5)) is None  # recover_s not yet over
+    tr = mon.update(replace(base, now_s=1.3))
+    assert tr is not None and tr.new is Health.RUNNING
+
+
+def test_the_engine_says_array_calibration_suspect_once_and_keeps_the_flag() -> None:
+    from companion.ingest.engine import Engine
+    from companion.ingest.grid import GridBlock
+    from companion.mavlink.messages import AttitudeSample
+    from companion.sim.run import simulate_scenario
+
+    sc = replace(load_scenario("fixed_wing_array_errors"), duration_s=23.0)
+    cfg = scenario_config(sc, None, None)
+    run = simulate_scenario(sc, cfg, 2)
+    eng = Engine(cfg)
+    fs = cfg.filter.sample_rate_hz
+    n = run.meas.gyro_rad_s.shape[0]
+    t = np.round(np.arange(n) * 1e6 / fs).astype(np.int64)
+    att = AttitudeSample(int(t[1000]), tuple(run.truth.q_nb[1000]), 1, 1)
+    chunk = 5000
+    for k in range(0, n, chunk):
+        sl = slice(k, min(k + chunk, n))
+        eng.feed([GridBlock(t[sl], run.meas.gyro_rad_s[sl], run.meas.accel_m_s2[sl],
+                            np.zeros(sl.stop - sl.start, dtype=bool), False)],
+                 t[sl][::5], run.meas.fc_accel_m_s2[sl][::5], [att] if k == 0 else [])
+    assert eng.calibration_suspect and eng.calibration_suspect_count == 1
+    assert eng.notices.count("array calibration suspect") == 1
