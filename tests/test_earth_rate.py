@@ -219,3 +219,19 @@ def test_engine_says_once_that_the_latitude_is_missing_and_takes_a_gps_fix(defau
     est3 = eng2.driver.estimator if eng2.driver is not None else None
     assert isinstance(est3, ekf.EkfEstimator)
     np.testing.assert_allclose(est3.earth_rate_n_rad_s, earth_rate_n(LAT))  # type: ignore[arg-type]
+
+
+def test_the_pipeline_takes_the_flight_controllers_gps_latitude(default_cfg: Config) -> None:
+    from companion.ingest.pipeline import IngestPipeline
+
+    pipe = IngestPipeline(default_cfg)
+    pipe.route(mm.PositionFix(LAT, False, "GPS_RAW_INT", 1, 1), 0.0)  # no fix yet
+    pipe.route(mm.PositionFix(-10.0, True, "GLOBAL_POSITION_INT", 2, 1), 0.0)  # another vehicle
+    pipe.advance()
+    assert pipe.engine.latitude_deg is None
+    mav = _mav()
+    fix = mm.decode(_wire(mav, mm.encode_global_position_int(mav, 5_000_000, LAT, 8.5)))
+    assert fix is not None
+    pipe.route(fix, 0.1)
+    pipe.advance()
+    assert pipe.engine.latitude_deg == pytest.approx(LAT)

@@ -151,6 +151,9 @@ class InputRouter:
         self._unannounced: list[str] = []
         self.last_gyro_s: float | None = None  # monotonic arrival of the newest gyro sample
         self.last_accel_s: float | None = None
+        # Newest latitude (deg) of a valid GLOBAL_POSITION_INT / GPS_RAW_INT from the flight
+        # controller, for the Earth rate; None until one is heard.
+        self.latitude_deg: float | None = None
         self._clear()
 
     def _clear(self) -> None:
@@ -163,9 +166,6 @@ class InputRouter:
         self._b_n: list[int] = []
         self._b_vals: list[float] = []  # sample-major values of every batch, in arrival order
         self._att: list[AttitudeSample] = []
-        # Newest latitude (deg) of a valid GLOBAL_POSITION_INT / GPS_RAW_INT from the flight
-        # controller, for the Earth rate; None until one is heard.
-        self.latitude_deg: float | None = None
 
     def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
         """File one decoded message under its stream (or ignore it); `arrival_us` feeds the clock

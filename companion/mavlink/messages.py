@@ -596,6 +596,12 @@ def encode_attitude_quaternion(mav: Any, t_us: int, q_nb: Sequence[float],
     return mav.attitude_quaternion_encode(_time_boot_ms(t_us), w, x, y, z, p, q, r, (0.0, 0.0, 0.0, 0.0))
 
 
+def encode_global_position_int(mav: Any, t_us: int, latitude_deg: float, longitude_deg: float = 0.0) -> Any:
+    """GLOBAL_POSITION_INT with a position only (altitudes, velocities and heading 0 / unknown)."""
+    return mav.global_position_int_encode(_time_boot_ms(t_us), round(latitude_deg * 1e7), round(longitude_deg * 1e7),
+                                          0, 0, 0, 0, 0, 65535)
+
+
 def encode_attitude(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Any:
     roll, pitch, yaw = q_nb_to_euler(_unit_quaternion(q_nb, "q_nb"))
     p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")

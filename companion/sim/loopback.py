@@ -7,7 +7,8 @@ Roles on the link (all from system 1):
   accelerometer, each the boxcar average of the 5 kHz simulated samples over one gyro period
   (that keeps the white-noise density right) stamped at the period's centre and sent when the
   period ends; ATTITUDE (the truth, as a flight controller's own estimate would be) at the start
-  and at 1 Hz; HEARTBEAT at 1 Hz;
+  and at 1 Hz; HEARTBEAT at 1 Hz, and GLOBAL_POSITION_INT with it when the scenario gives the
+  filter its latitude (``latitude_given``: the companion then removes the Earth rate there);
 * accelerometer board (component 158, MAV_COMP_ID_PERIPHERAL): ACCEL_ARRAY batches of
   ``--accel-batch`` samples of every channel, time_usec = the first sample, sent when the last
   sample of the batch is taken (``--no-accel-board``: not played, another program plays it);
@@ -387,6 +388,9 @@ class Player:
                                                truth.f_b_m_s2[k].tolist()), "SIM_STATE")
             else:
                 self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
+                lat = run.scenario.latitude_deg
+                if run.scenario.latitude_given and lat is not None:  # the autopilot's position, 1 Hz
+                    self._send(mm.encode_global_position_int(mav, round(target * 1e6), lat), "GLOBAL_POSITION_INT")
             self.send_lag_s.append(self._now() - target)
             since_drain += 1
             if since_drain >= _DRAIN_EVERY:
