@@ -13,9 +13,10 @@ Conventions (stated once here; every module follows them):
   rate ``fs`` is ``density * sqrt(fs)``.
 * Specific force ``f`` is what an accelerometer measures: ``f = a - g`` (at rest in NED,
   ``f_n = (0, 0, -9.81)``).
-* Earth rate (7.3e-5 rad/s) is below the bias resolution of MEMS gyros and the estimator
-  neglects it: the navigation frame is treated as inertial.  The simulator can include it
-  (scenario `latitude_deg`): its sensors then measure inertial rate.
+* Gyro and array measure inertial rate ω_ib; q_nb is relative to NED.  The estimator removes the
+  Earth rate C_bn Ω_ie^n when the latitude is known (``navigation.latitude_deg`` or a GPS fix;
+  ``companion.estimator.earth``) and otherwise treats NED as inertial.  The simulator includes it
+  with a scenario's `latitude_deg`.
 """
 
 __version__ = "0.1.0"
