@@ -235,3 +235,25 @@ def test_the_pipeline_takes_the_flight_controllers_gps_latitude(default_cfg: Con
     pipe.route(fix, 0.1)
     pipe.advance()
     assert pipe.engine.latitude_deg == pytest.approx(LAT)
+
+
+def test_paper_strapdown_removes_the_earth_rate_too(default_cfg: Config) -> None:
+    from companion.estimator import paper
+    from companion.estimator.geometry import radial_pairs
+
+    fs, M, nw = 200.0, 10, 100  # 5 s
+    r, n = default_cfg.array.positions_b_m, default_cfg.array.axes_b
+    p = paper.make_params(radial_pairs(r, n), n, sample_rate_hz=fs, samples_per_window=M, gyro_density=8.7e-5,
+                          gyro_markov_sigma=8.7e-4, gyro_tau_s=100.0, accel_density=9.8e-4, accel_bias_sigma=0.049,
+                          accel_markov_sigma=0.0098, accel_tau_s=300.0, nominal_rate_rad_s=0.3)
+    q0 = quat.from_euler(0.3, -0.1, -2.0)
+    omega_n = earth_rate_n(LAT)
+    assert omega_n is not None
+    gyro = np.tile(earth_rate_b(q0, omega_n), (nw * M, 1))  # a still vehicle: the gyro reads the Earth rate
+    inc = att.window_increments(gyro, 1 / fs, M)
+    P = paper.initial_covariance(gyro_bias_sigma=0.0087, gyro_markov_sigma=8.7e-4, params=p)
+    zeros = np.zeros((nw, 3))  # no disagreement between gyro and array: the state stays 0
+    *_, with_lat = paper.run_windows(p, np.zeros(9), P, q0, zeros, inc, omega_n)
+    *_, without = paper.run_windows(p, np.zeros(9), P, q0, zeros, inc)
+    assert float(quat.error_angle_rad(q0, with_lat.q_nb[-1])) < 1e-10
+    assert float(quat.error_angle_rad(q0, without.q_nb[-1])) == pytest.approx(EARTH_RATE_RAD_S * 5.0, rel=1e-3)
