@@ -24,7 +24,14 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.ingest.clocks import ClockModel
-from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
+from companion.mavlink.messages import (
+    AccelArrayBatch,
+    AccelArrayFlat,
+    AttitudeSample,
+    Decoded,
+    ImuSample,
+    PositionFix,
+)
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -144,6 +151,9 @@ class InputRouter:
         self._unannounced: list[str] = []
         self.last_gyro_s: float | None = None  # monotonic arrival of the newest gyro sample
         self.last_accel_s: float | None = None
+        # Newest latitude (deg) of a valid GLOBAL_POSITION_INT / GPS_RAW_INT from the flight
+        # controller, for the Earth rate; None until one is heard.
+        self.latitude_deg: float | None = None
         self._clear()
 
     def _clear(self) -> None:
@@ -210,6 +220,8 @@ class InputRouter:
         elif isinstance(item, AttitudeSample) and (item.system_id, item.component_id) == self._fc:
             self._att.append(item)
             self.counters.attitude_messages += 1
+        elif isinstance(item, PositionFix) and item.valid and (item.system_id, item.component_id) == self._fc:
+            self.latitude_deg = item.latitude_deg
 
     def _reject(self, reason: str) -> None:
         self.counters.rejected_batches += 1
