@@ -228,8 +228,9 @@ class ClockModel:
 # estimate's own error is 0.1-0.2 ms (estimator/delay.py), so smaller steps would chase it.
 _DELAY_APPLY_STD_S = 2.0e-4
 _DELAY_APPLY_MIN_S = 1.0e-4
-# ... and only when it stands this many σ clear of zero (noise is not chased).
-_DELAY_APPLY_SIGMAS = 2.5
+# ... and only when it stands this many σ clear of zero (noise is not chased: it is evaluated
+# every 2 s, and at 2.5 σ one noisy estimate in a minute of gentle motion was moved in).
+_DELAY_APPLY_SIGMAS = 3.5
 # How much data an estimate uses before it may be applied, and how often it is evaluated (s).
 _DELAY_MIN_SPAN_S = 8.0
 _DELAY_EVERY_S = 2.0
