@@ -1,7 +1,10 @@
-"""`companion run`: load the config, open the link, run the loop until SIGTERM/SIGINT.
+"""`companion run`: load the config, open the link, run the loop until SIGTERM/SIGINT/SIGHUP.
 
-SIGTERM and SIGINT stop the loop within one tick; the estimate is saved, the final statistics
-are printed to stderr as one JSON line (and written to ``stats_path``), and the exit status is 0.
+SIGTERM, SIGINT and SIGHUP stop the loop within one tick; the estimate is saved, the final
+statistics are printed to stderr as one JSON line (and written to ``stats_path``), and the exit
+status is 0.  SIGHUP (the terminal or ssh session the service was started from going away, or a
+supervisor's "reload") is a stop, not a reload: a supervisor restarts the service with the config
+re-read, and the saved estimate is resumed.
 """
 
 from __future__ import annotations
@@ -24,13 +27,19 @@ from companion.mavlink.link import open_link
 from companion.service.loop import Service
 
 
+# Signals that stop the service cleanly (estimate saved, statistics printed, exit status 0).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
+
+
 def log(text: str) -> None:
     print(f"companion: {text}", file=sys.stderr, flush=True)
 
 
 @contextmanager
 def stop_on_signals(service: Service) -> Iterator[None]:
-    """SIGTERM/SIGINT ask the loop to stop (only the main thread may install handlers)."""
+    """SIGTERM/SIGINT/SIGHUP ask the loop to stop (only the main thread may install handlers).
+
+    Without a handler SIGHUP would end the process on the spot, the estimate unsaved."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -38,7 +47,7 @@ def stop_on_signals(service: Service) -> Iterator[None]:
     def handler(signum: int, frame: FrameType | None) -> None:
         service.request_stop()
 
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    previous = {sig: signal.signal(sig, handler) for sig in STOP_SIGNALS}
     try:
         yield
     finally:
@@ -64,7 +73,7 @@ def saved_estimate(cfg: Config) -> SavedState | None:
 
 def run_service(config_path: str, *, link_url: str | None = None, duration_s: float | None = None,
                 stats_path: str | None = None) -> int:
-    """`companion run`: load the config, open the link, loop until SIGTERM/SIGINT or the duration."""
+    """`companion run`: load the config, open the link, loop until SIGTERM/SIGINT/SIGHUP or the duration."""
     cfg = load_config(config_path)
     if duration_s is not None and not duration_s > 0:
         raise CompanionError(f"--duration: must be > 0, got {duration_s:g}")
