@@ -50,6 +50,10 @@ class ClockCounters:
     array_reboots: int = 0
     fc_reboots: int = 0
     unmapped_samples: int = 0  # arrived before both clocks had a map (start-up)
+    # Refused by the source's clock model and never confirmed as a jump (dropped): gyro messages,
+    # ACCEL_ARRAY batches.
+    fc_implausible: int = 0
+    array_implausible: int = 0
 
 
 class ClockModel:
@@ -95,8 +99,8 @@ class ClockModel:
                 v = self.fc.on_batch(t, 1, local)
             return v
         v = self.fc.on_batch(t_fc_us, 1, local_us)
-        if v.kind is Kind.RESET and self.fc.reboots:
-            self.counters.fc_reboots = self.fc.reboots
+        self.counters.fc_reboots = self.fc.reboots
+        self.counters.fc_implausible = self.fc.implausible
         return v
 
     @property
@@ -113,9 +117,12 @@ class ClockModel:
         c = self.counters
         c.array_missing = self.array.counter.stats.missing
         c.array_reboots = self.array.reboots
+        c.array_implausible = self.array.implausible
         if v.kind is Kind.DUPLICATE:
             c.array_batches_duplicate += 1
             return None
+        if v.kind is Kind.IMPLAUSIBLE:
+            return None  # refused by the array's clock model (counted there)
         if v.kind is Kind.LATE:
             c.array_batches_late += 1
         if v.epoch != self._epoch:

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from companion.config import Config
 from companion.ingest.clocks import ClockModel
 from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
+from companion.timing.counter import Kind
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -164,7 +165,9 @@ class InputRouter:
         if isinstance(item, ImuSample):
             if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
                 if self.clock is not None:
-                    self.clock.on_gyro(item.t_us, local_us)
+                    v = self.clock.on_gyro(item.t_us, local_us)
+                    if v is not None and v.kind is Kind.IMPLAUSIBLE:
+                        return  # a stamp the FC's clock model refuses (counted there)
                     grid_t = self.clock.gyro_grid_us(item.t_us)
                     self._g_grid.append(-1 if grid_t is None else grid_t)
                 self._g_t.append(item.t_us)
@@ -195,7 +198,7 @@ class InputRouter:
             if self.clock is not None:
                 grid_t0 = self.clock.on_array_batch(item.t_us, item.count, local_us)
                 if grid_t0 is None:
-                    return  # a duplicate, or before the clocks are mapped (counted there)
+                    return  # a duplicate, an implausible stamp, or before the clocks are mapped (counted there)
                 t0, dt = grid_t0, self.clock.array_interval_us
             self._b_t0.append(t0)
             self._b_dt.append(dt)

@@ -51,6 +51,23 @@ class IngestPipeline:
         self.unmapped_gyro = 0  # gyro samples before the clocks were mapped (start-up)
         self._unmapped_seen = 0
         self._last_fc_us: int | None = None  # FC time of the newest sample handed to the engine
+        self._implausible_said: set[str] = set()  # sources whose refused stamps were announced
+
+    @property
+    def implausible_stamps(self) -> int:
+        """Messages refused by their source's clock model (a stamp from the future, or a jump
+        nothing confirmed): dropped, not believed."""
+        c = self.clock
+        return 0 if c is None else c.counters.fc_implausible + c.counters.array_implausible
+
+    def _announce_implausible(self) -> None:
+        """Say once per source that its stamps are being refused (STATUSTEXT via notices)."""
+        assert self.clock is not None
+        c = self.clock.counters
+        for source, n in (("FC", c.fc_implausible), ("array", c.array_implausible)):
+            if n and source not in self._implausible_said:
+                self._implausible_said.add(source)
+                self.notices.append(f"{source} time implausible: stamp refused")
 
     def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
         """One decoded input message: `now_s` the service's clock (staleness), `arrival_us` when
@@ -85,6 +102,7 @@ class IngestPipeline:
         gyro_t = inp.gyro_grid_t_us
         gyro_w = inp.gyro_rad_s
         if self.clock is not None:
+            self._announce_implausible()
             mapped = gyro_t >= 0
             if not mapped.all():
                 lost = int(np.count_nonzero(~mapped))

@@ -26,7 +26,6 @@ from companion.ingest.state_file import SavedState, check_writable, load_state
 from companion.mavlink.link import open_link
 from companion.service.loop import Service
 
-
 # Signals that stop the service cleanly (estimate saved, statistics printed, exit status 0).
 STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 

@@ -106,4 +106,5 @@ def final_stats(*, wall_s: float, cpu_s: float, stats: LoopStats, link: Link, pi
         "clocks": None if pipe.clock is None else pipe.clock.summary(),
         "delay": None if pipe.delay is None else pipe.delay.summary(),
         "unmapped_gyro": pipe.unmapped_gyro,
+        "implausible_stamps": pipe.implausible_stamps,
     }

@@ -51,6 +51,9 @@ class Kind(enum.Enum):
     LATE = "late"  # behind the grid, not seen before (reordered); index is where it belongs
     DUPLICATE = "duplicate"  # behind the grid, a batch already accepted
     RESET = "reset"  # the clock jumped: re-synchronised on this batch (new epoch, index 0)
+    # Refused by the source's clock model (``timebase.SourceClock``), the counter untouched: a
+    # stamp ahead of its own arrival, or a jump that nothing after it has confirmed yet.
+    IMPLAUSIBLE = "implausible"
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,6 +158,22 @@ class SampleCounter:
         return self._origin_us + self._ms + self._interval * (index - self._mk)
 
     # -----------------------------------------------------------------------------------------
+
+    def deviation_us(self, stamp_us: int) -> float:
+        """Stamp minus the predicted stamp of the next expected sample (0 before the first batch)."""
+        return 0.0 if not self.synced else float(int(stamp_us) - self.stamp_us(self._next))
+
+    def would_reset(self, stamp_us: int) -> bool:
+        """Would `observe` re-synchronise on this stamp (too far ahead of or behind the grid)?"""
+        d = self.deviation_us(stamp_us)
+        return self.synced and (d > self.max_gap_us or d < -self.max_back_us)
+
+    def resync(self, stamp_us: int, count: int = 1) -> Verdict:
+        """Re-synchronise on this batch whatever its stamp (a jump confirmed by later batches)."""
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
+        self.stats.batches += 1
+        return self._sync(int(stamp_us), count, Kind.RESET, self.deviation_us(stamp_us))
 
     def observe(self, stamp_us: int, count: int = 1) -> Verdict:
         """Classify one batch of `count` samples whose first sample is stamped `stamp_us`."""

@@ -19,11 +19,13 @@ Per received message (local = the service's monotonic clock, µs, at reception):
     fc.on_round_trip(rt)                                 # a TIMESYNC answer from the FC
     t_fc = timebase.array_to_fc_us(v.index + np.arange(batch.count))   # FC µs of each sample
 
-(v.kind tells NEXT / GAP (v.missing) / LATE / DUPLICATE / RESET (v.epoch: a new grid).)
+(v.kind tells NEXT / GAP (v.missing) / LATE / DUPLICATE / RESET (v.epoch: a new grid) /
+IMPLAUSIBLE (refused by the clock model: the batch is to be dropped).)
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,26 +39,134 @@ from companion.timing.timesync import RoundTrip
 Array = NDArray[np.float64]
 
 
+# Plausibility of a stamp against the source's clock map (µs).  A sample cannot arrive before it
+# was taken: a stamp the map puts this much after its own arrival is refused (the map's lower
+# envelope already holds the minimum one-way delay, so a genuine arrival is never early by more
+# than the map's µs-level error).
+DEFAULT_MAX_AHEAD_US = 50_000
+# A jump (a stamp beyond the counter's gap/back bounds that the map does not explain) is believed
+# once this many batches of it are followed by one more that continues them; until then they are
+# refused.
+DEFAULT_CONFIRM_BATCHES = 2
+# A confirming batch may be ahead of the candidate's continuation by the wall time since it plus
+# this (µs): losses between them are allowed, a stamp racing ahead of time is not.
+_CONFIRM_SLACK_US = 50_000
+
+
+@dataclass(slots=True)
+class _Candidate:
+    """A jump held until later batches confirm it: its batches, where its continuation is expected."""
+
+    held: list[tuple[int, int, float]]  # (first stamp, count, arrival) of each batch held
+    next_stamp_us: float  # stamp of the sample after its newest one (source µs)
+    local_us: float  # arrival of its newest batch
+
+
 class SourceClock:
-    """A source's sample counter and clock map, fed one batch at a time."""
+    """A source's sample counter and clock map, fed one batch at a time.
+
+    Every batch is first checked against the source's clock model.  Refused (``IMPLAUSIBLE``;
+    neither the counter nor the map sees it):
+
+    * a stamp that the map puts more than ``max_ahead_us`` after the batch's own arrival (a
+      sample from the future: a forged or corrupted stamp, never a late packet), counted in
+      ``implausible``;
+    * a jump beyond the counter's bounds that the map does not explain as a silence (a reboot,
+      or a stamp far in the past), held until ``confirm_batches`` further batches continue it:
+      then the counter re-synchronises on the first held batch (the held ones are not delivered:
+      the grid bridges them as lost) and the map restarts (a reboot).  A batch that continues the old grid in
+      the meantime drops the candidate, and its batches are counted in ``implausible``.
+
+    A genuine reboot so loses its first ``confirm_batches`` batches (a few ms, bridged like any
+    loss); a stray or forged stamp loses nothing of the real stream.
+    """
 
     def __init__(self, interval_us: float, *, counter: SampleCounter | None = None,
-                 clock: ClockMap | None = None) -> None:
+                 clock: ClockMap | None = None, max_ahead_us: float = DEFAULT_MAX_AHEAD_US,
+                 confirm_batches: int = DEFAULT_CONFIRM_BATCHES) -> None:
         self.counter = counter if counter is not None else SampleCounter(interval_us)
         self.clock = clock if clock is not None else ClockMap()
+        self.max_ahead_us = float(max_ahead_us)
+        self.confirm_batches = int(confirm_batches)
         self.reboots = 0  # resets whose arrival disagreed with the map (the clock jumped)
         self.silences = 0  # resets after a long silence with the clock unchanged
+        self.implausible = 0  # batches refused by the clock model and not confirmed (stray stamps)
+        self._candidate: _Candidate | None = None
+
+    @property
+    def holding(self) -> int:
+        """Batches held as a candidate jump right now (refused unless later ones confirm them)."""
+        return 0 if self._candidate is None else len(self._candidate.held)
+
+    def _ahead_us(self, newest_stamp_us: float, local_arrival_us: float) -> float:
+        """How far after its arrival the map puts a stamp (µs; ≤ 0 for any genuine sample)."""
+        f = self.clock.fit()
+        return -math.inf if f is None else f.to_local_us(newest_stamp_us) - local_arrival_us
+
+    def _refused(self, stamp_us: int) -> Verdict:
+        c = self.counter
+        return Verdict(Kind.IMPLAUSIBLE, c.epoch, c.next_index, 0, c.deviation_us(stamp_us))
+
+    def _drop_candidate(self) -> None:
+        if self._candidate is not None:
+            self.implausible += len(self._candidate.held)
+            self._candidate = None
+
+    def _continues_candidate(self, stamp_us: int, local_arrival_us: float) -> bool:
+        cand = self._candidate
+        if cand is None:
+            return False
+        ahead = stamp_us - cand.next_stamp_us
+        elapsed = max(0.0, local_arrival_us - cand.local_us)
+        return -0.5 * self.counter.interval_us <= ahead <= elapsed + _CONFIRM_SLACK_US
+
+    def _hold(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict | None:
+        """A batch of a jump: held (None: refused for now), or the jump confirmed (its verdict)."""
+        interval = self.counter.interval_us
+        if not self._continues_candidate(stamp_us, local_arrival_us):
+            self._drop_candidate()  # a different jump: the one held was a stray stamp
+            self._candidate = _Candidate([], 0.0, 0.0)
+        cand = self._candidate
+        assert cand is not None
+        if len(cand.held) < self.confirm_batches:
+            cand.held.append((stamp_us, count, local_arrival_us))
+            cand.next_stamp_us = stamp_us + count * interval
+            cand.local_us = local_arrival_us
+            return None
+        # Confirmed: the source's clock did jump (a reboot).  Restart on the first held batch;
+        # the held batches are not delivered (a gap), the map learns from their arrivals.
+        self._candidate = None
+        self.reboots += 1
+        self.clock.reset(keep_rate=True)
+        first, first_count, first_local = cand.held[0]
+        v = self.counter.resync(first, first_count)
+        self.clock.add_arrival(self.counter.stamp_us(first_count - 1), first_local)
+        for stamp, n, local in cand.held[1:]:
+            h = self.counter.observe(stamp, n)
+            self.clock.add_arrival(self.counter.stamp_us(h.index + n - 1), local)
+        v = self.counter.observe(stamp_us, count)
+        self.clock.add_arrival(self.counter.stamp_us(v.index + count - 1), local_arrival_us)
+        return v
 
     def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
         """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
+        newest_raw = stamp_us + (count - 1) * self.counter.interval_us
+        if self.counter.synced:
+            if self._ahead_us(newest_raw, local_arrival_us) > self.max_ahead_us:
+                self.implausible += 1
+                return self._refused(stamp_us)
+            if self.counter.would_reset(stamp_us) and not self.clock.consistent(newest_raw, local_arrival_us):
+                confirmed = self._hold(stamp_us, count, local_arrival_us)
+                return self._refused(stamp_us) if confirmed is None else confirmed
         v = self.counter.observe(stamp_us, count)
         if v.kind is Kind.RESET:
-            newest_raw = stamp_us + (count - 1) * self.counter.interval_us
             if self.clock.consistent(newest_raw, local_arrival_us):
                 self.silences += 1
             else:
                 self.reboots += 1
                 self.clock.reset(keep_rate=True)
+        if v.accepted:
+            self._drop_candidate()  # the stream went on on its grid: the jump was a stray stamp
         # Late and duplicate batches are valid clock observations too (a larger delay never
         # moves the minimum-delay envelope).
         self.clock.add_arrival(self.counter.stamp_us(v.index + count - 1), local_arrival_us)
@@ -88,7 +198,8 @@ class SourceClock:
             "clock_ppm": None if f is None else round(f.source_ppm, 3),
             "clock_windows": None if f is None else f.windows,
             "one_way_delay_us": _round(self.clock.one_way_delay_us()),
-            "reboots": self.reboots, "silences": self.silences, "gaps": st.gaps, "missing": st.missing,
+            "reboots": self.reboots, "silences": self.silences, "implausible": self.implausible,
+            "gaps": st.gaps, "missing": st.missing,
             "late": st.late, "duplicates": st.duplicates, "resets": st.resets,
             "max_abs_deviation_us": round(st.max_abs_deviation_us, 3),
         }
