@@ -33,6 +33,12 @@ most recently heard), so spoofed source ports cannot multiply our sends.
 
 Problems that must not end the service (a full disk under the tlog, an unwritable timestamp
 file) are put in ``Link.notices`` once each, for the service to log and announce.
+
+Serial devices and ``tcp:`` clients are wrapped in ``reconnect.Reconnecting``: a device unplugged
+or a TCP peer gone is reopened in the background with backoff, the loss and the return told
+through ``Link.notices`` each time, instead of ending the service.  ``tcp:`` is our own
+``reconnect.TcpClient`` (its connect is bounded by ``reconnect.CONNECT_TIMEOUT_S``; mavutil's
+would block until the kernel gives up, ~2 min).
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from companion.errors import LinkError
 from companion.mavlink import signing as sig
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import MessageError
+from companion.mavlink.reconnect import Reconnecting, TcpClient, tcp_reopener
 from companion.mavlink.tlog import TlogWriter
 
 # A udpin: peer silent this long stops receiving our packets (s); a GCS heartbeats at 1 Hz.
@@ -215,6 +222,12 @@ class Link:
     @property
     def signing(self) -> bool:
         return self._mav.signing.secret_key is not None
+
+    def announce(self, text: str) -> None:
+        """Tell the service something about the link, every time (a serial or TCP link lost, back)."""
+        self.notices.append(text)
+        if self._on_notice is not None:
+            self._on_notice(text)
 
     def _notice(self, text: str) -> None:
         if text not in self._noticed:
@@ -415,6 +428,52 @@ def _enlarge_receive_buffer(conn: object) -> None:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RECEIVE_BUFFER_BYTES)
 
 
+def _tcp_address(url: str) -> tuple[str, int] | None:
+    """(host, port) of a tcp: client URL, None for other transports."""
+    if not url.startswith("tcp:"):
+        return None
+    host, sep, port = url[len("tcp:"):].rpartition(":")
+    if not sep or not host or not port.isdigit() or int(port) > 65535:
+        raise LinkError(f"{url}: expected tcp:host:port (port 0-65535)")
+    return host, int(port)
+
+
+def _open_transport(url: str, *, baud: int, system_id: int, component_id: int, input: bool) -> Any:
+    """The transport of a URL: mavutil's, or a reconnecting one for serial devices and tcp:."""
+    tcp = _tcp_address(url)
+    if tcp is not None:
+        try:
+            client = TcpClient.connect(*tcp)
+        except OSError as exc:
+            raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
+        return Reconnecting(url, client, tcp_reopener(*tcp))
+    mavutil = _import_mavutil()
+
+    def connect(autoreconnect: bool) -> Any:
+        return mavutil.mavlink_connection(
+            url, baud=baud, source_system=system_id, source_component=component_id, input=input,
+            autoreconnect=autoreconnect, retries=1)
+
+    try:
+        conn = connect(True)
+    except (OSError, ValueError, OverflowError, ImportError) as exc:
+        # OSError covers sockets, name resolution and serial.SerialException; ImportError an
+        # optional transport package (websockets) that is not installed.
+        raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
+    if type(conn).__name__ == "mavserial":
+        conn.autoreconnect = False  # its own reopening runs on every write, and prints
+        return Reconnecting(url, conn, lambda: _serial_reopen(connect))
+    return conn
+
+
+def _serial_reopen(connect: Callable[[bool], Any]) -> Any:
+    try:
+        conn = connect(False)
+    except (ValueError, OverflowError) as exc:
+        raise OSError(str(exc)) from None
+    return conn
+
+
 def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing_key: bytes | None = None,
               tlog_path: str | None = None, input: bool = True, signing_timestamp_file: str | None = None,
               udp_peer_timeout_s: float = UDP_PEER_TIMEOUT_S, max_udp_peers: int = MAX_UDP_PEERS,
@@ -422,9 +481,12 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
     """Open a pymavlink connection string as a Link of our dialect; failures raise LinkError.
 
     ``input`` only matters for ``udp:`` and bare ``host:port`` (True: listen, False: send to).
-    A ``tcp:`` client tries to connect once.  ``signing_timestamp_file`` (with a key) keeps the
-    signing timestamp across restarts.  ``on_notice`` is told each problem that does not stop the
-    link (tlog write error, timestamp file) once, as it happens (they are also kept in ``notices``).
+    A ``tcp:`` client tries to connect once, for at most ``reconnect.CONNECT_TIMEOUT_S``; once
+    open, a serial device or a ``tcp:`` client that fails is reopened in the background.
+    ``signing_timestamp_file`` (with a key) keeps the signing timestamp across restarts.
+    ``on_notice`` is told each problem that does not stop the link (tlog write error, timestamp
+    file) once, as it happens, and every loss and return of a reopened link (they are also kept
+    in ``notices``).
     """
     if not udp_peer_timeout_s > 0 or max_udp_peers < 1:
         raise LinkError(f"{url}: udp_peer_timeout_s must be > 0 and max_udp_peers >= 1")
@@ -433,22 +495,19 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
     if signing_key is not None and len(signing_key) != _SIGNING_KEY_BYTES:
         raise LinkError(f"{url}: signing key must be {_SIGNING_KEY_BYTES} bytes, got {len(signing_key)}")
     _check_url(url, input)
-    mavutil = _import_mavutil()
-    try:
-        conn = mavutil.mavlink_connection(
-            url, baud=baud, source_system=system_id, source_component=component_id, input=input,
-            # Reopen a serial port / reconnect a TCP client that drops while running.
-            autoreconnect=True, retries=1)
-    except (OSError, ValueError, OverflowError, ImportError) as exc:
-        # OSError covers sockets, name resolution and serial.SerialException; ImportError an
-        # optional transport package (websockets) that is not installed.
-        raise LinkError(f"{url}: cannot open ({_one_line(exc)})") from None
-
-    _enlarge_receive_buffer(conn)
+    conn = _open_transport(url, baud=baud, system_id=system_id, component_id=component_id, input=input)
     mav = make_parser(conn, system_id=system_id, component_id=component_id, signing_key=signing_key)
-    conn.mav = mav
-    conn.first_byte = False
-    conn.WIRE_PROTOCOL_VERSION = dialect.WIRE_PROTOCOL_VERSION  # "2.0": always pack MAVLink 2
+
+    def prepare(transport: Any) -> None:
+        _enlarge_receive_buffer(transport)
+        transport.mav = mav
+        transport.first_byte = False
+        transport.WIRE_PROTOCOL_VERSION = dialect.WIRE_PROTOCOL_VERSION  # "2.0": always pack MAVLink 2
+
+    prepare(conn)
+    if isinstance(conn, Reconnecting):
+        prepare(conn.inner)
+        conn.prepare = prepare
     store = None
     if signing_key is not None and signing_timestamp_file is not None:
         store = sig.TimestampStore(signing_timestamp_file)
@@ -464,5 +523,8 @@ def open_link(url: str, *, baud: int, system_id: int, component_id: int, signing
         except LinkError:
             conn.close()
             raise
-    return Link(conn, mav, url, tlog, timestamp_store=store, udp_peer_timeout_s=udp_peer_timeout_s,
+    link = Link(conn, mav, url, tlog, timestamp_store=store, udp_peer_timeout_s=udp_peer_timeout_s,
                 max_udp_peers=max_udp_peers, on_notice=on_notice)
+    if isinstance(conn, Reconnecting):
+        conn.on_event = link.announce
+    return link
