@@ -170,6 +170,27 @@ def test_udp_server_forgets_silent_peers_and_bounds_them() -> None:
         server.close()
 
 
+@pytest.mark.parametrize("partial", [b"\xfd", b"\xfd\xff\x00\x00\x07\x01\x01", "truncated"])
+def test_incomplete_packet_in_a_datagram_does_not_eat_the_next_ones(partial: bytes | str) -> None:
+    """A stranger's datagram ending in an incomplete frame (a lone 0xFD claiming a payload, a
+    cut-off packet): the flight controller's next datagrams must still be received whole."""
+    port = free_port()
+    mav = dialect.MAVLink(None, srcSystem=1, srcComponent=1)
+    genuine = [cm.encode_accel_array(mav, 1000 + i, 200, [[0.1 * i] * 6] * 10).pack(mav) for i in range(5)]
+    cut = genuine[0][:30] if partial == "truncated" else partial
+    assert isinstance(cut, bytes)
+    with _open(f"udpin:127.0.0.1:{port}") as server, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as stranger, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as fc:
+        stranger.sendto(cut, ("127.0.0.1", port))
+        time.sleep(0.02)
+        for packet in genuine:
+            fc.sendto(packet, ("127.0.0.1", port))
+        got = _receive(server, 5)
+        assert [m.time_usec for m in got] == [1000, 1001, 1002, 1003, 1004]
+        assert server.bad_packets == 1
+
+
 def test_full_disk_stops_recording_not_the_link() -> None:
     if not Path("/dev/full").exists():
         pytest.skip("needs /dev/full")

@@ -209,6 +209,8 @@ class Link:
         self._closed = False
         # mavutil's tcpin: never notices a client hanging up (see _drop_tcp_client).
         self._tcp_server = type(conn).__name__ == "mavtcpin"
+        # Each datagram holds whole packets: an incomplete one at its end is dropped (_drop_partial).
+        self._datagrams = type(conn).__name__ in ("mavudp", "mavmcast")
         self.url = url
         self.packets_received = 0
         self.packets_sent = 0
@@ -282,6 +284,8 @@ class Link:
                 # none: it cost a fifth of the drain time for one-packet datagrams.
                 msg = mav.parse_char(b"") if mav.buf_len() else None
                 if msg is None:
+                    if self._datagrams and mav.buf_len():
+                        self._drop_partial()
                     data = conn.recv(_READ_SIZE)
                     if not data:
                         if self._tcp_server and isinstance(data, bytes):
@@ -308,6 +312,19 @@ class Link:
         if tlog is not None:
             tlog.flush_due()  # records of a link gone quiet reach the file too
         return out
+
+    def _drop_partial(self) -> None:
+        """Forget the incomplete packet at the end of a datagram (counted as a bad packet).
+
+        The parser is a byte stream; left alone it would complete that packet with the first
+        bytes of the next datagram, maybe another sender's: one truncated frame (or a lone 0xFD
+        byte claiming a long payload) would make the next genuine packets BAD_DATA.
+        """
+        mav = self._mav
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = dialect.HEADER_LEN_V1 + 2
+        self.bad_packets += 1
 
     def _drop_tcp_client(self) -> None:
         """After a tcpin: client hung up, go back to accepting the next one.
