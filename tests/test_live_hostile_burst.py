@@ -33,6 +33,7 @@ SIM_S = 14.0  # each of the two flights (≤ 30 s of simulated time in all)
 BURST_AFTER_RUNNING_S = 2.0
 RATE_HZ = 50.0  # outputs.attitude rate in config/default.yaml
 ATTITUDE_TOLERANCE_DEG = 0.15
+Flights = dict[str, tuple[dict[str, Any], dict[str, Any]]]  # "clean"/"hostile": (score, stats)
 
 
 def _stranger() -> Any:
@@ -131,16 +132,16 @@ def _flight(tmp: Path, hostile: bool) -> tuple[dict[str, Any], dict[str, Any], I
 
 
 @pytest.fixture(scope="module")
-def flights(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[dict[str, Any], dict[str, Any]]]:
+def flights(tmp_path_factory: pytest.TempPathFactory) -> Flights:
     clean = _flight(tmp_path_factory.mktemp("clean"), hostile=False)
     hostile = _flight(tmp_path_factory.mktemp("hostile"), hostile=True)
     assert hostile[2] is not None and hostile[2].sent > 100
     return {"clean": clean[:2], "hostile": hostile[:2]}
 
 
-def test_burst_mid_flight_changes_nothing_a_pilot_sees(flights: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> None:
+def test_burst_mid_flight_changes_nothing_a_pilot_sees(flights: Flights) -> None:
     clean_score, _ = flights["clean"]
-    score, stats = flights["hostile"]
+    score, _ = flights["hostile"]
     rates = score["output_rate_hz"]
     for name in ("ATTITUDE_QUATERNION", "ATTITUDE", "HIGHRES_IMU"):
         assert rates[name] == pytest.approx(RATE_HZ, rel=0.05), name
@@ -153,8 +154,7 @@ def test_burst_mid_flight_changes_nothing_a_pilot_sees(flights: dict[str, tuple[
         ATTITUDE_TOLERANCE_DEG
 
 
-def test_burst_is_refused_and_counted_and_no_genuine_sample_lost(
-        flights: dict[str, tuple[dict[str, Any], dict[str, Any]]]) -> None:
+def test_burst_is_refused_and_counted_and_no_genuine_sample_lost(flights: Flights) -> None:
     score, stats = flights["hostile"]
     assert stats["implausible_stamps"] >= 20  # 2 gyro + 2 ACCEL_ARRAY stamps ahead per round
     assert stats["malformed"] >= 30  # the infinite/NaN attitudes and the 2^63 times
