@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from companion.config import ChannelSource
 from companion.ingest.grid import GridBlock
 from companion.ingest.pipeline import IngestPipeline
 from companion.mavlink.messages import AccelArrayFlat, AttitudeSample, Decoded, ImuSample
@@ -243,3 +244,52 @@ def test_source_clock_interleaved_forgeries_are_never_confirmed() -> None:
         assert c.on_batch(t - 2_000_000, 1, t + 300.0).kind is Kind.IMPLAUSIBLE
         assert c.on_batch(t, 1, t + 310.0).kind is Kind.NEXT
     assert c.reboots == 0 and c.counter.epoch == 0 and c.implausible == 100
+
+
+# ---------------------------------------------------------------------------------------------
+# Stock hardware: the accelerometer channels are axes of the flight controller's own IMU messages
+# (HIGHRES_IMU instances 1 and 2), on its clock; no clock model of their own.
+
+
+@pytest.fixture(scope="module")
+def stock(flight: tuple[SimulatedRun, Any]) -> tuple[SimulatedRun, Any]:
+    run, cfg = flight
+    channels = tuple(ChannelSource("HIGHRES_IMU", 1 + i // 3, ("xacc", "yacc", "zacc")[i % 3]) for i in range(6))
+    accel = dataclasses.replace(cfg.inputs.accel, message="HIGHRES_IMU", component_id=1, channels=channels)
+    return run, dataclasses.replace(cfg, inputs=dataclasses.replace(cfg.inputs, accel=accel))
+
+
+def play_stock(flight: tuple[SimulatedRun, Any], forged: tuple[ImuSample, ...] = ()) -> tuple[
+        IngestPipeline, list[GridBlock]]:
+    """The flight as stock-hardware messages; `forged` routed once, right after AT_S (their t_us:
+    how far ahead of the genuine stamp)."""
+    run, cfg = flight
+    m = run.meas
+    pipe = IngestPipeline(cfg)
+    blocks: list[GridBlock] = []
+    pipe.route(AttitudeSample(0, tuple(float(x) for x in run.truth.q_nb[0]), 1, 1), FC_LAG_US * 1e-6, FC_LAG_US)
+    for k in range(m.t_s.shape[0]):
+        t_us = round(float(m.t_s[k]) * 1e6)
+        local = t_us + FC_LAG_US
+        if k % 5 == 0:
+            pipe.route(_gyro(t_us, m.gyro_rad_s[k]), local * 1e-6, local)
+        for imu in (1, 2):
+            acc = tuple(float(x) for x in m.accel_m_s2[k, 3 * (imu - 1):3 * imu])
+            pipe.route(ImuSample(t_us, 1, 1, imu, (0.0, 0.0, 0.0), acc), local * 1e-6, local)
+        if k == round(AT_S * 5000):
+            for f in forged:
+                pipe.route(dataclasses.replace(f, t_us=t_us + f.t_us), local * 1e-6, local)
+        if k % 50 == 0:
+            blocks += pipe.advance()
+    blocks += pipe.advance()
+    return pipe, blocks
+
+
+@pytest.mark.parametrize("imu_ids", [(0,), (1, 2)])  # the gyro's message; every accelerometer channel's
+def test_stock_hardware_stamp_ahead_is_refused(stock: tuple[SimulatedRun, Any], imu_ids: tuple[int, ...]) -> None:
+    clean_pipe, clean_blocks = play_stock(stock)
+    forged = tuple(ImuSample(4_000_000, 1, 1, i, (5.0, 5.0, 5.0), (50.0, 50.0, 50.0)) for i in imu_ids)
+    pipe, blocks = play_stock(stock, forged)
+    _same_as_clean((clean_pipe, clean_blocks), pipe, blocks)
+    assert pipe.implausible_stamps == len(imu_ids)
+    assert pipe.notices.count("FC time implausible: stamp refused") == 1

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from companion.estimator.delay import DelayEstimate, DelayTracker
 from companion.estimator.geometry import ArrayModel
 from companion.ingest.grid import GridBlock
+from companion.timing.clockmap import ClockMap
 from companion.timing.counter import Kind, Verdict
 from companion.timing.timebase import SourceClock, TimeBase, status_text
 from companion.timing.timesync import RoundTrip
@@ -54,6 +55,40 @@ class ClockCounters:
     # ACCEL_ARRAY batches.
     fc_implausible: int = 0
     array_implausible: int = 0
+
+
+class StampGate:
+    """Plausibility of one stream's stamps where no clock model is kept for it (stock hardware:
+    the flight controller's IMU messages, gyro and accelerometer channels on its one clock): a
+    ``SourceClock`` of its own, on the sample interval learnt from its first stamps, refusing what
+    that refuses (a stamp ahead of its arrival, an unconfirmed jump)."""
+
+    def __init__(self) -> None:
+        self._learning: list[tuple[int, float]] | None = []
+        self._clock = ClockMap()
+        self.source: SourceClock | None = None
+
+    @property
+    def implausible(self) -> int:
+        return 0 if self.source is None else self.source.implausible
+
+    def admit(self, t_us: int, local_us: float) -> bool:
+        """Is this sample's stamp plausible (False: drop the sample)?"""
+        if self._learning is not None:
+            self._learning.append((t_us, local_us))
+            self._clock.add_arrival(float(t_us), local_us)
+            if len(self._learning) < _LEARN_GYRO_SAMPLES:
+                return True
+            steps = np.diff([t for t, _ in self._learning])
+            interval = max(float(np.median(steps)), 1.0) if steps.size else 1000.0
+            self.source = SourceClock(interval, clock=self._clock)
+            learnt, self._learning = self._learning, None
+            v: Verdict | None = None
+            for t, local in learnt:
+                v = self.source.on_batch(t, 1, local)
+            return v is None or v.kind is not Kind.IMPLAUSIBLE
+        assert self.source is not None
+        return self.source.on_batch(t_us, 1, local_us).kind is not Kind.IMPLAUSIBLE
 
 
 class ClockModel:

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.ingest.clocks import ClockModel
+from companion.ingest.clocks import ClockModel, StampGate
 from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
 from companion.timing.counter import Kind
 
@@ -74,6 +74,7 @@ class RouterCounters:
     attitude_messages: int = 0
     rejected_batches: int = 0  # ACCEL_ARRAY whose channel count or sample interval is wrong
     rejected_reasons: list[str] = field(default_factory=list)  # first few, for STATUSTEXT
+    implausible: int = 0  # stock hardware: IMU messages whose stamp their stream refuses (dropped)
 
 
 class ChannelCombiner:
@@ -140,6 +141,13 @@ class InputRouter:
         for i, ch in enumerate(accel.channels):
             self._channel_map.setdefault((ch.message, ch.imu_id), []).append((i, _FIELDS[ch.field]))
         self._combiner = None if self._array_mode else ChannelCombiner(self.channels)
+        # Stock hardware (no clock model): a stamp gate per IMU stream used (gyro, channels).
+        self._gates: dict[tuple[str, int, int, int], StampGate] = {}
+        if self._combiner is not None:
+            self._gates[self._gyro_key] = StampGate()
+            for message, imu_id in self._channel_map:
+                self._gates.setdefault((message, accel.system_id, accel.component_id if accel.component_id
+                                        is not None else -1, imu_id), StampGate())
         self.counters = RouterCounters()
         self._announced: set[str] = set()
         self._unannounced: list[str] = []
@@ -163,6 +171,8 @@ class InputRouter:
         maps (default: `now_s`)."""
         local_us = float(round(now_s * 1e6) if arrival_us is None else arrival_us)
         if isinstance(item, ImuSample):
+            if self._gates and not self._admit(item, local_us):
+                return
             if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
                 if self.clock is not None:
                     v = self.clock.on_gyro(item.t_us, local_us)
@@ -213,6 +223,16 @@ class InputRouter:
         elif isinstance(item, AttitudeSample) and (item.system_id, item.component_id) == self._fc:
             self._att.append(item)
             self.counters.attitude_messages += 1
+
+    def _admit(self, item: ImuSample, local_us: float) -> bool:
+        """Stock hardware: is the stamp plausible on its stream (False: dropped, counted)?"""
+        gate = self._gates.get((item.message, item.system_id, item.component_id, item.imu_id))
+        if gate is None and self._accel_component is None:
+            gate = self._gates.get((item.message, item.system_id, -1, item.imu_id))
+        if gate is None or gate.admit(item.t_us, local_us):
+            return True
+        self.counters.implausible += 1
+        return False
 
     def _reject(self, reason: str) -> None:
         self.counters.rejected_batches += 1

@@ -58,13 +58,16 @@ class IngestPipeline:
         """Messages refused by their source's clock model (a stamp from the future, or a jump
         nothing confirmed): dropped, not believed."""
         c = self.clock
-        return 0 if c is None else c.counters.fc_implausible + c.counters.array_implausible
+        if c is None:
+            return self.router.counters.implausible
+        return c.counters.fc_implausible + c.counters.array_implausible
 
     def _announce_implausible(self) -> None:
         """Say once per source that its stamps are being refused (STATUSTEXT via notices)."""
-        assert self.clock is not None
-        c = self.clock.counters
-        for source, n in (("FC", c.fc_implausible), ("array", c.array_implausible)):
+        c = self.clock.counters if self.clock is not None else None
+        counts = (("FC", self.router.counters.implausible),) if c is None else (
+            ("FC", c.fc_implausible), ("array", c.array_implausible))
+        for source, n in counts:
             if n and source not in self._implausible_said:
                 self._implausible_said.add(source)
                 self.notices.append(f"{source} time implausible: stamp refused")
@@ -101,8 +104,8 @@ class IngestPipeline:
         inp = self.router.collect()
         gyro_t = inp.gyro_grid_t_us
         gyro_w = inp.gyro_rad_s
+        self._announce_implausible()
         if self.clock is not None:
-            self._announce_implausible()
             mapped = gyro_t >= 0
             if not mapped.all():
                 lost = int(np.count_nonzero(~mapped))
