@@ -64,6 +64,20 @@ def test_npz_replay_writes_estimate(recorded: tuple[Path, np.ndarray], tmp_path:
         assert np.all(err < 3 * e["bias_std_rad_s"][-1])
 
 
+def test_npz_replay_summary_is_the_same_without_keeping_the_windows(recorded: tuple[Path, np.ndarray],
+                                                                    tmp_path: Path) -> None:
+    """Without --output the windows are summarised as they come (memory bounded whatever the
+    length); the summary is the one computed from all of them."""
+    path, _ = recorded
+    args = ("replay", "--input", str(path), "--config", "config/default.yaml", "--method", "ekf", "--json", "--quiet")
+    kept = json.loads(companion(*args, "--output", str(tmp_path / "est.npz")).stdout)
+    streamed = json.loads(companion(*args).stdout)
+    assert streamed["windows"] == kept["windows"] > 200
+    assert streamed["final_gyro_bias_rad_s"] == kept["final_gyro_bias_rad_s"]
+    assert streamed["final_gyro_bias_std_rad_s"] == kept["final_gyro_bias_std_rad_s"]
+    assert streamed["nis_mean"] == pytest.approx(kept["nis_mean"], rel=1e-12)
+
+
 def test_bad_inputs_exit_2_with_one_line(tmp_path: Path) -> None:
     bad = tmp_path / "bad.npz"
     np.savez(bad, t_s=np.arange(10) / 5000, gyro_rad_s=np.zeros((10, 3)), accel_m_s2=np.zeros((10, 5)))

@@ -18,6 +18,7 @@ from companion.replay.npzstream import NpzStream
 from companion.replay.output import write_estimate
 from companion.replay.summary import (
     CHUNK_SAMPLES,
+    SummaryStream,
     all_windows,
     estimate_summary,
     peak_rss_mb,
@@ -58,16 +59,22 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
             alignment = in_flight(gravity_alignment(f_b))
         drv = start_driver(cfg, alignment)
         total = max(1, n - alignment.start_sample)
-        parts = list(run_chunks(drv, _sample_chunks(npz, path, alignment.start_sample, progress, total)))
+        chunks = run_chunks(drv, _sample_chunks(npz, path, alignment.start_sample, progress, total))
+        if output:
+            win = all_windows(list(chunks))  # every window goes to the file
+            summary = estimate_summary(win)
+        else:
+            stream = SummaryStream()  # nothing kept per window: memory bounded whatever the length
+            for part in chunks:
+                stream.add(part)
+            summary = stream.summary()
         t0 = float(t_head[0])
-    win = all_windows(parts)
-    fs = cfg.filter.sample_rate_hz
-    t_end = t0 + (alignment.start_sample + win.end_sample) / fs
     if output:
+        t_end = t0 + (alignment.start_sample + win.end_sample) / cfg.filter.sample_rate_hz
         write_estimate(output, t_end, win)
     return {
         "input": path, "method": cfg.filter.method, "samples": int(n - alignment.start_sample),
-        **estimate_summary(win), "rejected_windows": drv.estimator.rejected_total,
+        **summary, "rejected_windows": drv.estimator.rejected_total,
         "clamped_radicands": drv.estimator.clamped_total,
         "output": output, "wall_s": time.perf_counter() - t_start, "peak_rss_mb": peak_rss_mb(),
     }

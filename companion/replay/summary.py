@@ -62,6 +62,35 @@ def estimate_summary(win: Windows) -> dict[str, Any]:
     }
 
 
+class SummaryStream:
+    """``estimate_summary`` of a run whose windows are not kept: the last part and running NIS
+    sums only, so a replay's memory does not grow with its length (~230 B per window otherwise,
+    17 MB an hour at 20 windows/s)."""
+
+    def __init__(self) -> None:
+        self.windows = 0
+        self.last: Windows | None = None
+        self._nis_sum = 0.0
+        self._nis_n = 0
+
+    def add(self, part: Windows) -> None:
+        self.windows += int(part.end_sample.size)
+        finite = part.nis[np.isfinite(part.nis)]
+        self._nis_sum += float(np.sum(finite))
+        self._nis_n += int(finite.size)
+        self.last = part
+
+    def summary(self) -> dict[str, Any]:
+        if self.last is None:
+            raise InputDataError("no complete filter window: the input is shorter than one window")
+        return {
+            "windows": self.windows,
+            "final_gyro_bias_rad_s": [float(v) for v in self.last.gyro_bias_rad_s[-1]],
+            "final_gyro_bias_std_rad_s": [float(v) for v in self.last.gyro_bias_std_rad_s[-1]],
+            "nis_mean": self._nis_sum / self._nis_n if self._nis_n else None,
+        }
+
+
 def peak_rss_mb() -> float | None:
     """This process's peak resident memory (VmHWM), MB; None where /proc is unavailable."""
     try:
