@@ -232,6 +232,11 @@ class ClockMap:
         """The best map available: TIMESYNC when the peer answers, else arrivals, else None."""
         return self.timesync_fit() or self.arrival_fit()
 
+    def fitted(self) -> ClockFit | None:
+        """``fit`` as it was last computed, without refitting: a read that cannot change the map
+        (a refit moves the arrival estimator's detrending, and so which arrival wins a window)."""
+        return self._timesync._fit or self._arrival._fit
+
     def one_way_delay_us(self) -> float | None:
         """Minimum one-way delay: how far the arrival envelope sits above the TIMESYNC map."""
         ts, arr = self.timesync_fit(), self.arrival_fit()

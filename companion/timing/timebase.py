@@ -99,8 +99,10 @@ class SourceClock:
         return 0 if self._candidate is None else len(self._candidate.held)
 
     def _ahead_us(self, newest_stamp_us: float, local_arrival_us: float) -> float:
-        """How far after its arrival the map puts a stamp (µs; ≤ 0 for any genuine sample)."""
-        f = self.clock.fit()
+        """How far after its arrival the map puts a stamp (µs; ≤ 0 for any genuine sample).  The map
+        as last fitted: checking a stamp must not move the map (a refit in the fast start would
+        change which arrival wins its window)."""
+        f = self.clock.fitted()
         return -math.inf if f is None else f.to_local_us(newest_stamp_us) - local_arrival_us
 
     def _refused(self, stamp_us: int) -> Verdict:
