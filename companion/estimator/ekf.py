@@ -26,12 +26,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
+from companion.estimator import leak_check
 from companion.estimator import quaternion as quat
 from companion.estimator.base import FilterSettings, IntArray, Windows, concat_windows
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.derivative import slope_variance_factor
+from companion.estimator.earth import earth_rate_n
+from companion.estimator.earth import nav_turn as earth_turn
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct_information
+from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
 from companion.estimator.models import StateLayout, ekf_discrete
 
@@ -141,6 +145,11 @@ class WindowInformation(NamedTuple):
     eta: Array  # (W, d) Σ Hᵀ R⁻¹ r
     rho: Array  # (W,) Σ rᵀ R⁻¹ r (the residuals' weighted square sum)
     z0: Array  # (d,)
+    # For the window-mean innovation (calibration check, companion.estimator.leak_check):
+    r_sum: Array  # (W, k) Σ r at z0
+    w_sum: Array  # (W, 3) Σ ω̂ at z0
+    ww_sum: Array  # (W, 3, 3) Σ ω̂ ω̂ᵀ at z0
+    R: Array  # (W, k, k) per-sample measurement noise of the window
 
 
 def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
@@ -194,7 +203,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     eta[:, Z_GYRO] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
     eta[:, Z_ACCEL] = np.einsum("wjl,wl->wj", Wm, rs)
     rho = np.einsum("wjl,wjl->w", Wm, rr)
-    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy())
+    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), rs, m1, R, m2)
 
 
 class WindowOutputs(NamedTuple):
@@ -205,14 +214,19 @@ class WindowOutputs(NamedTuple):
     nis: Array  # (W,) NIS / dof of the window (1 on average when consistent)
     accepted: Array  # (W,) bool: passed the NIS gate
     bias_cov: Array  # (W, 3, 3) covariance of ε_c + ε_r
+    prior_dz: Array  # (W, d) predicted ẑ⁻ − z0 of each window (for window_innovations)
+    prior_cov_z: Array  # (W, d, d) predicted covariance of z
 
 
 def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
-                inc: att.WindowIncrements) -> tuple[EkfState, WindowOutputs]:
+                inc: att.WindowIncrements, earth_rate_n_rad_s: Array | None = None
+                ) -> tuple[EkfState, WindowOutputs]:
     """Sequential part: per window propagate attitude and covariance, update, reset δθ.
 
     This loop is the filter's only per-window Python; it works on 15×15 matrices and uses the
     structure of Φ and Q_d (only the attitude rows change with C_nb, see models.rotate_model).
+    With `earth_rate_n_rad_s` (Ω_ie^n) the NED frame turns back by −Ω_ie^n T each window
+    (companion.estimator.earth: exact for a constant Ω_ie^n, one quaternion product per window).
     """
     L = params.layout
     k = params.model.rows
@@ -224,6 +238,8 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     out_nis = np.empty(nw)
     out_ok = np.empty(nw, dtype=bool)
     out_cov = np.empty((nw, 3, 3))
+    out_dz = np.empty((nw, 3 + k))
+    out_pzz = np.empty((nw, 3 + k, 3 + k))
     x, P = state.x.copy(), state.P
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
@@ -237,12 +253,15 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     ac, ar = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
     dt = params.dt_s
     z0 = info.z0
+    earth = None if earth_rate_n_rad_s is None else earth_turn(earth_rate_n_rad_s, params.window_s)
     for i in range(nw):
         bias = x[eb] + x[er]
         phi = att.window_rotation(inc, i, bias, dt)
         # Covariance over the window at the mid-window attitude.
         q_mid = quat.propagate_tuple(q_nb, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
         q_nb = quat.propagate_tuple(q_nb, phi[0], phi[1], phi[2])
+        if earth is not None:
+            q_nb = quat.correct_tuple(q_nb, *earth)
         C = quat.dcm_tuple(q_mid)
         Phi[att_rows, rest] = C @ phi_ab
         cq = C @ q_ab
@@ -254,6 +273,8 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar])) - z0
         PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar]), axis=1)
         Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar]), axis=0)
+        out_dz[i] = dz
+        out_pzz[i] = Pzz
         Lam = info.Lam[i]
         Ldz = Lam @ dz
         eta = info.eta[i] - Ldz
@@ -276,7 +297,29 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         out_cov[i] = Pb
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
     return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
-            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov))
+            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz))
+
+
+def window_innovations(params: EkfParams, r_sum: Array, w_sum: Array, R: Array, dz: Array, Pzz: Array
+                       ) -> tuple[Array, Array]:
+    """Mean innovation of each window at its predicted state, and its covariance (vectorised over
+    windows of any chunks: each window's dz and r_sum are at its own chunk's z0).
+
+    r(ẑ⁻) = r(z0) − H (ẑ⁻ − z0) with H = [−J, I] is linear in ω̂ through J = 2 S ω̂, so its window
+    mean uses H̄ = [−J̄, I], J̄ = 2 S ω̄:  ē = r̄(z0) + J̄ δb − δ∇,  Cov ē = R/M + H̄ P⁻_zz H̄ᵀ.
+    The window's stacked innovation is white from window to window in a consistent filter, so
+    the means are too.
+    """
+    M = params.samples_per_window
+    k = params.model.rows
+    nw = dz.shape[0]
+    J = (2.0 / M) * np.einsum("jab,wb->wja", params.model.S, w_sum)  # (W, k, 3)
+    e = r_sum / M + np.einsum("wja,wa->wj", J, dz[:, Z_GYRO]) - dz[:, Z_ACCEL]
+    H = np.empty((nw, k, 3 + k))
+    H[:, :, Z_GYRO] = -J
+    H[:, :, Z_ACCEL] = np.eye(k)
+    cov = R / M + H @ Pzz @ H.transpose(0, 2, 1)
+    return np.asarray(e, dtype=float), np.asarray(cov, dtype=float)
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,6 +355,9 @@ class EkfEstimator:
         self.settings = settings
         self.model = model
         self.params = params_from_settings(model, settings)
+        self._earth_rate_n = earth_rate_n(settings.latitude_deg)
+        self._force = SpecificForce(model.positions_b_m, model.axes_b)
+        self.calibration_check = LeakCheck(model.rows, leak_check.settings_for(self.params.window_s))
         g, a = settings.gyro, settings.accel
         self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
                                    gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
@@ -373,6 +419,14 @@ class EkfEstimator:
     def clamped_total(self) -> int:
         return 0
 
+    @property
+    def earth_rate_n_rad_s(self) -> Array | None:
+        """Ω_ie^n the strapdown removes (None: the latitude is not known, NED taken as inertial)."""
+        return self._earth_rate_n
+
+    def set_latitude(self, latitude_deg: float | None) -> None:
+        self._earth_rate_n = earth_rate_n(latitude_deg)
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         self.state = seed_gyro_bias(self.state, self.params, mean_gyro_rad_s, mean_var)
 
@@ -400,6 +454,7 @@ class EkfEstimator:
         y = accel_m_s2 @ self.model.P.T
         nw = gyro_rad_s.shape[0] // M
         parts: list[Windows] = []
+        checks: list[tuple[Array, ...]] = []  # the calibration check's inputs, per chunk
         i = 0
         while i < nw:
             if self._chunk_left == 0:
@@ -412,7 +467,10 @@ class EkfEstimator:
             info = accumulate(params, z0, gyro_rad_s[sl], y[sl],
                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl])
             inc = att.window_increments(gyro_rad_s[sl], params.dt_s, M)
-            self.state, out = run_windows(params, self.state, info, inc)
+            self.state, out = run_windows(params, self.state, info, inc, self._earth_rate_n)
+            f_mean = self._force.window_means(accel_m_s2[sl], info.ww_sum,
+                                              None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
+            checks.append((info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean, out.accepted))
             self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO]))))
             self._chunk_left -= c
             if self._chunk_left == 0:
@@ -425,6 +483,11 @@ class EkfEstimator:
                                  out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,
                                  gyro_rad_s[sl][M - 1::M].copy(), 0))
             i += c
+        if checks:
+            # One update per push, not per chunk (chunks can be a single window).
+            r_sum, w_sum, R, dz, Pzz, f_mean, accepted = (np.concatenate(c) for c in zip(*checks, strict=True))
+            e_mean, e_cov = window_innovations(params, r_sum, w_sum, R, dz, Pzz)
+            self.calibration_check.update(e_mean, e_cov, f_mean, accepted)
         result = concat_windows(parts, self.rows)
         if result.nis.size:
             self._last_nis = float(result.nis[-1])

@@ -24,7 +24,14 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.ingest.clocks import ClockModel, StampGate
-from companion.mavlink.messages import AccelArrayBatch, AccelArrayFlat, AttitudeSample, Decoded, ImuSample
+from companion.mavlink.messages import (
+    AccelArrayBatch,
+    AccelArrayFlat,
+    AttitudeSample,
+    Decoded,
+    ImuSample,
+    PositionFix,
+)
 from companion.timing.counter import Kind
 
 Array = NDArray[np.float64]
@@ -153,6 +160,9 @@ class InputRouter:
         self._unannounced: list[str] = []
         self.last_gyro_s: float | None = None  # monotonic arrival of the newest gyro sample
         self.last_accel_s: float | None = None
+        # Newest latitude (deg) of a valid GLOBAL_POSITION_INT / GPS_RAW_INT from the flight
+        # controller, for the Earth rate; None until one is heard.
+        self.latitude_deg: float | None = None
         self._clear()
 
     def _clear(self) -> None:
@@ -223,6 +233,8 @@ class InputRouter:
         elif isinstance(item, AttitudeSample) and (item.system_id, item.component_id) == self._fc:
             self._att.append(item)
             self.counters.attitude_messages += 1
+        elif isinstance(item, PositionFix) and item.valid and (item.system_id, item.component_id) == self._fc:
+            self.latitude_deg = item.latitude_deg
 
     def _admit(self, item: ImuSample, local_us: float) -> bool:
         """Stock hardware: is the stamp plausible on its stream (False: dropped, counted)?"""
