@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
-from companion.ingest.clocks import ClockModel
+from companion.ingest.clocks import ClockModel, StampGate
 from companion.mavlink.messages import (
     AccelArrayBatch,
     AccelArrayFlat,
@@ -32,6 +32,7 @@ from companion.mavlink.messages import (
     ImuSample,
     PositionFix,
 )
+from companion.timing.counter import Kind
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -80,6 +81,7 @@ class RouterCounters:
     attitude_messages: int = 0
     rejected_batches: int = 0  # ACCEL_ARRAY whose channel count or sample interval is wrong
     rejected_reasons: list[str] = field(default_factory=list)  # first few, for STATUSTEXT
+    implausible: int = 0  # stock hardware: IMU messages whose stamp their stream refuses (dropped)
 
 
 class ChannelCombiner:
@@ -146,6 +148,13 @@ class InputRouter:
         for i, ch in enumerate(accel.channels):
             self._channel_map.setdefault((ch.message, ch.imu_id), []).append((i, _FIELDS[ch.field]))
         self._combiner = None if self._array_mode else ChannelCombiner(self.channels)
+        # Stock hardware (no clock model): a stamp gate per IMU stream used (gyro, channels).
+        self._gates: dict[tuple[str, int, int, int], StampGate] = {}
+        if self._combiner is not None:
+            self._gates[self._gyro_key] = StampGate()
+            for message, imu_id in self._channel_map:
+                self._gates.setdefault((message, accel.system_id, accel.component_id if accel.component_id
+                                        is not None else -1, imu_id), StampGate())
         self.counters = RouterCounters()
         self._announced: set[str] = set()
         self._unannounced: list[str] = []
@@ -172,9 +181,13 @@ class InputRouter:
         maps (default: `now_s`)."""
         local_us = float(round(now_s * 1e6) if arrival_us is None else arrival_us)
         if isinstance(item, ImuSample):
+            if self._gates and not self._admit(item, local_us):
+                return
             if (item.message, item.system_id, item.component_id, item.imu_id) == self._gyro_key:
                 if self.clock is not None:
-                    self.clock.on_gyro(item.t_us, local_us)
+                    v = self.clock.on_gyro(item.t_us, local_us)
+                    if v is not None and v.kind is Kind.IMPLAUSIBLE:
+                        return  # a stamp the FC's clock model refuses (counted there)
                     grid_t = self.clock.gyro_grid_us(item.t_us)
                     self._g_grid.append(-1 if grid_t is None else grid_t)
                 self._g_t.append(item.t_us)
@@ -205,7 +218,7 @@ class InputRouter:
             if self.clock is not None:
                 grid_t0 = self.clock.on_array_batch(item.t_us, item.count, local_us)
                 if grid_t0 is None:
-                    return  # a duplicate, or before the clocks are mapped (counted there)
+                    return  # a duplicate, an implausible stamp, or before the clocks are mapped (counted there)
                 t0, dt = grid_t0, self.clock.array_interval_us
             self._b_t0.append(t0)
             self._b_dt.append(dt)
@@ -222,6 +235,16 @@ class InputRouter:
             self.counters.attitude_messages += 1
         elif isinstance(item, PositionFix) and item.valid and (item.system_id, item.component_id) == self._fc:
             self.latitude_deg = item.latitude_deg
+
+    def _admit(self, item: ImuSample, local_us: float) -> bool:
+        """Stock hardware: is the stamp plausible on its stream (False: dropped, counted)?"""
+        gate = self._gates.get((item.message, item.system_id, item.component_id, item.imu_id))
+        if gate is None and self._accel_component is None:
+            gate = self._gates.get((item.message, item.system_id, -1, item.imu_id))
+        if gate is None or gate.admit(item.t_us, local_us):
+            return True
+        self.counters.implausible += 1
+        return False
 
     def _reject(self, reason: str) -> None:
         self.counters.rejected_batches += 1
