@@ -277,8 +277,10 @@ _DELAY_APPLY_SIGMAS = 3.5
 _DELAY_MIN_SPAN_S = 8.0
 _DELAY_EVERY_S = 2.0
 # A decided compensation applies to the gyro from this long after the sample it was decided at:
-# later than any gyro sample already routed (the gyro leads the grid by milliseconds).
-_DELAY_SWITCH_AFTER_S = 0.5
+# later than any gyro sample already routed, which leads the decision by up to what one advance
+# took in (a tick's drain live, 100 messages in a replay; a stall of the loop makes it longer:
+# at 0.5 s a 0.7 s stall made the live grid differ from its replay's).
+_DELAY_SWITCH_AFTER_S = 2.0
 
 
 class DelayCompensation:
