@@ -51,7 +51,8 @@ def test_batched_update_agrees_with_per_sample_ekf(layout: str) -> None:
         gyro_markov_sigma=s.gyro.markov_sigma_rad_s, gyro_tau_s=s.gyro.markov_tau_s,
         accel_density=s.accel.density_m_s2_rthz, accel_markov_sigma=s.accel.markov_sigma_m_s2,
         accel_tau_s=s.accel.markov_tau_s,
-        omega_dot_var=s.gyro.density_rad_s_rthz**2 * fs * slope_variance_factor(K, 1 / fs) if K else 0.0)
+        omega_dot_var=s.gyro.density_rad_s_rthz**2 * fs * slope_variance_factor(K, 1 / fs) if K else 0.0,
+        samples_per_window=s.samples_per_window)
     idx = win.end_sample - 1
     z = (win.gyro_bias_rad_s - ref.gyro_bias_rad_s[idx]) / ref.gyro_bias_std_rad_s[idx]
     assert np.max(np.abs(z)) < 0.1
@@ -68,10 +69,11 @@ def test_accumulate_equals_per_sample_sums(default_cfg: Config) -> None:
     y = accel @ p.model.P.T
     nw = gyro.shape[0] // M
     info = ekf.accumulate(p, z0, gyro[:nw * M], y[:nw * M], None)
+    line = ekf.jacobian_rates(gyro[:nw * M] - z0[:3], M)
     for w in (0, nw - 1):
         sl = slice(w * M, (w + 1) * M)
         om = gyro[sl] - z0[:3]
-        J = p.model.jacobian(om)
+        J = p.model.jacobian(line[sl])  # at the window's line through ω̂, not at each sample
         r = y[sl] - p.model.predict(om) + p.noise_square_mean - z0[3:]
         R = p.accel_var * np.eye(k) + p.gyro_var * np.mean(J @ J.transpose(0, 2, 1), axis=0)
         W = np.linalg.inv(R)
@@ -80,6 +82,34 @@ def test_accumulate_equals_per_sample_sums(default_cfg: Config) -> None:
         np.testing.assert_allclose(info.eta[w], sum(h.T @ W @ ri for h, ri in zip(H, r, strict=True)),
                                    rtol=1e-9, atol=1e-12)
         assert info.rho[w] == pytest.approx(sum(ri @ W @ ri for ri in r), rel=1e-9)
+
+
+def test_gyro_noise_in_the_jacobian_does_not_bias_the_update(default_cfg: Config) -> None:
+    """Errors in variables (docs/design.md §4.3): at low rates with loud gyro noise, the bias the
+    window information points to, Λ⁻¹η at the true bias (accelerometer bias known), must be 0
+    within its σ.  With J taken at each noisy sample it is off by about σ_g² ω / (ω² + σ_g²):
+    here some 34 σ on x and y."""
+    from companion.estimator.geometry import array_model
+
+    model = array_model(default_cfg.array.positions_b_m, default_cfg.array.axes_b)
+    fs, M, density = 1000.0, 200, 1e-3  # σ_g = 0.032 rad/s per sample against rates of 0.05 rad/s
+    p = ekf.make_params(model, sample_rate_hz=fs, samples_per_window=M, gyro_density=density,
+                        gyro_markov_sigma=1e-4, gyro_tau_s=100.0, accel_density=1e-5, accel_markov_sigma=1e-4,
+                        accel_tau_s=300.0, omega_dot_var_factor=0.0, nis_gate_probability=0.999999,
+                        use_omega_dot=False)
+    rng = np.random.default_rng(4)
+    n = 40 * M
+    t = np.arange(n) / fs
+    omega = 0.05 * np.column_stack((np.sin(0.3 * t + 1), np.cos(0.2 * t), np.sin(0.25 * t + 2)))
+    gyro = omega + density * np.sqrt(fs) * rng.standard_normal((n, 3))
+    y = model.predict(omega) + 1e-5 * np.sqrt(fs) * rng.standard_normal((n, model.rows))
+    info = ekf.accumulate(p, np.zeros(3 + model.rows), gyro, y, None)
+    lam = info.Lam[:, :3, :3].sum(axis=0)
+    offset = np.linalg.solve(lam, info.eta[:, :3].sum(axis=0))
+    z = offset / np.sqrt(np.diag(np.linalg.inv(lam)))
+    # The spread is a little above 1: R leaves out the gyro noise's second-order term
+    # 2 σ_g⁴ tr(S S), negligible at real noise levels but not at this exaggerated one.
+    assert np.max(np.abs(z)) < 5.0, z
 
 
 def test_static_vehicle_does_not_invent_a_bias(default_cfg: Config) -> None:

@@ -9,11 +9,21 @@ No square roots.  The force-free combinations y = P a are predicted from the gyr
 The −tr(S_j R_g) term removes the mean of the gyro noise's own square (E[wᵀ S w] = tr(S R_g)),
 and R = σ_a² I + J R_g Jᵀ + σ_ω̇² c cᵀ carries the gyro noise that enters through ω̂ and ω̇.
 
+Jacobian point: J is evaluated at ω̃, the window's least-squares straight line through ω̂, not
+at each noisy sample.  ω̂ carries the gyro's white noise w, and so does the residual (through
+−2 ωᵀ S w): with J = 2 S ω̂ the gain would correlate with the residual's noise (errors in
+variables), biasing the bias estimate by about σ_g² ω / (ω² + σ_g²) per axis and counting σ_g²
+as information — at 5 kHz (σ_g = 6 mrad/s per sample) and the low rates of level flight that
+is of the order of the bias's own σ (docs/design.md §4.6).  The line shares only 2 of M degrees
+of freedom with any one sample, so the correlation falls by M/2; the prediction h still uses
+each sample's ω̂ (its −tr(S R_g) keeps h unbiased).
+
 Batching: within a window of M samples the filter linearises once.  All per-sample work reduces to
-moment sums of ω̂ and of the residual r (vectorised over every window of a chunk); from them the
-information Λ = Σ Hᵀ R⁻¹ H, η = Σ Hᵀ R⁻¹ r and ρ = Σ rᵀ R⁻¹ r follow exactly, with R evaluated once
-per window from the window's mean of J Jᵀ (R changes with ω only through the ~1 % gyro term).  A
-chunk is linearised at its start ẑ₀; within it the residuals move with the state as
+moment sums of ω̂ and of the residual r, plain and weighted by the sample's offset from the
+window's middle (vectorised over every window of a chunk); from them the information
+Λ = Σ Hᵀ R⁻¹ H, η = Σ Hᵀ R⁻¹ r and ρ = Σ rᵀ R⁻¹ r follow exactly, with R evaluated once per window
+from the window's mean of J Jᵀ (R changes with ω only through the ~1 % gyro term).  A chunk is
+linearised at its start ẑ₀; within it the residuals move with the state as
 r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop applies exactly.
 """
 
@@ -134,6 +144,23 @@ def seed_gyro_bias(state: EkfState, params: EkfParams, mean_gyro_rad_s: Array, m
     return EkfState(x, P, state.q_nb)
 
 
+def jacobian_rates(omega_b_rad_s: Array, samples_per_window: int) -> Array:
+    """(W·M, 3) ω̃: each window's least-squares straight line through the rates, at its samples.
+
+    Where the filter evaluates J (module docstring); `accumulate` forms the same sums from
+    moments without building it.
+    """
+    M = samples_per_window
+    w = np.asarray(omega_b_rad_s, dtype=float).reshape(-1, M, 3)
+    t = np.arange(M, dtype=float) - 0.5 * (M - 1)
+    mean = w.mean(axis=1, keepdims=True)
+    line = np.broadcast_to(mean, w.shape).copy()
+    if M > 1:
+        slope = np.einsum("i,wia->wa", t, w) / (M * (M * M - 1) / 12.0)
+        line += t[None, :, None] * slope[:, None, :]
+    return np.asarray(line.reshape(-1, 3), dtype=float)
+
+
 class WindowInformation(NamedTuple):
     """Per-window information at the chunk's linearisation point z0, (W, …) each."""
 
@@ -150,8 +177,9 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     gyro_rad_s (W·M, 3); accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
     omega_dot_rad_s2 (W·M, 3) or None when the layout has no ω̇ leak.
 
-    Only moments of the samples are formed (one batched matmul); Λ, η and ρ follow exactly from
-    them because J = 2 S ω̂ is linear in ω̂ and R is constant within the window.
+    Only moments of the samples are formed (batched matmuls); Λ, η and ρ follow exactly from
+    them because J = 2 S ω̃ is linear in ω̃, ω̃ (the window's line through ω̂, see the module
+    docstring) is linear in the samples, and R is constant within the window.
     """
     model = params.model
     M, k = params.samples_per_window, model.rows
@@ -167,13 +195,22 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     if omega_dot_rad_s2 is not None:
         F[:, Z_ACCEL] -= omega_dot_rad_s2 @ model.c.T
     Fw = F.reshape(nw, M, d)
-    mom = np.matmul(Fw.transpose(0, 2, 1), Fw)  # Σ [ω̂; r][ω̂; r]ᵀ (W, d, d)
+    Rw = Fw[:, :, Z_ACCEL]
+    rr = np.matmul(Rw.transpose(0, 2, 1), Rw)  # Σ r rᵀ (W, k, k)
     tot = Fw.sum(axis=1)  # Σ [ω̂; r] (W, d)
-    m2 = mom[:, Z_GYRO, Z_GYRO]
-    cr = mom[:, Z_GYRO, Z_ACCEL]  # Σ ω̂ rᵀ (W, 3, k)
-    rr = mom[:, Z_ACCEL, Z_ACCEL]
-    m1 = tot[:, Z_GYRO]
+    m1 = tot[:, Z_GYRO]  # Σ ω̃ = Σ ω̂
     rs = tot[:, Z_ACCEL]
+    # ω̃_i = ω̄ + s t_i with t_i the offset from the window's middle and s = Σ t ω̂ / Σ t²:
+    # Σ ω̃ ω̃ᵀ = M ω̄ ω̄ᵀ + Σt² s sᵀ and Σ ω̃ rᵀ = ω̄ Σ rᵀ + s Σ t rᵀ (Σ t = 0).
+    m2 = m1[:, :, None] * (m1[:, None, :] / M)  # Σ ω̃ ω̃ᵀ (W, 3, 3)
+    cr = m1[:, :, None] * (rs[:, None, :] / M)  # Σ ω̃ rᵀ (W, 3, k)
+    if M > 1:
+        t = np.arange(M, dtype=float) - 0.5 * (M - 1)
+        tt = M * (M * M - 1) / 12.0  # Σ t²
+        tF = np.einsum("i,wid->wd", t, Fw)  # Σ t [ω̂; r] (W, d)
+        ts = tF[:, Z_GYRO]
+        m2 += ts[:, :, None] * (ts[:, None, :] / tt)
+        cr += ts[:, :, None] * (tF[:, None, Z_ACCEL] / tt)
 
     # R = σ_a² I + σ_g² mean(J Jᵀ) + σ_ω̇² c cᵀ, mean(J Jᵀ) = (4/M) Σ_bc m2_bc S_b S_cᵀ
     R = (4.0 * params.gyro_var / M) * (m2.reshape(nw, 9) @ params.SS_flat).reshape(nw, k, k)

@@ -3,6 +3,8 @@ reference the batched filter is tested against (and the baseline of the speed be
 
 Every sample: strapdown step, Φ/Q_d over one sample, linearise h at the current estimate,
 Joseph-form update (filterpy), reset δθ.  Slow by design — one Python iteration per sample.
+As in `ekf`, J is evaluated at the filter window's straight line through the rates
+(`ekf.jacobian_rates`), h at the sample's own rate.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import quaternion as quat
-from companion.estimator.ekf import EkfState
+from companion.estimator.ekf import EkfState, jacobian_rates
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct, predict
 from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
@@ -28,8 +30,10 @@ class ReferenceOutputs(NamedTuple):
 
 
 def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Array,
-                omega_dot_rad_s2: Array | None, gyro_var: float) -> tuple[Array, Array]:
-    """h(x) (k,) and H (k, n) for one sample."""
+                omega_dot_rad_s2: Array | None, gyro_var: float,
+                jacobian_gyro_rad_s: Array | None = None) -> tuple[Array, Array]:
+    """h(x) (k,) and H (k, n) for one sample; J at `jacobian_gyro_rad_s` minus the bias (default:
+    the sample's own rate)."""
     k = model.rows
     b = x[layout.GYRO_BIAS_CONST] + x[layout.GYRO_BIAS_MARKOV]
     w = gyro_rad_s - b
@@ -37,7 +41,7 @@ def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Ar
     if omega_dot_rad_s2 is not None:
         h = h + model.c @ omega_dot_rad_s2
     h = h + x[layout.ACCEL_BIAS_CONST] + x[layout.ACCEL_BIAS_MARKOV]
-    J = model.jacobian(w)
+    J = model.jacobian(w if jacobian_gyro_rad_s is None else jacobian_gyro_rad_s - b)
     H = np.zeros((k, layout.size))
     H[:, layout.GYRO_BIAS_CONST] = -J
     H[:, layout.GYRO_BIAS_MARKOV] = -J
@@ -49,8 +53,10 @@ def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Ar
 def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_m_s2: Array,
                    omega_dot_rad_s2: Array | None, *, sample_rate_hz: float, gyro_density: float,
                    gyro_markov_sigma: float, gyro_tau_s: float, accel_density: float,
-                   accel_markov_sigma: float, accel_tau_s: float, omega_dot_var: float = 0.0
-                   ) -> ReferenceOutputs:
+                   accel_markov_sigma: float, accel_tau_s: float, omega_dot_var: float = 0.0,
+                   samples_per_window: int = 1) -> ReferenceOutputs:
+    """The per-sample filter over gyro (n, 3) and accel (n, m); J at each `samples_per_window`
+    window's line through the rates (1: at the sample itself)."""
     layout = StateLayout(model.rows)
     dt = 1.0 / sample_rate_hz
     Phi0, Qd0 = ekf_discrete(layout, dt, gyro_density=gyro_density, gyro_markov_sigma=gyro_markov_sigma,
@@ -60,6 +66,8 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
     accel_var = accel_density**2 * sample_rate_hz
     y_all = accel_m_s2 @ model.P.T
     n = gyro_rad_s.shape[0]
+    M = max(1, samples_per_window)
+    line = np.vstack((jacobian_rates(gyro_rad_s[:n - n % M], M), gyro_rad_s[n - n % M:]))
     out_b = np.empty((n, 3))
     out_s = np.empty((n, 3))
     out_q = np.empty((n, 4))
@@ -76,7 +84,7 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
         _, P = predict(x, P, Phi, Qd)
         x = decay * x
         wdot = None if omega_dot_rad_s2 is None else omega_dot_rad_s2[i]
-        h, H = measurement(model, layout, x, gyro_rad_s[i], wdot, gyro_var)
+        h, H = measurement(model, layout, x, gyro_rad_s[i], wdot, gyro_var, line[i])
         J = -H[:, layout.GYRO_BIAS_CONST]
         R = accel_var * np.eye(k) + gyro_var * (J @ J.T)
         if omega_dot_rad_s2 is not None:
