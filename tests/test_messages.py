@@ -279,6 +279,12 @@ def test_drift_estimate_roundtrip(mav: Any) -> None:
     ("ardupilot", dialect.MAV_FRAME_LOCAL_FRD, dialect.MAV_ESTIMATOR_TYPE_UNKNOWN),
     ("px4", dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_ESTIMATOR_TYPE_VISION)])
 def test_odometry_presets_and_covariance(mav: Any, autopilot: str, frame: int, estimator: int) -> None:
+    """Frames and fields of each preset (docs/design.md, "Autopilot integration (ODOMETRY)").
+    ArduPilot @ 2a929aeaf47c: GCS_Common.cpp:4021–4025 (LOCAL_FRD / BODY_FRD only), :4031–4033
+    (the variances at [15], [18], [20], read when [0] is not NaN).  PX4 @ a294e011ab1a:
+    mavlink_receiver.cpp:1313–1346 (the pose frame only from a finite position, LOCAL_NED → NED),
+    :1386–1390 (orientation variances from [15], [18], [20] unless NAIVE), :1486–1493 (VISION is
+    published as visual odometry)."""
     q = cm.euler_to_q_nb(0.1, 0.0, 1.0)
     msg = _through_wire(cm.encode_odometry(mav, 77, q, (1e-4, 2e-4, 3e-4), quality=80, reset_counter=258,
                                            autopilot=autopilot))

@@ -4,14 +4,14 @@
 `companion sim` over loopback UDP for 10 s; the companion records everything it sends
 (``link.tlog``) and the ODOMETRY packets are decoded from those wire bytes with pymavlink.  Each
 test checks one condition of ArduPilot's handlers and cites the line (docs/design.md, "Autopilot
-integration (ODOMETRY)", lists them with the commits read):
+integration (ODOMETRY)", quotes them):
 
-* GCS_Common.cpp ``GCS_MAVLINK::handle_odometry`` (ArduPilot master),
-* AP_VisualOdom_MAV.cpp ``AP_VisualOdom_MAV::handle_pose_estimate``,
-* AP_NavEKF3_Measurements.cpp ``NavEKF3_core::writeExtNavData``.
+* libraries/GCS_MAVLink/GCS_Common.cpp ``GCS_MAVLINK::handle_odometry`` (:4011),
+* libraries/AP_VisualOdom/AP_VisualOdom_MAV.cpp ``AP_VisualOdom_MAV::handle_pose_estimate`` (:28),
+* libraries/AP_NavEKF3/AP_NavEKF3_Measurements.cpp ``NavEKF3_core::writeExtNavData`` (:1072).
 
-``file:N`` is an absolute line, ``function +n`` the n-th line after the function's signature line,
-in the versions docs/design.md names.
+``file:N`` is line N of the file at ArduPilot commit 2a929aeaf47cc8eec8ed4e9af2c57a3b0d5ffb0d
+(master, 2025-10-26).
 """
 
 from __future__ import annotations
@@ -79,7 +79,7 @@ def _pose_cov(msg: Any) -> list[float]:
 
 
 def _ardupilot_ang_err(msg: Any) -> float:
-    """handle_odometry: angErr = cbrtf(sq(cov[15]) + sq(cov[18]) + sq(cov[20]))."""
+    """GCS_Common.cpp:4033: angErr = cbrtf(sq(cov[15]) + sq(cov[18]) + sq(cov[20]))."""
     c = _pose_cov(msg)
     return float(np.cbrt(c[15] ** 2 + c[18] ** 2 + c[20] ** 2))
 
@@ -98,7 +98,7 @@ def test_mavlink2_packets(live: Live) -> None:
 
 
 def test_frames_are_local_frd_and_body_frd(live: Live) -> None:
-    """GCS_Common.cpp handle_odometry +10..+14: ``if (m.frame_id !=
+    """GCS_Common.cpp:4021–4025: ``if (m.frame_id !=
     MAV_FRAME_LOCAL_FRD || m.child_frame_id != MAV_FRAME_BODY_FRD) { return; }`` — anything else
     is dropped before it reaches the visual-odometry library."""
     assert {(m.frame_id, m.child_frame_id) for m in live.odometry} == {
@@ -106,7 +106,7 @@ def test_frames_are_local_frd_and_body_frd(live: Live) -> None:
 
 
 def test_covariance_is_read_because_its_first_element_is_not_nan(live: Live) -> None:
-    """GCS_Common.cpp handle_odometry, after the frame check: ``if (!isnan(m.pose_covariance[0])) { posErr = …;
+    """GCS_Common.cpp:4031–4034: ``if (!isnan(m.pose_covariance[0])) { posErr = …;
     angErr = cbrtf(sq(m.pose_covariance[15])+sq(m.pose_covariance[18])+sq(m.pose_covariance[20])); }``
     — with [0] NaN both errors stay 0 and our variances are ignored."""
     for m in live.odometry:
@@ -117,10 +117,10 @@ def test_covariance_is_read_because_its_first_element_is_not_nan(live: Live) -> 
 
 
 def test_position_is_finite_so_the_sample_is_not_dropped(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +4..+5: ``if (pos.is_nan() || isnan(posErr))
+    """AP_NavEKF3_Measurements.cpp:1076–1078: ``if (pos.is_nan() || isnan(posErr))
     { return; }`` — a NaN position drops the whole sample, yaw included.  posErr = cbrtf of the
     squared position variances (finite), constrained to [VISO_POS_M_NSE, 100] by
-    AP_VisualOdom_MAV.cpp:33."""
+    AP_VisualOdom_MAV.cpp:42."""
     for m in live.odometry:
         assert all(math.isfinite(v) for v in (m.x, m.y, m.z))
         c = _pose_cov(m)
@@ -128,8 +128,8 @@ def test_position_is_finite_so_the_sample_is_not_dropped(live: Live) -> None:
 
 
 def test_quaternion_and_angle_error_are_not_nan_so_yaw_is_fused(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +40: ``if (!quat.is_nan() && !isnan(angErr))``
-    the yaw of ``quat.to_euler`` (+43) is stored with ``yawAngErr = MAX(angErr, radians(5.0f))`` (+46).
+    """AP_NavEKF3_Measurements.cpp:1112: ``if (!quat.is_nan() && !isnan(angErr))``
+    the yaw of ``quat.to_euler`` (:1115) is stored with ``yawAngErr = MAX(angErr, radians(5.0f))`` (:1118).
     The quaternion is a unit q_nb (body FRD → NED), scalar first, as MAVLink defines ODOMETRY.q."""
     for m in live.odometry:
         q = np.asarray(m.q, dtype=float)
@@ -137,7 +137,7 @@ def test_quaternion_and_angle_error_are_not_nan_so_yaw_is_fused(live: Live) -> N
 
 
 def test_heading_is_ours_and_within_three_sigma_of_the_truth(live: Live) -> None:
-    """The yaw ArduPilot takes (3-2-1 Euler yaw of q, writeExtNavData +43..+47) is the truth's to
+    """The yaw ArduPilot takes (3-2-1 Euler yaw of q, AP_NavEKF3_Measurements.cpp:1115–1119) is the truth's to
     within 3 σ of the variance we put in pose_covariance[20]."""
     ok = 0
     for m in live.odometry:
@@ -149,16 +149,16 @@ def test_heading_is_ours_and_within_three_sigma_of_the_truth(live: Live) -> None
 
 
 def test_quality_passes_viso_qual_min(live: Live) -> None:
-    """AP_VisualOdom_MAV.cpp:40: ``bool consume = (_quality >= _frontend.get_quality_min());`` —
+    """AP_VisualOdom_MAV.cpp:49: ``bool consume = (_quality >= _frontend.get_quality_min());`` —
     below VISO_QUAL_MIN the sample is logged and not fused.  While running our quality is ≥ 20
     (σ_yaw ≤ 5 deg), the VISO_QUAL_MIN the guide sets; -1 (failed) never appears in a clean run."""
     assert all(VISO_QUAL_MIN <= m.quality <= 100 for m in live.odometry)
 
 
 def test_angle_error_within_the_range_kept(live: Live) -> None:
-    """AP_VisualOdom_MAV.cpp:34: ``angErr = constrain_float(angErr, _frontend.get_yaw_noise(),
+    """AP_VisualOdom_MAV.cpp:43: ``angErr = constrain_float(angErr, _frontend.get_yaw_noise(),
     1.5f);`` — our angErr is below 1.5 rad, so what is fused is max(VISO_YAW_M_NSE, 5 deg)
-    (writeExtNavData +46), never more than our own σ_yaw would allow."""
+    (AP_NavEKF3_Measurements.cpp:1118), never more than our own σ_yaw would allow."""
     for m in live.odometry:
         ang = _ardupilot_ang_err(m)
         assert ang < 1.5
@@ -167,15 +167,15 @@ def test_angle_error_within_the_range_kept(live: Live) -> None:
 
 
 def test_stamps_are_at_least_20_ms_apart(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +10: ``if (((timeStamp_ms - extNavMeasTime_ms) <
+    """AP_NavEKF3_Measurements.cpp:1082–1083: ``if (((timeStamp_ms - extNavMeasTime_ms) <
     frontend->extNavIntervalMin_ms) || !statesInitialised) { return; }`` with
-    extNavIntervalMin_ms = 20: a sample closer than 20 ms to the previous one is dropped."""
+    extNavIntervalMin_ms = 20 (AP_NavEKF3.h:509): a sample closer than 20 ms to the previous one is dropped."""
     t_ms = np.asarray([int(m.time_usec) for m in live.odometry]) / 1000.0
     assert np.all(np.diff(t_ms) >= EXT_NAV_INTERVAL_MIN_MS + 1)
 
 
 def test_stamps_are_in_the_flight_controllers_time_base(live: Live) -> None:
-    """GCS_Common.cpp handle_odometry: ``correct_offboard_timestamp_usec_to_ms(m.time_usec,
+    """GCS_Common.cpp:4036: ``correct_offboard_timestamp_usec_to_ms(m.time_usec,
     …)`` maps the sender's clock to ArduPilot's with a jitter filter that expects a steadily
     increasing µs clock; ours is the flight controller's own HIGHRES_IMU time_usec."""
     t = np.asarray([int(m.time_usec) for m in live.odometry])
@@ -184,16 +184,17 @@ def test_stamps_are_in_the_flight_controllers_time_base(live: Live) -> None:
 
 
 def test_reset_counter_steady_without_realignment(live: Live) -> None:
-    """AP_NavEKF3_Measurements.cpp writeExtNavData +18..+23: a new reset time (from
-    get_reset_timestamp_ms(reset_counter), AP_VisualOdom_MAV.cpp:42) marks the sample as a reset;
+    """AP_NavEKF3_Measurements.cpp:1090–1091: a new reset time (from
+    get_reset_timestamp_ms(reset_counter), AP_VisualOdom_MAV.cpp:51, which takes a new time when the
+    counter changes, AP_VisualOdom_Backend.cpp:86–88) marks the sample as a reset;
     the counter changes only on a re-alignment or an attitude jump, none of which happen here."""
     assert {m.reset_counter for m in live.odometry} == {0}
 
 
 def test_odometry_age_is_what_the_delay_parameter_should_be(live: Live, tmp_path: Path) -> None:
-    """VISO_DELAY_MS (AP_VisualOdom_MAV.cpp:42 passes get_delay_ms() to writeExtNavData, which
-    subtracts it, +29): the sample instant to arrival, measured by the simulator, is a few ms
-    (median; on a loaded machine the tail grows)."""
+    """VISO_DELAY_MS (AP_VisualOdom_MAV.cpp:51 passes get_delay_ms() to writeExtNavData, which
+    subtracts it, AP_NavEKF3_Measurements.cpp:1101): the sample instant to arrival, measured by the
+    simulator, is a few ms (median; on a loaded machine the tail grows)."""
     age = live.score["odometry_age_ms"]
     assert age["n"] == len(live.odometry)
     assert 0.0 < age["p50"] < 15.0
