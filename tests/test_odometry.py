@@ -11,7 +11,7 @@ integration (ODOMETRY)", quotes them):
 * libraries/AP_NavEKF3/AP_NavEKF3_Measurements.cpp ``NavEKF3_core::writeExtNavData`` (:1072).
 
 ``file:N`` is line N of the file at ArduPilot commit 2a929aeaf47cc8eec8ed4e9af2c57a3b0d5ffb0d
-(master, 2025-10-26).
+(2025-10-26; docs/design.md says where it was read).
 """
 
 from __future__ import annotations
