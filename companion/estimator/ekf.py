@@ -240,7 +240,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     eta[:, Z_GYRO] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
     eta[:, Z_ACCEL] = np.einsum("wjl,wl->wj", Wm, rs)
     rho = np.einsum("wjl,wjl->w", Wm, rr)
-    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), rs, m1, R, m2)
+    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), r_sum=rs, w_sum=m1, ww_sum=m2, R=R)
 
 
 class WindowOutputs(NamedTuple):
