@@ -7,11 +7,11 @@
 For each seed: record the vehicle's pose scenario (seed + offset, so the calibration sees other
 turn-on biases, drift and noise than the flight), calibrate it against the flight scenario's
 config, compare the fitted axes and scale factors with the truth array, then replay the flight
-with the calibrated config twice: as `companion replay --config calibrated.yaml` does (the
-calibrated axes only) and with the readings corrected first by
-`companion.estimator.calibration.correct_array` (axes, scale factors and offsets).  Prints one
-JSON object per seed and the medians.  `--no-earth-rate` flies the same case with the Earth taken
-as inertial (the calibration recording keeps it), to tell the two error sources apart.
+with the calibrated config as `companion replay --config calibrated.yaml` does (the fitted axes
+in the model, the readings corrected by the fitted scale factors and offsets in the driver,
+`estimator.calibration.correct_array`).  Prints one JSON object per seed and the medians.
+`--no-earth-rate` flies the same case with the Earth taken as inertial (the calibration
+recording keeps it), to tell the two error sources apart.
 """
 
 from __future__ import annotations
@@ -27,7 +27,6 @@ from typing import Any
 import numpy as np
 
 from companion.calibration.tool import calibrate
-from companion.estimator.calibration import correct_array
 from companion.replay.scenario import replay_scenario
 from companion.sim.record import record
 from companion.sim.run import scenario_config
@@ -49,18 +48,16 @@ def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path,
                 for c, a in zip(report["channels"], truth.accelerometers, strict=True)]
     scale_err = [100.0 * (c["scale"] - a.scale) for c, a in zip(report["channels"], truth.accelerometers, strict=True)]
     cfg = scenario_config(sc, str(cal_yaml), "ekf")
+    # As `companion replay --config calibrated.yaml` flies it: the fitted axes in the model, the
+    # readings corrected by the fitted scale factors and offsets (the driver's correct_array).
     first = replay_scenario(sc, cfg, seed)
-    axes_only, run = first.summary, first.run
-    corrected = dataclasses.replace(run.meas, accel_m_s2=correct_array(run.meas.accel_m_s2, cfg.array.scales,
-                                                                       cfg.array.biases_m_s2))
-    full = replay_scenario(sc, cfg, seed, run=dataclasses.replace(run, meas=corrected)).summary
+    full, run = first.summary, first.run
     # The same simulated flight (the truth array is the scenario's), filtered with the nominal config.
     raw = replay_scenario(sc, scenario_config(sc, None, "ekf"), seed, run=run).summary
     return {"seed": seed, "pose_seed": pose_seed, "poses": report["poses"],
             "axis_error_mrad_max": max(axis_err), "axis_error_mrad_rms": float(np.sqrt(np.mean(np.square(axis_err)))),
             "scale_error_pct_max": max(abs(v) for v in scale_err),
             "angle_deg_uncalibrated": raw["attitude_error_deg"]["final"]["angle"],
-            "angle_deg_axes_only": axes_only["attitude_error_deg"]["final"]["angle"],
             "angle_deg_calibrated": full["attitude_error_deg"]["final"]["angle"],
             "nis_mean_calibrated": full["nis_mean"]}
 
