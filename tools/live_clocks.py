@@ -92,7 +92,8 @@ def figures(score: dict[str, Any], stats: dict[str, Any]) -> dict[str, Any]:
         "alignments": stats["alignments"], "restarts": stats["restarts"], "bridges": stats["bridges"],
         "statustext": len(score["companion"]["statustext"]),
         "samples_dropped": stats["samples_dropped"], "final_health": score["companion"]["final_health"],
-        "max_tick_ms": stats["max_tick_ms"],
+        "max_tick_ms": stats["max_tick_ms"], "max_tick_running_ms": stats.get("max_tick_running_ms"),
+        "max_tick_running_at_s": stats.get("max_tick_running_at_s"),
         "delay_estimate_ms": delay.get("delay_estimate_ms"), "delay_compensated_ms": delay.get("delay_compensated_ms"),
         "array_reboots": clocks.get("array_reboots"),
     }
@@ -152,6 +153,7 @@ _COLUMNS = (("final_attitude_deg", "final attitude error (deg)"),
             ("offset_error_ms", "offset error (ms)"), ("drift_error_ppm", "drift error (ppm)"),
             ("delay_compensated_ms", "delay compensated (ms)"), ("max_attitude_gap_s", "longest output gap (s)"),
             ("samples_dropped", "samples dropped"), ("max_tick_ms", "longest tick (ms)"),
+            ("max_tick_running_ms", "longest tick after start-up (ms)"),
             ("final_health", "final health"))
 
 

@@ -54,6 +54,8 @@ from companion.timing import timesync
 _MAX_MESSAGES = 20_000
 _STATUS_HZ = 1.0
 _HEARTBEAT_HZ = 1.0
+# Ticks this soon after the first RUNNING still count as start-up in max_tick_running_ms (s).
+_STARTUP_GRACE_S = 1.0
 # Longest single sleep (s): how soon SIGTERM is acted on when skipping idle ticks.
 _MAX_SLEEP_S = 0.05
 
@@ -107,6 +109,7 @@ class Service:
         self._last_grid_s: float | None = None  # monotonic time the grid last produced samples
         self._save_error: str | None = None
         self._started_s = now
+        self._running_since_s: float | None = None  # the first RUNNING (max_tick_running_ms)
         self._cpu_start = time.process_time()
         self._wall_s = 0.0
         age = process_age_s()
@@ -167,7 +170,12 @@ class Service:
             self._tick(t_tick)
             self.stats.ticks += 1
             done = clock()
-            self.stats.max_tick_ms = max(self.stats.max_tick_ms, (done - t_tick) * 1e3)
+            tick_ms = (done - t_tick) * 1e3
+            self.stats.max_tick_ms = max(self.stats.max_tick_ms, tick_ms)
+            if (self._running_since_s is not None and t_tick - self._running_since_s >= _STARTUP_GRACE_S
+                    and tick_ms > self.stats.max_tick_running_ms):
+                self.stats.max_tick_running_ms = tick_ms
+                self.stats.max_tick_running_at_s = t_tick - start
             deadline += period
             if skip_idle:
                 # Sleep through the ticks at which nothing would be done (same deadline grid).
@@ -296,6 +304,8 @@ class Service:
         return due
 
     def _on_transition(self, tr: Transition) -> None:
+        if tr.new is Health.RUNNING and self._running_since_s is None:
+            self._running_since_s = self.clock()
         if tr.new is Health.FAILED:
             # The attitude cannot be trusted any more: re-align; keep a finite bias, its covariance
             # widened when the estimate itself was lost (escalation), so it is re-acquired.

@@ -28,6 +28,10 @@ class LoopStats:
     skipped_ticks: int = 0  # deadlines missed entirely (after a long overrun)
     idle_ticks: int = 0  # deadlines slept through because nothing was due (service.skip_idle_ticks)
     max_tick_ms: float = 0.0
+    # The same after start-up (from 1 s after the first RUNNING: the alignment's tick excluded),
+    # and when it happened (s since the loop started).
+    max_tick_running_ms: float = 0.0
+    max_tick_running_at_s: float | None = None
     drains: int = 0
     messages_in: int = 0
     malformed: int = 0  # messages of a known type with impossible content
@@ -88,7 +92,9 @@ def final_stats(*, wall_s: float, cpu_s: float, stats: LoopStats, link: Link, pi
         "startup_s": None if startup_s is None else round(startup_s, 4),
         **{k: loop[k] for k in ("ticks", "overruns", "skipped_ticks", "idle_ticks")},
         "overrun_fraction": round(stats.overruns / stats.ticks, 6) if stats.ticks else 0.0,
-        "max_tick_ms": round(stats.max_tick_ms, 3), "drains": stats.drains,
+        "max_tick_ms": round(stats.max_tick_ms, 3), "max_tick_running_ms": round(stats.max_tick_running_ms, 3),
+        "max_tick_running_at_s": None if stats.max_tick_running_at_s is None else round(stats.max_tick_running_at_s, 3),
+        "drains": stats.drains,
         "packets_in": link.packets_received, "packets_out": link.packets_sent,
         "bad_packets": link.bad_packets, "malformed": stats.malformed,
         "malformed_by_reason": malformed_by_reason or {},
