@@ -74,18 +74,18 @@ def test_the_check_notices_a_different_filter(misaligned_run: tuple[Path, Path, 
 def test_replay_does_not_depend_on_how_the_recording_is_cut(misaligned_run: tuple[Path, Path, dict[str, Any]],
                                                            tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """The live loop advances on whatever one drain took in (a stall makes that long); the same
-    messages advanced in 7, 100 or 1500-message pieces give the same estimate."""
+    messages advanced in 7, 100 or 1000-message pieces (0.7 s) give the same estimate."""
     import numpy as np
 
     import companion.replay.tlog as tlog_replay
 
     tlog, cfg, _ = misaligned_run
     outputs = {}
-    for pieces in (7, 100, 1500):
+    for pieces in (7, 100, 1000):
         monkeypatch.setattr(tlog_replay, "_CHUNK_MESSAGES", pieces)
         out = tmp_path / f"est{pieces}.npz"
         tlog_replay.replay_tlog(str(tlog), str(cfg), None, str(out), None)
         outputs[pieces] = np.load(out)
-    for pieces in (7, 1500):
+    for pieces in (7, 1000):
         for key in ("t_s", "q_nb", "bias_rad_s", "bias_std_rad_s"):
             np.testing.assert_allclose(outputs[pieces][key], outputs[100][key], rtol=0, atol=1e-12)

@@ -273,14 +273,21 @@ _DELAY_APPLY_MIN_S = 1.0e-4
 # ... and only when it stands this many σ clear of zero (noise is not chased: it is evaluated
 # every 2 s, and at 2.5 σ one noisy estimate in a minute of gentle motion was moved in).
 _DELAY_APPLY_SIGMAS = 3.5
+# A large delay is moved in early, while its estimate is still coarse (σ up to this), when it
+# stands this many σ clear of zero: the filter converges in the first seconds, and a 3 ms
+# timing error left there until the estimate is fine costs a fifth more final attitude error;
+# the fine estimate then takes out the rest.
+_DELAY_COARSE_STD_S = 1.0e-3
+_DELAY_COARSE_SIGMAS = 8.0
 # How much data an estimate uses before it may be applied, and how often it is evaluated (s).
-_DELAY_MIN_SPAN_S = 8.0
+_DELAY_MIN_SPAN_S = 4.0
 _DELAY_EVERY_S = 2.0
 # A decided compensation applies to the gyro from this long after the sample it was decided at:
 # later than any gyro sample already routed, which leads the decision by up to what one advance
 # took in (a tick's drain live, 100 messages in a replay; a stall of the loop makes it longer:
-# at 0.5 s a 0.7 s stall made the live grid differ from its replay's).
-_DELAY_SWITCH_AFTER_S = 2.0
+# at 0.5 s a 0.7 s stall made the live grid differ from its replay's; every second of it is a second
+# more of an uncompensated delay).
+_DELAY_SWITCH_AFTER_S = 1.0
 
 
 class DelayCompensation:
@@ -350,8 +357,10 @@ class DelayCompensation:
         if est is None:
             return None
         self.last = est
-        if (self._span * self.dt_s >= _DELAY_MIN_SPAN_S and not est.at_limit and est.std_s < _DELAY_APPLY_STD_S
-                and abs(est.delay_s) >= max(_DELAY_APPLY_MIN_S, _DELAY_APPLY_SIGMAS * est.std_s)):
+        d, sd = abs(est.delay_s), est.std_s
+        fine = sd < _DELAY_APPLY_STD_S and d >= max(_DELAY_APPLY_MIN_S, _DELAY_APPLY_SIGMAS * sd)
+        coarse = sd < _DELAY_COARSE_STD_S and d >= _DELAY_COARSE_SIGMAS * sd
+        if self._span * self.dt_s >= _DELAY_MIN_SPAN_S and not est.at_limit and (fine or coarse):
             clock.schedule_delay(t_fc_us + _DELAY_SWITCH_AFTER_S * 1e6, est.delay_s)
             self.applied_s += est.delay_s
             self.tracker.reset()
