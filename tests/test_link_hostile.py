@@ -11,38 +11,18 @@ import textwrap
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
 
 import pytest
 
 from companion.mavlink import messages as cm
 from companion.mavlink import signing as sig
 from companion.mavlink.dialect import companion as dialect
-from companion.mavlink.link import Link, open_link, signing_timestamp_now
+from companion.mavlink.link import Link, signing_timestamp_now
 from companion.mavlink.tlog import TlogWriter, read_tlog, whole_records_length
+from tests.test_link import _open, free_port, receive
 
 KEY = bytes(range(32))
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
-def _open(url: str, **kw: Any) -> Link:
-    return open_link(url, baud=57600, system_id=1, component_id=kw.pop("component_id", 191), **kw)
-
-
-def _receive(link: Link, n: int, timeout_s: float = 2.0) -> list[Any]:
-    got: list[Any] = []
-    deadline = time.monotonic() + timeout_s
-    while len(got) < n and time.monotonic() < deadline:
-        if link.wait_readable(0.05):
-            got.extend(link.recv_all(100))
-    return got
 
 
 def _signed_packet(key: bytes, timestamp: int, src: tuple[int, int] = (1, 42), t_us: int = 1000) -> bytes:
@@ -73,7 +53,7 @@ def test_forged_far_future_packet_does_not_lock_out_the_genuine_stream(signed_se
         # The genuine sender (same link id, system, component), stamped with the real time.
         for i in range(5):
             raw.sendto(_signed_packet(KEY, signing_timestamp_now() + i, t_us=1000 + i), ("127.0.0.1", port))
-        got = _receive(server, 5)
+        got = receive(server, 5)
     assert [m.get_type() for m in got] == ["HIGHRES_IMU"] * 5
     assert server.bad_packets == 1
     assert server.mav.signing.timestamp < far_future
@@ -84,7 +64,7 @@ def test_replayed_packet_is_refused(signed_server: tuple[Link, int]) -> None:
     packet = _signed_packet(KEY, signing_timestamp_now())
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
         raw.sendto(packet, ("127.0.0.1", port))
-        assert len(_receive(server, 1)) == 1
+        assert len(receive(server, 1)) == 1
         raw.sendto(packet, ("127.0.0.1", port))
         time.sleep(0.05)
     assert server.recv_all(10) == [] and server.bad_packets == 1
@@ -144,7 +124,7 @@ def test_udp_server_forgets_silent_peers_and_bounds_them() -> None:
             s.setblocking(False)
             s.sendto(packet, ("127.0.0.1", port))
             time.sleep(0.005)
-        assert len(_receive(server, 12)) == 12
+        assert len(receive(server, 12)) == 12
         assert server.udp_peers == 4  # the four most recently heard
         server.send(cm.encode_heartbeat(server.mav, 0))
         time.sleep(0.05)
@@ -159,7 +139,7 @@ def test_udp_server_forgets_silent_peers_and_bounds_them() -> None:
         assert [heard(s) for s in socks] == [False] * 8 + [True] * 4
         time.sleep(0.4)  # all silent past the timeout; one new peer speaks
         socks[0].sendto(packet, ("127.0.0.1", port))
-        assert len(_receive(server, 1)) == 1
+        assert len(receive(server, 1)) == 1
         server.send(cm.encode_heartbeat(server.mav, 0))
         time.sleep(0.05)
         assert [heard(s) for s in socks] == [True] + [False] * 11
@@ -186,7 +166,7 @@ def test_incomplete_packet_in_a_datagram_does_not_eat_the_next_ones(partial: byt
         time.sleep(0.02)
         for packet in genuine:
             fc.sendto(packet, ("127.0.0.1", port))
-        got = _receive(server, 5)
+        got = receive(server, 5)
         assert [m.time_usec for m in got] == [1000, 1001, 1002, 1003, 1004]
         assert server.bad_packets == 1
 
@@ -202,7 +182,7 @@ def test_full_disk_stops_recording_not_the_link() -> None:
             client.send(cm.encode_heartbeat(client.mav, 0))
             if i % 10 == 0:
                 time.sleep(0.12)  # past the flush interval: the recorder writes and fails
-        assert len(_receive(server, 50)) == 50
+        assert len(receive(server, 50)) == 50
         server.send(cm.encode_heartbeat(server.mav, 0))
         assert len(server.notices) == 1 and "No space left" in server.notices[0]
         assert told == server.notices  # said once, when it happened
@@ -267,7 +247,7 @@ def test_tlog_records_reach_the_file_when_the_link_goes_quiet(tmp_path: Path) ->
     with _open(f"udpin:127.0.0.1:{port}", tlog_path=str(path)) as server, \
             _open(f"udpout:127.0.0.1:{port}", component_id=42, input=False) as client:
         client.send(cm.encode_heartbeat(client.mav, 0))
-        assert len(_receive(server, 1)) == 1
+        assert len(receive(server, 1)) == 1
         time.sleep(0.15)
         assert server.recv_all(10) == []  # an idle drain, as every tick makes
         assert len(list(read_tlog(path, strict=True))) == 1  # on disk before close (kill -9 safe)
@@ -288,7 +268,7 @@ def test_service_process_survives_a_full_disk_under_its_tlog(tmp_path: Path) -> 
                 time.sleep(0.02)
             assert service.wait_for("recording stopped", 5.0)
             client.send(cm.encode_heartbeat(client.mav, 0))
-            assert len(_receive(client, 1)) >= 1  # still answering (its heartbeat)
+            assert len(receive(client, 1)) >= 1  # still answering (its heartbeat)
     finally:
         rc, _ = service.stop()
     assert rc == 0
