@@ -309,7 +309,6 @@ class DelayCompensation:
         self._piece = max(1, self._every // 8)
         self._held_w: list[Array] = []
         self._held_a: list[Array] = []
-        self._held = 0
 
     def update(self, blocks: list[GridBlock], clock: ClockModel) -> float | None:
         """Push the new grid samples; returns the delay decided on (s), if any.
@@ -330,7 +329,6 @@ class DelayCompensation:
                 take = min(n - i, self._piece - self._since_eval % self._piece)
                 self._held_w.append(b.gyro_rad_s[i:i + take])
                 self._held_a.append(b.accel_m_s2[i:i + take])
-                self._held += take
                 self._since_eval += take
                 self._span += take
                 i += take
@@ -343,14 +341,13 @@ class DelayCompensation:
         return decided
 
     def _push_held(self) -> None:
-        if self._held:
+        if self._held_w:
             self.tracker.push(np.concatenate(self._held_w), np.concatenate(self._held_a))
         self._drop_held()
 
     def _drop_held(self) -> None:
         self._held_w.clear()
         self._held_a.clear()
-        self._held = 0
 
     def _evaluate(self, clock: ClockModel, t_fc_us: float) -> float | None:
         est = self.tracker.estimate()
