@@ -121,6 +121,9 @@ class FilterConfig:
     align_s: float = 2.0
     # `paper` method: the rate at which its constant measurement noise is evaluated.
     paper_nominal_rate_rad_s: float = 0.3
+    # `ekf`: estimate the gyro's scale and cross-axis errors (states E, priors from
+    # sensors.gyro.scale_factor_sigma and misalignment_sigma_rad; none when both are 0).
+    gyro_error_states: bool = True
 
 
 @dataclass(frozen=True, slots=True)

@@ -63,7 +63,7 @@ def run(seeds: list[int], duration_s: float) -> tuple[dict[str, list[dict[str, A
                   file=sys.stderr, flush=True)
             if seed == seeds[0]:
                 plot[method] = series(sim, alignment, win)
-                plot[method]["gyro_end"] = win.gyro_end_rad_s
+                plot[method]["rate_end"] = win.rate_end_rad_s
                 idx = np.minimum(win.end_sample, sim.truth.t_s.shape[0] - 1)
                 plot[method]["omega_true"] = sim.truth.omega_b_rad_s[idx - 1]
     return results, plot

@@ -29,6 +29,10 @@ class GyroNoise:
     bias_sigma_rad_s: float  # turn-on (random constant) bias, 1σ
     markov_sigma_rad_s: float  # first-order Gauss–Markov drift, stationary σ
     markov_tau_s: float
+    # Priors (1σ) of the gyro error states E (ω = (I − E) ω_g − ε): per-axis scale errors on the
+    # diagonal, cross-axis terms (rad) off it.  Both 0: the filter carries no E states.
+    scale_factor_sigma: float = 0.0
+    misalignment_sigma_rad: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,7 +77,7 @@ class Windows(NamedTuple):
     nis: Array  # (W,) NIS per degree of freedom (NaN without a measurement)
     accepted: Array  # (W,) bool: passed the NIS gate
     bias_cov: Array  # (W, 3, 3) covariance of the total gyro bias
-    gyro_end_rad_s: Array  # (W, 3) raw gyro of the window's last sample (rate output = this − bias)
+    rate_end_rad_s: Array  # (W, 3) corrected rate at the window's last sample (the rate output)
     clamped: int  # negative radicands clamped to 0 in these windows (paper only; 0 otherwise)
 
 
@@ -120,6 +124,10 @@ class Estimator(Protocol):
     @property
     def gyro_bias_cov(self) -> Array:
         """(3, 3) its covariance."""
+
+    @property
+    def gyro_rate_matrix(self) -> Array:
+        """(3, 3) M of the rate correction ω = M (ω_g − bias): I − E with gyro error states, else I."""
 
     @property
     def accel_bias_m_s2(self) -> Array:

@@ -116,4 +116,5 @@ class WindowDriver:
         if pending.shape[0] == 0:
             return q
         inc = att.window_increments(pending, self.dt_s, pending.shape[0])
-        return att.propagate(q, att.window_rotation(inc, 0, self.estimator.gyro_bias_rad_s, self.dt_s))
+        est = self.estimator
+        return att.propagate(q, est.gyro_rate_matrix @ att.window_rotation(inc, 0, est.gyro_bias_rad_s, self.dt_s))

@@ -51,10 +51,9 @@ from companion.estimator.models import StateLayout, ekf_discrete
 
 Array = NDArray[np.float64]
 
-# The reduced state z = T x = [ε_c + ε_r, ∇_c + ∇_r] the array sees (StateLayout.reduction), and
-# the matching columns [ω̂, r] of the per-sample moment rows in `accumulate`.
+# The reduced state z = T x = [ε_c + ε_r, ∇_c + ∇_r, E] the array sees (StateLayout.reduction);
+# its first 3 + k entries match the columns [ω̂, r] of the per-sample moment rows in `accumulate`.
 Z_GYRO = slice(0, 3)
-Z_ACCEL = slice(3, None)
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,13 +78,27 @@ class EkfParams:
     def window_s(self) -> float:
         return self.dt_s * self.samples_per_window
 
+    @property
+    def z_accel(self) -> slice:
+        """∇ (k rows) in z."""
+        return slice(3, 3 + self.model.rows)
+
+    @property
+    def z_params(self) -> slice:
+        """The constant parameters (E, row-major) in z; empty without them."""
+        return slice(3 + self.model.rows, 3 + self.model.rows + self.layout.params)
+
+    @property
+    def gyro_errors(self) -> bool:
+        return self.layout.gyro_errors
+
 
 def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window: int,
                 gyro_density: float, gyro_markov_sigma: float, gyro_tau_s: float,
                 accel_density: float, accel_markov_sigma: float, accel_tau_s: float,
                 omega_dot_var_factor: float, nis_gate_probability: float,
-                use_omega_dot: bool) -> EkfParams:
-    layout = StateLayout(model.rows)
+                use_omega_dot: bool, gyro_errors: bool = False) -> EkfParams:
+    layout = StateLayout(model.rows, gyro_errors)
     dt = 1.0 / sample_rate_hz
     Phi0, Qd0 = ekf_discrete(layout, dt * samples_per_window, gyro_density=gyro_density,
                              gyro_markov_sigma=gyro_markov_sigma, gyro_tau_s=gyro_tau_s,
@@ -117,9 +130,15 @@ class EkfState:
 
 def initial_state(params: EkfParams, q0_nb: Array, *, gyro_bias_sigma: float, gyro_markov_sigma: float,
                   accel_bias_sigma: float, accel_markov_sigma: float,
-                  attitude_sigma_rad: float = 1e-4) -> EkfState:
+                  attitude_sigma_rad: float = 1e-4, gyro_scale_sigma: float = 0.0,
+                  gyro_misalignment_sigma_rad: float = 0.0) -> EkfState:
     L = params.layout
     var = np.zeros(L.size)
+    if L.gyro_errors:
+        # E row-major: scale errors on the diagonal (entries 0, 4, 8), cross-axis terms elsewhere.
+        e = np.full((3, 3), gyro_misalignment_sigma_rad**2)
+        np.fill_diagonal(e, gyro_scale_sigma**2)
+        var[L.GYRO_ERROR] = e.ravel()
     var[L.ATT] = attitude_sigma_rad**2
     var[L.GYRO_BIAS_CONST] = gyro_bias_sigma**2
     var[L.GYRO_BIAS_MARKOV] = gyro_markov_sigma**2
@@ -145,7 +164,36 @@ def seed_gyro_bias(state: EkfState, params: EkfParams, mean_gyro_rad_s: Array, m
     P[L.GYRO_BIAS_MARKOV, L.GYRO_BIAS_MARKOV] = s_r
     P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV] = -s_r
     P[L.GYRO_BIAS_MARKOV, L.GYRO_BIAS_CONST] = -s_r
+    if L.gyro_errors:
+        # At rest ω = 0 = (I − E) m − ε, so ε = (I − Ê) m − δE m: the bias in the corrected frame
+        # carries the gyro error's uncertainty times the mean rate (δε = −B δE, B = ∂(E m)/∂E).
+        ge = L.GYRO_ERROR
+        E = x[ge].reshape(3, 3)
+        x[L.GYRO_BIAS_CONST] = (np.eye(3) - E) @ mean_gyro_rad_s
+        B = error_jacobian(np.asarray(mean_gyro_rad_s, dtype=float))
+        Pee = P[ge, ge]
+        P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_CONST] += B @ Pee @ B.T
+        P[L.GYRO_BIAS_CONST, ge] = -B @ Pee
+        P[ge, L.GYRO_BIAS_CONST] = -(B @ Pee).T
     return EkfState(x, P, state.q_nb)
+
+
+def error_jacobian(v: Array) -> Array:
+    """(3, 9) B with B vec(δE) = δE v for row-major vec (B[a, 3a + b] = v_b)."""
+    B = np.zeros((3, 9))
+    for a in range(3):
+        B[a, 3 * a:3 * a + 3] = v
+    return B
+
+
+def rate_correction(E_flat: Array, bias_rad_s: Array) -> tuple[Array, Array]:
+    """(M, offset) with ω = M (ω_g − offset) for the state's ω = (I − E) ω_g − ε.
+
+    M = I − E and offset = (I − E)⁻¹ ε: the offset is the bias in the gyro's own frame (what the
+    gyro reads at rest), the quantity reported as the gyro bias.
+    """
+    Mx = np.eye(3) - np.asarray(E_flat, dtype=float).reshape(3, 3)
+    return Mx, np.asarray(np.linalg.solve(Mx, bias_rad_s), dtype=float)
 
 
 def jacobian_rates(omega_b_rad_s: Array, samples_per_window: int) -> Array:
@@ -177,38 +225,47 @@ class WindowInformation(NamedTuple):
     w_sum: Array  # (W, 3) Σ ω̂ at z0
     ww_sum: Array  # (W, 3, 3) Σ ω̂ ω̂ᵀ at z0
     R: Array  # (W, k, k) per-sample measurement noise of the window
+    G_mean: Array  # (W, k, p) the window's mean of ∂h/∂(parameters) (p = 0 without them)
 
 
 def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
                omega_dot_rad_s2: Array | None) -> WindowInformation:
-    """Information of every window in a chunk of W·M samples, linearised at z0 = [b, ∇].
+    """Information of every window in a chunk of W·M samples, linearised at z0 = [b, ∇, E].
 
-    gyro_rad_s (W·M, 3); accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
+    gyro_rad_s (W·M, 3) raw; accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
     omega_dot_rad_s2 (W·M, 3) or None when the layout has no ω̇ leak.
 
     Only moments of the samples are formed (batched matmuls); Λ, η and ρ follow exactly from
     them because J = 2 S ω̃ is linear in ω̃, ω̃ (the window's line through ω̂, see the module
-    docstring) is linear in the samples, and R is constant within the window.
+    docstring) is linear in the samples, and R is constant within the window.  The gyro error
+    states E enter through ∂h/∂E_ab = −J_a ω_g,b, taken at its window mean Ḡ (formed exactly from
+    the same moments): H = [−J, I, Ḡ] within a window (design §4.11).
     """
     model = params.model
     M, k = params.samples_per_window, model.rows
     d = 3 + k
-    w = np.asarray(gyro_rad_s, dtype=float) - z0[Z_GYRO]  # ω̂ (N, 3)
+    za = params.z_accel
+    g = np.asarray(gyro_rad_s, dtype=float)
+    if params.gyro_errors:
+        corr = np.eye(3) - z0[params.z_params].reshape(3, 3)
+        w = g @ corr.T - z0[Z_GYRO]  # ω̂ = (I − E) ω_g − ε  (N, 3)
+    else:
+        w = g - z0[Z_GYRO]
     n = w.shape[0]
     nw = n // M
     # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇
     ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
     F = np.empty((n, d))
     F[:, Z_GYRO] = w
-    F[:, Z_ACCEL] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[Z_ACCEL])
+    F[:, 3:] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[za])
     if omega_dot_rad_s2 is not None:
-        F[:, Z_ACCEL] -= omega_dot_rad_s2 @ model.c.T
+        F[:, 3:] -= omega_dot_rad_s2 @ model.c.T
     Fw = F.reshape(nw, M, d)
-    Rw = Fw[:, :, Z_ACCEL]
+    Rw = Fw[:, :, 3:]
     rr = np.matmul(Rw.transpose(0, 2, 1), Rw)  # Σ r rᵀ (W, k, k)
     tot = Fw.sum(axis=1)  # Σ [ω̂; r] (W, d)
     m1 = tot[:, Z_GYRO]  # Σ ω̃ = Σ ω̂
-    rs = tot[:, Z_ACCEL]
+    rs = tot[:, 3:]
     # ω̃_i = ω̄ + s t_i with t_i the offset from the window's middle and s = Σ t ω̂ / Σ t²:
     # Σ ω̃ ω̃ᵀ = M ω̄ ω̄ᵀ + Σt² s sᵀ and Σ ω̃ rᵀ = ω̄ Σ rᵀ + s Σ t rᵀ (Σ t = 0).
     m2 = m1[:, :, None] * (m1[:, None, :] / M)  # Σ ω̃ ω̃ᵀ (W, 3, 3)
@@ -219,7 +276,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
         tF = np.einsum("i,wid->wd", t, Fw)  # Σ t [ω̂; r] (W, d)
         ts = tF[:, Z_GYRO]
         m2 += ts[:, :, None] * (ts[:, None, :] / tt)
-        cr += ts[:, :, None] * (tF[:, None, Z_ACCEL] / tt)
+        cr += ts[:, :, None] * (tF[:, None, 3:] / tt)
 
     # R = σ_a² I + σ_g² mean(J Jᵀ) + σ_ω̇² c cᵀ, mean(J Jᵀ) = (4/M) Σ_bc m2_bc S_b S_cᵀ
     R = (4.0 * params.gyro_var / M) * (m2.reshape(nw, 9) @ params.SS_flat).reshape(nw, k, k)
@@ -230,29 +287,52 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     SW = (params.S_flat.T @ Wm).reshape(nw, 3, 3, k)
     # Y[w, a, b, d, c] = Σ_l SW[w, a, b, l] S[l, d, c]
     Y = (SW.reshape(nw, 9, k) @ params.S_flat).reshape(nw, 3, 3, 3, 3)
-    Lam = np.empty((nw, d, d))
+    p = params.layout.params
+    D = d + p
+    Lam = np.empty((nw, D, D))
     Lam[:, Z_GYRO, Z_GYRO] = 4.0 * np.einsum("wbc,wabdc->wad", m2, Y)
     JtW = 2.0 * np.einsum("wb,wabl->wal", m1, SW)  # Σ Jᵀ W (W, 3, k)
-    Lam[:, Z_GYRO, Z_ACCEL] = -JtW
-    Lam[:, Z_ACCEL, Z_GYRO] = -JtW.transpose(0, 2, 1)
-    Lam[:, Z_ACCEL, Z_ACCEL] = M * Wm
-    eta = np.empty((nw, d))
+    Lam[:, Z_GYRO, za] = -JtW
+    Lam[:, za, Z_GYRO] = -JtW.transpose(0, 2, 1)
+    Lam[:, za, za] = M * Wm
+    eta = np.empty((nw, D))
     eta[:, Z_GYRO] = -2.0 * np.einsum("wabl,wbl->wa", SW, cr)  # −Σ Jᵀ W r
-    eta[:, Z_ACCEL] = np.einsum("wjl,wl->wj", Wm, rs)
+    Wr = np.einsum("wjl,wl->wj", Wm, rs)
+    eta[:, za] = Wr
     rho = np.einsum("wjl,wjl->w", Wm, rr)
-    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), r_sum=rs, w_sum=m1, ww_sum=m2, R=R)
+    if p:
+        # Σ_i ∂h_j/∂E_ab = −2 Σ_c S_j,ac Σ_i ω̃_c ω_g,b with ω_g = A ω̂ + A ε (A = (I − E)⁻¹):
+        # Σ ω̃ ω_gᵀ = m2 Aᵀ + m1 (A ε)ᵀ on the window's line.
+        A = np.linalg.inv(corr)
+        Q = m2 @ A.T + m1[:, :, None] * (A @ z0[Z_GYRO])[None, None, :]
+        Gs = (-2.0 * np.einsum("jac,wcb->wjab", model.S, Q)).reshape(nw, k, p)  # Σ G = M Ḡ
+        zp = params.z_params
+        WG = Wm @ Gs  # M W Ḡ
+        Lam[:, Z_GYRO, zp] = -JtW @ Gs / M
+        Lam[:, zp, Z_GYRO] = Lam[:, Z_GYRO, zp].transpose(0, 2, 1)
+        Lam[:, za, zp] = WG
+        Lam[:, zp, za] = WG.transpose(0, 2, 1)
+        Lam[:, zp, zp] = Gs.transpose(0, 2, 1) @ WG / M
+        eta[:, zp] = np.einsum("wjp,wj->wp", Gs, Wr) / M
+        G_mean = Gs / M
+    else:
+        G_mean = np.empty((nw, k, 0))
+    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), r_sum=rs, w_sum=m1, ww_sum=m2,
+                             R=R, G_mean=G_mean)
 
 
 class WindowOutputs(NamedTuple):
     q_nb: Array  # (W, 4) attitude at each window end
-    gyro_bias_rad_s: Array  # (W, 3) ε_c + ε_r after the window's update
+    gyro_bias_rad_s: Array  # (W, 3) the bias in the gyro's frame (rate_correction's offset)
     gyro_bias_std_rad_s: Array  # (W, 3)
     accel_bias_m_s2: Array  # (W, k) ∇_c + ∇_r
     nis: Array  # (W,) NIS / dof of the window (1 on average when consistent)
     accepted: Array  # (W,) bool: passed the NIS gate
-    bias_cov: Array  # (W, 3, 3) covariance of ε_c + ε_r
+    bias_cov: Array  # (W, 3, 3) covariance of the bias
     prior_dz: Array  # (W, d) predicted ẑ⁻ − z0 of each window (for window_innovations)
     prior_cov_z: Array  # (W, d, d) predicted covariance of z
+    gyro_error: Array  # (W, p) E row-major after each window's update (p = 0 without it)
+    bias_state: Array  # (W, 3) ε_c + ε_r (the corrected frame's bias, the state's z) after the update
 
 
 def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
@@ -260,23 +340,29 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
                 ) -> tuple[EkfState, WindowOutputs]:
     """Sequential part: per window propagate attitude and covariance, update, reset δθ.
 
-    This loop is the filter's only per-window Python; it works on 15×15 matrices and uses the
-    structure of Φ and Q_d (only the attitude rows change with C_nb, see models.rotate_model).
-    With `earth_rate_n_rad_s` (Ω_ie^n) the NED frame turns back by −Ω_ie^n T each window
+    This loop is the filter's only per-window Python; it works on small matrices and uses the
+    structure of Φ and Q_d (only the attitude rows change with C_nb, see models.rotate_model;
+    with the gyro error states also their attitude block −C (· ⊗ ∫ω_g), which changes with the
+    rate).  With `earth_rate_n_rad_s` (Ω_ie^n) the NED frame turns back by −Ω_ie^n T each window
     (companion.estimator.earth: exact for a constant Ω_ie^n, one quaternion product per window).
     """
     L = params.layout
     k = params.model.rows
+    p = L.params
     nw = info.eta.shape[0]
     dof = params.samples_per_window * k
+    d = 3 + k + p
     out_q = np.empty((nw, 4))
     out_b = np.empty((nw, 3))
     out_a = np.empty((nw, k))
     out_nis = np.empty(nw)
     out_ok = np.empty(nw, dtype=bool)
     out_cov = np.empty((nw, 3, 3))
-    out_dz = np.empty((nw, 3 + k))
-    out_pzz = np.empty((nw, 3 + k, 3 + k))
+    out_dz = np.empty((nw, d))
+    out_pzz = np.empty((nw, d, d))
+    out_e = np.empty((nw, p))
+    out_pbe = np.empty((nw, 3, p))  # Cov(ε, E) after each update (gyro error states only)
+    out_pee = np.empty((nw, p, p))  # Cov(E)
     x, P = state.x.copy(), state.P
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
@@ -288,12 +374,20 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     q_ab = params.Qd0[att_rows, rest]
     eb, er = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV
     ac, ar = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
+    ge = L.PARAMS
+    gyro_errors = L.gyro_errors
     dt = params.dt_s
     z0 = info.z0
     earth = None if earth_rate_n_rad_s is None else earth_turn(earth_rate_n_rad_s, params.window_s)
     for i in range(nw):
         bias = x[eb] + x[er]
-        phi = att.window_rotation(inc, i, bias, dt)
+        if gyro_errors:
+            # ω = (I − E)(ω_g − o) with o = (I − E)⁻¹ ε: the window's rotation is (I − E) times
+            # that of the raw rates less o (to first order in E in the small coning terms).
+            corr, offset = rate_correction(x[ge], bias)
+            phi = corr @ att.window_rotation(inc, i, offset, dt)
+        else:
+            phi = att.window_rotation(inc, i, bias, dt)
         # Covariance over the window at the mid-window attitude.
         q_mid = quat.propagate_tuple(q_nb, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
         q_nb = quat.propagate_tuple(q_nb, phi[0], phi[1], phi[2])
@@ -301,15 +395,18 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
             q_nb = quat.correct_tuple(q_nb, *earth)
         C = quat.dcm_tuple(q_mid)
         Phi[att_rows, rest] = C @ phi_ab
+        if gyro_errors:
+            # δθ̇ = −C δE ω_g: column 3a + b is −C[:, a] ∫ω_g,b over the window.
+            Phi[att_rows, ge] = (-C[:, :, None] * inc.s[i][None, None, :]).reshape(3, 9)
         cq = C @ q_ab
         Qd[att_rows, rest] = cq
         Qd[rest, att_rows] = cq.T
         x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
         P = Phi @ P @ Phi.T + Qd
         # z = T x and P Tᵀ by slicing (T sums the constant and Markov parts).
-        dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar])) - z0
-        PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar]), axis=1)
-        Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar]), axis=0)
+        dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar], x[ge])) - z0
+        PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar], P[:, ge]), axis=1)
+        Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar], PT[ge]), axis=0)
         out_dz[i] = dz
         out_pzz[i] = Pzz
         Lam = info.Lam[i]
@@ -325,36 +422,62 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
             dth = x[att_rows]
             q_nb = quat.correct_tuple(q_nb, dth[0], dth[1], dth[2])
             x[att_rows] = 0.0
-        Pb = P[eb, eb] + P[eb, er] + P[er, eb] + P[er, er]
         out_q[i] = q_nb
         out_b[i] = x[eb] + x[er]
         out_a[i] = x[ac] + x[ar]
+        out_e[i] = x[ge]
         out_nis[i] = nis / dof
         out_ok[i] = accepted
-        out_cov[i] = Pb
+        out_cov[i] = P[eb, eb] + P[eb, er] + P[er, eb] + P[er, er]
+        if gyro_errors:  # converted to the offset's covariance after the loop
+            out_pbe[i] = P[eb, ge] + P[er, ge]
+            out_pee[i] = P[ge, ge]
+    bias_state = out_b
+    if gyro_errors:
+        out_b, out_cov = offset_and_cov(out_b, out_e, out_cov, out_pbe, out_pee)
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
     return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
-            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz))
+            WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz, out_e,
+                          bias_state))
 
 
-def window_innovations(params: EkfParams, r_sum: Array, w_sum: Array, R: Array, dz: Array, Pzz: Array
-                       ) -> tuple[Array, Array]:
+def offset_and_cov(bias_rad_s: Array, E_flat: Array, P_bb: Array, P_be: Array, P_ee: Array
+                   ) -> tuple[Array, Array]:
+    """The offset o = (I − E)⁻¹ ε of each window (W, 3) and its covariance (W, 3, 3).
+
+    δo = A (δε + δE o) with A = (I − E)⁻¹, so Cov o = A (P_εε + P_εE Bᵀ + B P_Eε + B P_EE Bᵀ) Aᵀ,
+    B = ∂(E o)/∂E (error_jacobian), written out per window without building B.
+    """
+    nw = bias_rad_s.shape[0]
+    A = np.linalg.inv(np.eye(3) - E_flat.reshape(nw, 3, 3))
+    o = np.einsum("wab,wb->wa", A, bias_rad_s)
+    pbe = np.einsum("wacd,wd->wac", P_be.reshape(nw, 3, 3, 3), o)  # P_εE Bᵀ
+    inner = P_bb + pbe + pbe.transpose(0, 2, 1) + np.einsum("wabcd,wb,wd->wac", P_ee.reshape(nw, 3, 3, 3, 3), o, o)
+    return o, np.asarray(A @ inner @ A.transpose(0, 2, 1), dtype=float)
+
+
+def window_innovations(params: EkfParams, r_sum: Array, w_sum: Array, R: Array, dz: Array, Pzz: Array,
+                       G_mean: Array | None = None) -> tuple[Array, Array]:
     """Mean innovation of each window at its predicted state, and its covariance (vectorised over
     windows of any chunks: each window's dz and r_sum are at its own chunk's z0).
 
     r(ẑ⁻) = r(z0) − H (ẑ⁻ − z0) with H = [−J, I] is linear in ω̂ through J = 2 S ω̂, so its window
     mean uses H̄ = [−J̄, I], J̄ = 2 S ω̄:  ē = r̄(z0) + J̄ δb − δ∇,  Cov ē = R/M + H̄ P⁻_zz H̄ᵀ.
     The window's stacked innovation is white from window to window in a consistent filter, so
-    the means are too.
+    the means are too.  With parameter states (G_mean, (W, k, p)) H̄ gains their columns Ḡ.
     """
     M = params.samples_per_window
     k = params.model.rows
     nw = dz.shape[0]
+    za, zp = params.z_accel, params.z_params
     J = (2.0 / M) * np.einsum("jab,wb->wja", params.model.S, w_sum)  # (W, k, 3)
-    e = r_sum / M + np.einsum("wja,wa->wj", J, dz[:, Z_GYRO]) - dz[:, Z_ACCEL]
-    H = np.empty((nw, k, 3 + k))
+    e = r_sum / M + np.einsum("wja,wa->wj", J, dz[:, Z_GYRO]) - dz[:, za]
+    H = np.empty((nw, k, dz.shape[1]))
     H[:, :, Z_GYRO] = -J
-    H[:, :, Z_ACCEL] = np.eye(k)
+    H[:, :, za] = np.eye(k)
+    if G_mean is not None and G_mean.shape[2]:
+        e -= np.einsum("wjp,wp->wj", G_mean, dz[:, zp])
+        H[:, :, zp] = G_mean
     cov = R / M + H @ Pzz @ H.transpose(0, 2, 1)
     return np.asarray(e, dtype=float), np.asarray(cov, dtype=float)
 
@@ -379,7 +502,8 @@ def params_from_settings(model: ArrayModel, settings: FilterSettings) -> EkfPara
         accel_density=a.density_m_s2_rthz, accel_markov_sigma=a.markov_sigma_m_s2, accel_tau_s=a.markov_tau_s,
         omega_dot_var_factor=slope_variance_factor(settings.derivative_half_samples, settings.dt_s),
         nis_gate_probability=settings.nis_gate_probability,
-        use_omega_dot=model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M)
+        use_omega_dot=model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M,
+        gyro_errors=g.scale_factor_sigma > 0.0 or g.misalignment_sigma_rad > 0.0)
 
 
 class EkfEstimator:
@@ -398,12 +522,13 @@ class EkfEstimator:
         g, a = settings.gyro, settings.accel
         self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
                                    gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
-                                   accel_markov_sigma=a.markov_sigma_m_s2)
+                                   accel_markov_sigma=a.markov_sigma_m_s2, gyro_scale_sigma=g.scale_factor_sigma,
+                                   gyro_misalignment_sigma_rad=g.misalignment_sigma_rad)
         self._needs_omega_dot = model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M
         self._chunk = 1  # windows per linearisation chunk (adapted at each chunk's end)
         self._chunk_left = 0  # windows left in the current chunk
         self._chunk_moved = 0.0  # largest bias move (rad/s) from the chunk's linearisation point so far
-        self._z0 = np.zeros(3 + model.rows)
+        self._z0 = np.zeros(3 + model.rows + self.params.layout.params)
         self._rejected = 0
         self._last_nis = float("nan")
 
@@ -421,9 +546,11 @@ class EkfEstimator:
 
     @property
     def gyro_bias_rad_s(self) -> Array:
+        """The bias in the gyro's frame: what it reads at rest (ε_c + ε_r without E states)."""
         L = self.params.layout
         x = self.state.x
-        return np.asarray(x[L.GYRO_BIAS_CONST] + x[L.GYRO_BIAS_MARKOV], dtype=float)
+        bias = np.asarray(x[L.GYRO_BIAS_CONST] + x[L.GYRO_BIAS_MARKOV], dtype=float)
+        return rate_correction(x[L.GYRO_ERROR], bias)[1] if L.gyro_errors else bias
 
     @property
     def gyro_bias_cov(self) -> Array:
@@ -431,7 +558,38 @@ class EkfEstimator:
         # built; the service reads it at its output rate).
         L = self.params.layout
         c, m, P = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV, self.state.P
-        return np.asarray(P[c, c] + P[c, m] + P[m, c] + P[m, m], dtype=float)
+        cov = np.asarray(P[c, c] + P[c, m] + P[m, c] + P[m, m], dtype=float)
+        if not L.gyro_errors:
+            return cov
+        ge, x = L.GYRO_ERROR, self.state.x
+        _, out = offset_and_cov((x[c] + x[m])[None], x[ge][None], cov[None], (P[c, ge] + P[m, ge])[None],
+                                P[ge, ge][None])
+        return np.asarray(out[0], dtype=float)
+
+    @property
+    def gyro_rate_matrix(self) -> Array:
+        L = self.params.layout
+        if not L.gyro_errors:
+            return np.eye(3)
+        return np.asarray(np.eye(3) - self.state.x[L.GYRO_ERROR].reshape(3, 3), dtype=float)
+
+    @property
+    def gyro_error_matrix(self) -> Array | None:
+        """K̂ with ω_g = (I + K) ω + bias: scale errors on the diagonal, cross-axis terms off it
+        (K = (I − E)⁻¹ − I); None without gyro error states."""
+        L = self.params.layout
+        if not L.gyro_errors:
+            return None
+        return np.asarray(np.linalg.inv(self.gyro_rate_matrix) - np.eye(3), dtype=float)
+
+    @property
+    def gyro_error_std(self) -> Array | None:
+        """(3, 3) 1σ of K̂'s entries (those of E: the two differ by O(E²)); None without them."""
+        L = self.params.layout
+        if not L.gyro_errors:
+            return None
+        ge = L.GYRO_ERROR
+        return np.sqrt(np.clip(np.diag(self.state.P[ge, ge]), 0.0, None)).reshape(3, 3)
 
     @property
     def accel_bias_m_s2(self) -> Array:
@@ -507,8 +665,14 @@ class EkfEstimator:
             self.state, out = run_windows(params, self.state, info, inc, self._earth_rate_n)
             f_mean = self._force.window_means(accel_m_s2[sl], info.ww_sum,
                                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
-            checks.append((info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean, out.accepted))
-            self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.gyro_bias_rad_s - z0[Z_GYRO]))))
+            checks.append((info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean, out.accepted,
+                           info.G_mean))
+            moved = float(np.max(np.abs(out.bias_state - z0[Z_GYRO])))
+            if params.gyro_errors:
+                # A move δE changes ω̂ by δE ω_g: counted at the chunk's largest window-mean rate.
+                rate = float(np.max(np.abs(info.w_sum))) / M
+                moved = max(moved, float(np.max(np.abs(out.gyro_error - z0[params.z_params]))) * rate)
+            self._chunk_moved = max(self._chunk_moved, moved)
             self._chunk_left -= c
             if self._chunk_left == 0:
                 if self._chunk_moved < _RELINEARISE_RAD_S:
@@ -516,14 +680,17 @@ class EkfEstimator:
                 else:
                     self._chunk = max(1, self._chunk // 2)
             self._rejected += int(out.accepted.size - np.count_nonzero(out.accepted))
+            rate_end = gyro_rad_s[sl][M - 1::M] - out.gyro_bias_rad_s
+            if params.gyro_errors:
+                rate_end -= np.einsum("wab,wb->wa", out.gyro_error.reshape(-1, 3, 3), rate_end)
             parts.append(Windows(ends[i:i + c], out.q_nb, out.gyro_bias_rad_s, out.gyro_bias_std_rad_s,
-                                 out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov,
-                                 gyro_rad_s[sl][M - 1::M].copy(), 0))
+                                 out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov, rate_end, 0))
             i += c
         if checks:
             # One update per push, not per chunk (chunks can be a single window).
-            r_sum, w_sum, R, dz, Pzz, f_mean, accepted = (np.concatenate(c) for c in zip(*checks, strict=True))
-            e_mean, e_cov = window_innovations(params, r_sum, w_sum, R, dz, Pzz)
+            r_sum, w_sum, R, dz, Pzz, f_mean, accepted, G_mean = (np.concatenate(c)
+                                                                  for c in zip(*checks, strict=True))
+            e_mean, e_cov = window_innovations(params, r_sum, w_sum, R, dz, Pzz, G_mean)
             self.calibration_check.update(e_mean, e_cov, f_mean, accepted)
         result = concat_windows(parts, self.rows)
         if result.nis.size:

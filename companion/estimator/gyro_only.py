@@ -44,6 +44,10 @@ class GyroOnlyEstimator:
         return np.zeros((3, 3))
 
     @property
+    def gyro_rate_matrix(self) -> Array:
+        return np.eye(3)
+
+    @property
     def accel_bias_m_s2(self) -> Array:
         return np.zeros(self._rows)
 

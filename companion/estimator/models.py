@@ -1,6 +1,7 @@
 """Continuous-time error models and their exact discretisation (docs/design.md §4.5).
 
-Gyro:  ω_g = ω + ε_c + ε_r + w_g,   ε̇_c = 0,   ε̇_r = −ε_r/τ_g + w_r
+Gyro:  ω = (I − E) ω_g − (ε_c + ε_r) − w_g,   ε̇_c = 0,   ε̇_r = −ε_r/τ_g + w_r,   Ė = 0
+       (E: the gyro's scale and cross-axis error, optional states; E = 0 without them)
 Accel: per force-free row j,  ∇_j = ∇_c,j + ∇_r,j,  ∇̇_c = 0,  ∇̇_r = −∇_r/τ_a + w_a
 
 A first-order Gauss–Markov process with stationary σ and time constant τ has driving-noise
@@ -31,9 +32,10 @@ class StateLayout:
     """Named slices of the `ekf` state vector (never magic indices)."""
 
     rows: int  # number of force-free accelerometer combinations k
+    gyro_errors: bool = False  # carry E, the gyro's scale and cross-axis error (9 states)
 
     ATT = slice(0, 3)  # δθ_n: attitude error, NED, rad (q_true = exp(δθ_n) ⊗ q̂)
-    GYRO_BIAS_CONST = slice(3, 6)  # ε_c, rad/s, body FRD
+    GYRO_BIAS_CONST = slice(3, 6)  # ε_c, rad/s, body FRD (in the corrected gyro's frame)
     GYRO_BIAS_MARKOV = slice(6, 9)  # ε_r, rad/s, body FRD
 
     @property
@@ -45,16 +47,31 @@ class StateLayout:
         return slice(9 + self.rows, 9 + 2 * self.rows)
 
     @property
+    def GYRO_ERROR(self) -> slice:  # noqa: N802  # E row-major (E_ab at 3a + b), dimensionless; empty without
+        start = 9 + 2 * self.rows
+        return slice(start, start + (GYRO_ERROR_STATES if self.gyro_errors else 0))
+
+    @property
+    def PARAMS(self) -> slice:  # noqa: N802  # the constant parameters the array sees directly (E today)
+        return slice(9 + 2 * self.rows, self.size)
+
+    @property
+    def params(self) -> int:
+        return self.size - 9 - 2 * self.rows
+
+    @property
     def size(self) -> int:
-        return 9 + 2 * self.rows
+        return 9 + 2 * self.rows + (GYRO_ERROR_STATES if self.gyro_errors else 0)
 
     def reduction(self) -> Array:
-        """T with z = T x = [ε_c + ε_r, ∇_c + ∇_r]: the part of the state the array sees."""
-        T = np.zeros((3 + self.rows, self.size))
+        """T with z = T x = [ε_c + ε_r, ∇_c + ∇_r, E]: the part of the state the array sees."""
+        k, p = self.rows, self.params
+        T = np.zeros((3 + k + p, self.size))
         T[0:3, self.GYRO_BIAS_CONST] = np.eye(3)
         T[0:3, self.GYRO_BIAS_MARKOV] = np.eye(3)
-        T[3:, self.ACCEL_BIAS_CONST] = np.eye(self.rows)
-        T[3:, self.ACCEL_BIAS_MARKOV] = np.eye(self.rows)
+        T[3:3 + k, self.ACCEL_BIAS_CONST] = np.eye(k)
+        T[3:3 + k, self.ACCEL_BIAS_MARKOV] = np.eye(k)
+        T[3 + k:, self.PARAMS] = np.eye(p)
         return T
 
     def gyro_bias_total(self) -> Array:
@@ -62,13 +79,19 @@ class StateLayout:
         return self.reduction()[0:3]
 
 
+# E is a full 3×3 matrix: three scale errors and six cross-axis terms, all observable where the
+# array measures the whole of ω ωᵀ and the vehicle turns about more than one axis (design §4.11).
+GYRO_ERROR_STATES = 9
+
+
 def ekf_continuous(layout: StateLayout, *, gyro_density: float, gyro_markov_sigma: float,
                    gyro_tau_s: float, accel_markov_sigma: float, accel_tau_s: float,
                    ) -> tuple[Array, Array, Array]:
     """F, G, spectral densities of the `ekf` state with C_nb = I (rotate with `rotate_model`).
 
-    δθ̇_n = −C_nb (δε_c + δε_r + w_g): the attitude error grows with the bias error, which is how
-    the cross-covariance carries every bias correction back into the attitude.
+    δθ̇_n = −C_nb (δε_c + δε_r + δE ω_g + w_g): the attitude error grows with the bias error, which
+    is how the cross-covariance carries every bias correction back into the attitude.  The δE ω_g
+    column depends on the rate and is set per window by the filter (zero here).
     """
     n, k = layout.size, layout.rows
     F = np.zeros((n, n))

@@ -216,6 +216,10 @@ class PaperEstimator:
         return np.asarray(Tb @ self.P @ Tb.T, dtype=float)
 
     @property
+    def gyro_rate_matrix(self) -> Array:
+        return np.eye(3)
+
+    @property
     def accel_bias_m_s2(self) -> Array:
         return np.full(3, np.nan)
 
@@ -275,7 +279,8 @@ class PaperEstimator:
                                                      self._earth_rate_n)
         self._last_nis = float(po.nis[-1])
         return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, np.full((nw, 3), np.nan),
-                       po.nis, np.ones(nw, dtype=bool), po.bias_cov, gyro_rad_s[M - 1::M].copy(), meas.clamped)
+                       po.nis, np.ones(nw, dtype=bool), po.bias_cov, gyro_rad_s[M - 1::M] - po.gyro_bias_rad_s,
+                       meas.clamped)
 
 
 _GYRO_BIAS_TOTAL = np.hstack((np.eye(3), np.eye(3), np.zeros((3, 3))))

@@ -110,21 +110,27 @@ def is_still(gyro: GyroNoise, sample_rate_hz: float, gyro_rad_s: Array, specific
 
 
 def propagate_rates(q_nb: Array, omega_rad_s: Array, bias_rad_s: Array, dt_s: float, window: int,
-                    earth_rate_n_rad_s: Array | None = None) -> Array:
-    """Carry q over the rates minus the bias, one rotation vector per `window` samples (and the
-    NED frame's turn under the Earth's rotation taken out, when Ω_ie^n is given)."""
+                    earth_rate_n_rad_s: Array | None = None, rate_matrix: Array | None = None) -> Array:
+    """Carry q over the rates M (ω_g − bias) (M = `rate_matrix`, I when None), one rotation vector
+    per `window` samples (and the NED frame's turn under the Earth's rotation taken out, when
+    Ω_ie^n is given)."""
     q = np.asarray(q_nb, dtype=float)
     g = np.asarray(omega_rad_s, dtype=float).reshape(-1, 3)
     n_win = g.shape[0] // window
     if n_win:
         inc = att.window_increments(g[:n_win * window], dt_s, window)
         phi = att.all_window_rotations(inc, np.broadcast_to(bias_rad_s, (n_win, 3)), dt_s)
+        if rate_matrix is not None:
+            phi = phi @ np.asarray(rate_matrix, dtype=float).T
         for i in range(n_win):
             q = att.propagate(q, phi[i])
     rest = g[n_win * window:]
     if rest.shape[0]:
         inc = att.window_increments(rest, dt_s, rest.shape[0])
-        q = att.propagate(q, att.window_rotation(inc, 0, bias_rad_s, dt_s))
+        phi_rest = att.window_rotation(inc, 0, bias_rad_s, dt_s)
+        if rate_matrix is not None:
+            phi_rest = np.asarray(rate_matrix, dtype=float) @ phi_rest
+        q = att.propagate(q, phi_rest)
     return remove_earth_turn(q, earth_rate_n_rad_s, g.shape[0] * dt_s)
 
 

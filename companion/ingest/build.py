@@ -23,7 +23,10 @@ Array = NDArray[np.float64]
 
 def gyro_noise(cfg: Config) -> GyroNoise:
     g = cfg.sensors.gyro
-    return GyroNoise(g.noise_density_rad_s_rthz, g.bias_sigma_rad_s, g.markov_sigma_rad_s, g.markov_tau_s)
+    errors = cfg.filter.gyro_error_states
+    return GyroNoise(g.noise_density_rad_s_rthz, g.bias_sigma_rad_s, g.markov_sigma_rad_s, g.markov_tau_s,
+                     scale_factor_sigma=g.scale_factor_sigma if errors else 0.0,
+                     misalignment_sigma_rad=g.misalignment_sigma_rad if errors else 0.0)
 
 
 def accel_noise(cfg: Config) -> AccelNoise:

@@ -438,7 +438,7 @@ class Engine:
         drv = self._drv
         assert drv is not None
         q = startup.propagate_rates(drv.head_attitude(), g, drv.estimator.gyro_bias_rad_s, self.dt_s,
-                                    self._window(), earth_rate_n(self.latitude_deg))
+                                    self._window(), earth_rate_n(self.latitude_deg), drv.estimator.gyro_rate_matrix)
         self._rebuild(q, round(float(t[-1]) + self.interval_us))
         self.counters.bridges += 1
 
@@ -471,8 +471,10 @@ class Engine:
         return None if self._drv is None else self._drv.head_attitude_cov()
 
     def corrected_rate(self) -> Array:
-        bias = self._drv.estimator.gyro_bias_rad_s if self._drv is not None else np.zeros(3)
-        return np.asarray(self.newest_gyro_rad_s - bias, dtype=float)
+        if self._drv is None:
+            return np.asarray(self.newest_gyro_rad_s, dtype=float).copy()
+        est = self._drv.estimator
+        return np.asarray(est.gyro_rate_matrix @ (self.newest_gyro_rad_s - est.gyro_bias_rad_s), dtype=float)
 
     def gyro_bias_std_max_rad_s(self) -> float:
         """The largest 1σ of the gyro bias (what the health monitor watches on every tick).

@@ -17,7 +17,7 @@ def write_estimate(path: str | Path, t_s: Array, win: Windows) -> None:
     """Write the estimate at each filter update: t_s, q_nb, rate_rad_s (corrected), bias_rad_s,
     bias_std_rad_s, nis, accel_bias_m_s2."""
     try:
-        np.savez(path, t_s=t_s, q_nb=win.q_nb, rate_rad_s=win.gyro_end_rad_s - win.gyro_bias_rad_s,
+        np.savez(path, t_s=t_s, q_nb=win.q_nb, rate_rad_s=win.rate_end_rad_s,
                  bias_rad_s=win.gyro_bias_rad_s, bias_std_rad_s=win.gyro_bias_std_rad_s, nis=win.nis,
                  accel_bias_m_s2=win.accel_bias_m_s2)
     except OSError as exc:
