@@ -41,6 +41,7 @@ class MeanGyroEstimator:
 
     gyro_bias_cov = np.eye(3)
     gyro_rate_matrix = np.eye(3)
+    gyro_errors = None
     accel_bias_m_s2 = np.zeros(2)
 
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,

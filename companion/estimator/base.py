@@ -97,6 +97,13 @@ def concat_windows(parts: list[Windows], k: int) -> Windows:
     return Windows._make([*arrays, sum(p.clamped for p in parts)])
 
 
+class GyroErrors(NamedTuple):
+    """The gyro's estimated scale and cross-axis errors: ω_g = (I + K) ω + bias."""
+
+    matrix: Array  # (3, 3) K: scale errors on the diagonal, cross-axis terms (rad) off it
+    std: Array  # (3, 3) 1σ of each entry
+
+
 class Estimator(Protocol):
     """One method's filter over complete windows of samples on the filter grid."""
 
@@ -124,6 +131,10 @@ class Estimator(Protocol):
     @property
     def gyro_bias_cov(self) -> Array:
         """(3, 3) its covariance."""
+
+    @property
+    def gyro_errors(self) -> GyroErrors | None:
+        """The gyro's scale and cross-axis errors, when the method estimates them."""
 
     @property
     def gyro_rate_matrix(self) -> Array:

@@ -38,7 +38,7 @@ from numpy.typing import NDArray
 from companion.estimator import attitude as att
 from companion.estimator import leak_check
 from companion.estimator import quaternion as quat
-from companion.estimator.base import FilterSettings, IntArray, Windows, concat_windows
+from companion.estimator.base import FilterSettings, GyroErrors, IntArray, Windows, concat_windows
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.derivative import slope_variance_factor
 from companion.estimator.earth import earth_rate_n
@@ -574,22 +574,16 @@ class EkfEstimator:
         return np.asarray(np.eye(3) - self.state.x[L.GYRO_ERROR].reshape(3, 3), dtype=float)
 
     @property
-    def gyro_error_matrix(self) -> Array | None:
-        """K̂ with ω_g = (I + K) ω + bias: scale errors on the diagonal, cross-axis terms off it
-        (K = (I − E)⁻¹ − I); None without gyro error states."""
+    def gyro_errors(self) -> GyroErrors | None:
+        """K̂ = (I − E)⁻¹ − I and the 1σ of E's entries (K's differ from them by O(E²)); None
+        without gyro error states."""
         L = self.params.layout
         if not L.gyro_errors:
             return None
-        return np.asarray(np.linalg.inv(self.gyro_rate_matrix) - np.eye(3), dtype=float)
-
-    @property
-    def gyro_error_std(self) -> Array | None:
-        """(3, 3) 1σ of K̂'s entries (those of E: the two differ by O(E²)); None without them."""
-        L = self.params.layout
-        if not L.gyro_errors:
-            return None
+        K = np.linalg.inv(self.gyro_rate_matrix) - np.eye(3)
         ge = L.GYRO_ERROR
-        return np.sqrt(np.clip(np.diag(self.state.P[ge, ge]), 0.0, None)).reshape(3, 3)
+        std = np.sqrt(np.clip(np.diag(self.state.P[ge, ge]), 0.0, None)).reshape(3, 3)
+        return GyroErrors(np.asarray(K, dtype=float), std)
 
     @property
     def accel_bias_m_s2(self) -> Array:

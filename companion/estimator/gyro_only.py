@@ -48,6 +48,10 @@ class GyroOnlyEstimator:
         return np.eye(3)
 
     @property
+    def gyro_errors(self) -> None:
+        return None
+
+    @property
     def accel_bias_m_s2(self) -> Array:
         return np.zeros(self._rows)
 

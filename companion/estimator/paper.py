@@ -220,6 +220,10 @@ class PaperEstimator:
         return np.eye(3)
 
     @property
+    def gyro_errors(self) -> None:
+        return None
+
+    @property
     def accel_bias_m_s2(self) -> Array:
         return np.full(3, np.nan)
 

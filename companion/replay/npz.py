@@ -22,6 +22,7 @@ from companion.replay.summary import (
     all_windows,
     calibration_summary,
     estimate_summary,
+    gyro_error_summary,
     peak_rss_mb,
     replay_config,
     run_chunks,
@@ -78,6 +79,7 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         **summary, "rejected_windows": drv.estimator.rejected_total,
         "clamped_radicands": drv.estimator.clamped_total, "latitude_deg": cfg.navigation.latitude_deg,
         **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s),
+        **gyro_error_summary(drv.estimator.gyro_errors),
         "output": output, "wall_s": time.perf_counter() - t_start, "peak_rss_mb": peak_rss_mb(),
     }
 

@@ -13,7 +13,14 @@ from companion.estimator.base import Windows
 from companion.estimator.startup import Alignment, in_flight
 from companion.ingest.build import align_at_rest_cfg, start_driver
 from companion.progress import Progress
-from companion.replay.summary import all_windows, array_chunks, calibration_summary, nis_mean, run_chunks
+from companion.replay.summary import (
+    all_windows,
+    array_chunks,
+    calibration_summary,
+    gyro_error_summary,
+    nis_mean,
+    run_chunks,
+)
 from companion.sim.run import SimulatedRun, simulate_scenario
 from companion.sim.scenario import Scenario
 from companion.sim.scores import attitude_errors, nees
@@ -43,7 +50,8 @@ def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
         "windows": drv.windows_total, "rejected_windows": drv.estimator.rejected_total,
         "clamped_radicands": drv.estimator.clamped_total,
         "latitude_deg": cfg.navigation.latitude_deg,  # None: Earth rate not removed
-        **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s)}
+        **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s),
+        **gyro_error_summary(drv.estimator.gyro_errors)}
     return all_windows(parts), counters
 
 
@@ -102,6 +110,13 @@ def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progre
                                "start": scenario.start}
     summary.update(score(series(run, alignment, win), win))
     summary.update(counters)
+    truth_K = run.meas.sensor_truth.gyro_error_matrix
+    summary["gyro_errors_truth"] = {"scale_factor": [float(v) for v in np.diag(truth_K)],
+                                    "matrix": [[float(v) for v in row] for row in truth_K]}
+    if summary["gyro_errors"] is not None:
+        est_K = np.asarray(summary["gyro_errors"]["matrix"])
+        summary["gyro_errors"]["scale_factor_error"] = [float(v) for v in np.diag(est_K - truth_K)]
+        summary["gyro_errors"]["matrix_error"] = [[float(v) for v in row] for row in est_K - truth_K]
     summary["samples"] = int(run.meas.gyro_rad_s.shape[0] - alignment.start_sample)
     summary["wall_s"] = wall
     summary["simulate_wall_s"] = t_sim

@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from companion.config import Config, default_config_path, load_config
 from companion.errors import InputDataError
-from companion.estimator.base import Windows
+from companion.estimator.base import GyroErrors, Windows
 from companion.estimator.base import concat_windows as _concat
 from companion.estimator.driver import WindowDriver
 from companion.estimator.leak_check import LeakCheck
@@ -90,6 +90,19 @@ class SummaryStream:
             "final_gyro_bias_std_rad_s": [float(v) for v in self.last.gyro_bias_std_rad_s[-1]],
             "nis_mean": self._nis_sum / self._nis_n if self._nis_n else None,
         }
+
+
+def gyro_error_summary(errors: GyroErrors | None) -> dict[str, Any]:
+    """The estimated gyro scale factors and cross-axis terms (None without gyro error states)."""
+    if errors is None:
+        return {"gyro_errors": None}
+    K, std = errors
+    return {"gyro_errors": {
+        "scale_factor": [float(v) for v in np.diag(K)],
+        "scale_factor_sigma": [float(v) for v in np.diag(std)],
+        "matrix": [[float(v) for v in row] for row in K],  # K: ω_g = (I + K) ω + bias
+        "matrix_sigma": [[float(v) for v in row] for row in std],
+    }}
 
 
 def calibration_summary(check: LeakCheck | None, window_s: float) -> dict[str, Any]:

@@ -24,7 +24,7 @@ from companion.mavlink.tlog import read_tlog
 from companion.progress import Progress
 from companion.replay.live_check import GridRecord, LiveOutputs, compare
 from companion.replay.output import write_estimate
-from companion.replay.summary import all_windows, estimate_summary, replay_config
+from companion.replay.summary import all_windows, estimate_summary, gyro_error_summary, replay_config
 from companion.timing.timesync import TimesyncRequester
 
 # Messages routed between two pushes (about 50 ms of a 1 kHz gyro + 5 kHz array recording).
@@ -122,6 +122,7 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         **estimate_summary(win), "rejected_windows": engine.counters.rejected_windows,
         "alignments": engine.counters.alignments, "start": None if start is None else start.text(),
         "latitude_deg": engine.latitude_deg,
+        **gyro_error_summary(drv.estimator.gyro_errors if drv is not None else None),
         # Raised at any time (the check restarts with each filter rebuild, so count the rises).
         "calibration_suspect": engine.calibration_suspect_count > 0 if (
             drv is not None and drv.estimator.calibration_check is not None) else None,
