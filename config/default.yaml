@@ -16,6 +16,8 @@ sensors:
     bias_sigma_rad_s: 8.7266e-3
     markov_sigma_rad_s: 8.7266e-4
     markov_tau_s: 100.0
+    scale_factor_sigma: 0.01        # priors of the filter's gyro error states (filter.gyro_error_states):
+    misalignment_sigma_rad: 0.002   # per-axis scale 1 %, cross-axis 2 mrad (1σ), MEMS class
   accel:                 # ICM-20602 class: 100 µg/√Hz, 5 mg turn-on bias
     noise_density_m_s2_rthz: 9.80665e-4
     bias_sigma_m_s2: 0.0490333
@@ -30,6 +32,7 @@ filter:
   nis_gate_probability: 0.999999
   align_s: 2.0
   paper_nominal_rate_rad_s: 0.3
+  gyro_error_states: true  # ekf: estimate the gyro scale and cross-axis errors (priors: sensors.gyro)
 
 navigation:
   latitude_deg: null     # deg, + north: Earth rate removed there (a GPS fix from the autopilot wins)

@@ -16,12 +16,16 @@ from companion.sim.truth import make_truth
 from tests.conftest import ROOT
 
 
-def short_run(cfg: Config, fs: float, seconds: float, seed: int) -> tuple[WindowDriver, np.ndarray, np.ndarray,
-                                                                             np.ndarray]:
+def short_run(cfg: Config, fs: float, seconds: float, seed: int, real_gyro: bool = False
+              ) -> tuple[WindowDriver, np.ndarray, np.ndarray, np.ndarray]:
+    """A paper-profile run; the truth gyro has the config's scale and cross-axis errors only when
+    `real_gyro` (else it is ideal, whatever priors the config gives the filter)."""
     cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, sample_rate_hz=fs))
     rng = np.random.default_rng(seed)
     truth = make_truth("paper", seconds, fs, rng)
-    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    gyro_model = cfg.sensors.gyro if real_gyro else dataclasses.replace(cfg.sensors.gyro, scale_factor_sigma=0.0,
+                                                                        misalignment_sigma_rad=0.0)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, gyro_model, cfg.sensors.accel, rng)
     return build_driver(cfg, truth.q_nb[0]), meas.gyro_rad_s, meas.accel_m_s2, truth.q_nb
 
 
@@ -30,12 +34,18 @@ def ekf_of(drv: WindowDriver) -> EkfEstimator:
     return drv.estimator
 
 
-@pytest.mark.parametrize("layout", ["default.yaml", "layouts/misaligned.yaml"])
-def test_batched_update_agrees_with_per_sample_ekf(layout: str) -> None:
-    """Same data, same model: window-batched information vs one Joseph update per sample."""
+@pytest.mark.parametrize(("layout", "gyro_errors"), [("default.yaml", False), ("layouts/misaligned.yaml", False),
+                                                   ("default.yaml", True), ("layouts/misaligned.yaml", True)])
+def test_batched_update_agrees_with_per_sample_ekf(layout: str, gyro_errors: bool) -> None:
+    """Same data, same model: window-batched information vs one Joseph update per sample.
+
+    With the gyro error states the batched filter takes their regressor at its window mean and
+    linearises once per window: while the 0.5 deg/s turn-on bias is still being learned (the
+    first ~100 windows) the two differ by up to half a σ, after it by a few hundredths."""
     cfg = load_config(ROOT / "config" / layout)
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, gyro_error_states=gyro_errors))
     fs = 1000.0
-    flt, gyro, accel, _ = short_run(cfg, fs, 12.0, seed=3)
+    flt, gyro, accel, _ = short_run(cfg, fs, 12.0, seed=3, real_gyro=gyro_errors)
     est = ekf_of(flt)
     state0 = est.state
     win = flt.push(gyro, accel)
@@ -55,29 +65,50 @@ def test_batched_update_agrees_with_per_sample_ekf(layout: str) -> None:
         samples_per_window=s.samples_per_window)
     idx = win.end_sample - 1
     z = (win.gyro_bias_rad_s - ref.gyro_bias_rad_s[idx]) / ref.gyro_bias_std_rad_s[idx]
-    assert np.max(np.abs(z)) < 0.1
-    np.testing.assert_allclose(win.gyro_bias_std_rad_s, ref.gyro_bias_std_rad_s[idx], rtol=0.01)
+    assert (est.gyro_errors is not None) == gyro_errors
+    if gyro_errors:
+        assert np.max(np.abs(z)) < 0.6
+        assert np.max(np.abs(z[len(z) // 2:])) < 0.1
+        np.testing.assert_allclose(win.gyro_bias_std_rad_s, ref.gyro_bias_std_rad_s[idx], rtol=0.06)
+        np.testing.assert_allclose(win.gyro_bias_std_rad_s[len(z) // 2:], ref.gyro_bias_std_rad_s[idx][len(z) // 2:],
+                                   rtol=0.01)
+    else:
+        assert np.max(np.abs(z)) < 0.1
+        np.testing.assert_allclose(win.gyro_bias_std_rad_s, ref.gyro_bias_std_rad_s[idx], rtol=0.01)
     # the bias really was learned (not a vacuous agreement)
     assert np.all(win.gyro_bias_std_rad_s[-1] < 0.2 * s.gyro.bias_sigma_rad_s)
 
 
-def test_accumulate_equals_per_sample_sums(default_cfg: Config) -> None:
-    flt, gyro, accel, _ = short_run(default_cfg, 1000.0, 0.2, seed=5)
+@pytest.mark.parametrize("gyro_errors", [False, True])
+def test_accumulate_equals_per_sample_sums(default_cfg: Config, gyro_errors: bool) -> None:
+    cfg = dataclasses.replace(default_cfg, filter=dataclasses.replace(default_cfg.filter,
+                                                                      gyro_error_states=gyro_errors))
+    flt, gyro, accel, _ = short_run(cfg, 1000.0, 0.2, seed=5)
     p = ekf_of(flt).params
     M, k = p.samples_per_window, p.model.rows
-    z0 = np.r_[0.01, -0.02, 0.005, 0.03, -0.01, 0.02]
+    E = np.array([[0.01, 0.002, -0.001], [-0.003, -0.008, 0.0015], [0.002, 0.001, 0.005]])
+    z0 = np.r_[0.01, -0.02, 0.005, 0.03, -0.01, 0.02, E.ravel() if gyro_errors else []]
     y = accel @ p.model.P.T
     nw = gyro.shape[0] // M
     info = ekf.accumulate(p, z0, gyro[:nw * M], y[:nw * M], None)
-    line = ekf.jacobian_rates(gyro[:nw * M] - z0[:3], M)
+    corr = np.eye(3) - E if gyro_errors else np.eye(3)
+    omega = gyro[:nw * M] @ corr.T - z0[:3]  # ω̂ = (I − E) ω_g − ε
+    line = ekf.jacobian_rates(omega, M)
     for w in (0, nw - 1):
         sl = slice(w * M, (w + 1) * M)
-        om = gyro[sl] - z0[:3]
+        om = omega[sl]
         J = p.model.jacobian(line[sl])  # at the window's line through ω̂, not at each sample
-        r = y[sl] - p.model.predict(om) + p.noise_square_mean - z0[3:]
+        r = y[sl] - p.model.predict(om) + p.noise_square_mean - z0[3:3 + k]
         R = p.accel_var * np.eye(k) + p.gyro_var * np.mean(J @ J.transpose(0, 2, 1), axis=0)
         W = np.linalg.inv(R)
         H = np.concatenate((-J, np.broadcast_to(np.eye(k), (M, k, k))), axis=2)
+        if gyro_errors:
+            # ∂h/∂E_ab = −J_a ω_g,b with ω_g on the line (ω_g = (I − E)⁻¹ (ω̃ + ε)), at its window mean
+            g_line = np.linalg.solve(corr, (line[sl] + z0[:3]).T).T
+            G = -(J[:, :, :, None] * g_line[:, None, None, :]).reshape(M, k, 9)
+            G_mean = G.mean(axis=0)
+            np.testing.assert_allclose(info.G_mean[w], G_mean, rtol=1e-9, atol=1e-15)
+            H = np.concatenate((H, np.broadcast_to(G_mean, (M, k, 9))), axis=2)
         np.testing.assert_allclose(info.Lam[w], sum(h.T @ W @ h for h in H), rtol=1e-9)
         np.testing.assert_allclose(info.eta[w], sum(h.T @ W @ ri for h, ri in zip(H, r, strict=True)),
                                    rtol=1e-9, atol=1e-12)

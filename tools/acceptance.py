@@ -46,7 +46,7 @@ CASES = (
 
 def measure(name: str, seeds: list[int]) -> dict[str, Any]:
     sc = load_scenario(name)
-    angles, yaws, worst_z, first_z, walls, suspect_at = [], [], [], [], [], []
+    angles, yaws, worst_z, first_z, walls, suspect_at, scale_err = [], [], [], [], [], [], []
     for seed in seeds:
         t0 = time.perf_counter()
         cfg = scenario_config(sc, None, "ekf")
@@ -60,10 +60,12 @@ def measure(name: str, seeds: list[int]) -> dict[str, Any]:
         walls.append(summary["wall_s"])
         check = summary["calibration_check"]
         suspect_at.append(None if check is None else check["suspect_at_s"])
+        if summary["gyro_errors"] is not None:
+            scale_err.append(float(np.max(np.abs(summary["gyro_errors"]["scale_factor_error"]))))
         print(f"{name} seed {seed}: angle {angles[-1]:.2f} deg, max |bias error|/σ {worst_z[-1]:.2f} "
               f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
     return {"angle": angles, "yaw": yaws, "z": worst_z, "z0": first_z, "duration": sc.duration_s,
-            "suspect_at": suspect_at}
+            "suspect_at": suspect_at, "scale_err": scale_err}
 
 
 def suspect_cell(times: list[float | None]) -> str:
@@ -78,7 +80,13 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="1,2,3,4,5")
     ap.add_argument("--no-readme", action="store_true")
+    ap.add_argument("--cases", help="comma-separated scenario names (default: all; implies --no-readme)")
     args = ap.parse_args()
+    cases = CASES
+    if args.cases:
+        wanted = args.cases.split(",")
+        cases = tuple(c for c in CASES if c[0] in wanted)
+        args.no_readme = True
     seeds = [int(s) for s in args.seeds.split(",")]
     rows = [f"`ekf` method, medians over seeds {', '.join(map(str, seeds))} (`python tools/acceptance.py`).",
             "", "| scenario | what it shows | final attitude error (deg) median [min–max] | "
@@ -86,7 +94,7 @@ def main() -> int:
             "array calibration suspect |",
             "|---|---|---:|---:|---:|---:|---|"]
     results = {}
-    for name, what in CASES:
+    for name, what in cases:
         r = results[name] = measure(name, seeds)
         rows.append(f"| `{name}` | {what} | {np.median(r['angle']):.2f} [{min(r['angle']):.2f}–"
                     f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {max(r['z']):.2f} | {max(r['z0']):.2f} | "
@@ -103,6 +111,15 @@ def main() -> int:
         rows += ["", f"Earth rate at 47.4 deg N over 600 s: median final error {off:.2f} deg with the latitude "
                  f"not given, {given:.2f} deg with it given, against {ref:.2f} deg without Earth rate "
                  f"({100.0 * (given / ref - 1.0):+.1f} %)."]
+    real, ideal = results.get("aggressive_misaligned_gyro_errors"), results.get("aggressive_misaligned")
+    if real is not None and ideal is not None:
+        r_med, i_med = float(np.median(real["angle"])), float(np.median(ideal["angle"]))
+        scale = (f"; the estimated scale factors within {100.0 * max(real['scale_err']):.3f} % of the truth "
+                 f"(worst axis and seed, after {real['duration']:g} s)" if real["scale_err"] else
+                 "; the gyro error states were off")
+        rows += ["", f"Gyro scale 1 % and cross-axis 2 mrad (1σ) on `aggressive_misaligned`: median final error "
+                 f"{r_med:.2f} deg against {i_med:.2f} deg with an ideal gyro ({100.0 * (r_med / i_med - 1.0):+.1f} %)"
+                 f"{scale}."]
     md = "\n".join(rows) + "\n"
     (ROOT / "docs").mkdir(exist_ok=True)
     (ROOT / "docs" / "acceptance.md").write_text(md, encoding="utf-8")

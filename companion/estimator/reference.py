@@ -4,7 +4,8 @@ reference the batched filter is tested against (and the baseline of the speed be
 Every sample: strapdown step, Φ/Q_d over one sample, linearise h at the current estimate,
 Joseph-form update (filterpy), reset δθ.  Slow by design — one Python iteration per sample.
 As in `ekf`, J is evaluated at the filter window's straight line through the rates
-(`ekf.jacobian_rates`), h at the sample's own rate.
+(`ekf.jacobian_rates`), h at the sample's own rate.  With gyro error states (a state of the
+size StateLayout gives them) ω̂ = (I − E) ω_g − ε and ∂h/∂E_ab = −J_a ω_g,b at each sample.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import quaternion as quat
-from companion.estimator.ekf import EkfState, jacobian_rates
+from companion.estimator.ekf import EkfState, jacobian_rates, offset_and_cov
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct, predict
 from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
@@ -36,17 +37,20 @@ def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Ar
     the sample's own rate)."""
     k = model.rows
     b = x[layout.GYRO_BIAS_CONST] + x[layout.GYRO_BIAS_MARKOV]
-    w = gyro_rad_s - b
+    corr = np.eye(3) - x[layout.GYRO_ERROR].reshape(3, 3) if layout.gyro_errors else np.eye(3)
+    w = corr @ gyro_rad_s - b
     h = model.predict(w) - np.trace(model.S, axis1=1, axis2=2) * gyro_var
     if omega_dot_rad_s2 is not None:
         h = h + model.c @ omega_dot_rad_s2
     h = h + x[layout.ACCEL_BIAS_CONST] + x[layout.ACCEL_BIAS_MARKOV]
-    J = model.jacobian(w if jacobian_gyro_rad_s is None else jacobian_gyro_rad_s - b)
+    J = model.jacobian(w if jacobian_gyro_rad_s is None else corr @ jacobian_gyro_rad_s - b)
     H = np.zeros((k, layout.size))
     H[:, layout.GYRO_BIAS_CONST] = -J
     H[:, layout.GYRO_BIAS_MARKOV] = -J
     H[:, layout.ACCEL_BIAS_CONST] = np.eye(k)
     H[:, layout.ACCEL_BIAS_MARKOV] = np.eye(k)
+    if layout.gyro_errors:
+        H[:, layout.GYRO_ERROR] = -(J[:, :, None] * gyro_rad_s[None, None, :]).reshape(k, 9)
     return h, H
 
 
@@ -59,7 +63,7 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
     `samples_per_window` window's line through the rates (1: at the sample itself).  With
     `earth_rate_n_rad_s` (Ω_ie^n) the Earth rate in body axes, C_bn Ω_ie^n at the current
     attitude, is subtracted from each sample's corrected rate."""
-    layout = StateLayout(model.rows)
+    layout = StateLayout(model.rows, gyro_errors=state.x.size > StateLayout(model.rows).size)
     dt = 1.0 / sample_rate_hz
     Phi0, Qd0 = ekf_discrete(layout, dt, gyro_density=gyro_density, gyro_markov_sigma=gyro_markov_sigma,
                              gyro_tau_s=gyro_tau_s, accel_markov_sigma=accel_markov_sigma,
@@ -77,13 +81,18 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
     Tb = layout.gyro_bias_total()
     k = model.rows
     decay = np.diag(Phi0).copy()
+    ge = layout.GYRO_ERROR
     for i in range(n):
         b = Tb @ x
-        w_nb = gyro_rad_s[i] - b
+        corr = np.eye(3) - x[ge].reshape(3, 3) if layout.gyro_errors else np.eye(3)
+        w_nb = corr @ gyro_rad_s[i] - b
         if earth_rate_n_rad_s is not None:
             w_nb = w_nb - quat.to_dcm(q).T @ earth_rate_n_rad_s
         q = quat.normalise(quat.multiply(q, quat.from_rotation_vector(w_nb * dt)))
-        Phi, Qd = rotate_model(layout, Phi0, Qd0, quat.to_dcm(q))
+        C = quat.to_dcm(q)
+        Phi, Qd = rotate_model(layout, Phi0, Qd0, C)
+        if layout.gyro_errors:
+            Phi[layout.ATT, ge] = (-C[:, :, None] * (gyro_rad_s[i] * dt)[None, None, :]).reshape(3, 9)
         # The nominal attitude already used the estimated bias, so δθ's mean stays 0: only the
         # Gauss–Markov means decay (Φ's off-diagonal attitude rows act on the error, not the mean).
         _, P = predict(x, P, Phi, Qd)
@@ -99,7 +108,13 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
         x, P = upd.x, upd.P
         q = quat.normalise(quat.multiply(quat.from_rotation_vector(x[layout.ATT]), q))
         x[layout.ATT] = 0.0
-        out_b[i] = Tb @ x
-        out_s[i] = np.sqrt(np.diag(Tb @ P @ Tb.T))
+        if layout.gyro_errors:
+            # the reported bias is the offset (I − E)⁻¹ ε and its covariance (ekf.offset_and_cov)
+            o, cov = offset_and_cov((Tb @ x)[None], x[ge][None], (Tb @ P @ Tb.T)[None], (Tb @ P[:, ge])[None],
+                                    P[ge, ge][None])
+            out_b[i], out_s[i] = o[0], np.sqrt(np.diag(cov[0]))
+        else:
+            out_b[i] = Tb @ x
+            out_s[i] = np.sqrt(np.diag(Tb @ P @ Tb.T))
         out_q[i] = q
     return ReferenceOutputs(out_b, out_s, out_q)
