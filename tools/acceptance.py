@@ -82,7 +82,7 @@ def main() -> int:
     ap.add_argument("--no-readme", action="store_true")
     ap.add_argument("--cases", help="comma-separated scenario names (default: all; implies --no-readme)")
     args = ap.parse_args()
-    cases = CASES
+    cases: tuple[tuple[str, str], ...] = CASES
     if args.cases:
         wanted = args.cases.split(",")
         cases = tuple(c for c in CASES if c[0] in wanted)
