@@ -4,7 +4,10 @@ Values from `companion replay --scenario paper --method M --seed 1 --json` (600 
 published in the README's per-seed table.  The `ekf` figure moved once, by 2e-5 of itself, when
 its linearisation chunks became independent of how the samples are pushed (0.76187 → 0.76186),
 and once when J moved from each noisy gyro sample to the window's line through the rates
-(docs/design.md §4.6; angle 0.761860 → 0.781071 deg, yaw 0.014956 → 0.280077 deg).
+(docs/design.md §4.6; angle 0.761860 → 0.781071 deg, yaw 0.014956 → 0.280077 deg), and once
+when the gyro scale and cross-axis error states came on by default (§4.11; the truth gyro is
+ideal here, the filter's priors 1 % and 2 mrad: angle 0.781071 → 0.658300 deg, yaw 0.280077 →
+0.250456 deg).
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 
 PINNED = {  # method: (final attitude angle deg, final yaw deg)
-    "ekf": (0.7810702519677954, 0.28007690431548765),
+    "ekf": (0.6582997809913333, 0.2504558817456602),
     "paper": (28.842058109785867, -355.6147599721707),
     "off": (29.325612159728134, -364.818843684737),
 }

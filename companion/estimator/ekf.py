@@ -259,7 +259,9 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     F[:, Z_GYRO] = w
     F[:, 3:] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[za])
     if omega_dot_rad_s2 is not None:
-        F[:, 3:] -= omega_dot_rad_s2 @ model.c.T
+        # ω̇ = (I − E) ω̇_g: the centred slope is of the raw gyro (the bias drops out of it).
+        wdot = omega_dot_rad_s2 @ corr.T if params.gyro_errors else omega_dot_rad_s2
+        F[:, 3:] -= wdot @ model.c.T
     Fw = F.reshape(nw, M, d)
     Rw = Fw[:, :, 3:]
     rr = np.matmul(Rw.transpose(0, 2, 1), Rw)  # Σ r rᵀ (W, k, k)
@@ -305,7 +307,12 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
         # Σ ω̃ ω_gᵀ = m2 Aᵀ + m1 (A ε)ᵀ on the window's line.
         A = np.linalg.inv(corr)
         Q = m2 @ A.T + m1[:, :, None] * (A @ z0[Z_GYRO])[None, None, :]
-        Gs = (-2.0 * np.einsum("jac,wcb->wjab", model.S, Q)).reshape(nw, k, p)  # Σ G = M Ḡ
+        Gs4 = -2.0 * np.einsum("jac,wcb->wjab", model.S, Q)
+        if omega_dot_rad_s2 is not None:
+            # and through c_j·(I − E) ω̇_g: ∂/∂E_ab = −c_j,a ω̇_g,b
+            wdot_sum = omega_dot_rad_s2.reshape(nw, M, 3).sum(axis=1)
+            Gs4 -= model.c[None, :, :, None] * wdot_sum[:, None, None, :]
+        Gs = Gs4.reshape(nw, k, p)  # Σ G = M Ḡ
         zp = params.z_params
         WG = Wm @ Gs  # M W Ḡ
         Lam[:, Z_GYRO, zp] = -JtW @ Gs / M

@@ -41,7 +41,7 @@ def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Ar
     w = corr @ gyro_rad_s - b
     h = model.predict(w) - np.trace(model.S, axis1=1, axis2=2) * gyro_var
     if omega_dot_rad_s2 is not None:
-        h = h + model.c @ omega_dot_rad_s2
+        h = h + model.c @ (corr @ omega_dot_rad_s2)
     h = h + x[layout.ACCEL_BIAS_CONST] + x[layout.ACCEL_BIAS_MARKOV]
     J = model.jacobian(w if jacobian_gyro_rad_s is None else corr @ jacobian_gyro_rad_s - b)
     H = np.zeros((k, layout.size))
@@ -50,7 +50,10 @@ def measurement(model: ArrayModel, layout: StateLayout, x: Array, gyro_rad_s: Ar
     H[:, layout.ACCEL_BIAS_CONST] = np.eye(k)
     H[:, layout.ACCEL_BIAS_MARKOV] = np.eye(k)
     if layout.gyro_errors:
-        H[:, layout.GYRO_ERROR] = -(J[:, :, None] * gyro_rad_s[None, None, :]).reshape(k, 9)
+        G = -(J[:, :, None] * gyro_rad_s[None, None, :])
+        if omega_dot_rad_s2 is not None:
+            G -= model.c[:, :, None] * omega_dot_rad_s2[None, None, :]
+        H[:, layout.GYRO_ERROR] = G.reshape(k, 9)
     return h, H
 
 

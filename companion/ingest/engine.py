@@ -58,6 +58,7 @@ from companion.ingest.build import (
     start_driver,
 )
 from companion.ingest.grid import GridBlock
+from companion.ingest.gyro_report import GyroErrorReporter
 from companion.ingest.phase import Phase
 from companion.ingest.state_file import SavedState, now_unix_s
 from companion.mavlink.messages import AttitudeSample
@@ -141,6 +142,8 @@ class Engine:
         self.record = record
         self.recorded: list[tuple[IntArray, Windows]] = []  # (window end times, windows) when recording
         self.notices: list[str] = []  # things worth a STATUSTEXT (the service drains it)
+        self.info: list[str] = []  # the same at INFO severity (the gyro error estimate)
+        self._gyro_report = GyroErrorReporter()
         self.last_start: StartReport | None = None
         self.newest_t_us: int | None = None
         self.newest_gyro_rad_s = np.zeros(3)
@@ -411,6 +414,7 @@ class Engine:
                 self._fail()
             else:
                 self._watch_calibration(drv)
+                self.info.extend(self._gyro_report.update(drv.estimator.gyro_errors, self.counters.windows))
         # Later windows end after the samples filtered so far: forget the older times.
         drop = drv.samples_filtered - self._times_start
         if drop > 0:

@@ -269,6 +269,9 @@ class Service:
         for text in self.engine.notices:
             self._pending_text.append((dialect.MAV_SEVERITY_WARNING, f"CMP: {text}"))
         self.engine.notices.clear()
+        for text in self.engine.info:
+            self._pending_text.append((dialect.MAV_SEVERITY_INFO, f"CMP: {text}"))
+        self.engine.info.clear()
         for severity, text in self._pending_text:
             self.publisher.statustext(severity, text)
         self._pending_text.clear()
