@@ -5,7 +5,7 @@ published in the README's per-seed table.  The `ekf` figure moved once, by 2e-5 
 its linearisation chunks became independent of how the samples are pushed (0.76187 → 0.76186),
 and once when J moved from each noisy gyro sample to the window's line through the rates
 (docs/design.md §4.6; angle 0.761860 → 0.781071 deg, yaw 0.014956 → 0.280077 deg), and once
-when the gyro scale and cross-axis error states came on by default (§4.11; the truth gyro is
+when the gyro scale and cross-axis error states came on by default (§4.13; the truth gyro is
 ideal here, the filter's priors 1 % and 2 mrad: angle 0.781071 → 0.658300 deg, yaw 0.280077 →
 0.250456 deg).
 """

@@ -1,4 +1,4 @@
-"""The gyro's scale and cross-axis error states (docs/design.md §4.11).
+"""The gyro's scale and cross-axis error states (docs/design.md §4.13).
 
 Tiers: what the array can see of E in a given motion (from the window information directly);
 the STATUSTEXT reporter; a seeded Monte Carlo of the extended state's NEES on a real gyro.

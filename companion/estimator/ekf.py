@@ -239,7 +239,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     them because J = 2 S ω̃ is linear in ω̃, ω̃ (the window's line through ω̂, see the module
     docstring) is linear in the samples, and R is constant within the window.  The gyro error
     states E enter through ∂h/∂E_ab = −J_a ω_g,b, taken at its window mean Ḡ (formed exactly from
-    the same moments): H = [−J, I, Ḡ] within a window (design §4.11).
+    the same moments): H = [−J, I, Ḡ] within a window (design §4.13).
     """
     model = params.model
     M, k = params.samples_per_window, model.rows

@@ -79,8 +79,8 @@ class StateLayout:
         return self.reduction()[0:3]
 
 
-# E is a full 3×3 matrix: three scale errors and six cross-axis terms, all observable where the
-# array measures the whole of ω ωᵀ and the vehicle turns about more than one axis (design §4.11).
+# E is a full 3×3 matrix: three scale errors and six cross-axis terms, observable where the
+# array measures the whole of ω ωᵀ and the vehicle turns about more than one axis (design §4.13).
 GYRO_ERROR_STATES = 9
 
 

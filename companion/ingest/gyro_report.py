@@ -1,6 +1,6 @@
 """When and how the estimated gyro scale and cross-axis errors are said (STATUSTEXT).
 
-The filter's gyro error states (companion.estimator.ekf, docs/design.md §4.11) are reported in
+The filter's gyro error states (companion.estimator.ekf, docs/design.md §4.13) are reported in
 two lines of at most 50 characters once every scale factor is known to `LEARNED_SIGMA`, and again
 every `REPEAT_WINDOWS` filter windows after that (counted in windows, so a replay of a recording
 says the same at the same place as the live run did).
