@@ -96,7 +96,8 @@ class AccelModel:
     bias_sigma_m_s2: float
     markov_sigma_m_s2: float
     markov_tau_s: float
-    # Simulation-only imperfections (ignored by the filter).
+    # Each channel's scale error and axis tilt (1σ, rad): what the simulator draws its truth array
+    # from, and the priors of the self-calibration states (filter.self_calibration).
     scale_factor_sigma: float = 0.0
     misalignment_sigma_rad: float = 0.0
 
@@ -124,6 +125,10 @@ class FilterConfig:
     # `ekf`: estimate the gyro's scale and cross-axis errors (states E, priors from
     # sensors.gyro.scale_factor_sigma and misalignment_sigma_rad; none when both are 0).
     gyro_error_states: bool = True
+    # `ekf`: in-flight self-calibration of the array (docs/design.md §4.14): states for the leak of
+    # specific force into y and the channels' scale errors, priors sensors.accel.scale_factor_sigma
+    # and misalignment_sigma_rad.
+    self_calibration: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -548,6 +553,9 @@ def parse_config(raw: Any) -> Config:
     array = parse_array(_require(top, "", "array"))
     sensors = parse_sensors(_require(top, "", "sensors"))
     filt = parse_filter(_require(top, "", "filter"))
+    if filt.self_calibration and not (sensors.accel.scale_factor_sigma or sensors.accel.misalignment_sigma_rad):
+        raise ConfigError("filter.self_calibration: needs the priors of its states, "
+                          "sensors.accel.scale_factor_sigma or misalignment_sigma_rad > 0")
     inputs = parse_inputs(top.get("inputs"))
     if inputs.accel.channels and len(inputs.accel.channels) != len(array.accelerometers):
         raise ConfigError(
@@ -575,6 +583,17 @@ def read_yaml(path: str | Path) -> Any:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"{p}:{where} not valid YAML ({getattr(exc, 'problem', exc)})") from None
+
+
+def merged(base: Any, overrides: Any) -> Any:
+    """`base` (parsed YAML) with `overrides` laid over it: mappings merge key by key, anything
+    else (scalars, lists) replaces."""
+    if isinstance(base, dict) and isinstance(overrides, dict):
+        out = dict(base)
+        for key, value in overrides.items():
+            out[key] = merged(base.get(key), value) if key in base else value
+        return out
+    return overrides
 
 
 def load_config(path: str | Path) -> Config:

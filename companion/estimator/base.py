@@ -43,6 +43,9 @@ class AccelNoise:
     bias_sigma_m_s2: float
     markov_sigma_m_s2: float
     markov_tau_s: float
+    # Priors (1σ) of the self-calibration states: each channel's scale error and axis tilt (rad).
+    scale_factor_sigma: float = 0.0
+    misalignment_sigma_rad: float = 0.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -60,6 +63,8 @@ class FilterSettings:
     # Where the vehicle is (deg, + north): the strapdown removes Earth rate there.  None: not
     # known, the navigation frame is taken as inertial (an error of up to 7.3e-5 rad/s).
     latitude_deg: float | None = None
+    # `ekf`: estimate the array's residual calibration in flight (docs/design.md §4.14).
+    self_calibration: bool = False
 
     @property
     def dt_s(self) -> float:

@@ -43,7 +43,7 @@ from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.derivative import slope_variance_factor
 from companion.estimator.earth import earth_rate_n
 from companion.estimator.earth import nav_turn as earth_turn
-from companion.estimator.geometry import ArrayModel
+from companion.estimator.geometry import ArrayModel, angular_acceleration_gain, quadratic_form
 from companion.estimator.kalman import correct_information
 from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
@@ -73,6 +73,10 @@ class EkfParams:
     S_flat: Array  # (k, 9): S[j, a, b] at column 3a + b
     SS_flat: Array  # (9, k·k): Σ_a S[j, a, b] S[l, a, c] at row 3b + c, column k·j + l
     R_const: Array  # (k, k): σ_a² I + σ_ω̇² c cᵀ (when ω̇ is used)
+    # Self-calibration (§4.14): per-channel rotation terms and the array's own specific force.
+    channel_quad_t: Array  # (9, m): channel i's ωᵀ S_i ω as m2-row @ this
+    channel_c_t: Array  # (3, m): channel i's c_i·ω̇
+    force_pinv_t: Array  # (m, 3): f = A⁺ (a − rotation terms), A⁺ of the configured axes
 
     @property
     def window_s(self) -> float:
@@ -92,13 +96,26 @@ class EkfParams:
     def gyro_errors(self) -> bool:
         return self.layout.gyro_errors
 
+    def _z(self, state_slice: slice) -> slice:
+        off = 3 + self.model.rows - self.layout.PARAMS.start
+        return slice(state_slice.start + off, state_slice.stop + off)
+
+    @property
+    def z_gyro_error(self) -> slice:
+        return self._z(self.layout.GYRO_ERROR)
+
+    @property
+    def z_array_error(self) -> slice:
+        return self._z(self.layout.ARRAY_ERROR)
+
 
 def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window: int,
                 gyro_density: float, gyro_markov_sigma: float, gyro_tau_s: float,
                 accel_density: float, accel_markov_sigma: float, accel_tau_s: float,
                 omega_dot_var_factor: float, nis_gate_probability: float,
-                use_omega_dot: bool, gyro_errors: bool = False) -> EkfParams:
-    layout = StateLayout(model.rows, gyro_errors)
+                use_omega_dot: bool, gyro_errors: bool = False, self_calibration: bool = False) -> EkfParams:
+    m = model.axes_b.shape[0]
+    layout = StateLayout(model.rows, gyro_errors, m if self_calibration else 0)
     dt = 1.0 / sample_rate_hz
     Phi0, Qd0 = ekf_discrete(layout, dt * samples_per_window, gyro_density=gyro_density,
                              gyro_markov_sigma=gyro_markov_sigma, gyro_tau_s=gyro_tau_s,
@@ -118,7 +135,10 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         omega_dot_var=omega_dot_var,
         noise_square_mean=np.asarray(trace_S * gyro_var, dtype=float),
         nis_gate=chi2_quantile(nis_gate_probability, samples_per_window * model.rows),
-        T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const)
+        T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const,
+        channel_quad_t=np.ascontiguousarray(quadratic_form(model.positions_b_m, model.axes_b).reshape(m, 9).T),
+        channel_c_t=np.ascontiguousarray(angular_acceleration_gain(model.positions_b_m, model.axes_b).T),
+        force_pinv_t=np.ascontiguousarray(np.linalg.pinv(model.axes_b).T))
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,7 +151,8 @@ class EkfState:
 def initial_state(params: EkfParams, q0_nb: Array, *, gyro_bias_sigma: float, gyro_markov_sigma: float,
                   accel_bias_sigma: float, accel_markov_sigma: float,
                   attitude_sigma_rad: float = 1e-4, gyro_scale_sigma: float = 0.0,
-                  gyro_misalignment_sigma_rad: float = 0.0) -> EkfState:
+                  gyro_misalignment_sigma_rad: float = 0.0, accel_scale_sigma: float = 0.0,
+                  accel_misalignment_sigma_rad: float = 0.0) -> EkfState:
     L = params.layout
     var = np.zeros(L.size)
     if L.gyro_errors:
@@ -145,7 +166,23 @@ def initial_state(params: EkfParams, q0_nb: Array, *, gyro_bias_sigma: float, gy
     # P has orthonormal rows, so independent channel biases of variance σ² stay σ² I per row.
     var[L.ACCEL_BIAS_CONST] = accel_bias_sigma**2
     var[L.ACCEL_BIAS_MARKOV] = accel_markov_sigma**2
-    return EkfState(np.zeros(L.size), np.diag(var), quat.normalise(np.asarray(q0_nb, dtype=float)))
+    P0 = np.diag(var)
+    if L.self_calibration:
+        sl = L.ARRAY_ERROR
+        P0[sl, sl] = self_calibration_prior(params.model.axes_b, accel_scale_sigma, accel_misalignment_sigma_rad)
+    return EkfState(np.zeros(L.size), P0, quat.normalise(np.asarray(q0_nb, dtype=float)))
+
+
+def self_calibration_prior(axes_b: Array, scale_sigma: float, misalignment_sigma_rad: float) -> Array:
+    """Prior covariance (3m, 3m) of D, each channel's error row D_i = δs_i n_i + δn_i (δn_i ⊥ n_i):
+    Cov D_i = σ_n² (I − n nᵀ) + σ_s² n nᵀ, channels independent."""
+    m = axes_b.shape[0]
+    cov = np.zeros((3 * m, 3 * m))
+    for i in range(m):
+        n = np.asarray(axes_b[i], dtype=float)
+        nn = np.outer(n, n)
+        cov[3 * i:3 * i + 3, 3 * i:3 * i + 3] = misalignment_sigma_rad**2 * (np.eye(3) - nn) + scale_sigma**2 * nn
+    return cov
 
 
 def seed_gyro_bias(state: EkfState, params: EkfParams, mean_gyro_rad_s: Array, mean_var: float) -> EkfState:
@@ -229,11 +266,12 @@ class WindowInformation(NamedTuple):
 
 
 def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
-               omega_dot_rad_s2: Array | None) -> WindowInformation:
+               omega_dot_rad_s2: Array | None, accel_m_s2: Array | None = None) -> WindowInformation:
     """Information of every window in a chunk of W·M samples, linearised at z0 = [b, ∇, E].
 
     gyro_rad_s (W·M, 3) raw; accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
-    omega_dot_rad_s2 (W·M, 3) or None when the layout has no ω̇ leak.
+    omega_dot_rad_s2 (W·M, 3) or None when the layout has no ω̇ leak; accel_m_s2 (W·M, m) the
+    channels themselves, needed with the self-calibration states (their regressors, §4.14).
 
     Only moments of the samples are formed (batched matmuls); Λ, η and ρ follow exactly from
     them because J = 2 S ω̃ is linear in ω̃, ω̃ (the window's line through ω̂, see the module
@@ -247,7 +285,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     za = params.z_accel
     g = np.asarray(gyro_rad_s, dtype=float)
     if params.gyro_errors:
-        corr = np.eye(3) - z0[params.z_params].reshape(3, 3)
+        corr = np.eye(3) - z0[params.z_gyro_error].reshape(3, 3)
         w = g @ corr.T - z0[Z_GYRO]  # ω̂ = (I − E) ω_g − ε  (N, 3)
     else:
         w = g - z0[Z_GYRO]
@@ -258,6 +296,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     F = np.empty((n, d))
     F[:, Z_GYRO] = w
     F[:, 3:] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[za])
+    wdot = None
     if omega_dot_rad_s2 is not None:
         # ω̇ = (I − E) ω̇_g: the centred slope is of the raw gyro (the bias drops out of it).
         wdot = omega_dot_rad_s2 @ corr.T if params.gyro_errors else omega_dot_rad_s2
@@ -279,6 +318,17 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
         ts = tF[:, Z_GYRO]
         m2 += ts[:, :, None] * (ts[:, None, :] / tt)
         cr += ts[:, :, None] * (tF[:, None, 3:] / tt)
+    G_self = None
+    if params.layout.self_calibration:
+        if accel_m_s2 is None:
+            raise ValueError("the self-calibration states need the channels' readings (accel_m_s2)")
+        G_self = self_calibration_regressor(params, accel_m_s2, m2, wdot)
+        # Within a window the parameters add Ḡ θ to h (the model H = [−J, I, Ḡ] uses), so the
+        # residual at z0 is r − u with u = Ḡ θ0: its sums follow from those of r.
+        u = np.einsum("wjp,p->wj", G_self, z0[params.z_array_error])
+        rr = rr - rs[:, :, None] * u[:, None, :] - u[:, :, None] * rs[:, None, :] + M * (u[:, :, None] * u[:, None, :])
+        cr = cr - m1[:, :, None] * u[:, None, :]
+        rs = rs - M * u
 
     # R = σ_a² I + σ_g² mean(J Jᵀ) + σ_ω̇² c cᵀ, mean(J Jᵀ) = (4/M) Σ_bc m2_bc S_b S_cᵀ
     R = (4.0 * params.gyro_var / M) * (m2.reshape(nw, 9) @ params.SS_flat).reshape(nw, k, k)
@@ -303,16 +353,21 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     eta[:, za] = Wr
     rho = np.einsum("wjl,wjl->w", Wm, rr)
     if p:
-        # Σ_i ∂h_j/∂E_ab = −2 Σ_c S_j,ac Σ_i ω̃_c ω_g,b with ω_g = A ω̂ + A ε (A = (I − E)⁻¹):
-        # Σ ω̃ ω_gᵀ = m2 Aᵀ + m1 (A ε)ᵀ on the window's line.
-        A = np.linalg.inv(corr)
-        Q = m2 @ A.T + m1[:, :, None] * (A @ z0[Z_GYRO])[None, None, :]
-        Gs4 = -2.0 * np.einsum("jac,wcb->wjab", model.S, Q)
-        if omega_dot_rad_s2 is not None:
-            # and through c_j·(I − E) ω̇_g: ∂/∂E_ab = −c_j,a ω̇_g,b
-            wdot_sum = omega_dot_rad_s2.reshape(nw, M, 3).sum(axis=1)
-            Gs4 -= model.c[None, :, :, None] * wdot_sum[:, None, None, :]
-        Gs = Gs4.reshape(nw, k, p)  # Σ G = M Ḡ
+        parts = []
+        if params.gyro_errors:
+            # Σ_i ∂h_j/∂E_ab = −2 Σ_c S_j,ac Σ_i ω̃_c ω_g,b with ω_g = A ω̂ + A ε (A = (I − E)⁻¹):
+            # Σ ω̃ ω_gᵀ = m2 Aᵀ + m1 (A ε)ᵀ on the window's line.
+            A = np.linalg.inv(corr)
+            Q = m2 @ A.T + m1[:, :, None] * (A @ z0[Z_GYRO])[None, None, :]
+            Gs4 = -2.0 * np.einsum("jac,wcb->wjab", model.S, Q)
+            if omega_dot_rad_s2 is not None:
+                # and through c_j·(I − E) ω̇_g: ∂/∂E_ab = −c_j,a ω̇_g,b
+                wdot_sum = omega_dot_rad_s2.reshape(nw, M, 3).sum(axis=1)
+                Gs4 -= model.c[None, :, :, None] * wdot_sum[:, None, None, :]
+            parts.append(Gs4.reshape(nw, k, 9))
+        if G_self is not None:
+            parts.append(M * G_self)
+        Gs = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=2)  # Σ G = M Ḡ
         zp = params.z_params
         WG = Wm @ Gs  # M W Ḡ
         Lam[:, Z_GYRO, zp] = -JtW @ Gs / M
@@ -328,6 +383,43 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
                              R=R, G_mean=G_mean)
 
 
+def self_calibration_regressor(params: EkfParams, accel_m_s2: Array, m2: Array, omega_dot_rad_s2: Array | None
+                               ) -> Array:
+    """(W, k, 3m) window mean of ∂h/∂D (§4.14): ∂y_j/∂D_ic = P_ji ā_i,c.
+
+    Channel i reads (n_i + D_i)·a_i with a_i = f + ω×(ω×r_i) + ω̇×r_i the acceleration at its
+    position.  Window means: f̄ the array's own specific force, A⁺ (ā − rotation terms) from the
+    configured axes, and ω×(ω×r) = (ω ωᵀ − |ω|² I) r from m2 (on the window's line through ω̂).
+    """
+    M = params.samples_per_window
+    model = params.model
+    k = model.rows
+    a = np.asarray(accel_m_s2, dtype=float)
+    m = a.shape[1]
+    nw = m2.shape[0]
+    ones = np.ones(M)
+    ww = m2 / M  # (W, 3, 3) mean ω ωᵀ
+    rot = ww.reshape(nw, 9) @ params.channel_quad_t  # (W, m) n_i·ω×(ω×r_i)
+    r = model.positions_b_m  # (m, 3)
+    acc = np.einsum("wab,ib->wia", ww, r) - np.trace(ww, axis1=1, axis2=2)[:, None, None] * r[None, :, :]
+    if omega_dot_rad_s2 is not None:
+        wd = (ones @ omega_dot_rad_s2[:nw * M].reshape(nw, M, 3)) / M  # (W, 3)
+        rot += wd @ params.channel_c_t
+        acc += _cross_rows(wd, r)
+    f_mean = ((ones @ a[:nw * M].reshape(nw, M, m)) / M - rot) @ params.force_pinv_t  # (W, 3)
+    acc += f_mean[:, None, :]  # (W, m, 3) mean acceleration at each channel
+    return np.asarray(model.P[None, :, :, None] * acc[:, None, :, :], dtype=float).reshape(nw, k, 3 * m)
+
+
+def _cross_rows(w: Array, r: Array) -> Array:
+    """(W, m, 3) w_t × r_i for w (W, 3) and r (m, 3)."""
+    out = np.empty((w.shape[0], r.shape[0], 3))
+    out[..., 0] = w[:, None, 1] * r[None, :, 2] - w[:, None, 2] * r[None, :, 1]
+    out[..., 1] = w[:, None, 2] * r[None, :, 0] - w[:, None, 0] * r[None, :, 2]
+    out[..., 2] = w[:, None, 0] * r[None, :, 1] - w[:, None, 1] * r[None, :, 0]
+    return out
+
+
 class WindowOutputs(NamedTuple):
     q_nb: Array  # (W, 4) attitude at each window end
     gyro_bias_rad_s: Array  # (W, 3) the bias in the gyro's frame (rate_correction's offset)
@@ -338,7 +430,7 @@ class WindowOutputs(NamedTuple):
     bias_cov: Array  # (W, 3, 3) covariance of the bias
     prior_dz: Array  # (W, d) predicted ẑ⁻ − z0 of each window (for window_innovations)
     prior_cov_z: Array  # (W, d, d) predicted covariance of z
-    gyro_error: Array  # (W, p) E row-major after each window's update (p = 0 without it)
+    gyro_error: Array  # (W, 9) E row-major after each window's update ((W, 0) without it)
     bias_state: Array  # (W, 3) ε_c + ε_r (the corrected frame's bias, the state's z) after the update
 
 
@@ -367,9 +459,10 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     out_cov = np.empty((nw, 3, 3))
     out_dz = np.empty((nw, d))
     out_pzz = np.empty((nw, d, d))
-    out_e = np.empty((nw, p))
-    out_pbe = np.empty((nw, 3, p))  # Cov(ε, E) after each update (gyro error states only)
-    out_pee = np.empty((nw, p, p))  # Cov(E)
+    pg = L.GYRO_ERROR.stop - L.GYRO_ERROR.start
+    out_e = np.empty((nw, pg))
+    out_pbe = np.empty((nw, 3, pg))  # Cov(ε, E) after each update (gyro error states only)
+    out_pee = np.empty((nw, pg, pg))  # Cov(E)
     x, P = state.x.copy(), state.P
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
@@ -381,7 +474,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     q_ab = params.Qd0[att_rows, rest]
     eb, er = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV
     ac, ar = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
-    ge = L.PARAMS
+    pe, ge = L.PARAMS, L.GYRO_ERROR
     gyro_errors = L.gyro_errors
     dt = params.dt_s
     z0 = info.z0
@@ -411,9 +504,9 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
         P = Phi @ P @ Phi.T + Qd
         # z = T x and P Tᵀ by slicing (T sums the constant and Markov parts).
-        dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar], x[ge])) - z0
-        PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar], P[:, ge]), axis=1)
-        Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar], PT[ge]), axis=0)
+        dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar], x[pe])) - z0
+        PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar], P[:, pe]), axis=1)
+        Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar], PT[pe]), axis=0)
         out_dz[i] = dz
         out_pzz[i] = Pzz
         Lam = info.Lam[i]
@@ -510,7 +603,8 @@ def params_from_settings(model: ArrayModel, settings: FilterSettings) -> EkfPara
         omega_dot_var_factor=slope_variance_factor(settings.derivative_half_samples, settings.dt_s),
         nis_gate_probability=settings.nis_gate_probability,
         use_omega_dot=model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M,
-        gyro_errors=g.scale_factor_sigma > 0.0 or g.misalignment_sigma_rad > 0.0)
+        gyro_errors=g.scale_factor_sigma > 0.0 or g.misalignment_sigma_rad > 0.0,
+        self_calibration=settings.self_calibration)
 
 
 class EkfEstimator:
@@ -530,7 +624,9 @@ class EkfEstimator:
         self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
                                    gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
                                    accel_markov_sigma=a.markov_sigma_m_s2, gyro_scale_sigma=g.scale_factor_sigma,
-                                   gyro_misalignment_sigma_rad=g.misalignment_sigma_rad)
+                                   gyro_misalignment_sigma_rad=g.misalignment_sigma_rad,
+                                   accel_scale_sigma=a.scale_factor_sigma,
+                                   accel_misalignment_sigma_rad=a.misalignment_sigma_rad)
         self._needs_omega_dot = model.omega_dot_leak > OMEGA_DOT_LEAK_THRESHOLD_M
         self._chunk = 1  # windows per linearisation chunk (adapted at each chunk's end)
         self._chunk_left = 0  # windows left in the current chunk
@@ -661,7 +757,8 @@ class EkfEstimator:
             sl = slice(i * M, (i + c) * M)
             z0 = self._z0
             info = accumulate(params, z0, gyro_rad_s[sl], y[sl],
-                              None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl])
+                              None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl],
+                              accel_m_s2[sl] if params.layout.self_calibration else None)
             inc = att.window_increments(gyro_rad_s[sl], params.dt_s, M)
             self.state, out = run_windows(params, self.state, info, inc, self._earth_rate_n)
             f_mean = self._force.window_means(accel_m_s2[sl], info.ww_sum,
@@ -672,7 +769,7 @@ class EkfEstimator:
             if params.gyro_errors:
                 # A move δE changes ω̂ by δE ω_g: counted at the chunk's largest window-mean rate.
                 rate = float(np.max(np.abs(info.w_sum))) / M
-                moved = max(moved, float(np.max(np.abs(out.gyro_error - z0[params.z_params]))) * rate)
+                moved = max(moved, float(np.max(np.abs(out.gyro_error - z0[params.z_gyro_error]))) * rate)
             self._chunk_moved = max(self._chunk_moved, moved)
             self._chunk_left -= c
             if self._chunk_left == 0:

@@ -33,6 +33,10 @@ class StateLayout:
 
     rows: int  # number of force-free accelerometer combinations k
     gyro_errors: bool = False  # carry E, the gyro's scale and cross-axis error (9 states)
+    # In-flight self-calibration of the array (docs/design.md §4.14): each channel's error row
+    # D_i = δs_i n_i + δn_i (scale error and axis tilt, 3 states per channel) on the acceleration
+    # at the channel.
+    self_calibration_channels: int = 0  # m when on, 0 when off
 
     ATT = slice(0, 3)  # δθ_n: attitude error, NED, rad (q_true = exp(δθ_n) ⊗ q̂)
     GYRO_BIAS_CONST = slice(3, 6)  # ε_c, rad/s, body FRD (in the corrected gyro's frame)
@@ -52,7 +56,16 @@ class StateLayout:
         return slice(start, start + (GYRO_ERROR_STATES if self.gyro_errors else 0))
 
     @property
-    def PARAMS(self) -> slice:  # noqa: N802  # the constant parameters the array sees directly (E today)
+    def ARRAY_ERROR(self) -> slice:  # noqa: N802  # D row-major (D_ic at 3i + c), dimensionless; empty without
+        start = self.GYRO_ERROR.stop
+        return slice(start, start + 3 * self.self_calibration_channels)
+
+    @property
+    def self_calibration(self) -> bool:
+        return self.self_calibration_channels > 0
+
+    @property
+    def PARAMS(self) -> slice:  # noqa: N802  # the constant parameters the array sees directly: E, L, δs
         return slice(9 + 2 * self.rows, self.size)
 
     @property
@@ -61,7 +74,8 @@ class StateLayout:
 
     @property
     def size(self) -> int:
-        return 9 + 2 * self.rows + (GYRO_ERROR_STATES if self.gyro_errors else 0)
+        return (9 + 2 * self.rows + (GYRO_ERROR_STATES if self.gyro_errors else 0)
+                + 3 * self.self_calibration_channels)
 
     def reduction(self) -> Array:
         """T with z = T x = [ε_c + ε_r, ∇_c + ∇_r, E]: the part of the state the array sees."""
@@ -71,7 +85,7 @@ class StateLayout:
         T[0:3, self.GYRO_BIAS_MARKOV] = np.eye(3)
         T[3:3 + k, self.ACCEL_BIAS_CONST] = np.eye(k)
         T[3:3 + k, self.ACCEL_BIAS_MARKOV] = np.eye(k)
-        T[3 + k:, self.PARAMS] = np.eye(p)
+        T[3 + k:, self.PARAMS] = np.eye(p)  # the parameters are their own z
         return T
 
     def gyro_bias_total(self) -> Array:

@@ -31,7 +31,8 @@ def gyro_noise(cfg: Config) -> GyroNoise:
 
 def accel_noise(cfg: Config) -> AccelNoise:
     a = cfg.sensors.accel
-    return AccelNoise(a.noise_density_m_s2_rthz, a.bias_sigma_m_s2, a.markov_sigma_m_s2, a.markov_tau_s)
+    return AccelNoise(a.noise_density_m_s2_rthz, a.bias_sigma_m_s2, a.markov_sigma_m_s2, a.markov_tau_s,
+                      scale_factor_sigma=a.scale_factor_sigma, misalignment_sigma_rad=a.misalignment_sigma_rad)
 
 
 def samples_per_window(cfg: Config) -> int:
@@ -44,7 +45,8 @@ def filter_settings(cfg: Config) -> FilterSettings:
         method=f.method, sample_rate_hz=f.sample_rate_hz, samples_per_window=samples_per_window(cfg),
         derivative_half_samples=max(1, round(f.derivative_half_window_s * f.sample_rate_hz)),
         gyro=gyro_noise(cfg), accel=accel_noise(cfg), nis_gate_probability=f.nis_gate_probability,
-        paper_nominal_rate_rad_s=f.paper_nominal_rate_rad_s, latitude_deg=cfg.navigation.latitude_deg)
+        paper_nominal_rate_rad_s=f.paper_nominal_rate_rad_s, latitude_deg=cfg.navigation.latitude_deg,
+        self_calibration=f.self_calibration)
 
 
 def layout_model(cfg: Config) -> ArrayModel:

@@ -12,7 +12,17 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from companion.config import ArrayConfig, Config, SensorsConfig, default_config_path, load_config
+from companion.config import (
+    ArrayConfig,
+    Config,
+    SensorsConfig,
+    default_config_path,
+    load_config,
+    merged,
+    parse_config,
+    read_yaml,
+)
+from companion.errors import ConfigError
 from companion.sim.scenario import Scenario
 from companion.sim.sensors import Measurements, simulate
 from companion.sim.truth import Truth, make_truth
@@ -27,7 +37,14 @@ class SimulatedRun:
 
 def scenario_config(scenario: Scenario, config_path: str | None, method: str | None) -> Config:
     path = config_path or scenario.config_path or default_config_path()
-    cfg = load_config(path)
+    if scenario.config_overrides and config_path is None:
+        # The scenario's own config with its overrides (a --config given instead is taken as is).
+        try:
+            cfg = parse_config(merged(read_yaml(path), scenario.config_overrides))
+        except ConfigError as exc:
+            raise ConfigError(f"{path} with the config_overrides of scenario {scenario.name}: {exc}") from None
+    else:
+        cfg = load_config(path)
     if cfg.filter.sample_rate_hz != scenario.sample_rate_hz:
         cfg = replace(cfg, filter=replace(cfg.filter, sample_rate_hz=scenario.sample_rate_hz))
     if scenario.latitude_given:

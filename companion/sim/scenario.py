@@ -6,6 +6,8 @@
     start: flight             # flight (attitude from the flight controller, no rest) | rest
     rest_s: 0                 # seconds at rest before the profile starts (start: rest needs > align_s)
     config: null              # filter config for this scenario, relative to this file
+    config_overrides: {}      # merged into that config's YAML before it is validated, e.g.
+                              # {filter: {self_calibration: true}, sensors: {accel: {...}}}
     airspeed_m_s: 15          # fixed_wing only: airspeed along the body x axis
     latitude_deg: null        # Earth rate on at this latitude (null: the Earth is inertial)
     latitude_given: false     # the filter is told latitude_deg (navigation.latitude_deg), as an
@@ -60,6 +62,7 @@ class Scenario:
     airspeed_m_s: float = DEFAULT_AIRSPEED_M_S
     latitude_deg: float | None = None
     latitude_given: bool = False
+    config_overrides: dict[str, Any] | None = None  # merged into the config's YAML (scenario_config)
 
 
 def scenario_path(name_or_path: str) -> Path:
@@ -77,6 +80,7 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     top = _mapping(raw, "scenario")
     _unknown_keys(top, "scenario", {"profile", "duration_s", "sample_rate_hz", "start", "rest_s", "config",
                                     "truth", "description", "clocks", "airspeed_m_s", "latitude_deg",
+                                    "config_overrides",
                                     "latitude_given"})
     profile = top.get("profile", "paper")
     if profile not in PROFILES:
@@ -117,8 +121,11 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     timesync = clocks.get("timesync", False)
     if not isinstance(timesync, bool):
         raise ConfigError(f"clocks.timesync: must be true or false, got {timesync!r}")
+    overrides = top.get("config_overrides")
+    if overrides is not None:
+        overrides = dict(_mapping(overrides, "config_overrides"))
     return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors,
-                    fc_clock, array_clock, timesync, airspeed, latitude, given)
+                    fc_clock, array_clock, timesync, airspeed, latitude, given, overrides)
 
 
 def load_scenario(name_or_path: str) -> Scenario:
