@@ -542,6 +542,13 @@ def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
 SECTIONS = {"array", "sensors", "filter", "link", "inputs", "outputs", "service", "navigation"}
 
 
+def self_calibration_problem(filt: FilterConfig, sensors: SensorsConfig) -> str | None:
+    """Why self-calibration cannot run with these sensors (None: it can, or it is off)."""
+    if filt.self_calibration and not (sensors.accel.scale_factor_sigma or sensors.accel.misalignment_sigma_rad):
+        return "needs the priors of its states, sensors.accel.scale_factor_sigma or misalignment_sigma_rad > 0"
+    return None
+
+
 def parse_config(raw: Any) -> Config:
     """Validate a parsed YAML document and run the layout check (docs/design.md §3.5)."""
     from companion.estimator.geometry import check_layout  # local: geometry imports nothing of ours
@@ -553,9 +560,9 @@ def parse_config(raw: Any) -> Config:
     array = parse_array(_require(top, "", "array"))
     sensors = parse_sensors(_require(top, "", "sensors"))
     filt = parse_filter(_require(top, "", "filter"))
-    if filt.self_calibration and not (sensors.accel.scale_factor_sigma or sensors.accel.misalignment_sigma_rad):
-        raise ConfigError("filter.self_calibration: needs the priors of its states, "
-                          "sensors.accel.scale_factor_sigma or misalignment_sigma_rad > 0")
+    selfcal = self_calibration_problem(filt, sensors)
+    if selfcal is not None:
+        raise ConfigError(f"filter.self_calibration: {selfcal}")
     inputs = parse_inputs(top.get("inputs"))
     if inputs.accel.channels and len(inputs.accel.channels) != len(array.accelerometers):
         raise ConfigError(

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.config import Config, LinkConfig
+from companion.config import Config, LinkConfig, self_calibration_problem
 from companion.errors import ConfigError
 from companion.estimator.geometry import check_layout
 from companion.estimator.methods import Method
@@ -154,6 +154,11 @@ PARAMS: tuple[ParamSpec, ...] = (
               lambda c, v: _s(c, stale_timeout_s=v), "input stale after this long, s (failed after 10x)"),
     ParamSpec("CMP_MAX_REJ", 1, 100000, True, _S, lambda c: float(c.service.max_rejections),
               lambda c, v: _s(c, max_rejections=int(v)), "NIS rejections in a row before degraded"),
+    ParamSpec("CMP_SELFCAL", 0, 1, True, _F, lambda c: float(c.filter.self_calibration),
+              lambda c, v: _f(c, self_calibration=bool(v)),
+              "in-flight self-calibration of the array (needs sensors.accel priors)"),
+    ParamSpec("CMP_GYR_ERR", 0, 1, True, _F, lambda c: float(c.filter.gyro_error_states),
+              lambda c, v: _f(c, gyro_error_states=bool(v)), "estimate the gyro scale and cross-axis errors"),
 )
 
 
@@ -174,7 +179,7 @@ def _check(cfg: Config) -> str | None:
         check_layout(cfg.array.positions_b_m, cfg.array.axes_b, method=f.method)
     except ConfigError as exc:
         return str(exc)
-    return None
+    return self_calibration_problem(f, cfg.sensors)
 
 
 class TokenBucket:
