@@ -33,6 +33,7 @@ filter:
   nis_gate_probability: 0.999999
   align_s: 2.0
   paper_nominal_rate_rad_s: 0.3
+  gyro_error_states: true  # ekf: estimate the gyro scale and cross-axis errors (priors: sensors.gyro)
 
 link:
   url: "udpin:0.0.0.0:14550"

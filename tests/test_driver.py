@@ -42,6 +42,7 @@ class MeanGyroEstimator:
     gyro_bias_cov = np.eye(3)
     gyro_rate_matrix = np.eye(3)
     gyro_errors = None
+    array_errors = None
     accel_bias_m_s2 = np.zeros(2)
 
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,
@@ -54,7 +55,8 @@ class MeanGyroEstimator:
         self._n += gyro_rad_s.shape[0]
         zeros = np.zeros((nw, 3))
         return Windows(ends, np.tile(self.q_nb, (nw, 1)), means, zeros, np.zeros((nw, 2)), np.full(nw, np.nan),
-                       np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), gyro_rad_s[self.M - 1::self.M] - means, 0)
+                       np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), gyro_rad_s[self.M - 1::self.M] - means,
+                       np.broadcast_to(np.eye(3), (nw, 3, 3)).copy(), 0)
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         pass

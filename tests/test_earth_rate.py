@@ -45,10 +45,11 @@ def test_earth_rate_in_ned_by_hand() -> None:
 
 def _no_information(params: ekf.EkfParams, nw: int) -> ekf.WindowInformation:
     """Windows without any array information: run_windows is then the strapdown alone."""
-    k, d = params.model.rows, 3 + params.model.rows
+    k, p = params.model.rows, params.layout.params
+    d = 3 + k + p
     return ekf.WindowInformation(np.zeros((nw, d, d)), np.zeros((nw, d)), np.zeros(nw), np.zeros(d),
                                  np.zeros((nw, k)), np.zeros((nw, 3)), np.zeros((nw, 3, 3)),
-                                 np.broadcast_to(np.eye(k), (nw, k, k)).copy())
+                                 np.broadcast_to(np.eye(k), (nw, k, k)).copy(), np.zeros((nw, k, p)))
 
 
 @settings(max_examples=10, deadline=None)

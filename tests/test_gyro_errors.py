@@ -42,7 +42,7 @@ def _information(p: ekf.EkfParams, omega: np.ndarray) -> np.ndarray:
     return np.asarray(info.Lam.sum(axis=0))
 
 
-def test_a_turn_about_one_axis_shows_only_that_column_of_E() -> None:
+def test_a_turn_about_one_axis_shows_only_that_column_of_e() -> None:
     """ω = (0, 0, w(t)): δh_j = −2 w² (S_j e_z)·(δE e_z) sees E only through its third column
     (E_xz, E_yz, E_zz, and of those only where S_j couples z to the axis: E_zz here), and the other
     six entries get no information at all."""

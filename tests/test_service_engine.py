@@ -144,4 +144,10 @@ def test_resume_carries_the_saved_estimate() -> None:
     att = {int(4.0 * fs): AttitudeSample(int(4.0 * fs) * DT_US, tuple(run.truth.q_nb[int(4.0 * fs)]), 1, 1)}
     _feed(eng, run, int(4.0 * fs), int(6.0 * fs), attitudes=att)
     assert eng.last_start is not None and eng.last_start.resumed
-    np.testing.assert_allclose(eng.estimate().gyro_bias_rad_s, saved.gyro_bias_rad_s, atol=2e-3)
+    # The resumed filter goes on from the saved estimate: 2 s later it has moved within the saved
+    # σ (the z bias is still being learned at 4 s), and it is where an uninterrupted run is.
+    moved = (eng.estimate().gyro_bias_rad_s - saved.gyro_bias_rad_s) / saved.gyro_bias_std_rad_s
+    assert np.max(np.abs(moved)) < 3.0
+    uninterrupted = _running(cfg, run, 6.0).estimate()
+    np.testing.assert_allclose(eng.estimate().gyro_bias_rad_s, uninterrupted.gyro_bias_rad_s,
+                               atol=0.1 * float(np.min(uninterrupted.gyro_bias_std_rad_s)))

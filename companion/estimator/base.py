@@ -83,13 +83,19 @@ class Windows(NamedTuple):
     accepted: Array  # (W,) bool: passed the NIS gate
     bias_cov: Array  # (W, 3, 3) covariance of the total gyro bias
     rate_end_rad_s: Array  # (W, 3) corrected rate at the window's last sample (the rate output)
+    rate_matrix: Array  # (W, 3, 3) M of the window's rate correction ω = M (ω_g − bias) (I without E)
     clamped: int  # negative radicands clamped to 0 in these windows (paper only; 0 otherwise)
 
 
 def empty_windows(k: int) -> Windows:
     return Windows(np.empty(0, dtype=np.int64), np.empty((0, 4)), np.empty((0, 3)), np.empty((0, 3)),
                    np.empty((0, k)), np.empty(0), np.empty(0, dtype=bool), np.empty((0, 3, 3)),
-                   np.empty((0, 3)), 0)
+                   np.empty((0, 3)), np.empty((0, 3, 3)), 0)
+
+
+def identity_matrices(n: int) -> Array:
+    """(n, 3, 3) identities: the rate matrix of a method without gyro error states."""
+    return np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
 
 
 def concat_windows(parts: list[Windows], k: int) -> Windows:
@@ -107,6 +113,13 @@ class GyroErrors(NamedTuple):
 
     matrix: Array  # (3, 3) K: scale errors on the diagonal, cross-axis terms (rad) off it
     std: Array  # (3, 3) 1σ of each entry
+
+
+class ArrayErrors(NamedTuple):
+    """Each channel's estimated error row D_i = δs_i n_i + δn_i (self-calibration, §4.14)."""
+
+    rows: Array  # (m, 3) D
+    cov: Array  # (3m, 3m) its covariance, row-major
 
 
 class Estimator(Protocol):
@@ -140,6 +153,10 @@ class Estimator(Protocol):
     @property
     def gyro_errors(self) -> GyroErrors | None:
         """The gyro's scale and cross-axis errors, when the method estimates them."""
+
+    @property
+    def array_errors(self) -> ArrayErrors | None:
+        """The array's in-flight calibration, when the method estimates it."""
 
     @property
     def gyro_rate_matrix(self) -> Array:

@@ -38,7 +38,15 @@ from numpy.typing import NDArray
 from companion.estimator import attitude as att
 from companion.estimator import leak_check
 from companion.estimator import quaternion as quat
-from companion.estimator.base import FilterSettings, GyroErrors, IntArray, Windows, concat_windows
+from companion.estimator.base import (
+    ArrayErrors,
+    FilterSettings,
+    GyroErrors,
+    IntArray,
+    Windows,
+    concat_windows,
+    identity_matrices,
+)
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.derivative import slope_variance_factor
 from companion.estimator.earth import earth_rate_n
@@ -689,6 +697,14 @@ class EkfEstimator:
         return GyroErrors(np.asarray(K, dtype=float), std)
 
     @property
+    def array_errors(self) -> ArrayErrors | None:
+        L = self.params.layout
+        if not L.self_calibration:
+            return None
+        d = L.ARRAY_ERROR
+        return ArrayErrors(self.state.x[d].reshape(-1, 3).copy(), self.state.P[d, d].copy())
+
+    @property
     def accel_bias_m_s2(self) -> Array:
         L = self.params.layout
         x = self.state.x
@@ -780,9 +796,12 @@ class EkfEstimator:
             self._rejected += int(out.accepted.size - np.count_nonzero(out.accepted))
             rate_end = gyro_rad_s[sl][M - 1::M] - out.gyro_bias_rad_s
             if params.gyro_errors:
-                rate_end -= np.einsum("wab,wb->wa", out.gyro_error.reshape(-1, 3, 3), rate_end)
+                rate_matrix = np.eye(3) - out.gyro_error.reshape(-1, 3, 3)
+                rate_end = np.einsum("wab,wb->wa", rate_matrix, rate_end)
+            else:
+                rate_matrix = identity_matrices(c)
             parts.append(Windows(ends[i:i + c], out.q_nb, out.gyro_bias_rad_s, out.gyro_bias_std_rad_s,
-                                 out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov, rate_end, 0))
+                                 out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov, rate_end, rate_matrix, 0))
             i += c
         if checks:
             # One update per push, not per chunk (chunks can be a single window).

@@ -8,7 +8,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
-from companion.estimator.base import FilterSettings, IntArray, Windows
+from companion.estimator.base import FilterSettings, IntArray, Windows, identity_matrices
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.methods import Method
 
@@ -49,6 +49,10 @@ class GyroOnlyEstimator:
 
     @property
     def gyro_errors(self) -> None:
+        return None
+
+    @property
+    def array_errors(self) -> None:
         return None
 
     @property
@@ -96,4 +100,5 @@ class GyroOnlyEstimator:
         self._q_nb = q_out[-1]
         zeros3 = np.zeros((nw, 3))
         return Windows(ends, q_out, zeros3, zeros3.copy(), np.zeros((nw, self._rows)), np.full(nw, np.nan),
-                       np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), gyro_rad_s[M - 1::M].copy(), 0)
+                       np.ones(nw, dtype=bool), np.zeros((nw, 3, 3)), gyro_rad_s[M - 1::M].copy(),
+                       identity_matrices(nw), 0)

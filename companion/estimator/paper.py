@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
-from companion.estimator.base import FilterSettings, IntArray, Windows
+from companion.estimator.base import FilterSettings, IntArray, Windows, identity_matrices
 from companion.estimator.earth import earth_rate_n, nav_turn
 from companion.estimator.geometry import ArrayModel, RadialPair, radial_pairs
 from companion.estimator.kalman import correct, discretise, predict
@@ -224,6 +224,10 @@ class PaperEstimator:
         return None
 
     @property
+    def array_errors(self) -> None:
+        return None
+
+    @property
     def accel_bias_m_s2(self) -> Array:
         return np.full(3, np.nan)
 
@@ -284,7 +288,7 @@ class PaperEstimator:
         self._last_nis = float(po.nis[-1])
         return Windows(ends, po.q_nb, po.gyro_bias_rad_s, po.gyro_bias_std_rad_s, np.full((nw, 3), np.nan),
                        po.nis, np.ones(nw, dtype=bool), po.bias_cov, gyro_rad_s[M - 1::M] - po.gyro_bias_rad_s,
-                       meas.clamped)
+                       identity_matrices(nw), meas.clamped)
 
 
 _GYRO_BIAS_TOTAL = np.hstack((np.eye(3), np.eye(3), np.zeros((3, 3))))

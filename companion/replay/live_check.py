@@ -103,7 +103,7 @@ def compare(outputs: LiveOutputs, window_end_t_us: NDArray[np.int64], win: Windo
         if hi > lo:
             pending = g_w[lo:hi]
             inc = att.window_increments(pending, dt_s, pending.shape[0])
-            q = att.propagate(q, att.window_rotation(inc, 0, win.gyro_bias_rad_s[w], dt_s))
+            q = att.propagate(q, win.rate_matrix[w] @ att.window_rotation(inc, 0, win.gyro_bias_rad_s[w], dt_s))
         angle = float(np.degrees(quat.error_angle_rad(np.asarray(outputs.att_q_nb[k], dtype=float), q)))
         worst = max(worst, angle)
         n += 1

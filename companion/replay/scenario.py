@@ -16,6 +16,8 @@ from companion.progress import Progress
 from companion.replay.summary import (
     all_windows,
     array_chunks,
+    array_error_parts,
+    array_error_summary,
     calibration_summary,
     gyro_error_summary,
     nis_mean,
@@ -51,7 +53,8 @@ def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
         "clamped_radicands": drv.estimator.clamped_total,
         "latitude_deg": cfg.navigation.latitude_deg,  # None: Earth rate not removed
         **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s),
-        **gyro_error_summary(drv.estimator.gyro_errors)}
+        **gyro_error_summary(drv.estimator.gyro_errors),
+        **array_error_summary(drv.estimator.array_errors, np.asarray(cfg.array.axes_b, dtype=float))}
     return all_windows(parts), counters
 
 
@@ -113,6 +116,19 @@ def replay_scenario(scenario: Scenario, cfg: Config, seed: int, progress: Progre
     truth_K = run.meas.sensor_truth.gyro_error_matrix
     summary["gyro_errors_truth"] = {"scale_factor": [float(v) for v in np.diag(truth_K)],
                                     "matrix": [[float(v) for v in row] for row in truth_K]}
+    if summary["self_calibration"] is not None:
+        # Truth rows: the gain and axis the simulator used against the configured axis (and the
+        # config's calibrated scale, which the driver divides out).
+        st = run.meas.sensor_truth
+        axes = np.asarray(cfg.array.axes_b, dtype=float)
+        true_rows = (st.accel_gain / cfg.array.scales)[:, None] * st.axes_true_b - axes
+        est_rows = np.asarray(summary["self_calibration"]["rows"])
+        e_scale, e_tilt = array_error_parts(est_rows - true_rows, axes)
+        t_scale, t_tilt = array_error_parts(true_rows, axes)
+        summary["self_calibration"]["scale_error_error"] = [float(v) for v in e_scale]
+        summary["self_calibration"]["axis_tilt_error_mrad"] = [float(v) for v in 1e3 * np.linalg.norm(e_tilt, axis=1)]
+        summary["self_calibration"]["truth_axis_tilt_mrad"] = [float(v) for v in 1e3 * np.linalg.norm(t_tilt, axis=1)]
+        summary["self_calibration"]["truth_scale_error"] = [float(v) for v in t_scale]
     if summary["gyro_errors"] is not None:
         est_K = np.asarray(summary["gyro_errors"]["matrix"])
         summary["gyro_errors"]["scale_factor_error"] = [float(v) for v in np.diag(est_K - truth_K)]

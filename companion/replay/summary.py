@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator
 from typing import Any
 
@@ -10,7 +11,7 @@ from numpy.typing import NDArray
 
 from companion.config import Config, default_config_path, load_config
 from companion.errors import InputDataError
-from companion.estimator.base import GyroErrors, Windows
+from companion.estimator.base import ArrayErrors, GyroErrors, Windows
 from companion.estimator.base import concat_windows as _concat
 from companion.estimator.driver import WindowDriver
 from companion.estimator.leak_check import LeakCheck
@@ -102,6 +103,33 @@ def gyro_error_summary(errors: GyroErrors | None) -> dict[str, Any]:
         "scale_factor_sigma": [float(v) for v in np.diag(std)],
         "matrix": [[float(v) for v in row] for row in K],  # K: ω_g = (I + K) ω + bias
         "matrix_sigma": [[float(v) for v in row] for row in std],
+    }}
+
+
+def array_error_parts(rows: Array, axes_b: Array) -> tuple[Array, Array]:
+    """(scale errors (m,), axis tilts (m, 3) rad) of error rows D_i = δs_i n_i + δn_i."""
+    scale = np.einsum("ic,ic->i", rows, axes_b)
+    return scale, rows - scale[:, None] * axes_b
+
+
+def array_error_summary(errors: ArrayErrors | None, axes_b: Array) -> dict[str, Any]:
+    """The self-calibration's estimate per channel: scale error and axis tilt with their σ."""
+    if errors is None:
+        return {"self_calibration": None}
+    scale, tilt = array_error_parts(errors.rows, axes_b)
+    m = axes_b.shape[0]
+    scale_sd, tilt_sd = np.empty(m), np.empty(m)
+    for i in range(m):
+        n = axes_b[i]
+        C = errors.cov[3 * i:3 * i + 3, 3 * i:3 * i + 3]
+        scale_sd[i] = math.sqrt(max(float(n @ C @ n), 0.0))
+        perp = np.eye(3) - np.outer(n, n)
+        tilt_sd[i] = math.sqrt(max(float(np.trace(perp @ C @ perp)), 0.0))  # of |δn| (2 dof)
+    return {"self_calibration": {
+        "scale_error": [float(v) for v in scale], "scale_error_sigma": [float(v) for v in scale_sd],
+        "axis_tilt_mrad": [float(v) for v in 1e3 * np.linalg.norm(tilt, axis=1)],
+        "axis_tilt_sigma_mrad": [float(v) for v in 1e3 * tilt_sd],
+        "rows": [[float(v) for v in row] for row in errors.rows],
     }}
 
 
