@@ -41,12 +41,16 @@ CASES = (
     ("paper_earth_rate", "the paper case with Earth rate at 47.4 deg N in the sensors, 600 s, latitude not given"),
     ("paper_earth_rate_given", "the same with the latitude given (navigation.latitude_deg): Earth rate removed"),
     ("aggressive_misaligned_gyro_errors", "aggressive_misaligned with gyro scale 1 % and cross-axis 2 mrad (1σ)"),
+    ("fixed_wing_array_errors_self_calibration", "`fixed_wing_array_errors` with `filter.self_calibration` on "
+                                                 "(priors 1 mrad, 0.1 %)"),
+    ("aggressive_misaligned_array_errors_self_calibration", "the same array errors and self-calibration on the "
+                                                            "aggressive (no airspeed) profile"),
 )
 
 
 def measure(name: str, seeds: list[int]) -> dict[str, Any]:
     sc = load_scenario(name)
-    angles, yaws, worst_z, first_z, walls, suspect_at, scale_err = [], [], [], [], [], [], []
+    angles, yaws, worst_z, first_z, walls, suspect_at, scale_err, att_std = [], [], [], [], [], [], [], []
     for seed in seeds:
         t0 = time.perf_counter()
         cfg = scenario_config(sc, None, "ekf")
@@ -60,12 +64,18 @@ def measure(name: str, seeds: list[int]) -> dict[str, Any]:
         walls.append(summary["wall_s"])
         check = summary["calibration_check"]
         suspect_at.append(None if check is None else check["suspect_at_s"])
+        att_std.append(summary["final_attitude_std_deg"])
         if summary["gyro_errors"] is not None:
             scale_err.append(float(np.max(np.abs(summary["gyro_errors"]["scale_factor_error"]))))
         print(f"{name} seed {seed}: angle {angles[-1]:.2f} deg, max |bias error|/σ {worst_z[-1]:.2f} "
               f"({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
     return {"angle": angles, "yaw": yaws, "z": worst_z, "z0": first_z, "duration": sc.duration_s,
-            "suspect_at": suspect_at, "scale_err": scale_err}
+            "suspect_at": suspect_at, "scale_err": scale_err, "att_std": att_std}
+
+
+def _median_or_dash(values: list[float | None]) -> str:
+    known = [v for v in values if v is not None]
+    return f"{np.median(known):.2f}" if known else "—"
 
 
 def suspect_cell(times: list[float | None]) -> str:
@@ -90,18 +100,22 @@ def main() -> int:
     seeds = [int(s) for s in args.seeds.split(",")]
     rows = [f"`ekf` method, medians over seeds {', '.join(map(str, seeds))} (`python tools/acceptance.py`).",
             "", "| scenario | what it shows | final attitude error (deg) median [min–max] | "
-            "final yaw error (deg) | worst bias error over the run (σ) | worst at the first update (σ) | "
-            "array calibration suspect |",
-            "|---|---|---:|---:|---:|---:|---|"]
+            "final yaw error (deg) | the filter's own final attitude 1σ (deg) | worst bias error over the run (σ) | "
+            "worst at the first update (σ) | array calibration suspect |",
+            "|---|---|---:|---:|---:|---:|---:|---|"]
     results = {}
     for name, what in cases:
         r = results[name] = measure(name, seeds)
         rows.append(f"| `{name}` | {what} | {np.median(r['angle']):.2f} [{min(r['angle']):.2f}–"
-                    f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {max(r['z']):.2f} | {max(r['z0']):.2f} | "
+                    f"{max(r['angle']):.2f}] | {np.median(r['yaw']):.2f} | {_median_or_dash(r['att_std'])} | "
+                    f"{max(r['z']):.2f} | {max(r['z0']):.2f} | "
                     f"{suspect_cell(r['suspect_at'])} |")
     rows += ["", "The bias error is |estimate − truth| / σ per axis, the worst over all windows, axes and seeds. "
              "At the first update it is the prior's own draw (the turn-on bias is drawn from the prior the "
              "filter is given), so it bounds what any later figure can be measured against.",
+             "The filter's own 1σ is √trace of its final attitude covariance (median over the seeds): with a "
+             "consistent filter (the NEES tests) it is what the data and the priors allow, so a row whose "
+             "error is near it is at its information bound.",
              "The last column: on how many seeds the calibration check (innovations against specific force, "
              "`companion.estimator.leak_check`) was raised, and the earliest and latest first time."]
     if "paper" in results and "paper_earth_rate_given" in results:

@@ -48,7 +48,10 @@ def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
         parts.append(part)
         if progress is not None:
             progress(float(part.end_sample[-1]) / total)
+    att_cov = drv.estimator.attitude_cov
     counters: dict[str, Any] = {
+        # the filter's own 1σ of the final attitude error, √trace (deg): what its information allows
+        "final_attitude_std_deg": None if att_cov is None else float(np.degrees(np.sqrt(np.trace(att_cov)))),
         "windows": drv.windows_total, "rejected_windows": drv.estimator.rejected_total,
         "clamped_radicands": drv.estimator.clamped_total,
         "latitude_deg": cfg.navigation.latitude_deg,  # None: Earth rate not removed
