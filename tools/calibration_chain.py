@@ -54,12 +54,24 @@ def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path,
     full, run = first.summary, first.run
     # The same simulated flight (the truth array is the scenario's), filtered with the nominal config.
     raw = replay_scenario(sc, scenario_config(sc, None, "ekf"), seed, run=run).summary
+    # And with the calibrated config plus in-flight self-calibration, its priors the fit's own 1σ
+    # (the largest over the channels): what is left of the calibration error is learned in flight.
+    axis_sd = 1e-3 * max(c["axis_sigma_mrad"] for c in report["channels"])
+    scale_sd = 1e-6 * max(c["scale_sigma_ppm"] for c in report["channels"])
+    accel = dataclasses.replace(cfg.sensors.accel, misalignment_sigma_rad=axis_sd, scale_factor_sigma=scale_sd)
+    cfg_self = dataclasses.replace(cfg, sensors=dataclasses.replace(cfg.sensors, accel=accel),
+                                   filter=dataclasses.replace(cfg.filter, self_calibration=True))
+    selfcal = replay_scenario(sc, cfg_self, seed, run=run).summary
     return {"seed": seed, "pose_seed": pose_seed, "poses": report["poses"],
             "axis_error_mrad_max": max(axis_err), "axis_error_mrad_rms": float(np.sqrt(np.mean(np.square(axis_err)))),
             "scale_error_pct_max": max(abs(v) for v in scale_err),
             "angle_deg_uncalibrated": raw["attitude_error_deg"]["final"]["angle"],
             "angle_deg_calibrated": full["attitude_error_deg"]["final"]["angle"],
-            "nis_mean_calibrated": full["nis_mean"]}
+            "nis_mean_calibrated": full["nis_mean"],
+            "attitude_std_deg_calibrated": full["final_attitude_std_deg"],
+            "angle_deg_calibrated_self_calibration": selfcal["attitude_error_deg"]["final"]["angle"],
+            "attitude_std_deg_calibrated_self_calibration": selfcal["final_attitude_std_deg"],
+            "fit_axis_sigma_mrad_max": 1e3 * axis_sd, "fit_scale_sigma_ppm_max": 1e6 * scale_sd}
 
 
 def main() -> int:
