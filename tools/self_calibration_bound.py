@@ -41,10 +41,11 @@ def main() -> int:
             accel = dataclasses.replace(base.sensors.accel, misalignment_sigma_rad=prior, scale_factor_sigma=prior)
             cfg = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, accel=accel),
                                       filter=dataclasses.replace(base.filter, self_calibration=prior > 0))
-            s = replay_scenario(sc, cfg, args.seed, run=run).summary
+            rep = replay_scenario(sc, cfg, args.seed, run=run)
+            s = rep.summary
             row = {"scenario": name, "prior": prior, "final_angle_deg": s["attitude_error_deg"]["final"]["angle"],
                    "final_attitude_std_deg": s["final_attitude_std_deg"],
-                   "bias_std_max_rad_s": float(np.max(s["final_gyro_bias_std_rad_s"]))}
+                   "bias_std_max_rad_s": float(np.max(rep.windows.gyro_bias_std_rad_s[-1]))}
             print(json.dumps(row), flush=True)
             print(f"{name:24s} prior {prior:8.0e}: attitude σ {row['final_attitude_std_deg']:.2f} deg, "
                   f"bias σ ≤ {row['bias_std_max_rad_s']:.2e} rad/s, error {row['final_angle_deg']:.2f} deg",
