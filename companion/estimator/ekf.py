@@ -486,14 +486,19 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     gyro_errors = L.gyro_errors
     dt = params.dt_s
     z0 = info.z0
+    T, TT = params.T, np.ascontiguousarray(params.T.T)
     earth = None if earth_rate_n_rad_s is None else earth_turn(earth_rate_n_rad_s, params.window_s)
     for i in range(nw):
         bias = x[eb] + x[er]
         if gyro_errors:
             # ω = (I − E)(ω_g − o) with o = (I − E)⁻¹ ε: the window's rotation is (I − E) times
             # that of the raw rates less o (to first order in E in the small coning terms).
-            corr, offset = rate_correction(x[ge], bias)
-            phi = corr @ att.window_rotation(inc, i, offset, dt)
+            E = x[ge].reshape(3, 3)
+            # o = (I − E)⁻¹ ε to second order in E (the third, E³ ε, is ~1e-8 rad/s at 1 % and a
+            # 1 deg/s bias); the published offset (offset_and_cov) is exact.
+            e1 = E @ bias
+            phi = att.window_rotation(inc, i, bias + e1 + E @ e1, dt)
+            phi = phi - E @ phi
         else:
             phi = att.window_rotation(inc, i, bias, dt)
         # Covariance over the window at the mid-window attitude.
@@ -511,9 +516,9 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         Qd[rest, att_rows] = cq.T
         x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
         P = Phi @ P @ Phi.T + Qd
-        # z = T x and P Tᵀ by slicing (T sums the constant and Markov parts).
-        dz = np.concatenate((x[eb] + x[er], x[ac] + x[ar], x[pe])) - z0
-        PT = np.concatenate((P[:, eb] + P[:, er], P[:, ac] + P[:, ar], P[:, pe]), axis=1)
+        # z = T x and P Tᵀ (T sums the constant and Markov parts; a product is cheaper than slices).
+        dz = T @ x - z0
+        PT = P @ TT
         Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar], PT[pe]), axis=0)
         out_dz[i] = dz
         out_pzz[i] = Pzz

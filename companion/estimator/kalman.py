@@ -61,14 +61,21 @@ def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, e
         NIS = q − ηᵀ T P Tᵀ (I + Λ T P Tᵀ)⁻¹ η    (stacked innovation, dof = Σ dim r_k)
 
     The caller passes PT = P Tᵀ and Pzz = T P Tᵀ (for a selector T they are sums of slices).
-    This runs once per filter window: one LAPACK call (the inverse of the small d×d A serves both
-    the gain and the NIS).
+    This runs once per filter window: one LAPACK solve.  Λ and Pzz are symmetric, so
+    Aᵀ = I + Pzz Λ and Pzz A⁻¹ = (Aᵀ)⁻¹ Pzz: Gᵀ and the NIS term come from one system,
+    Aᵀ [Gᵀ, u] = [PTᵀ, Pzz η], and ηᵀ Pzz A⁻¹ η = ηᵀ u.
     """
-    A_inv = np.linalg.inv(np.eye(Lam.shape[0]) + Lam @ Pzz)
-    G = PT @ A_inv
-    x_new = x + G @ eta
-    P_new = symmetrise(P - G @ (Lam @ PT.T))
-    nis = float(weighted_sq_residual - eta @ (Pzz @ (A_inv @ eta)))
+    d, n = Lam.shape[0], PT.shape[0]
+    rhs = np.empty((d, n + 1))
+    rhs[:, :n] = PT.T
+    rhs[:, n] = Pzz @ eta
+    At = Pzz @ Lam
+    At[np.diag_indices(d)] += 1.0
+    X = np.linalg.solve(At, rhs)
+    Gt = X[:, :n]
+    x_new = x + eta @ Gt
+    P_new = symmetrise(P - Gt.T @ (Lam @ PT.T))
+    nis = float(weighted_sq_residual - eta @ X[:, n])
     return InformationCorrection(x_new, P_new, nis)
 
 
