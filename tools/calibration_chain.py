@@ -32,6 +32,10 @@ from companion.sim.record import record
 from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+from reproduce_paper import splice  # noqa: E402
+
 
 def one_seed(flight: str, poses: str, seed: int, pose_seed: int, workdir: Path,
              earth_rate: bool = True) -> dict[str, Any]:
@@ -81,6 +85,7 @@ def main() -> int:
     ap.add_argument("--poses", default="calibration_poses_fixed_wing")
     ap.add_argument("--pose-seed-offset", type=int, default=100)
     ap.add_argument("--no-earth-rate", action="store_true", help="fly without Earth rate")
+    ap.add_argument("--readme", action="store_true", help="write the medians into README.md (calibration-chain)")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
@@ -93,7 +98,34 @@ def main() -> int:
     medians = {k: float(np.median([r[k] for r in rows])) for k in keys}
     print(json.dumps({"medians": medians}))
     print(" ".join(f"{k}={v:.3g}" for k, v in medians.items()), file=sys.stderr)
+    if args.readme:
+        splice(ROOT / "README.md", "calibration-chain", readme_block(args, rows))
     return 0
+
+
+def readme_block(args: argparse.Namespace, rows: list[dict[str, Any]]) -> str:
+    def cell(key: str, fmt: str = ".2f") -> str:
+        v = [r[key] for r in rows]
+        return f"{np.median(v):{fmt}} [{min(v):{fmt}}–{max(v):{fmt}}]"
+
+    seeds = ", ".join(str(r["seed"]) for r in rows)
+    return "\n".join([
+        f"`python tools/calibration_chain.py --flight {args.flight} --poses {args.poses}` (seeds {seeds}; "
+        "median [min–max]):", "",
+        "| | value |", "|---|---:|",
+        f"| fitted axes, rms over the channels (mrad from the truth) | {cell('axis_error_mrad_rms', '.3f')} |",
+        f"| fitted axes, worst channel (mrad) | {cell('axis_error_mrad_max', '.3f')} |",
+        f"| fitted scale factors, worst channel (% from the truth) | {cell('scale_error_pct_max', '.4f')} |",
+        f"| the fit's own 1σ, worst channel: axis (mrad) | {cell('fit_axis_sigma_mrad_max', '.3f')} |",
+        f"| the fit's own 1σ, worst channel: scale (ppm) | {cell('fit_scale_sigma_ppm_max', '.0f')} |",
+        f"| final attitude error, nominal config (deg) | {cell('angle_deg_uncalibrated', '.1f')} |",
+        f"| final attitude error, calibrated config (deg) | {cell('angle_deg_calibrated')} |",
+        f"| the filter's own final attitude 1σ, calibrated (deg) | {cell('attitude_std_deg_calibrated')} |",
+        f"| final attitude error, calibrated + self-calibration with the fit's σ as priors (deg) | "
+        f"{cell('angle_deg_calibrated_self_calibration')} |",
+        f"| the filter's own final attitude 1σ, calibrated + self-calibration (deg) | "
+        f"{cell('attitude_std_deg_calibrated_self_calibration')} |",
+    ]) + "\n"
 
 
 if __name__ == "__main__":
