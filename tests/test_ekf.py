@@ -172,3 +172,24 @@ def test_pushing_in_pieces_equals_one_push(default_cfg: Config) -> None:
     assert bias.shape == whole.gyro_bias_rad_s.shape
     assert np.max(np.abs(bias - whole.gyro_bias_rad_s) / whole.gyro_bias_std_rad_s) < 1e-9
     np.testing.assert_allclose(q, whole.q_nb, rtol=0, atol=1e-12)
+
+
+def test_resume_restarts_the_attitude_rows_of_the_covariance(default_cfg: Config) -> None:
+    """A saved state's attitude error and its cross-covariance belong to the saved run's attitude:
+    import keeps every other block and gives the attitude this start's prior."""
+    flt, gyro, accel, q = short_run(default_cfg, 1000.0, 3.0, seed=4)
+    flt.push(gyro, accel)
+    saved = ekf_of(flt).export_state()
+    a = ekf_of(flt).params.layout.ATT
+    assert np.any(saved["P"][a, 3:] != 0.0)  # the running filter has the cross-covariance
+    fresh = build_driver(dataclasses.replace(default_cfg, filter=dataclasses.replace(default_cfg.filter,
+                                                                                     sample_rate_hz=1000.0)), q[0])
+    est = ekf_of(fresh)
+    prior_att = est.state.P[a, a].copy()
+    est.import_state(saved)
+    P = est.state.P
+    np.testing.assert_array_equal(P[a, 3:], 0.0)
+    np.testing.assert_array_equal(P[3:, a], 0.0)
+    np.testing.assert_array_equal(P[a, a], prior_att)
+    np.testing.assert_array_equal(P[3:, 3:], saved["P"][3:, 3:])
+    np.testing.assert_array_equal(est.state.x[3:], saved["x"][3:])

@@ -752,7 +752,15 @@ class EkfEstimator:
         if x is None or P is None or x.shape != (n,) or P.shape != (n, n):
             shape = None if x is None else x.shape
             raise ValueError(f"saved state has shape {shape}, this layout needs ({n},)")
-        self.state = EkfState(x.astype(float), P.astype(float), self.state.q_nb)
+        # The saved attitude error and its cross-covariance belong to the attitude of the saved
+        # run, not to this start's: those rows and columns start afresh (this start's prior).
+        a = self.params.layout.ATT
+        x_new, P_new = x.astype(float).copy(), P.astype(float).copy()
+        x_new[a] = 0.0
+        P_new[a, :] = 0.0
+        P_new[:, a] = 0.0
+        P_new[a, a] = self.state.P[a, a]
+        self.state = EkfState(x_new, P_new, self.state.q_nb)
 
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,
                        ends: IntArray) -> Windows:
