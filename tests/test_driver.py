@@ -61,10 +61,13 @@ class MeanGyroEstimator:
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         pass
 
+    def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
+        pass
+
     def export_state(self) -> dict[str, Array]:
         return {}
 
-    def import_state(self, state: dict[str, Array]) -> None:
+    def import_state(self, state: dict[str, Array], fresh_attitude: bool = False) -> None:
         raise ValueError("nothing to import")
 
 

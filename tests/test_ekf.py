@@ -186,7 +186,7 @@ def test_resume_restarts_the_attitude_rows_of_the_covariance(default_cfg: Config
                                                                                      sample_rate_hz=1000.0)), q[0])
     est = ekf_of(fresh)
     prior_att = est.state.P[a, a].copy()
-    est.import_state(saved)
+    est.import_state(saved, fresh_attitude=True)
     P = est.state.P
     np.testing.assert_array_equal(P[a, 3:], 0.0)
     np.testing.assert_array_equal(P[3:, a], 0.0)

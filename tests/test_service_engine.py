@@ -151,3 +151,27 @@ def test_resume_carries_the_saved_estimate() -> None:
     uninterrupted = _running(cfg, run, 6.0).estimate()
     np.testing.assert_allclose(eng.estimate().gyro_bias_rad_s, uninterrupted.gyro_bias_rad_s,
                                atol=0.1 * float(np.min(uninterrupted.gyro_bias_std_rad_s)))
+
+
+def test_a_bridged_gap_grows_the_attitude_covariance_as_the_prediction_would() -> None:
+    """Across a bridge the attitude is carried on the gyro alone; its covariance must grow by the
+    gyro noise and the bias uncertainty over the gap, not restart or stand still."""
+    cfg, run = _run("paper", 6.0)
+    fs = cfg.filter.sample_rate_hz
+    eng = _running(cfg, run, 3.0)
+    before = eng.attitude_cov()
+    assert before is not None
+    i0, n_gap = int(3.0 * fs), int(1.0 * fs)
+    t = (np.arange(i0, i0 + n_gap) * DT_US).astype(np.int64)
+    filled = np.ones(t.size, dtype=bool)
+    eng.feed([GridBlock(t, run.meas.gyro_rad_s[i0:i0 + n_gap], np.zeros((n_gap, 6)), filled, False)], t[:0],
+             np.empty((0, 3)), [])
+    assert eng.counters.bridges == 1
+    after = eng.attitude_cov()
+    assert after is not None
+    drv = eng.driver
+    assert drv is not None
+    bias_var = float(np.max(np.diag(drv.estimator.gyro_bias_cov)))
+    grew = float(np.trace(after) - np.trace(before))
+    # at least the bias term over the 1 s gap (bias σ² T² per axis, three axes, minus rounding)
+    assert grew > 0.5 * 3 * bias_var * 1.0**2

@@ -197,8 +197,15 @@ class Estimator(Protocol):
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Alignment at rest: the gyro bias is the mean gyro, known to `mean_var` per axis."""
 
+    def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
+        """Carry the covariance over a gap the attitude was bridged on the gyro alone (no array
+        data): the prediction step over `duration_s` at attitude q_nb, ∫ω_g dt over the gap given."""
+
     def export_state(self) -> dict[str, Array]:
         """Arrays that resume the estimate after a restart ({} when there is nothing to keep)."""
 
-    def import_state(self, state: dict[str, Array]) -> None:
-        """Resume an exported estimate; ValueError when it does not fit this estimator."""
+    def import_state(self, state: dict[str, Array], fresh_attitude: bool = False) -> None:
+        """Resume an exported estimate; ValueError when it does not fit this estimator.
+
+        `fresh_attitude`: the estimate comes from another run (a state file), whose attitude error
+        and its cross-covariance do not apply to this start's attitude: those start afresh."""

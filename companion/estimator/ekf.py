@@ -52,10 +52,10 @@ from companion.estimator.derivative import slope_variance_factor
 from companion.estimator.earth import earth_rate_n
 from companion.estimator.earth import nav_turn as earth_turn
 from companion.estimator.geometry import ArrayModel, angular_acceleration_gain, quadratic_form
-from companion.estimator.kalman import correct_information
+from companion.estimator.kalman import correct_information, symmetrise
 from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
-from companion.estimator.models import StateLayout, ekf_discrete
+from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
 
 Array = NDArray[np.float64]
 
@@ -743,23 +743,42 @@ class EkfEstimator:
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         self.state = seed_gyro_bias(self.state, self.params, mean_gyro_rad_s, mean_var)
 
+    def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
+        """The prediction step over a bridged gap (the attitude error grows with the gyro noise, the
+        bias and, with E, the rotation turned; the Gauss–Markov means decay), C_nb taken constant."""
+        if duration_s <= 0.0:
+            return
+        L = self.params.layout
+        g, a = self.settings.gyro, self.settings.accel
+        Phi, Qd = ekf_discrete(L, duration_s, gyro_density=g.density_rad_s_rthz, gyro_markov_sigma=g.markov_sigma_rad_s,
+                               gyro_tau_s=g.markov_tau_s, accel_markov_sigma=a.markov_sigma_m_s2,
+                               accel_tau_s=a.markov_tau_s)
+        C = quat.to_dcm(np.asarray(q_nb, dtype=float))
+        Phi, Qd = rotate_model(L, Phi, Qd, C)
+        if L.gyro_errors:
+            s = np.asarray(gyro_integral_rad, dtype=float)
+            Phi[L.ATT, L.GYRO_ERROR] = (-C[:, :, None] * s[None, None, :]).reshape(3, 9)
+        P = self.state.P
+        self.state = EkfState(self.state.x * np.diag(Phi), symmetrise(Phi @ P @ Phi.T + Qd), self.state.q_nb)
+
     def export_state(self) -> dict[str, Array]:
         return {"x": self.state.x.copy(), "P": self.state.P.copy()}
 
-    def import_state(self, state: dict[str, Array]) -> None:
+    def import_state(self, state: dict[str, Array], fresh_attitude: bool = False) -> None:
         n = self.params.layout.size
         x, P = state.get("x"), state.get("P")
         if x is None or P is None or x.shape != (n,) or P.shape != (n, n):
             shape = None if x is None else x.shape
             raise ValueError(f"saved state has shape {shape}, this layout needs ({n},)")
-        # The saved attitude error and its cross-covariance belong to the attitude of the saved
-        # run, not to this start's: those rows and columns start afresh (this start's prior).
-        a = self.params.layout.ATT
         x_new, P_new = x.astype(float).copy(), P.astype(float).copy()
-        x_new[a] = 0.0
-        P_new[a, :] = 0.0
-        P_new[:, a] = 0.0
-        P_new[a, a] = self.state.P[a, a]
+        if fresh_attitude:
+            # The saved attitude error and its cross-covariance belong to the attitude of the
+            # saved run, not to this start's: those rows and columns get this start's prior.
+            a = self.params.layout.ATT
+            x_new[a] = 0.0
+            P_new[a, :] = 0.0
+            P_new[:, a] = 0.0
+            P_new[a, a] = self.state.P[a, a]
         self.state = EkfState(x_new, P_new, self.state.q_nb)
 
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,

@@ -85,10 +85,13 @@ class GyroOnlyEstimator:
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Nothing to seed: the raw gyro is published as it is."""
 
+    def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
+        """Nothing to carry: the raw gyro has no covariance."""
+
     def export_state(self) -> dict[str, Array]:
         return {}
 
-    def import_state(self, state: dict[str, Array]) -> None:
+    def import_state(self, state: dict[str, Array], fresh_attitude: bool = False) -> None:
         raise ValueError("the raw-gyro method has no state to resume")
 
     def filter_windows(self, gyro_rad_s: Array, accel_m_s2: Array, omega_dot_rad_s2: Array | None,

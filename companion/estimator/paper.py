@@ -265,10 +265,14 @@ class PaperEstimator:
         self.x[L.GYRO_BIAS_MARKOV] = 0.0
         self.P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_CONST] = np.eye(3) * mean_var
 
+    def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
+        """The seed's filter has no attitude states; its bias covariance is left as it was."""
+
     def export_state(self) -> dict[str, Array]:
         return {"x": self.x.copy(), "P": self.P.copy()}
 
-    def import_state(self, state: dict[str, Array]) -> None:
+    def import_state(self, state: dict[str, Array], fresh_attitude: bool = False) -> None:
+        # The paper state has no attitude error states: nothing to start afresh.
         n = PaperLayout.size
         x, P = state.get("x"), state.get("P")
         if x is None or P is None or x.shape != (n,) or P.shape != (n, n):

@@ -117,14 +117,16 @@ class EngineCounters:
         return {f.name: int(getattr(self, f.name)) for f in fields(self)}
 
 
-def _transfer(drv: WindowDriver, method: str, state: dict[str, Array], bias: Array, bias_var: float) -> bool:
-    """Give a new estimator a previous estimate: the whole state when it fits, else the gyro bias."""
+def _transfer(drv: WindowDriver, method: str, state: dict[str, Array], bias: Array, bias_var: float,
+              fresh_attitude: bool) -> bool:
+    """Give a new estimator a previous estimate: the whole state when it fits, else the gyro bias
+    (`fresh_attitude`: from a state file, whose attitude error does not apply to this start)."""
     est = drv.estimator
     if not est.estimates_bias or not estimates_bias(est.method.parse(method)):
         return False
     if method == est.method and state:
         try:
-            est.import_state(state)
+            est.import_state(state, fresh_attitude=fresh_attitude)
             return True
         except ValueError:
             pass  # another layout: fall back to the bias, which always fits
@@ -342,7 +344,7 @@ class Engine:
     def _resume_into(drv: WindowDriver, saved: SavedState) -> bool:
         state = {"x": saved.x, "P": saved.P} if saved.x is not None and saved.P is not None else {}
         return _transfer(drv, saved.method, state, saved.gyro_bias_rad_s,
-                         float(np.mean(saved.gyro_bias_std_rad_s ** 2)))
+                         float(np.mean(saved.gyro_bias_std_rad_s ** 2)), fresh_attitude=True)
 
     def _window(self) -> int:
         return max(1, round(self.cfg.filter.window_s * self.cfg.filter.sample_rate_hz))
@@ -443,6 +445,10 @@ class Engine:
         assert drv is not None
         q = startup.propagate_rates(drv.head_attitude(), g, drv.estimator.gyro_bias_rad_s, self.dt_s,
                                     self._window(), earth_rate_n(self.latitude_deg), drv.estimator.gyro_rate_matrix)
+        # The covariance grows over the bridge as the attitude did (pending samples included).
+        gap = drv.pending_gyro()
+        rates = np.vstack((gap, g)) if gap.shape[0] else np.asarray(g, dtype=float)
+        drv.estimator.coast(rates.shape[0] * self.dt_s, q, rates.sum(axis=0) * self.dt_s)
         self._rebuild(q, round(float(t[-1]) + self.interval_us))
         self.counters.bridges += 1
 
@@ -452,7 +458,7 @@ class Engine:
         est = old.estimator
         drv = build_driver(self._filter_cfg(), q_nb)
         _transfer(drv, est.method, est.export_state(), est.gyro_bias_rad_s,
-                  float(np.mean(np.diag(est.gyro_bias_cov))))
+                  float(np.mean(np.diag(est.gyro_bias_cov))), fresh_attitude=False)
         self._drv = drv
         self._filter_t0_us = t0_us
         self._filter_samples = 0
