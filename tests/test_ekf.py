@@ -193,3 +193,25 @@ def test_resume_restarts_the_attitude_rows_of_the_covariance(default_cfg: Config
     np.testing.assert_array_equal(P[a, a], prior_att)
     np.testing.assert_array_equal(P[3:, 3:], saved["P"][3:, 3:])
     np.testing.assert_array_equal(est.state.x[3:], saved["x"][3:])
+
+
+def test_a_coherent_bias_error_is_gated_although_the_window_nis_lets_it_through(default_cfg: Config) -> None:
+    """A converged filter meets a window whose gyro reads 0.03 rad/s off (a step its prior says
+    is impossible): over the window's M·k = 750 dof the NIS barely moves, but the compressed
+    innovation (≤ d dof) is far outside its gate, and the window is rejected."""
+    cfg = dataclasses.replace(default_cfg, filter=dataclasses.replace(default_cfg.filter, gyro_error_states=False))
+    flt, gyro, accel, _ = short_run(cfg, 1000.0, 8.0, seed=6)
+    flt.push(gyro[:6000], accel[:6000])
+    est = ekf_of(flt)
+    p = est.params
+    M = p.samples_per_window
+    sl = slice(6000, 6000 + M)
+    for offset, expect_accepted in ((0.0, True), (0.03, False)):
+        g = gyro[sl] + np.array([offset, 0.0, 0.0])
+        z0 = p.T @ est.state.x
+        info = ekf.accumulate(p, z0, g, accel[sl] @ p.model.P.T, None)
+        inc = ekf.att.window_increments(g, p.dt_s, M)
+        _, out = ekf.run_windows(p, est.state, info, inc)
+        assert bool(out.accepted[0]) is expect_accepted
+        if offset:
+            assert out.nis[0] * M * p.model.rows < p.nis_gate  # the window NIS alone would pass it

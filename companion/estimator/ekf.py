@@ -77,6 +77,9 @@ class EkfParams:
     omega_dot_var: float  # variance of the centred-slope ω̇ per axis, (rad/s²)²
     noise_square_mean: Array  # (k,) tr(S_j R_g), m/s²
     nis_gate: float  # reject a window whose NIS exceeds this (dof = M·k)
+    # ... or whose compressed innovation (the window's estimate of z against the prior, dof =
+    # rank Λ ≤ d) exceeds compressed_gate[dof]: a coherent error the M·k-dof NIS dilutes.
+    compressed_gate: Array
     T: Array  # reduction z = T x
     S_flat: Array  # (k, 9): S[j, a, b] at column 3a + b
     SS_flat: Array  # (9, k·k): Σ_a S[j, a, b] S[l, a, c] at row 3b + c, column k·j + l
@@ -143,6 +146,8 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         omega_dot_var=omega_dot_var,
         noise_square_mean=np.asarray(trace_S * gyro_var, dtype=float),
         nis_gate=chi2_quantile(nis_gate_probability, samples_per_window * model.rows),
+        compressed_gate=np.array([np.inf] + [chi2_quantile(nis_gate_probability, dof)
+                                             for dof in range(1, 3 + model.rows + layout.params + 1)]),
         T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const,
         channel_quad_t=np.ascontiguousarray(quadratic_form(model.positions_b_m, model.axes_b).reshape(m, 9).T),
         channel_c_t=np.ascontiguousarray(angular_acceleration_gain(model.positions_b_m, model.axes_b).T),
@@ -528,7 +533,8 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         rho = float(info.rho[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
         upd = correct_information(x, P, PT, Pzz, Lam, eta, rho)
         nis = upd.nis
-        accepted = nis <= params.nis_gate
+        accepted = nis <= params.nis_gate and compressed_innovation_ok(Lam, eta, upd.prior_term,
+                                                                      params.compressed_gate)
         if accepted:
             x, P = upd.x, upd.P
             # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
@@ -552,6 +558,24 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
             WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz, out_e,
                           bias_state))
+
+
+def compressed_innovation_ok(Lam: Array, eta: Array, prior_term: float, gate: Array) -> bool:
+    """Whether the window's compressed innovation passes its gate.
+
+    The window says δz ≈ Λ⁺η with information Λ; against the prior (covariance Pzz) that is an
+    innovation of rank Λ degrees of freedom with NIS ηᵀ(Λ + Λ Pzz Λ)⁺η = ηᵀΛ⁺η − ηᵀ Pzz A⁻¹ η
+    (the second term is the update's, `prior_term`).  η lies in the range of Λ, so Λ⁺ is taken on
+    the eigenvectors above 1e-12 of the largest eigenvalue.
+    """
+    w, V = np.linalg.eigh(Lam)
+    keep = w > 1e-12 * max(float(w[-1]), 0.0)
+    dof = int(np.count_nonzero(keep))
+    if dof == 0:
+        return True
+    e = V[:, keep].T @ eta
+    nis_c = float(e @ (e / w[keep])) - prior_term
+    return nis_c <= float(gate[dof])
 
 
 def offset_and_cov(bias_rad_s: Array, E_flat: Array, P_bb: Array, P_be: Array, P_ee: Array

@@ -46,6 +46,7 @@ class InformationCorrection(NamedTuple):
     x: Array
     P: Array
     nis: float
+    prior_term: float  # ηᵀ Pzz A⁻¹ η: what the prior explains of the window's information
 
 
 def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, eta: Array,
@@ -75,8 +76,8 @@ def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, e
     Gt = X[:, :n]
     x_new = x + eta @ Gt
     P_new = symmetrise(P - Gt.T @ (Lam @ PT.T))
-    nis = float(weighted_sq_residual - eta @ X[:, n])
-    return InformationCorrection(x_new, P_new, nis)
+    prior_term = float(eta @ X[:, n])
+    return InformationCorrection(x_new, P_new, float(weighted_sq_residual - prior_term), prior_term)
 
 
 def symmetrise(P: Array) -> Array:
