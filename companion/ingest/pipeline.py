@@ -15,9 +15,10 @@ from companion.ingest.build import layout_model
 from companion.ingest.clocks import ClockModel, DelayCompensation
 from companion.ingest.engine import Engine
 from companion.ingest.grid import GridBlock, GridResampler, resampler_for
-from companion.ingest.inputs import InputRouter
+from companion.ingest.inputs import InputRouter, TickInputs
 from companion.ingest.state_file import SavedState
 from companion.mavlink.messages import AccelArrayFlat, Decoded
+from companion.timing.timesync import RoundTrip
 
 # A step back of the FC time base larger than this (µs) is a reboot of the flight controller.
 _TIME_BASE_JUMP_US = 100_000
@@ -35,6 +36,7 @@ def _increasing(t: NDArray[np.int64], floor: int | None) -> NDArray[np.int64]:
 class IngestPipeline:
     def __init__(self, cfg: Config, *, resume: SavedState | None = None, record: bool = False) -> None:
         interval_us = round(1e6 / cfg.filter.sample_rate_hz)
+        self.cfg = cfg
         self.clock: ClockModel | None = None
         if cfg.inputs.accel.message == "ACCEL_ARRAY":
             self.clock = ClockModel(interval_us, cfg.inputs.accel.delay_s)
@@ -98,9 +100,30 @@ class IngestPipeline:
                 self._last_fc_us = int(seg[-1])
         return out
 
+    def on_round_trip(self, system_id: int, component_id: int, rt: RoundTrip) -> None:
+        """A TIMESYNC round trip answered by `system_id`/`component_id`, into that device's clock
+        map: the flight controller's (the gyro's source) or the accelerometer board's."""
+        if self.clock is None:
+            return
+        g, a = self.cfg.inputs.gyro, self.cfg.inputs.accel
+        if (system_id, component_id) == (g.system_id, g.component_id):
+            self.clock.on_round_trip(rt)
+        elif system_id == a.system_id and a.component_id in (None, component_id):
+            self.clock.array.on_round_trip(rt)
+
     def advance(self) -> list[GridBlock]:
         """Put everything routed so far on the grid and feed it to the engine; returns the blocks
         (their times in the flight controller's time base)."""
+        blocks, inp = self.take()
+        if self.router.latitude_deg is not None:
+            self.engine.set_fix_latitude(self.router.latitude_deg)  # Earth rate where the GPS says
+        self.engine.feed(blocks, *inp.fc_accel(), inp.attitudes)  # fc_accel(): measured rows only
+        return blocks
+
+    def take(self) -> tuple[list[GridBlock], TickInputs]:
+        """Put everything routed so far on the grid without moving the estimator: the blocks (in
+        the flight controller's time base) and the inputs they came from (the flight controller's
+        accelerometer, attitudes).  `advance` is this and the engine's feed."""
         inp = self.router.collect()
         gyro_t = inp.gyro_grid_t_us
         gyro_w = inp.gyro_rad_s
@@ -129,7 +152,4 @@ class IngestPipeline:
                 decided = self.delay.update(blocks, self.clock)
                 if decided is not None:
                     self.notices.append(f"array delay {decided * 1e3:+.2f} ms compensated")
-        if self.router.latitude_deg is not None:
-            self.engine.set_fix_latitude(self.router.latitude_deg)  # Earth rate where the GPS says
-        self.engine.feed(blocks, *inp.fc_accel(), inp.attitudes)  # fc_accel(): measured rows only
-        return blocks
+        return blocks, inp

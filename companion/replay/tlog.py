@@ -13,10 +13,12 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
+from companion.config import Config
 from companion.errors import InputDataError
 from companion.ingest.pipeline import IngestPipeline
 from companion.mavlink import messages as mm
@@ -42,18 +44,10 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
     """
     t_start = time.perf_counter()
     cfg = replay_config(config_path, method)
-    try:
-        size = max(1, os.path.getsize(path))
-    except OSError:
-        size = 1  # read_tlog reports the missing file with its own message
     pipe = IngestPipeline(cfg, record=True)
     engine = pipe.engine
-    ours = (cfg.link.system_id, cfg.link.component_id)
     live = LiveOutputs()
     grid = GridRecord() if check_live else None
-    records = 0
-    consumed = 0
-    malformed = 0
 
     def push() -> None:
         blocks = pipe.advance()
@@ -64,39 +58,7 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         if not engine.finite:
             engine.reset(keep_state=False)
 
-    fc = (cfg.inputs.gyro.system_id, cfg.inputs.gyro.component_id)
-    requests = TimesyncRequester(tag=cfg.link.component_id % 1000)
-    for t_unix_us, msg in read_tlog(path):
-        records += 1
-        consumed += _TLOG_RECORD_HEADER + mm.wire_length(msg)
-        try:
-            item = mm.decode_stream(msg)
-            ctl = None if item is not None else mm.decode_control(msg)
-        except mm.MessageError:
-            malformed += 1
-            continue
-        if item is not None:
-            if (getattr(item, "system_id", None), getattr(item, "component_id", None)) == ours:
-                live.add(item)  # the service's own output, recorded beside its inputs
-            else:
-                pipe.route(item, t_unix_us * 1e-6, t_unix_us)
-        elif isinstance(ctl, mm.Timesync) and pipe.clock is not None:
-            # The live service's TIMESYNC round trips with the FC, rebuilt from the recording.
-            sender = (ctl.system_id, ctl.component_id)
-            if sender == ours and ctl.is_request:
-                requests.register(ctl.ts1_ns)
-            elif not ctl.is_request:
-                rt = requests.on_response(ctl.tc1_ns, ctl.ts1_ns, t_unix_us * 1000)
-                acc = cfg.inputs.accel
-                if rt is not None and sender == fc:
-                    pipe.clock.on_round_trip(rt)
-                elif rt is not None and ctl.system_id == acc.system_id and acc.component_id in (None, ctl.component_id):
-                    pipe.clock.array.on_round_trip(rt)
-        if records % _CHUNK_MESSAGES == 0:
-            push()
-            if progress is not None:
-                progress(min(consumed / size, 0.999))
-    push()
+    records, malformed = route_tlog(path, cfg, pipe, push, on_own=live.add, progress=progress)
     if progress is not None:
         progress(1.0)
     c = pipe.grid.counters
@@ -130,3 +92,49 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         "live_agreement": agreement,
         "output": output, "wall_s": time.perf_counter() - t_start,
     }
+
+
+def route_tlog(path: str, cfg: Config, pipe: IngestPipeline, push: Callable[[], None], *,
+               on_own: Callable[[Any], None] | None = None,
+               progress: Progress | None = None) -> tuple[int, int]:
+    """Route every input message of a recording into `pipe` as the live service routed it (its
+    arrival stamps feed the clock maps, the service's TIMESYNC round trips are rebuilt), calling
+    `push` every ``_CHUNK_MESSAGES`` records and once at the end.  The service's own outputs go to
+    `on_own` instead.  Returns (records, malformed messages)."""
+    try:
+        size = max(1, os.path.getsize(path))
+    except OSError:
+        size = 1  # read_tlog reports the missing file with its own message
+    ours = (cfg.link.system_id, cfg.link.component_id)
+    requests = TimesyncRequester(tag=cfg.link.component_id % 1000)
+    records = consumed = malformed = 0
+    for t_unix_us, msg in read_tlog(path):
+        records += 1
+        consumed += _TLOG_RECORD_HEADER + mm.wire_length(msg)
+        try:
+            item = mm.decode_stream(msg)
+            ctl = None if item is not None else mm.decode_control(msg)
+        except mm.MessageError:
+            malformed += 1
+            continue
+        if item is not None:
+            if (getattr(item, "system_id", None), getattr(item, "component_id", None)) == ours:
+                if on_own is not None:
+                    on_own(item)  # the service's own output, recorded beside its inputs
+            else:
+                pipe.route(item, t_unix_us * 1e-6, t_unix_us)
+        elif isinstance(ctl, mm.Timesync) and pipe.clock is not None:
+            # The live service's TIMESYNC round trips with the FC, rebuilt from the recording.
+            sender = (ctl.system_id, ctl.component_id)
+            if sender == ours and ctl.is_request:
+                requests.register(ctl.ts1_ns)
+            elif not ctl.is_request:
+                rt = requests.on_response(ctl.tc1_ns, ctl.ts1_ns, t_unix_us * 1000)
+                if rt is not None:
+                    pipe.on_round_trip(ctl.system_id, ctl.component_id, rt)
+        if records % _CHUNK_MESSAGES == 0:
+            push()
+            if progress is not None:
+                progress(min(consumed / size, 0.999))
+    push()
+    return records, malformed
