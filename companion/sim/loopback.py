@@ -92,7 +92,7 @@ _LEAD_S = 0.05  # schedule starts this long after the handshake
 _DRAIN_EVERY = 32  # drain the link at least every this many sends (when running late)
 _RAW_WINDOW = 10  # gyro samples per rotation vector when integrating the raw gyro
 _TAIL_S = 5.0  # the final stretch over which output_rate_hz_last_5s is measured
-_CLOCK_SEED = 0xC10C  # the clocks' jitter draws from its own generator: the sensors' stay as replay's
+CLOCK_SEED = 0xC10C  # the clocks' jitter draws from its own generator: the sensors' stay as replay's
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,7 +184,7 @@ def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int, *, fc_cl
     k = np.arange(n_att, dtype=np.int64)
     att_index = np.minimum(np.round(k * fs).astype(np.int64), n - 1)
     heartbeat_send = k.astype(float) + 0.5
-    rng_fc, rng_array = (rng if rng is not None else np.random.default_rng(_CLOCK_SEED)).spawn(2)
+    rng_fc, rng_array = (rng if rng is not None else np.random.default_rng(CLOCK_SEED)).spawn(2)
     if fc_clock.ideal:
         gyro_t = np.round((j * D + (D - 1) / 2.0) * dt_us).astype(np.int64)
         att_t = att_index * dt_us
@@ -210,6 +210,45 @@ def make_plan(run: SimulatedRun, gyro_rate_hz: float, accel_batch: int, *, fc_cl
                 att_index[att_on], att_index[att_on] * dt + fc_clock.delay_s,
                 heartbeat_send[hb_on] + fc_clock.delay_s, b[a_on], att_t[att_on], n_b, fc_clock, array_clock,
                 timesync, ss_index, ss_index.astype(float) * dt, accel_board)
+
+
+def schedule(p: Plan) -> tuple[Array, IntArray, IntArray, IntArray]:
+    """Every message of the plan: (send times, kinds, index within the kind, order to send them)."""
+    accel_send = p.accel_send_s if p.accel_board else np.empty(0)
+    streams = (p.attitude_send_s, p.gyro_send_s, accel_send, p.heartbeat_send_s, p.sim_state_send_s)
+    times = np.concatenate(streams)
+    kinds = np.concatenate([np.full(a.shape[0], kind) for a, kind in zip(
+        streams, (_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT, _KIND_SIM_STATE), strict=True)])
+    index = np.concatenate([np.arange(a.shape[0]) for a in streams])
+    return times, kinds, index, np.lexsort((kinds, times))
+
+
+def event_messages(p: Plan, mav: Any, kind: int, i: int, target_s: float) -> list[tuple[Any, str, int]]:
+    """The messages (message, name, sending component) of event `i` of `kind`, due at `target_s`."""
+    truth, run = p.run.truth, p.run
+    if kind == _KIND_GYRO:
+        return [(mm.encode_highres_imu(mav, int(p.gyro_t_us[i]), p.gyro_rad_s[i].tolist(),
+                                       p.fc_accel_m_s2[i].tolist(), FC_IMU_ID), "HIGHRES_IMU", FC_COMPONENT)]
+    if kind == _KIND_ACCEL:
+        B = p.batch
+        nb = int(p.accel_batch[i]) if p.accel_batch.size else i
+        samples = run.meas.accel_m_s2[nb * B:(nb + 1) * B].tolist()
+        return [(mm.encode_accel_array(mav, int(p.accel_t_us[i]), p.dt_us, samples), "ACCEL_ARRAY", ARRAY_COMPONENT)]
+    if kind == _KIND_ATTITUDE:
+        k = int(p.attitude_index[i])
+        t_att = int(p.attitude_t_us[i]) if p.attitude_t_us.size else k * p.dt_us
+        return [(mm.encode_attitude(mav, t_att, truth.q_nb[k].tolist(), truth.omega_b_rad_s[k].tolist()),
+                 "ATTITUDE", FC_COMPONENT)]
+    if kind == _KIND_SIM_STATE:
+        k = int(p.sim_state_index[i])
+        return [(mm.encode_sim_state(mav, truth.q_nb[k].tolist(), truth.omega_b_rad_s[k].tolist(),
+                                     truth.f_b_m_s2[k].tolist()), "SIM_STATE", FC_COMPONENT)]
+    out = [(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT", FC_COMPONENT)]
+    lat = run.scenario.latitude_deg
+    if run.scenario.latitude_given and lat is not None:  # the autopilot's position, 1 Hz
+        out.append((mm.encode_global_position_int(mav, round(target_s * 1e6), lat), "GLOBAL_POSITION_INT",
+                    FC_COMPONENT))
+    return out
 
 
 class Player:
@@ -346,17 +385,8 @@ class Player:
 
     def play(self) -> None:
         p = self.plan
-        accel_send = p.accel_send_s if p.accel_board else np.empty(0)
-        streams = (p.attitude_send_s, p.gyro_send_s, accel_send, p.heartbeat_send_s, p.sim_state_send_s)
-        times = np.concatenate(streams)
-        kinds = np.concatenate([np.full(a.shape[0], kind) for a, kind in zip(
-            streams, (_KIND_ATTITUDE, _KIND_GYRO, _KIND_ACCEL, _KIND_HEARTBEAT, _KIND_SIM_STATE), strict=True)])
-        index = np.concatenate([np.arange(a.shape[0]) for a in streams])
-        order = np.lexsort((kinds, times))
+        times, kinds, index, order = schedule(p)
         mav = self.link.mav
-        truth, run = p.run.truth, p.run
-        accel = run.meas.accel_m_s2
-        B = p.batch
         self.rx = Received()  # the handshake's replies are not outputs
         self.t0 = time.monotonic() + _LEAD_S
         self.playing = True
@@ -369,28 +399,10 @@ class Player:
                     self.receive()
                     since_drain = 0
             kind, i = int(kinds[e]), int(index[e])
-            if kind == _KIND_GYRO:
-                self._send(mm.encode_highres_imu(mav, int(p.gyro_t_us[i]), p.gyro_rad_s[i].tolist(),
-                                                 p.fc_accel_m_s2[i].tolist(), FC_IMU_ID), "HIGHRES_IMU")
-            elif kind == _KIND_ACCEL:
-                nb = int(p.accel_batch[i]) if p.accel_batch.size else i
-                self._send(mm.encode_accel_array(mav, int(p.accel_t_us[i]), p.dt_us,
-                                                 accel[nb * B:(nb + 1) * B].tolist()), "ACCEL_ARRAY", ARRAY_COMPONENT)
-                self.accel_sent_s[nb] = self._now()
-            elif kind == _KIND_ATTITUDE:
-                k = int(p.attitude_index[i])
-                t_att = int(p.attitude_t_us[i]) if p.attitude_t_us.size else k * p.dt_us
-                self._send(mm.encode_attitude(mav, t_att, truth.q_nb[k].tolist(),
-                                              truth.omega_b_rad_s[k].tolist()), "ATTITUDE")
-            elif kind == _KIND_SIM_STATE:
-                k = int(p.sim_state_index[i])
-                self._send(mm.encode_sim_state(mav, truth.q_nb[k].tolist(), truth.omega_b_rad_s[k].tolist(),
-                                               truth.f_b_m_s2[k].tolist()), "SIM_STATE")
-            else:
-                self._send(mm.encode_heartbeat(mav, mm.HEALTH_CODES["ok"]), "HEARTBEAT")
-                lat = run.scenario.latitude_deg
-                if run.scenario.latitude_given and lat is not None:  # the autopilot's position, 1 Hz
-                    self._send(mm.encode_global_position_int(mav, round(target * 1e6), lat), "GLOBAL_POSITION_INT")
+            for msg, name, component in event_messages(p, mav, kind, i, target):
+                self._send(msg, name, component)
+                if kind == _KIND_ACCEL:
+                    self.accel_sent_s[int(p.accel_batch[i]) if p.accel_batch.size else i] = self._now()
             self.send_lag_s.append(self._now() - target)
             since_drain += 1
             if since_drain >= _DRAIN_EVERY:
@@ -406,6 +418,34 @@ class Player:
                 self.receive()
         if self.progress:
             sys.stderr.write("\n")
+
+
+# A recorded packet's arrival stamp: its send time plus this (µs), as a link would record it.
+_RECORD_LATENCY_US = 300
+_TLOG_LINK_BITS = 3  # the two low bits of a tlog stamp are mavutil's link number: 0
+
+
+def write_tlog(plan: Plan, path: str, start_unix_us: int) -> int:
+    """Write what a companion's ``link.tlog`` records of `plan` (the flight controller's and the
+    board's messages, stamped at their send time plus a fixed latency from `start_unix_us`),
+    without playing it in real time; returns the number of records."""
+    from companion.mavlink.dialect import companion as dialect
+    from companion.mavlink.tlog import TlogWriter
+
+    times, kinds, index, order = schedule(plan)
+    mav = dialect.MAVLink(None, srcSystem=SYSTEM_ID, srcComponent=FC_COMPONENT)
+    mav.WIRE_PROTOCOL_VERSION = dialect.WIRE_PROTOCOL_VERSION
+    records = 0
+    with TlogWriter(path) as w:
+        for e in order:
+            target = float(times[e])
+            stamp = (start_unix_us + round(target * 1e6) + _RECORD_LATENCY_US) & ~_TLOG_LINK_BITS
+            for msg, _, component in event_messages(plan, mav, int(kinds[e]), int(index[e]), target):
+                mav.srcComponent = component
+                w.write(stamp, msg.pack(mav))
+                mav.seq = (mav.seq + 1) % 256
+                records += 1
+    return records
 
 
 # ---------------------------------------------------------------------------------------------
@@ -581,7 +621,7 @@ def run_loopback(scenario: str, *, link_url: str, duration_s: float | None = Non
     wall0 = time.perf_counter()
     run = simulate_scenario(scen, cfg, seed)
     plan = make_plan(run, gyro_rate_hz, accel_batch, fc_clock=fc_clock, array_clock=array_clock,
-                     timesync=answer_timesync, rng=np.random.default_rng((seed, _CLOCK_SEED)),
+                     timesync=answer_timesync, rng=np.random.default_rng((seed, CLOCK_SEED)),
                      sim_state_hz=sim_state_hz, accel_board=accel_board)
     generate_s = time.perf_counter() - wall0
     key = signing_key(cfg.link)

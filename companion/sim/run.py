@@ -58,7 +58,8 @@ def play(scenario: Scenario, array: ArrayConfig, sensors: SensorsConfig, seed: i
     rng = np.random.default_rng(seed)
     truth = make_truth(scenario.profile, scenario.duration_s, scenario.sample_rate_hz, rng,
                        rest_s=scenario.rest_s, airspeed_m_s=scenario.airspeed_m_s,
-                       latitude_deg=scenario.latitude_deg)
+                       latitude_deg=scenario.latitude_deg, pose_hold_s=scenario.pose_hold_s,
+                       pose_move_s=scenario.pose_move_s)
     true_array = scenario.truth_array or array
     true_sensors = scenario.truth_sensors or sensors
     meas = simulate(truth, true_array.positions_b_m, true_array.axes_b, true_sensors.gyro, true_sensors.accel,

@@ -12,6 +12,8 @@
     latitude_deg: null        # Earth rate on at this latitude (null: the Earth is inertial)
     latitude_given: false     # the filter is told latitude_deg (navigation.latitude_deg), as an
                               # autopilot's GLOBAL_POSITION_INT would tell it
+    poses: {hold_s: [2.5, 3.5], move_s: [2.0, 3.0]}   # calibration_poses only: each pose is held,
+                              # and each turn to the next takes, a uniform draw within these bounds
     truth:                    # what the sensors really are (default: what the config says)
       array: {accelerometers: [...]}   # per channel also `scale` and `bias_m_s2`
       sensors: {gyro: {...}, accel: {...}}
@@ -40,7 +42,7 @@ from companion.config import (
 )
 from companion.errors import ConfigError
 from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock
-from companion.sim.truth import DEFAULT_AIRSPEED_M_S, PROFILES
+from companion.sim.truth import DEFAULT_AIRSPEED_M_S, POSE_HOLD_S, POSE_MOVE_S, PROFILES
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 
@@ -63,6 +65,8 @@ class Scenario:
     latitude_deg: float | None = None
     latitude_given: bool = False
     config_overrides: dict[str, Any] | None = None  # merged into the config's YAML (scenario_config)
+    pose_hold_s: tuple[float, float] = POSE_HOLD_S
+    pose_move_s: tuple[float, float] = POSE_MOVE_S
 
 
 def scenario_path(name_or_path: str) -> Path:
@@ -81,7 +85,7 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     _unknown_keys(top, "scenario", {"profile", "duration_s", "sample_rate_hz", "start", "rest_s", "config",
                                     "truth", "description", "clocks", "airspeed_m_s", "latitude_deg",
                                     "config_overrides",
-                                    "latitude_given"})
+                                    "latitude_given", "poses"})
     profile = top.get("profile", "paper")
     if profile not in PROFILES:
         raise ConfigError(f"profile: must be one of {', '.join(PROFILES)}, got {profile!r}")
@@ -108,6 +112,12 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
         raise ConfigError(f"latitude_given: must be true or false, got {given!r}")
     if given and latitude is None:
         raise ConfigError("latitude_given: needs latitude_deg")
+    poses = _mapping(top.get("poses"), "poses")
+    _unknown_keys(poses, "poses", {"hold_s", "move_s"})
+    if poses and profile != "calibration_poses":
+        raise ConfigError(f"poses: only the calibration_poses profile uses it (profile is {profile})")
+    hold = _bounds(poses.get("hold_s", list(POSE_HOLD_S)), "poses.hold_s")
+    move = _bounds(poses.get("move_s", list(POSE_MOVE_S)), "poses.move_s")
     cfg = top.get("config")
     config_path = None if cfg is None else (base_dir / str(cfg)).resolve()
     truth = _mapping(top.get("truth"), "truth")
@@ -125,7 +135,17 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     if overrides is not None:
         overrides = dict(_mapping(overrides, "config_overrides"))
     return Scenario(name, str(profile), duration, rate, str(start), rest, config_path, array, sensors,
-                    fc_clock, array_clock, timesync, airspeed, latitude, given, overrides)
+                    fc_clock, array_clock, timesync, airspeed, latitude, given, overrides, hold, move)
+
+
+def _bounds(raw: Any, key: str) -> tuple[float, float]:
+    """[low, high] seconds, 0 < low <= high."""
+    if not isinstance(raw, list | tuple) or len(raw) != 2:
+        raise ConfigError(f"{key}: must be [low, high] in seconds, got {raw!r}")
+    low, high = (_number(v, key, minimum=0.0, strict=True) for v in raw)
+    if low > high:
+        raise ConfigError(f"{key}: low must not exceed high, got {raw!r}")
+    return float(low), float(high)
 
 
 def load_scenario(name_or_path: str) -> Scenario:

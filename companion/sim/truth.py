@@ -361,8 +361,8 @@ _POSES_DEG = ((0, 0), (180, 0), (90, 0), (270, 0), (270, 60), (90, -60), (90, -9
               (45, 35), (225, -35), (135, 35), (315, -35))
 _POSE_JITTER_RAD = 8 * _DEG
 _POSE_HEADING_STEP_RAD = 45 * _DEG
-_POSE_HOLD_S = (2.5, 3.5)  # still this long (uniform)
-_POSE_MOVE_S = (2.0, 3.0)  # the turn to the next pose takes this long (uniform)
+POSE_HOLD_S = (2.5, 3.5)  # still this long (uniform; a scenario's poses.hold_s)
+POSE_MOVE_S = (2.0, 3.0)  # the turn to the next pose takes this long (uniform; poses.move_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -398,7 +398,8 @@ def _draw_fixed_wing(heading_rad: float, airspeed_m_s: float, rng: np.random.Gen
     return _Profile(euler, velocity, ())
 
 
-def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator) -> _Profile:
+def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator,
+                hold_s: tuple[float, float] = POSE_HOLD_S, move_s: tuple[float, float] = POSE_MOVE_S) -> _Profile:
     def pose(i: int) -> tuple[float, float]:
         roll_deg, pitch_deg = _POSES_DEG[i % len(_POSES_DEG)]
         roll_deg += 360 * (i // len(_POSES_DEG))
@@ -408,29 +409,30 @@ def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator) -
     roll0, pitch0 = pose(0)
     prev = (roll0, pitch0, heading_rad)
     steps: list[_Step] = []
-    t_s = float(rng.uniform(*_POSE_HOLD_S))
+    t_s = float(rng.uniform(*hold_s))
     i = 1
     while t_s < motion_s:
         roll, pitch = pose(i)
         heading = prev[2] + float(rng.uniform(-_POSE_HEADING_STEP_RAD, _POSE_HEADING_STEP_RAD))
-        move_s = float(rng.uniform(*_POSE_MOVE_S))
-        steps.append(_Step(t_s, move_s, (roll - prev[0], pitch - prev[1], heading - prev[2])))
+        turn_s = float(rng.uniform(*move_s))
+        steps.append(_Step(t_s, turn_s, (roll - prev[0], pitch - prev[1], heading - prev[2])))
         prev = (roll, pitch, heading)
-        t_s += move_s + float(rng.uniform(*_POSE_HOLD_S))
+        t_s += turn_s + float(rng.uniform(*hold_s))
         i += 1
     still = (_constant(0.0), _constant(0.0), _constant(0.0))
     return _Profile((_constant(roll0), _constant(pitch0), _constant(heading_rad)), still, (), tuple(steps))
 
 
 def _draw_profile(profile: str, motion_s: float, rng: np.random.Generator,
-                  airspeed_m_s: float = DEFAULT_AIRSPEED_M_S) -> _Profile:
+                  airspeed_m_s: float = DEFAULT_AIRSPEED_M_S, pose_hold_s: tuple[float, float] = POSE_HOLD_S,
+                  pose_move_s: tuple[float, float] = POSE_MOVE_S) -> _Profile:
     """Draw a profile's random parameters; ``motion_s`` is how long it must run."""
     heading_rad = float(rng.uniform(-math.pi, math.pi))
     still = (_constant(0.0), _constant(0.0), _constant(0.0))
     if profile == "fixed_wing":
         return _draw_fixed_wing(heading_rad, airspeed_m_s, rng)
     if profile == "calibration_poses":
-        return _draw_poses(heading_rad, motion_s, rng)
+        return _draw_poses(heading_rad, motion_s, rng, pose_hold_s, pose_move_s)
     if profile == "static":
         roll_rad, pitch_rad = (float(a) for a in rng.uniform(-_STATIC_TILT_RAD, _STATIC_TILT_RAD, 2))
         return _Profile((_constant(roll_rad), _constant(pitch_rad), _constant(heading_rad)), still, ())
@@ -495,7 +497,8 @@ def _euler_zyx_kinematics(phi: _Signal, theta: _Signal, psi: _Signal
 
 def make_truth(profile: str, duration_s: float, sample_rate_hz: float, rng: np.random.Generator,
                *, rest_s: float = 0.0, airspeed_m_s: float | None = None,
-               latitude_deg: float | None = None) -> Truth:
+               latitude_deg: float | None = None, pose_hold_s: tuple[float, float] = POSE_HOLD_S,
+               pose_move_s: tuple[float, float] = POSE_MOVE_S) -> Truth:
     """Truth for a named profile over ``duration_s`` (rest included) at ``sample_rate_hz``.
 
     ``n = round(duration_s · fs)`` samples at ``t = k / fs``.  With ``rest_s > 0`` the vehicle
@@ -504,6 +507,8 @@ def make_truth(profile: str, duration_s: float, sample_rate_hz: float, rng: np.r
     ``ATTITUDE_RAMP_S`` and the speed over ``SPEED_RAMP_S`` with C² windows, so ω and ω̇ are
     continuous and still exact.  ``airspeed_m_s`` is the fixed_wing profile's airspeed (default
     15 m/s; only that profile uses it).  ``latitude_deg`` turns Earth rate on (module docstring).
+    ``pose_hold_s`` and ``pose_move_s`` are the (low, high) bounds of the calibration_poses
+    profile's still and turn durations.
     Raises ValueError for an unknown profile or a bad argument.
     """
     if profile not in PROFILES:
@@ -527,7 +532,10 @@ def make_truth(profile: str, duration_s: float, sample_rate_hz: float, rng: np.r
     if n < 2:
         raise ValueError(f"duration_s: {duration_s:g} s at {sample_rate_hz:g} Hz is fewer than 2 samples")
 
-    drawn = _draw_profile(profile, duration_s - rest_s, rng, speed)
+    for what, bounds in (("pose_hold_s", pose_hold_s), ("pose_move_s", pose_move_s)):
+        if not (len(bounds) == 2 and all(math.isfinite(b) for b in bounds) and 0 < bounds[0] <= bounds[1]):
+            raise ValueError(f"{what}: must be (low, high) with 0 < low <= high, got {bounds!r}")
+    drawn = _draw_profile(profile, duration_s - rest_s, rng, speed, pose_hold_s, pose_move_s)
     euler_start = [float(sig.x[0]) for sig in drawn.evaluate(_Grid(0.0, 1.0, 1))[0]]
     step_s = 1.0 / sample_rate_hz
     t_s = np.arange(n, dtype=np.float64) / sample_rate_hz
