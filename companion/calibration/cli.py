@@ -1,4 +1,9 @@
-"""`companion calibrate --input cal.npz --config cfg.yaml --output calibrated.yaml [--json]`."""
+"""`companion calibrate --input cal.npz|--tlog rec.tlog|--link URL --config cfg.yaml --output out.yaml [--json]`.
+
+Three sources of the same pose recording, fitted the same way (``tool.calibrate_recording``): an
+.npz of arrays, a tlog of the service (HIGHRES_IMU and ACCEL_ARRAY through its ingest path), or
+the link itself, live, guiding the poses by STATUSTEXT.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +14,14 @@ from typing import Any
 
 def add_parser(sub: Any) -> None:
     c = sub.add_parser("calibrate", help="fit the array's axes, scale factors and offsets from a pose recording")
-    c.add_argument("--input", required=True, help=".npz with t_s, gyro_rad_s, accel_m_s2, fc_accel_m_s2")
+    source = c.add_mutually_exclusive_group(required=True)
+    source.add_argument("--input", help=".npz with t_s, gyro_rad_s, accel_m_s2, fc_accel_m_s2")
+    source.add_argument("--tlog", help="a recording of the service (link.tlog): HIGHRES_IMU and ACCEL_ARRAY")
+    source.add_argument("--link", help="live: a MAVLink connection string (udpin:0.0.0.0:14550, /dev/ttyAMA0); "
+                                       "the poses are guided by STATUSTEXT")
+    c.add_argument("--timeout-s", type=float, default=600.0, help="--link: give up after this long (default 600)")
+    c.add_argument("--hold-s", type=float, default=None,
+                   help="--link: each pose must be still this long (default 2)")
     c.add_argument("--config", required=True, help="the config whose array is calibrated")
     c.add_argument("--output", help="write the calibrated config here (YAML)")
     c.add_argument("--json", action="store_true", help="print the report as one JSON object")
@@ -17,9 +29,22 @@ def add_parser(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from companion.calibration.tool import calibrate
+    from companion.calibration import tool
+    from companion.errors import CompanionError
 
-    report = calibrate(args.input, args.config, args.output)
+    live_only = [name for name, given in (("--timeout-s", args.timeout_s != 600.0),
+                                          ("--hold-s", args.hold_s is not None)) if given]
+    if live_only and not args.link:
+        raise CompanionError(f"{', '.join(live_only)}: only with --link")
+    if args.link:
+        from companion.calibration.live import DEFAULT_HOLD_S, calibrate_live
+
+        report = calibrate_live(args.link, args.config, args.output, timeout_s=args.timeout_s,
+                                hold_s=DEFAULT_HOLD_S if args.hold_s is None else args.hold_s)
+    elif args.tlog:
+        report = tool.calibrate_tlog(args.tlog, args.config, args.output)
+    else:
+        report = tool.calibrate(args.input, args.config, args.output)
     print(json.dumps(report) if args.json else summary(report))
     return 0
 

@@ -78,9 +78,26 @@ def _direction_words(v: Array) -> str:
 
 
 def calibrate(input_path: str, config_path: str, output_path: str | None) -> dict[str, Any]:
+    """`companion calibrate --input`: the fit of a pose recording (.npz)."""
     cfg = load_config(config_path)
-    m = len(cfg.array.accelerometers)
-    data = load_recording(input_path, m)
+    data = load_recording(input_path, len(cfg.array.accelerometers))
+    return calibrate_recording(data, input_path, cfg, config_path, output_path)
+
+
+def calibrate_tlog(tlog_path: str, config_path: str, output_path: str | None) -> dict[str, Any]:
+    """`companion calibrate --tlog`: the fit of a pose recording in a tlog of the service (its
+    HIGHRES_IMU and ACCEL_ARRAY through the service's ingest path, `recording.from_tlog`)."""
+    from companion.calibration.recording import from_tlog
+
+    cfg = load_config(config_path)
+    data, info = from_tlog(tlog_path, cfg)
+    report = calibrate_recording(data, tlog_path, cfg, config_path, output_path)
+    report["recording"] = info
+    return report
+
+
+def find_segments(data: dict[str, Array], cfg: Config) -> tuple[float, list[cal.Segment]]:
+    """(sample rate, still segments) of a pose recording, with the config's noise model."""
     t = data["t_s"]
     fs = 1.0 / float(np.median(np.diff(t)))
     gyro_m, accel_m = cfg.sensors.gyro, cfg.sensors.accel
@@ -89,18 +106,33 @@ def calibrate(input_path: str, config_path: str, output_path: str | None) -> dic
                                 accel_noise_density=accel_m.noise_density_m_s2_rthz,
                                 gyro_bias_bound_rad_s=STILL_BIAS_K * math.hypot(gyro_m.bias_sigma_rad_s,
                                                                                gyro_m.markov_sigma_rad_s))
-    segments = cal.segment_means(t, data["gyro_rad_s"], data["accel_m_s2"], data["fc_accel_m_s2"], ranges)
+    return fs, cal.segment_means(t, data["gyro_rad_s"], data["accel_m_s2"], data["fc_accel_m_s2"], ranges)
+
+
+def weakest_direction(f_b_m_s2: Array) -> str | None:
+    """None when the poses cover every direction, else the words for the one they miss."""
+    cover = cal.coverage(f_b_m_s2)
+    return None if cover.min_singular_value >= cal.MIN_COVERAGE else _direction_words(cover.weakest_direction_b)
+
+
+def calibrate_recording(data: dict[str, Array], source: str, cfg: Config, config_path: str,
+                        output_path: str | None) -> dict[str, Any]:
+    """The fit of a pose recording (`RECORDING_KEYS`, checked as `load_recording` does), whatever
+    it came from (`source` names it in messages and the report): an .npz, a tlog or a live link."""
+    t = data["t_s"]
+    gyro_m, accel_m = cfg.sensors.gyro, cfg.sensors.accel
+    fs, segments = find_segments(data, cfg)
     f = np.array([s.f_b_m_s2 for s in segments]).reshape(-1, 3)
     poses = cal.distinct_poses(f) if segments else 0
     if poses < cal.MIN_POSES:
         raise InputDataError(
-            f"{input_path}: {poses} distinct still poses found ({len(segments)} still stretches of at least "
+            f"{source}: {poses} distinct still poses found ({len(segments)} still stretches of at least "
             f"{cal.MIN_STILL_S:g} s); the calibration needs {cal.MIN_POSES}: set the vehicle still for a few "
             f"seconds on each face (level, upside down, each side, nose up, nose down)")
     cover = cal.coverage(f)
     if cover.min_singular_value < cal.MIN_COVERAGE:
         raise InputDataError(
-            f"{input_path}: the poses do not cover every direction (smallest singular value "
+            f"{source}: the poses do not cover every direction (smallest singular value "
             f"{cover.min_singular_value:.3f} < {cal.MIN_COVERAGE}, condition number {cover.condition_number:.1f}); "
             f"gravity is missing along {_direction_words(cover.weakest_direction_b)}")
     durations = np.array([(s.stop - s.start) / fs for s in segments])
@@ -114,7 +146,7 @@ def calibrate(input_path: str, config_path: str, output_path: str | None) -> dic
     gyro = cal.fit_gyro(data["gyro_rad_s"], data["fc_accel_m_s2"], fs, segments,
                         cal.segment_covariance(t_mid, durations, gyro_noise, EARTH_RATE_RAD_S**2))
     priors = gyro_priors(gyro)
-    report = build_report(input_path, config_path, output_path, cfg, fs, t, segments, cover, fits, gyro, priors)
+    report = build_report(source, config_path, output_path, cfg, fs, t, segments, cover, fits, gyro, priors)
     if output_path:
         write_config(config_path, output_path, fits, priors, report)
     return report

@@ -1,0 +1,210 @@
+"""`companion calibrate --tlog` and `--link`: the same fit from a recording of the service and live.
+
+The tlog is what the service's link.tlog holds of the simulator playing the pose scenario (written
+by `sim-record --output X.tlog`, the board's clock 2 s ahead and 150 ppm fast), so its samples
+go through the service's clock maps and grid; its fit must agree with the fit of the same run's
+.npz.  The live test plays a quick pose scenario with `companion sim` over a real UDP socket to
+`companion calibrate --link`, which guides by STATUSTEXT and writes a config that must fit the
+sensors' truth as the .npz path does; its own recording (link.tlog) re-fitted with `--tlog` gives
+the same fit.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+
+from companion.calibration.live import PoseGuide
+from companion.cli import main
+from companion.config import load_config
+from companion.estimator import calibration as cal
+from companion.mavlink.tlog import TlogWriter, read_tlog
+from companion.sim.run import play
+from companion.sim.scenario import load_scenario
+from tests.test_service_live import DEFAULT_CONFIG, ROOT, Proc, companion, free_udp_ports
+
+POSES = ROOT / "config" / "scenarios" / "calibration_poses.yaml"
+RATE_HZ = 1000  # the array's rate here (and the gyro's: one HIGHRES_IMU per array sample)
+
+
+def _config(path: Path, **link: Any) -> Path:
+    doc = yaml.safe_load(DEFAULT_CONFIG.read_text())
+    doc["filter"]["sample_rate_hz"] = RATE_HZ
+    doc.setdefault("link", {}).update(link)
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _scenario(path: Path, duration_s: float, hold_s: list[float], move_s: list[float], **extra: Any) -> Path:
+    doc = yaml.safe_load(POSES.read_text())
+    doc.update(duration_s=duration_s, sample_rate_hz=RATE_HZ, poses={"hold_s": hold_s, "move_s": move_s}, **extra)
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _angle_rad(a: list[float], b: list[float] | np.ndarray) -> float:
+    return float(np.linalg.norm(np.cross(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
+
+
+def _truth(scenario: Path, cfg: Path) -> Any:
+    c = load_config(cfg)
+    return play(load_scenario(str(scenario)), c.array, c.sensors, 1)[1].sensor_truth
+
+
+def _calibrate(capsys: pytest.CaptureFixture[str], *args: str) -> dict[str, Any]:
+    capsys.readouterr()
+    assert main(["calibrate", *args, "--json"]) == 0
+    out: dict[str, Any] = json.loads(capsys.readouterr().out)
+    return out
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path, Path]:
+    """(scenario, config, .npz, .tlog) of one pose run: 30 s, about eight poses."""
+    tmp = tmp_path_factory.mktemp("poses")
+    scen = _scenario(tmp / "poses.yaml", 30.0, [2.5, 3.0], [1.2, 1.6],
+                     clocks={"array": {"offset_s": 2.0, "drift_ppm": 150.0, "jitter_us": 40.0, "rounding": "floor"}})
+    cfg = _config(tmp / "cfg.yaml")
+    npz, tlog = tmp / "poses.npz", tmp / "poses.tlog"
+    for out in (npz, tlog):
+        assert main(["sim-record", "--scenario", str(scen), "--output", str(out), "--json"]) == 0
+    return scen, cfg, npz, tlog
+
+
+def test_tlog_fit_agrees_with_the_npz_fit_of_the_same_run(recorded: tuple[Path, Path, Path, Path],
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    scen, cfg, npz, tlog = recorded
+    out = npz.parent / "from_tlog.yaml"
+    by_npz = _calibrate(capsys, "--input", str(npz), "--config", str(cfg))
+    by_tlog = _calibrate(capsys, "--tlog", str(tlog), "--config", str(cfg), "--output", str(out))
+    rec = by_tlog["recording"]
+    assert rec["source"] == "tlog" and rec["restarts"] == 0 and rec["samples_dropped"] == 0
+    assert rec["grid_samples"] > 0.99 * 30.0 * RATE_HZ
+    assert by_tlog["poses"] == by_npz["poses"] >= 6
+    st = _truth(scen, cfg)
+    for a, b, n_true in zip(by_tlog["channels"], by_npz["channels"], st.axes_true_b, strict=True):
+        assert _angle_rad(a["axis_b"], b["axis_b"]) < 5e-5  # 0.05 mrad: a fraction of the fit's own σ
+        assert _angle_rad(a["axis_b"], b["axis_b"]) < 0.5e-3 * a["axis_sigma_mrad"]
+        assert abs(a["scale"] - b["scale"]) < min(6e-5, 0.5e-6 * a["scale_sigma_ppm"])
+        assert abs(a["bias_m_s2"] - b["bias_m_s2"]) < 5e-4
+        assert _angle_rad(a["axis_b"], n_true) < 5e-4  # and it is a calibration: the axes 10 mrad off are found
+    calibrated = load_config(out)
+    np.testing.assert_allclose(calibrated.array.axes_b, [c["axis_b"] for c in by_tlog["channels"]], atol=1e-8)
+
+
+def _filtered(src: Path, dst: Path, drop: str) -> Path:
+    with TlogWriter(dst) as w:
+        for t_us, msg in read_tlog(src):
+            if msg.get_type() != drop:
+                w.write(t_us, msg.get_msgbuf())
+    return dst
+
+
+@pytest.mark.parametrize(("drop", "says"), [("ACCEL_ARRAY", "no ACCEL_ARRAY from system 1"),
+                                            ("HIGHRES_IMU", "no HIGHRES_IMU from 1/1 id 0")])
+def test_tlog_without_one_stream_is_refused_in_one_line(recorded: tuple[Path, Path, Path, Path], drop: str,
+                                                        says: str, capsys: pytest.CaptureFixture[str]) -> None:
+    _, cfg, _, tlog = recorded
+    bad = _filtered(tlog, tlog.parent / f"no_{drop}.tlog", drop)
+    capsys.readouterr()
+    assert main(["calibrate", "--tlog", str(bad), "--config", str(cfg)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert says in err and len(err.splitlines()) == 1 and "Traceback" not in err
+
+
+def test_tlog_with_too_few_poses_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scen = _scenario(tmp_path / "static.yaml", 8.0, [2.5, 3.0], [1.2, 1.6])
+    doc = yaml.safe_load(scen.read_text())
+    doc["profile"] = "static"
+    del doc["poses"]
+    scen.write_text(yaml.safe_dump(doc))
+    tlog = tmp_path / "still.tlog"
+    assert main(["sim-record", "--scenario", str(scen), "--output", str(tlog)]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", "--tlog", str(tlog), "--config", str(_config(tmp_path / "cfg.yaml"))]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "1 distinct still poses" in err and len(err.splitlines()) == 1
+
+
+def test_exactly_one_source(capsys: pytest.CaptureFixture[str]) -> None:
+    for args in ([], ["--input", "a.npz", "--tlog", "b.tlog"], ["--tlog", "b.tlog", "--link", "udpin:0.0.0.0:1"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["calibrate", *args, "--config", str(DEFAULT_CONFIG)])
+        assert exc.value.code == 2
+    assert "not allowed with argument" in capsys.readouterr().err
+    assert main(["calibrate", "--input", "a.npz", "--config", str(DEFAULT_CONFIG), "--timeout-s", "5"]) == 2
+    assert "only with --link" in capsys.readouterr().err
+
+
+def _segment(t_mid_s: float, f_b: list[float], held_s: float, fs: float = 100.0) -> cal.Segment:
+    start = round((t_mid_s - held_s / 2) * fs)
+    return cal.Segment(start, start + round(held_s * fs), t_mid_s, np.array(f_b), np.zeros(6), np.zeros(3))
+
+
+def test_pose_guide_counts_distinct_poses_held_long_enough() -> None:
+    g = PoseGuide(hold_s=2.0)
+    level = [0.0, 0.0, -9.8]
+    tilted_30 = [0.0, 9.8 * np.sin(np.radians(30)), -9.8 * np.cos(np.radians(30))]
+    tilted_60 = [0.0, 9.8 * np.sin(np.radians(60)), -9.8 * np.cos(np.radians(60))]
+    assert g.update([_segment(1.0, level, 1.5)], 100.0) == ["calibration: place level"]  # not held long enough
+    said = g.update([_segment(1.0, level, 2.5)], 100.0)
+    assert said == ["calibration: pose 1/6 held 2.5 s", "calibration: turn, then place upside down"]
+    assert g.update([_segment(1.0, level, 2.5), _segment(5.0, tilted_30, 3.0)], 100.0) == []  # the same pose
+    said = g.update([_segment(1.0, level, 2.5), _segment(5.0, tilted_30, 3.0), _segment(9.0, tilted_60, 2.0)], 100.0)
+    assert said[0] == "calibration: pose 2/6 held 2.0 s" and not g.enough
+    for k, f in enumerate(([0, 0, 9.8], [9.8, 0, 0], [-9.8, 0, 0], [0, -9.8, 0])):
+        g.update([_segment(13.0 + 4 * k, [float(v) for v in f], 2.0)], 100.0)
+    assert g.enough and len(g.poses) == 6
+
+
+def test_live_times_out_with_one_line_when_nothing_comes(tmp_path: Path) -> None:
+    (port,) = free_udp_ports()
+    done = subprocess.run(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config",
+                                    str(_config(tmp_path / "cfg.yaml")), "--timeout-s", "1"),
+                          cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2
+    last = done.stderr.strip().splitlines()[-1]
+    assert "no HIGHRES_IMU and no ACCEL_ARRAY within 1 s" in last and "Traceback" not in done.stderr
+
+
+def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """About 17 s of poses (six, held 2.2–2.4 s, turned in 0.7–0.9 s), played in real time."""
+    scen = _scenario(tmp_path / "quick.yaml", 19.0, [2.2, 2.4], [0.7, 0.9])
+    tlog = tmp_path / "calibration.tlog"
+    cfg = _config(tmp_path / "cfg.yaml", tlog=str(tlog))
+    out = tmp_path / "calibrated.yaml"
+    (port,) = free_udp_ports()
+    proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config", str(cfg), "--output",
+                          str(out), "--hold-s", "1.5", "--timeout-s", "60", "--json"))
+    try:
+        assert proc.wait_for("calibrating on", 30.0), proc.stderr
+        sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
+                                       "--json"), cwd=ROOT, capture_output=True, text=True, timeout=90)
+        assert sim.returncode == 0, sim.stderr
+        rc = proc.popen.wait(30)
+    finally:
+        proc.kill()
+    proc.stop()
+    assert rc == 0, proc.stderr
+    report = json.loads("\n".join(proc.stdout))
+    # Guided on the link: the simulator (the ground station's seat) heard every step.
+    heard = [text for _, text in json.loads(sim.stdout)["companion"]["statustext"]]
+    assert heard[0] == "calibration: place level"
+    assert "calibration: pose 6/6 held" in " ".join(heard) and heard[-1].startswith("calibration done: residual")
+    assert any("calibration: pose 6/6 held" in line for line in proc.stderr)  # and on stderr
+    assert report["recording"]["source"] == "link" and report["poses"] >= 6
+    st = _truth(scen, cfg)
+    calibrated = load_config(out)
+    for acc, n_true, gain in zip(calibrated.array.accelerometers, st.axes_true_b, st.accel_gain, strict=True):
+        assert _angle_rad(list(acc.axis_b), n_true) < 5e-4  # as the .npz path: within 0.5 mrad
+        assert abs(acc.scale - gain) < 5e-4
+    # The live run's own recording, fitted from the tlog, is the same fit.
+    again = _calibrate(capsys, "--tlog", str(tlog), "--config", str(cfg))
+    for a, b in zip(again["channels"], report["channels"], strict=True):
+        assert _angle_rad(a["axis_b"], b["axis_b"]) < 2e-5
