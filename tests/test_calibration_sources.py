@@ -30,6 +30,7 @@ from companion.sim.scenario import load_scenario
 from tests.test_service_live import DEFAULT_CONFIG, ROOT, Proc, companion, free_udp_ports
 
 POSES = ROOT / "config" / "scenarios" / "calibration_poses.yaml"
+QUICK = ROOT / "config" / "scenarios" / "calibration_poses_quick.yaml"  # 19 s of six poses, two clocks
 RATE_HZ = 1000  # the array's rate here (and the gyro's: one HIGHRES_IMU per array sample)
 
 
@@ -174,8 +175,9 @@ def test_live_times_out_with_one_line_when_nothing_comes(tmp_path: Path) -> None
 
 
 def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    """About 17 s of poses (six, held 2.2–2.4 s, turned in 0.7–0.9 s), played in real time."""
-    scen = _scenario(tmp_path / "quick.yaml", 19.0, [2.2, 2.4], [0.7, 0.9])
+    """calibration_poses_quick: about 17 s of poses (six, held 2.2–2.4 s, turned in 0.7–0.9 s) played
+    in real time, the board's clock 2 s ahead of the flight controller's and 150 ppm fast."""
+    scen = QUICK
     tlog = tmp_path / "calibration.tlog"
     cfg = _config(tmp_path / "cfg.yaml", tlog=str(tlog))
     out = tmp_path / "calibrated.yaml"
