@@ -23,10 +23,12 @@ import yaml
 from companion.calibration.live import PoseGuide
 from companion.cli import main
 from companion.config import load_config
+from companion.errors import ConfigError
 from companion.estimator import calibration as cal
 from companion.mavlink.tlog import TlogWriter, read_tlog
 from companion.sim.run import play
 from companion.sim.scenario import load_scenario
+from companion.sim.truth import make_truth
 from tests.test_service_live import DEFAULT_CONFIG, ROOT, Proc, companion, free_udp_ports
 
 POSES = ROOT / "config" / "scenarios" / "calibration_poses.yaml"
@@ -143,6 +145,24 @@ def test_exactly_one_source(capsys: pytest.CaptureFixture[str]) -> None:
     assert "only with --link" in capsys.readouterr().err
 
 
+def test_pose_times_come_from_the_scenario(tmp_path: Path) -> None:
+    truth = make_truth("calibration_poses", 6.0, 200.0, np.random.default_rng(3), pose_hold_s=(1.0, 1.0),
+                       pose_move_s=(0.5, 0.5))
+    rate = np.linalg.norm(truth.omega_b_rad_s, axis=1)
+    t = truth.t_s
+    for lo, hi, moving in ((0.0, 0.99, False), (1.05, 1.45, True), (1.51, 2.49, False), (2.55, 2.95, True)):
+        span = rate[(t > lo) & (t < hi)]
+        assert (span.min() > 0.1) if moving else (span.max() < 1e-9), (lo, hi)
+    bad = _scenario(tmp_path / "bad.yaml", 10.0, [2.0, 1.0], [1.0, 1.0])
+    with pytest.raises(ConfigError, match=r"poses\.hold_s: low must not exceed high"):
+        load_scenario(str(bad))
+    doc = yaml.safe_load(bad.read_text())
+    doc.update(profile="static", poses={"hold_s": [1.0, 2.0]})
+    bad.write_text(yaml.safe_dump(doc))
+    with pytest.raises(ConfigError, match="poses: only the calibration_poses profile uses it"):
+        load_scenario(str(bad))
+
+
 def _segment(t_mid_s: float, f_b: list[float], held_s: float, fs: float = 100.0) -> cal.Segment:
     start = round((t_mid_s - held_s / 2) * fs)
     return cal.Segment(start, start + round(held_s * fs), t_mid_s, np.array(f_b), np.zeros(6), np.zeros(3))
@@ -172,6 +192,33 @@ def test_live_times_out_with_one_line_when_nothing_comes(tmp_path: Path) -> None
     assert done.returncode == 2
     last = done.stderr.strip().splitlines()[-1]
     assert "no HIGHRES_IMU and no ACCEL_ARRAY within 1 s" in last and "Traceback" not in done.stderr
+
+
+def test_live_gives_up_at_the_timeout_saying_how_far_it_got(tmp_path: Path) -> None:
+    """The vehicle never moves: one pose, then the timeout, in one line on stderr and on the link."""
+    scen = _scenario(tmp_path / "still.yaml", 4.0, [2.5, 3.0], [1.2, 1.6])
+    doc = yaml.safe_load(scen.read_text())
+    doc["profile"] = "static"
+    del doc["poses"]
+    scen.write_text(yaml.safe_dump(doc))
+    (port,) = free_udp_ports()
+    proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config",
+                          str(_config(tmp_path / "cfg.yaml")), "--hold-s", "1.5", "--timeout-s", "6"))
+    try:
+        assert proc.wait_for("calibrating on", 30.0), proc.stderr
+        sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
+                                       "--json"), cwd=ROOT, capture_output=True, text=True, timeout=60)
+        assert sim.returncode == 0, sim.stderr
+        rc = proc.popen.wait(30)
+    finally:
+        proc.kill()
+    proc.stop()
+    assert rc == 2
+    assert "with 1 of 6 distinct poses held 1.5 s (next: place upside down)" in proc.stderr[-1]
+    assert not any("Traceback" in line for line in proc.stderr)
+    heard = [text for _, text in json.loads(sim.stdout)["companion"]["statustext"]]
+    assert heard[0] == "calibration: place level" and heard[1].startswith("calibration: pose 1/6 held")
+    assert not any("pose 2/6" in text for text in heard)
 
 
 def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

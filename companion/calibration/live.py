@@ -33,7 +33,7 @@ from numpy.typing import NDArray
 from companion.calibration.recording import GridRecording
 from companion.calibration.tool import calibrate_recording, find_segments, weakest_direction
 from companion.config import Config, load_config, signing_key
-from companion.errors import InputDataError, LinkError
+from companion.errors import CompanionError, InputDataError, LinkError
 from companion.estimator import calibration as cal
 from companion.ingest.pipeline import IngestPipeline
 from companion.mavlink import messages as mm
@@ -249,6 +249,9 @@ class LiveCalibration:
             reasons = f" ({'; '.join(router.rejected_reasons)})" if router.rejected_reasons else ""
             return InputDataError(f"{self.link.url}: no ACCEL_ARRAY from system {self.cfg.inputs.accel.system_id} "
                                   f"within {timeout_s:g} s{reasons}")
+        if self.recording.fc_samples == 0:
+            return InputDataError(f"{self.link.url}: {gyro.message} without its acceleration fields within "
+                                  f"{timeout_s:g} s: the calibration needs the flight controller's accelerometer")
         return InputDataError(
             f"{self.link.url}: calibration timed out after {timeout_s:g} s with {len(self.guide.poses)} of "
             f"{self.guide.needed} distinct poses held {self.guide.hold_s:g} s (next: {self.guide.next_face()})")
@@ -258,9 +261,9 @@ def calibrate_live(url: str, config_path: str, output_path: str | None, *, timeo
                    hold_s: float = DEFAULT_HOLD_S, log: Callable[[str], None] = _log) -> dict[str, Any]:
     """`companion calibrate --link`: collect the poses on `url`, fit, write; the report."""
     if not timeout_s > 0:
-        raise InputDataError(f"--timeout-s: must be > 0, got {timeout_s:g}")
+        raise CompanionError(f"--timeout-s: must be > 0, got {timeout_s:g}")
     if not hold_s >= cal.MIN_STILL_S:
-        raise InputDataError(f"--hold-s: must be at least {cal.MIN_STILL_S:g} s (the fit's shortest pose), "
+        raise CompanionError(f"--hold-s: must be at least {cal.MIN_STILL_S:g} s (the fit's shortest pose), "
                              f"got {hold_s:g}")
     cfg = load_config(config_path)
     link = open_link(url, baud=cfg.link.baud, system_id=cfg.link.system_id, component_id=cfg.link.component_id,
