@@ -196,16 +196,15 @@ def test_live_times_out_with_one_line_when_nothing_comes(tmp_path: Path) -> None
 
 def test_live_gives_up_at_the_timeout_saying_how_far_it_got(tmp_path: Path) -> None:
     """The vehicle never moves: one pose, then the timeout, in one line on stderr and on the link."""
-    scen = _scenario(tmp_path / "still.yaml", 4.0, [2.5, 3.0], [1.2, 1.6])
+    scen = _scenario(tmp_path / "still.yaml", 3.0, [2.5, 3.0], [1.2, 1.6])
     doc = yaml.safe_load(scen.read_text())
     doc["profile"] = "static"
     del doc["poses"]
     scen.write_text(yaml.safe_dump(doc))
     (port,) = free_udp_ports()
     proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config",
-                          str(_config(tmp_path / "cfg.yaml")), "--hold-s", "1.5", "--timeout-s", "6"))
-    try:
-        assert proc.wait_for("calibrating on", 30.0), proc.stderr
+                          str(_config(tmp_path / "cfg.yaml")), "--hold-s", "1.5", "--timeout-s", "5"))
+    try:  # (the simulator waits for the companion to answer before it plays)
         sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
                                        "--json"), cwd=ROOT, capture_output=True, text=True, timeout=60)
         assert sim.returncode == 0, sim.stderr
@@ -231,8 +230,7 @@ def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.Capture
     (port,) = free_udp_ports()
     proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config", str(cfg), "--output",
                           str(out), "--hold-s", "1.5", "--timeout-s", "60", "--json"))
-    try:
-        assert proc.wait_for("calibrating on", 30.0), proc.stderr
+    try:  # (the simulator waits for the companion to answer before it plays)
         sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
                                        "--json"), cwd=ROOT, capture_output=True, text=True, timeout=90)
         assert sim.returncode == 0, sim.stderr
