@@ -69,12 +69,11 @@ def _calibrate(capsys: pytest.CaptureFixture[str], *args: str) -> dict[str, Any]
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path, Path]:
-    """(scenario, config, .npz, .tlog) of one pose run: 30 s, about eight poses."""
+    """(scenario, config, .npz, .tlog) of one run of calibration_poses_quick: 19 s, six poses."""
     tmp = tmp_path_factory.mktemp("poses")
-    scen = _scenario(tmp / "poses.yaml", 30.0, [2.5, 3.0], [1.2, 1.6],
-                     clocks={"array": {"offset_s": 2.0, "drift_ppm": 150.0, "jitter_us": 40.0, "rounding": "floor"}})
+    scen = QUICK
     cfg = _config(tmp / "cfg.yaml")
-    npz, tlog = tmp / "poses.npz", tmp / "poses.tlog"
+    npz, tlog = tmp / "quick.npz", tmp / "quick.tlog"
     for out in (npz, tlog):
         assert main(["sim-record", "--scenario", str(scen), "--output", str(out), "--json"]) == 0
     return scen, cfg, npz, tlog
@@ -88,7 +87,7 @@ def test_tlog_fit_agrees_with_the_npz_fit_of_the_same_run(recorded: tuple[Path, 
     by_tlog = _calibrate(capsys, "--tlog", str(tlog), "--config", str(cfg), "--output", str(out))
     rec = by_tlog["recording"]
     assert rec["source"] == "tlog" and rec["restarts"] == 0 and rec["samples_dropped"] == 0
-    assert rec["grid_samples"] > 0.99 * 30.0 * RATE_HZ
+    assert rec["grid_samples"] > 0.99 * load_scenario(str(scen)).duration_s * RATE_HZ
     assert by_tlog["poses"] == by_npz["poses"] >= 6
     st = _truth(scen, cfg)
     for a, b, n_true in zip(by_tlog["channels"], by_npz["channels"], st.axes_true_b, strict=True):
