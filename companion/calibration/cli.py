@@ -19,7 +19,7 @@ def add_parser(sub: Any) -> None:
     source.add_argument("--tlog", help="a recording of the service (link.tlog): HIGHRES_IMU and ACCEL_ARRAY")
     source.add_argument("--link", help="live: a MAVLink connection string (udpin:0.0.0.0:14550, /dev/ttyAMA0); "
                                        "the poses are guided by STATUSTEXT")
-    c.add_argument("--timeout-s", type=float, default=600.0, help="--link: give up after this long (default 600)")
+    c.add_argument("--timeout-s", type=float, default=None, help="--link: give up after this long (default 600)")
     c.add_argument("--hold-s", type=float, default=None,
                    help="--link: each pose must be still this long (default 2)")
     c.add_argument("--config", required=True, help="the config whose array is calibrated")
@@ -32,14 +32,15 @@ def run(args: argparse.Namespace) -> int:
     from companion.calibration import tool
     from companion.errors import CompanionError
 
-    live_only = [name for name, given in (("--timeout-s", args.timeout_s != 600.0),
-                                          ("--hold-s", args.hold_s is not None)) if given]
+    live_only = [name for name, value in (("--timeout-s", args.timeout_s), ("--hold-s", args.hold_s))
+                 if value is not None]
     if live_only and not args.link:
         raise CompanionError(f"{', '.join(live_only)}: only with --link")
     if args.link:
-        from companion.calibration.live import DEFAULT_HOLD_S, calibrate_live
+        from companion.calibration.live import DEFAULT_HOLD_S, DEFAULT_TIMEOUT_S, calibrate_live
 
-        report = calibrate_live(args.link, args.config, args.output, timeout_s=args.timeout_s,
+        report = calibrate_live(args.link, args.config, args.output,
+                                timeout_s=DEFAULT_TIMEOUT_S if args.timeout_s is None else args.timeout_s,
                                 hold_s=DEFAULT_HOLD_S if args.hold_s is None else args.hold_s)
     elif args.tlog:
         report = tool.calibrate_tlog(args.tlog, args.config, args.output)
