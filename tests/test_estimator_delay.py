@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -24,9 +25,13 @@ def _layout(name: str) -> tuple[Config, ArrayModel]:
 
 
 def _measure(cfg: Config, seed: int, duration_s: float = 30.0) -> Measurements:
+    """An ideal gyro (no scale or cross-axis error, whatever the config's priors): the delay
+    estimator takes the gyro's rates as they are, and a 1 % / 2 mrad gyro moves its estimate on
+    the misaligned layout by about 0.8 ms (docs/design.md §7.5)."""
     rng = np.random.default_rng(seed)
     truth = make_truth("paper", duration_s, FS, rng)
-    return simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    gyro = dataclasses.replace(cfg.sensors.gyro, scale_factor_sigma=0.0, misalignment_sigma_rad=0.0)
+    return simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, gyro, cfg.sensors.accel, rng)
 
 
 def _delayed(meas: Measurements, samples: int) -> tuple[np.ndarray, np.ndarray]:
