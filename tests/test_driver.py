@@ -64,6 +64,9 @@ class MeanGyroEstimator:
     def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
         pass
 
+    def seed_accel_bias(self, mean_rows_m_s2: Array, mean_var: float, force_b_m_s2: Array) -> None:
+        pass
+
     def export_state(self) -> dict[str, Array]:
         return {}
 

@@ -215,3 +215,30 @@ def test_a_coherent_bias_error_is_gated_although_the_window_nis_lets_it_through(
         assert bool(out.accepted[0]) is expect_accepted
         if offset:
             assert out.nis[0] * M * p.model.rows < p.nis_gate  # the window NIS alone would pass it
+
+
+def test_alignment_at_rest_seeds_the_accelerometer_bias(default_cfg: Config) -> None:
+    """At rest ω = 0 and P cancels f, so the force-free rows are the accelerometer bias: the
+    alignment's mean rows seed it, to the mean's own σ, where the prior knew 5 mg."""
+    from companion.ingest.build import align_at_rest_cfg, start_driver
+
+    cfg = dataclasses.replace(default_cfg, filter=dataclasses.replace(default_cfg.filter, sample_rate_hz=1000.0))
+    rng = np.random.default_rng(9)
+    n = 2000
+    axes = np.asarray(cfg.array.axes_b, dtype=float)
+    f = np.array([0.3, -0.2, -9.79])
+    bias = 0.05 * rng.standard_normal(axes.shape[0])
+    sd = cfg.sensors.accel.noise_density_m_s2_rthz * np.sqrt(1000.0)
+    accel = axes @ f + bias + sd * rng.standard_normal((n, axes.shape[0]))
+    gyro = 8.7e-5 * np.sqrt(1000.0) * rng.standard_normal((n, 3)) + 0.004
+    alignment = align_at_rest_cfg(cfg, gyro, np.tile(f, (n, 1)), accel_m_s2=accel)
+    assert alignment.accel_rows_seed is not None
+    est = ekf_of(start_driver(cfg, alignment))
+    L = est.params.layout
+    P_rows = est.model.P
+    sigma = np.sqrt(np.diag(est.state.P[L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_CONST]
+                            + 2 * est.state.P[L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV]
+                            + est.state.P[L.ACCEL_BIAS_MARKOV, L.ACCEL_BIAS_MARKOV]))
+    err = est.accel_bias_m_s2 - P_rows @ bias
+    assert np.all(np.abs(err) < 4 * sigma)
+    assert np.all(sigma < 0.05 * cfg.sensors.accel.bias_sigma_m_s2)  # from 5 mg to the mean's own σ

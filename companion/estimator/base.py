@@ -197,6 +197,10 @@ class Estimator(Protocol):
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Alignment at rest: the gyro bias is the mean gyro, known to `mean_var` per axis."""
 
+    def seed_accel_bias(self, mean_rows_m_s2: Array, mean_var: float, force_b_m_s2: Array) -> None:
+        """Alignment at rest: the accelerometer bias rows are the mean force-free rows (ω = 0),
+        known to `mean_var` per row; `force_b_m_s2` the specific force there."""
+
     def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
         """Carry the covariance over a gap the attitude was bridged on the gyro alone (no array
         data): the prediction step over `duration_s` at attitude q_nb, ∫ω_g dt over the gap given."""

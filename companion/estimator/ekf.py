@@ -228,6 +228,38 @@ def seed_gyro_bias(state: EkfState, params: EkfParams, mean_gyro_rad_s: Array, m
     return EkfState(x, P, state.q_nb)
 
 
+def seed_accel_bias(state: EkfState, params: EkfParams, mean_rows_m_s2: Array, mean_var: float,
+                    force_b_m_s2: Array) -> EkfState:
+    """Alignment at rest: ω = 0 and P cancels f, so y = ∇ (+ P D f with self-calibration): the
+    mean rows are ∇_c + ∇_r (+ the leak), known to `mean_var`; the split is not known."""
+    L = params.layout
+    x = state.x.copy()
+    P = state.P.copy()
+    c, r = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
+    s_r = P[r, r].copy()
+    x[c] = mean_rows_m_s2
+    x[r] = 0.0
+    for blk in (c, r):
+        P[blk, :] = 0.0
+        P[:, blk] = 0.0
+    k = params.model.rows
+    P[c, c] = s_r + mean_var * np.eye(k)
+    P[r, r] = s_r
+    P[c, r] = -s_r
+    P[r, c] = -s_r
+    if L.self_calibration:
+        # ∇_c = m − ∇_r − P D f: D's uncertainty is in ∇_c's, and the two are correlated.
+        d = L.ARRAY_ERROR
+        f = np.asarray(force_b_m_s2, dtype=float)
+        x[c] -= np.einsum("ji,ic,c->j", params.model.P, x[d].reshape(-1, 3), f)
+        Gf = (params.model.P[:, :, None] * f[None, None, :]).reshape(k, -1)  # ∂(P D f)/∂vec D
+        Pdd = P[d, d]
+        P[c, c] += Gf @ Pdd @ Gf.T
+        P[c, d] = -Gf @ Pdd
+        P[d, c] = -(Gf @ Pdd).T
+    return EkfState(x, P, state.q_nb)
+
+
 def error_jacobian(v: Array) -> Array:
     """(3, 9) B with B vec(δE) = δE v for row-major vec (B[a, 3a + b] = v_b)."""
     B = np.zeros((3, 9))
@@ -766,6 +798,9 @@ class EkfEstimator:
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         self.state = seed_gyro_bias(self.state, self.params, mean_gyro_rad_s, mean_var)
+
+    def seed_accel_bias(self, mean_rows_m_s2: Array, mean_var: float, force_b_m_s2: Array) -> None:
+        self.state = seed_accel_bias(self.state, self.params, mean_rows_m_s2, mean_var, force_b_m_s2)
 
     def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
         """The prediction step over a bridged gap (the attitude error grows with the gyro noise, the

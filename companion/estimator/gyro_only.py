@@ -85,6 +85,9 @@ class GyroOnlyEstimator:
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Nothing to seed: the raw gyro is published as it is."""
 
+    def seed_accel_bias(self, mean_rows_m_s2: Array, mean_var: float, force_b_m_s2: Array) -> None:
+        """No accelerometer states."""
+
     def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
         """Nothing to carry: the raw gyro has no covariance."""
 

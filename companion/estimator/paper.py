@@ -265,6 +265,9 @@ class PaperEstimator:
         self.x[L.GYRO_BIAS_MARKOV] = 0.0
         self.P[L.GYRO_BIAS_CONST, L.GYRO_BIAS_CONST] = np.eye(3) * mean_var
 
+    def seed_accel_bias(self, mean_rows_m_s2: Array, mean_var: float, force_b_m_s2: Array) -> None:
+        """The seed's accelerometer state is a rate error, not these rows: nothing to seed."""
+
     def coast(self, duration_s: float, q_nb: Array, gyro_integral_rad: Array) -> None:
         """The seed's filter has no attitude states; its bias covariance is left as it was."""
 

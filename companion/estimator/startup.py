@@ -41,6 +41,11 @@ class Alignment:
     start_sample: int  # first sample the filter sees (after the alignment span at rest)
     bias_seed: Array | None  # mean gyro at rest (rad/s), or None when starting in flight
     bias_seed_var: float  # its variance per axis, (rad/s)²
+    # At rest y = P a = ∇ (ω = 0, P cancels f): the mean force-free rows seed the accelerometer
+    # bias states (m/s², k rows), with their variance per row and the specific force there.
+    accel_rows_seed: Array | None = None
+    accel_rows_seed_var: float = 0.0
+    rest_force_b_m_s2: Array | None = None
 
 
 def array_specific_force(model: ArrayModel, accel_m_s2: Array) -> Array:

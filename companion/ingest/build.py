@@ -6,6 +6,8 @@ config); the offline replays and the live service all start filters through here
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -73,14 +75,28 @@ def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:
     drv = build_driver(cfg, alignment.q0_nb)
     if alignment.bias_seed is not None:
         drv.estimator.seed_gyro_bias(alignment.bias_seed, alignment.bias_seed_var)
+    if alignment.accel_rows_seed is not None and alignment.rest_force_b_m_s2 is not None:
+        drv.estimator.seed_accel_bias(alignment.accel_rows_seed, alignment.accel_rows_seed_var,
+                                      alignment.rest_force_b_m_s2)
     return drv
 
 
 def align_at_rest_cfg(cfg: Config, gyro_rad_s: Array, specific_force_b_m_s2: Array,
-                      q_nb_reference: Array | None = None) -> Alignment:
-    """startup.align_at_rest with the configured gyro model, rate and latitude."""
-    return align_at_rest(gyro_noise(cfg), cfg.filter.sample_rate_hz, gyro_rad_s, specific_force_b_m_s2,
-                         q_nb_reference, earth_rate_n(cfg.navigation.latitude_deg))
+                      q_nb_reference: Array | None = None, accel_m_s2: Array | None = None) -> Alignment:
+    """startup.align_at_rest with the configured gyro model, rate and latitude; with the array's
+    readings over the same span (`accel_m_s2`) the accelerometer bias is seeded too."""
+    alignment = align_at_rest(gyro_noise(cfg), cfg.filter.sample_rate_hz, gyro_rad_s, specific_force_b_m_s2,
+                              q_nb_reference, earth_rate_n(cfg.navigation.latitude_deg))
+    if accel_m_s2 is None or np.asarray(accel_m_s2).shape[0] == 0:
+        return alignment
+    a = calibrated_accel(cfg, np.asarray(accel_m_s2, dtype=float))
+    rows = layout_model(cfg).P @ np.mean(a, axis=0)
+    n = a.shape[0]
+    # Each row's per-sample variance is σ_a² fs (P's rows are orthonormal); over n samples, /n.
+    var = cfg.sensors.accel.noise_density_m_s2_rthz**2 * cfg.filter.sample_rate_hz / n
+    f = np.mean(np.atleast_2d(np.asarray(specific_force_b_m_s2, dtype=float)), axis=0)
+    return dataclasses.replace(alignment, accel_rows_seed=np.asarray(rows, dtype=float), accel_rows_seed_var=var,
+                               rest_force_b_m_s2=f)
 
 
 def warm_up(cfg: Config) -> None:

@@ -307,11 +307,14 @@ class Engine:
             if attitude is not None:
                 after = t > attitude.t_us
                 q_ref = startup.propagate_rates(np.asarray(attitude.q_nb), g[after], mean, dt, self._window())
-            alignment = align_at_rest_cfg(cfg, g, f_b, q_ref)
+            alignment = align_at_rest_cfg(cfg, g, f_b, q_ref, accel_m_s2=a[~filled])  # measured samples only
             drv = start_driver(cfg, alignment)
             resumed = resume is not None and self._resume_into(drv, resume)
             if resumed and alignment.bias_seed is not None and drv.estimator.estimates_bias:
                 drv.estimator.seed_gyro_bias(alignment.bias_seed, alignment.bias_seed_var)  # fresher than the file
+                if alignment.accel_rows_seed is not None and alignment.rest_force_b_m_s2 is not None:
+                    drv.estimator.seed_accel_bias(alignment.accel_rows_seed, alignment.accel_rows_seed_var,
+                                                  alignment.rest_force_b_m_s2)
             first = t.shape[0]  # the filter starts after the alignment samples
         else:
             bias0 = resume.gyro_bias_rad_s if resume is not None else np.zeros(3)

@@ -54,7 +54,7 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
                else array_specific_force(layout_model(cfg), calibrated_accel(cfg, head_a))[None, :])
         if rest:
-            alignment = align_at_rest_cfg(cfg, head_g, f_b, q0)
+            alignment = align_at_rest_cfg(cfg, head_g, f_b, q0, accel_m_s2=head_a)
         elif q0 is not None:
             alignment = in_flight(q0)
         else:

@@ -35,7 +35,8 @@ def scenario_alignment(run: SimulatedRun, cfg: Config) -> Alignment:
         # The flight controller's ATTITUDE gives the initial attitude; no rest period.
         return in_flight(run.truth.q_nb[0])
     n = round(min(cfg.filter.align_s, run.scenario.rest_s) * run.scenario.sample_rate_hz)
-    return align_at_rest_cfg(cfg, run.meas.gyro_rad_s[:n], run.meas.fc_accel_m_s2[:n])
+    return align_at_rest_cfg(cfg, run.meas.gyro_rad_s[:n], run.meas.fc_accel_m_s2[:n],
+                             accel_m_s2=run.meas.accel_m_s2[:n])
 
 
 def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
