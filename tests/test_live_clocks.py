@@ -5,15 +5,32 @@ the suite fast; the full 120 s figures come from tools/live_clocks.py (README)."
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
 import pytest
 
 from tools.live_clocks import ROOT, live_run
 
 CONFIG = ROOT / "config" / "default.yaml"
 
+RUNS = {  # name: live_run arguments; the three pairs of processes run side by side (each is
+    # real-time and mostly idle, so the suite waits for the longest, not for the sum)
+    "offset": ("paper_clocks", 60.0, 1, CONFIG),
+    "reboot": ("paper_clocks_reboot", 30.0, 1, CONFIG, "--array-reboot", "15"),
+    "delay": ("paper_clocks_delay", 40.0, 1, CONFIG),
+}
 
-def test_board_clock_offset_drift_and_jitter() -> None:
-    r = live_run("paper_clocks", 60.0, 1, CONFIG)
+
+@pytest.fixture(scope="module")
+def runs() -> dict[str, dict[str, Any]]:
+    with ThreadPoolExecutor(max_workers=len(RUNS)) as pool:
+        futures = {name: pool.submit(live_run, *args) for name, args in RUNS.items()}
+        return {name: f.result() for name, f in futures.items()}
+
+
+def test_board_clock_offset_drift_and_jitter(runs: dict[str, dict[str, Any]]) -> None:
+    r = runs["offset"]
     f, stats, score = r["figures"], r["stats"], r["score"]
     assert f["final_attitude_deg"] <= 2.0
     assert score["attitude_error_deg"]["paired_stamps"] == 1.0  # outputs in the FC's time base
@@ -26,8 +43,8 @@ def test_board_clock_offset_drift_and_jitter() -> None:
     assert stats["discontinuities"] == 0
 
 
-def test_board_reboot_keeps_the_estimate() -> None:
-    r = live_run("paper_clocks_reboot", 30.0, 1, CONFIG, "--array-reboot", "15")
+def test_board_reboot_keeps_the_estimate(runs: dict[str, dict[str, Any]]) -> None:
+    r = runs["reboot"]
     f = r["figures"]
     assert f["array_reboots"] == 1
     assert f["alignments"] == 1  # the bias estimate was kept: no new alignment
@@ -38,8 +55,8 @@ def test_board_reboot_keeps_the_estimate() -> None:
 
 
 @pytest.mark.slow
-def test_array_transport_delay_is_estimated_and_compensated() -> None:
-    r = live_run("paper_clocks_delay", 40.0, 1, CONFIG)
+def test_array_transport_delay_is_estimated_and_compensated(runs: dict[str, dict[str, Any]]) -> None:
+    r = runs["delay"]
     f = r["figures"]
     # What the service reports as the array's delay: what it moved into the time base plus its
     # current estimate of what is left (a coarse early step is refined later; 40 s may end

@@ -19,6 +19,7 @@ import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -47,6 +48,8 @@ def live_run(scenario: str, duration_s: float, seed: int, config: Path, *sim_arg
             for line in service.stderr:
                 if "running on" in line:
                     break
+            # Keep reading what the service says, so a long or chatty run never blocks on a full pipe.
+            threading.Thread(target=service.stderr.read, daemon=True).start()
             sim = subprocess.run(
                 [sys.executable, "-m", "companion.cli", "sim", "--scenario", scenario, "--link",
                  f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--seed", str(seed), "--json",
