@@ -5,7 +5,11 @@ STAMP := $(VENV)/.installed
 
 .PHONY: install test lint demo bench figures container-test clean
 
+# The editable install leaves the package without bytecode; where PYTHONDONTWRITEBYTECODE is set
+# nothing would ever write it and each start would compile every module from source (the MAVLink
+# dialect alone: ~0.29 s against ~0.02 s from its .pyc).  compileall skips what is up to date.
 install: $(STAMP)
+	@$(BIN)/python -m compileall -q companion
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -17,7 +21,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check companion tests tools
 	$(BIN)/mypy companion tools
 
-test: $(STAMP) lint
+test: install lint
 	$(BIN)/pytest -q
 
 # The image built with podman and run against the simulator (tests/test_container.py).  Installs
@@ -30,10 +34,10 @@ container-test: $(STAMP)
 	COMPANION_REQUIRE_PODMAN=1 CONTAINERS_CONF=$${CONTAINERS_CONF:-$(CURDIR)/tools/podman/containers.conf} \
 		$(BIN)/pytest -q -rA tests/test_container.py
 
-demo: $(STAMP)
+demo: install
 	$(BIN)/python tools/demo.py
 
-bench: $(STAMP)
+bench: install
 	$(BIN)/companion bench
 
 figures: $(STAMP)

@@ -234,4 +234,4 @@ def test_import_does_not_touch_mavutil_and_env_is_ignored() -> None:
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60,
                             env=env, check=False)
     assert result.returncode == 0, result.stderr
-    assert result.stdout.split() == ["bogus", "None", "pymavlink.dialects.v20.common", "True", "None"]
+    assert result.stdout.split() == ["bogus", "None", "companion.mavlink.dialect.companion", "True", "None"]

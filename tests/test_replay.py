@@ -3,6 +3,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -114,3 +115,43 @@ def test_misaligned_layout_needs_and_gets_the_zero_phase_omega_dot(monkeypatch: 
     without, _, _, _ = replay_scenario(sc, cfg, 1, run=run)
     assert without["attitude_error_deg"]["final"]["angle"] > 5 * with_wdot["attitude_error_deg"]["final"]["angle"]
     assert without["nis_mean"] > 1.05  # the unmodelled term shows in the innovations
+
+
+# Modules a replay of an .npz has no use for (the MAVLink side, scipy, filterpy: the `paper`
+# method's and the per-sample reference's) and that cost start-up if imported at the top.
+_NOT_FOR_NPZ_REPLAY = ("companion.mavlink.dialect", "pymavlink", "scipy", "filterpy")
+_SYS_MODULES_AFTER_REPLAY = """
+import json, sys
+from companion.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
+"""
+
+
+@pytest.mark.parametrize("layout", ["seed", "misaligned"])
+def test_npz_replay_imports_neither_mavlink_nor_scipy(layout: str, tmp_path: Path) -> None:
+    """Start-up of `companion replay --input` (to the first sample) pays only for what it runs: a
+    top-level import of the dialect (0.3 s from source), scipy or filterpy on its path fails this."""
+    from companion.config import load_config
+
+    config = ROOT / "config" / "layouts" / f"{layout}.yaml"
+    cfg = load_config(config)
+    rng = np.random.default_rng(2)
+    truth = make_truth("aggressive", 3.0, 5000.0, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    data, est = tmp_path / "data.npz", tmp_path / "est.npz"
+    np.savez(data, t_s=truth.t_s, gyro_rad_s=meas.gyro_rad_s, accel_m_s2=meas.accel_m_s2, q0_nb=truth.q_nb[0])
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _SYS_MODULES_AFTER_REPLAY, "replay", "--input", str(data),
+                          "--config", str(config), "--output", str(est), "--json", "--quiet"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    wall_s = time.perf_counter() - t0
+    assert out.returncode == 0, out.stderr
+    summary, probe = (json.loads(line) for line in out.stdout.splitlines()[-2:])
+    assert probe["code"] == 0 and summary["windows"] > 0 and est.is_file()
+    # Process age at the first sample, at /proc's clock-tick resolution (10 ms).
+    assert 0 < summary["startup_s"] < wall_s + 0.01
+    modules = probe["modules"]
+    assert "companion.estimator.ekf" in modules  # the probe sees what the replay imported
+    heavy = [m for m in modules if any(m == p or m.startswith(p + ".") for p in _NOT_FOR_NPZ_REPLAY)]
+    assert heavy == []

@@ -6,9 +6,13 @@ string users know: ``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, a serial devic
 ``MAVLink`` class.  Nothing here calls ``mavutil.set_dialect``.  Two details of mavutil need care:
 
 * Importing mavutil reads ``MAVLINK_DIALECT``/``MAVLINK20`` and loads that dialect as its global
-  (a bogus value makes the import fail).  ``_import_mavutil`` imports it with both pinned, then
+  (a bogus value makes the import fail).  ``_import_mavutil`` imports it with both pinned to our
+  own dialect (registered as ``pymavlink.dialects.v20.companion``, see ``register_dialect``), then
   restores the environment, so the user's environment cannot affect us.  It happens on the first
-  ``open_link``, not when ``companion`` is imported.
+  ``open_link``, not when ``companion`` is imported.  The import would also load every dialect
+  of MAVLink 1 (``pymavlink.dialects.v10.all``, "for pyinstaller", an import whose failure it
+  ignores); that one is blocked for the import: with it and the common dialect as mavutil's
+  global it cost ~37 ms of the service's start-up (python -X importtime), for modules never used.
 * On the first received byte 0xFD mavutil's ``auto_mavlink_version`` would switch its global
   dialect to MAVLink 2 and replace ``mav`` with one of that dialect; we mark the connection as
   already MAVLink 2 so it never does.
@@ -89,6 +93,20 @@ _NETWORK_PREFIXES = ("udpin:", "udpout:", "udpbcast:", "udp:", "tcp:", "tcpin:",
 _LOG_SUFFIXES = (".tlog", ".bin", ".px4log", ".log", ".mavlink", ".raw", ".elf")
 
 
+def register_dialect() -> None:
+    """Make ``pymavlink.dialects.v20.companion`` importable as our generated module (mavutil's
+    ``set_dialect`` and mavlogdump's ``--dialect`` only look there)."""
+    import pymavlink.dialects.v20 as v20_package
+
+    sys.modules[f"{v20_package.__name__}.{dialect.DIALECT}"] = dialect
+    # set_dialect() walks the attributes from the top package after __import__.
+    setattr(v20_package, dialect.DIALECT, dialect)
+
+
+# Imported by mavutil only in case it is frozen by pyinstaller, inside ``try: … except Exception``.
+_UNUSED_BY_MAVUTIL = "pymavlink.dialects.v10.all"
+
+
 def _import_mavutil() -> ModuleType:
     """pymavlink.mavutil, imported (once) independently of MAVLINK_DIALECT and MAVLINK20."""
     module: ModuleType | None = sys.modules.get("pymavlink.mavutil")
@@ -96,12 +114,18 @@ def _import_mavutil() -> ModuleType:
         return module
     saved = {name: os.environ.get(name) for name in ("MAVLINK_DIALECT", "MAVLINK20")}
     # mavutil's import-time global dialect only serves its own bookkeeping once we replace
-    # `mav`; pin a small one that always exists instead of whatever the environment names.
-    os.environ["MAVLINK_DIALECT"] = "common"
+    # `mav`: ours, already loaded, instead of whatever the environment names.
+    register_dialect()
+    os.environ["MAVLINK_DIALECT"] = dialect.DIALECT
     os.environ["MAVLINK20"] = "1"
+    blocked = _UNUSED_BY_MAVUTIL not in sys.modules
+    if blocked:
+        sys.modules[_UNUSED_BY_MAVUTIL] = None  # type: ignore[assignment]  # import raises ImportError
     try:
         from pymavlink import mavutil
     finally:
+        if blocked and sys.modules.get(_UNUSED_BY_MAVUTIL) is None:
+            sys.modules.pop(_UNUSED_BY_MAVUTIL, None)  # a later explicit import works as usual
         for name, value in saved.items():
             if value is None:
                 os.environ.pop(name, None)

@@ -18,19 +18,10 @@ import os
 import runpy
 import sys
 
-import pymavlink.dialects.v20 as v20_package
-
 from companion.mavlink.dialect import companion as dialect
+from companion.mavlink.link import register_dialect
 
 DIALECT_NAME = dialect.DIALECT  # "companion"
-
-
-def register_dialect() -> None:
-    """Make ``pymavlink.dialects.v20.companion`` importable as our generated module."""
-    qualified = f"{v20_package.__name__}.{DIALECT_NAME}"
-    sys.modules[qualified] = dialect
-    # set_dialect() walks the attributes from the top package after __import__.
-    setattr(v20_package, DIALECT_NAME, dialect)
 
 
 def main(argv: list[str] | None = None) -> None:

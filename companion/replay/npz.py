@@ -13,6 +13,7 @@ from companion.errors import InputDataError
 from companion.estimator.attitude import gravity_alignment
 from companion.estimator.startup import array_specific_force, in_flight
 from companion.ingest.build import align_at_rest_cfg, calibrated_accel, layout_model, start_driver
+from companion.process import process_age_s
 from companion.progress import Progress
 from companion.replay.npzstream import NpzStream
 from companion.replay.output import write_estimate
@@ -60,7 +61,9 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
             alignment = in_flight(gravity_alignment(f_b))
         drv = start_driver(cfg, alignment)
         total = max(1, n - alignment.start_sample)
-        chunks = run_chunks(drv, _sample_chunks(npz, path, alignment.start_sample, progress, total))
+        startup_s: list[float | None] = []  # process age when the first sample reaches the filter
+        chunks = run_chunks(drv, _first_noted(_sample_chunks(npz, path, alignment.start_sample, progress, total),
+                                              startup_s))
         if output:
             win = all_windows(list(chunks))  # every window goes to the file
             summary = estimate_summary(win)
@@ -79,7 +82,16 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         "clamped_radicands": drv.estimator.clamped_total, "latitude_deg": cfg.navigation.latitude_deg,
         **calibration_summary(drv.estimator.calibration_check, cfg.filter.window_s),
         "output": output, "wall_s": time.perf_counter() - t_start, "peak_rss_mb": peak_rss_mb(),
+        "startup_s": startup_s[0] if startup_s else None,
     }
+
+
+def _first_noted(parts: Iterator[tuple[Array, Array]], note: list[float | None]) -> Iterator[tuple[Array, Array]]:
+    """`parts` unchanged; the process's age when the first one is taken goes into `note`."""
+    for part in parts:
+        if not note:
+            note.append(process_age_s())
+        yield part
 
 
 def _sample_chunks(npz: NpzStream, path: str, skip: int, progress: Progress | None,

@@ -28,7 +28,6 @@ synthetic windows (``ingest.build.warm_up``), so no import or first-use cost lan
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 from collections.abc import Callable
@@ -42,6 +41,7 @@ from companion.ingest.state_file import SavedState, save_state
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.link import Link, link_time_us
+from companion.process import process_age_s
 from companion.service.health import Escalation, Health, HealthInputs, HealthMonitor, Transition, inflate_state
 from companion.service.param_protocol import Address, ParamProtocol, ParamRequest
 from companion.service.params import Effect, ParamTable
@@ -58,18 +58,6 @@ _HEARTBEAT_HZ = 1.0
 _STARTUP_GRACE_S = 1.0
 # Longest single sleep (s): how soon SIGTERM is acted on when skipping idle ticks.
 _MAX_SLEEP_S = 0.05
-
-
-def process_age_s() -> float | None:
-    """Seconds since this process started (Linux /proc), None where unknown."""
-    try:
-        with open("/proc/self/stat", encoding="ascii") as f:
-            start_ticks = int(f.read().rsplit(")", 1)[1].split()[19])
-        with open("/proc/uptime", encoding="ascii") as f:
-            uptime_s = float(f.read().split()[0])
-        return uptime_s - start_ticks / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError, IndexError):
-        return None
 
 
 class Service:
