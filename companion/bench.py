@@ -3,7 +3,13 @@
 Every figure is measured here, on this machine, when the command runs:
 
 * replay: `companion replay --input FILE.npz --method ekf` on 600 s of 5 kHz data (3 M samples), as a
-  separate process, timed from start to exit (imports and file reading included);
+  separate process, timed from start to exit (imports and file reading included); the same with
+  `--output` (every filter update kept and written), and on the misaligned layout
+  (config/layouts/misaligned.yaml, the aggressive_misaligned scenario: ω̇ from the centred slope
+  enters the model) with `--output`;
+* start-up: the process's age when the first sample reaches the filter (`companion replay
+  --input`, its `startup_s`) or when the service is ready for it (`companion run`, the
+  `startup_s` of its statistics), the median of a few starts;
 * baseline: the per-sample EKF (``estimator.reference``: filterpy's Joseph-form predict/update
   every sample, the same 15-state model), timed on a short slice (its per-sample cost is
   extrapolated, which the output says);
@@ -31,6 +37,9 @@ from companion.estimator.ekf import EkfEstimator
 
 Array = NDArray[np.float64]
 
+# The layout of the acceptance's aggressive_misaligned scenario (sensing axes off their baselines).
+MISALIGNED_LAYOUT = default_config_path().parent / "layouts" / "misaligned.yaml"
+
 
 def _say(progress: bool, text: str) -> None:
     if progress:
@@ -50,14 +59,14 @@ def machine() -> dict[str, Any]:
             "numpy": np.__version__, "platform": platform.platform()}
 
 
-def write_replay_file(path: Path, duration_s: float, seed: int, repeat: int = 1) -> int:
-    """Simulate the paper scenario and save it as a replay .npz (uncompressed); `repeat` tiles it."""
+def write_replay_file(path: Path, duration_s: float, seed: int, repeat: int = 1, scenario: str = "paper") -> int:
+    """Simulate a scenario (its own layout) and save it as a replay .npz (uncompressed); `repeat` tiles it."""
     import dataclasses
 
     from companion.sim.run import scenario_config, simulate_scenario
     from companion.sim.scenario import load_scenario
 
-    sc = dataclasses.replace(load_scenario("paper"), duration_s=duration_s)
+    sc = dataclasses.replace(load_scenario(scenario), duration_s=duration_s)
     run = simulate_scenario(sc, scenario_config(sc, None, "ekf"), seed)
     gyro = np.tile(run.meas.gyro_rad_s, (repeat, 1))
     accel = np.tile(run.meas.accel_m_s2, (repeat, 1))
@@ -83,17 +92,90 @@ def timed_process(args: list[str]) -> tuple[float, float, float, str]:
     return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0, out
 
 
-def replay_benchmark(path: Path, samples: int) -> dict[str, Any]:
-    cmd = [sys.executable, "-m", "companion.cli", "replay", "--input", str(path), "--config",
-           str(default_config_path()), "--method", "ekf", "--json", "--quiet"]
+def replay_benchmark(path: Path, samples: int, config: Path | None = None,
+                     output: Path | None = None) -> dict[str, Any]:
+    """`companion replay --input` on `path` as a separate process, timed from start to exit."""
+    config = config or default_config_path()
+    shown = _shown_path(config)
+    cmd = [sys.executable, "-m", "companion", "replay", "--input", str(path), "--config", str(config),
+           "--method", "ekf", "--json", "--quiet"]
+    if output is not None:
+        cmd += ["--output", str(output)]
     wall, cpu, rss, out = timed_process(cmd)
     inner = json.loads(out)
-    return {"command": "companion replay --input FILE.npz --config config/default.yaml --method ekf --json",
-            "samples": samples, "wall_s": wall, "cpu_s": cpu, "samples_per_s": samples / wall,
-            "realtime_factor": samples / 5000.0 / wall, "filter_wall_s": inner["wall_s"],
-            # The replay reports its own VmHWM: a forked child's ru_maxrss would include the
-            # parent's memory at fork time.
-            "peak_rss_mb": inner["peak_rss_mb"], "ru_maxrss_mb": rss}
+    result = {"command": f"companion replay --input FILE.npz --config {shown} --method ekf --json"
+                         + (" --output EST.npz" if output is not None else ""),
+              "samples": samples, "wall_s": wall, "cpu_s": cpu, "samples_per_s": samples / wall,
+              "realtime_factor": samples / 5000.0 / wall, "filter_wall_s": inner["wall_s"],
+              "startup_s": inner.get("startup_s"),
+              # The replay reports its own VmHWM: a forked child's ru_maxrss would include the
+              # parent's memory at fork time.
+              "peak_rss_mb": inner["peak_rss_mb"], "ru_maxrss_mb": rss}
+    if output is not None:
+        with np.load(output) as est:
+            result["output_updates"] = int(est["t_s"].shape[0])
+        result["output_mb"] = output.stat().st_size / 1e6
+        output.unlink()
+    return result
+
+
+def _shown_path(path: Path) -> str:
+    """`path` relative to the repository when it lies in it (for the command shown)."""
+    root = default_config_path().resolve().parents[1]
+    try:
+        return str(path.resolve().relative_to(root))
+    except ValueError:
+        return str(path)
+
+
+def startup_benchmark(tmp: Path, starts: int = 5) -> dict[str, Any]:
+    """Start-up to the first sample, the median (and range) over `starts` starts of each command.
+
+    replay: `companion replay --input` on 3 s of data, its `startup_s` (process age when the first
+    sample reaches the filter); run: `companion run --duration 0.2` on a UDP port nobody sends
+    to, the `startup_s` of its statistics (process age when it is ready for the first sample:
+    config read, link open, estimator built and warmed up).  Both at /proc's 10 ms resolution."""
+    path = tmp / "startup.npz"
+    write_replay_file(path, 3.0, seed=3)
+    replay = [replay_benchmark(path, 0)["startup_s"] for _ in range(starts)]
+    path.unlink()
+    run = []
+    for _ in range(starts):
+        port = _free_udp_port()
+        cmd = [sys.executable, "-m", "companion", "run", "--config", str(default_config_path()),
+               "--link", f"udpin:127.0.0.1:{port}", "--duration", "0.2"]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=60, check=False)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed: {done.stderr.strip()}")
+        run.append(json.loads(done.stderr.strip().splitlines()[-1])["startup_s"])
+
+    def figures(values: list[Any]) -> dict[str, Any]:
+        if any(v is None for v in values):
+            return {"median_s": None, "min_s": None, "max_s": None, "starts": len(values)}
+        return {"median_s": float(np.median(values)), "min_s": min(values), "max_s": max(values),
+                "starts": len(values)}
+
+    return {"replay": {"command": "companion replay --input FILE.npz (3 s) --config config/default.yaml "
+                                  "--method ekf --json", **figures(replay)},
+            "run": {"command": "companion run --config config/default.yaml --link udpin:127.0.0.1:PORT "
+                               "--duration 0.2", **figures(run)}}
+
+
+def _free_udp_port() -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def load_average() -> list[float] | None:
+    """1, 5 and 15 min load averages (os.getloadavg), None where unknown."""
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
 
 
 def filterpy_baseline(samples: int, seed: int = 1) -> dict[str, Any]:
@@ -140,7 +222,7 @@ def batched_in_process(path: Path) -> dict[str, Any]:
 
 
 def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) -> dict[str, Any]:
-    result: dict[str, Any] = {"machine": machine()}
+    result: dict[str, Any] = {"machine": machine(), "load_average_before": load_average()}
     with tempfile.TemporaryDirectory(prefix="companion-bench-") as tmp:
         duration = 60.0 if quick else 600.0
         path = Path(tmp) / "replay.npz"
@@ -148,6 +230,8 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
         n = write_replay_file(path, duration, seed=1)
         _say(progress, "bench: replay (separate process, start to exit) …")
         result["replay"] = replay_benchmark(path, n)
+        _say(progress, "bench: replay with --output …")
+        result["replay_output"] = replay_benchmark(path, n, output=Path(tmp) / "est.npz")
         _say(progress, "bench: batched filter in process …")
         batched = batched_in_process(path)
         result["batched_filter"] = batched
@@ -159,6 +243,15 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
             "end_to_end": base["per_sample_us"] / (result["replay"]["wall_s"] / n * 1e6),
         }
         path.unlink()
+        scenario = "aggressive_misaligned"
+        duration_m = 60.0 if quick else 300.0  # the scenario's own length (acceptance)
+        _say(progress, f"bench: simulating {duration_m:g} s of {scenario} …")
+        mis_path = Path(tmp) / "misaligned.npz"
+        n_m = write_replay_file(mis_path, duration_m, seed=1, scenario=scenario)
+        _say(progress, "bench: replay, misaligned layout, with --output …")
+        mis = replay_benchmark(mis_path, n_m, config=MISALIGNED_LAYOUT, output=Path(tmp) / "est.npz")
+        result["replay_misaligned"] = {"scenario": scenario, **mis}
+        mis_path.unlink()
         hours = 0.1 if quick else 1.0
         _say(progress, f"bench: memory, replay of {hours:g} h at 5 kHz …")
         long_path = Path(tmp) / "long.npz"
@@ -167,9 +260,13 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
         result["memory"] = {"samples": m, "hours": m / 5000.0 / 3600.0, "peak_rss_mb": mem["peak_rss_mb"],
                             "wall_s": mem["wall_s"], "samples_per_s": mem["samples_per_s"],
                             "note": "600 s of simulated data tiled 6 times"}
+        long_path.unlink()
+        _say(progress, "bench: start-up to the first sample …")
+        result["startup"] = startup_benchmark(Path(tmp))
     if live:
         from companion.live_bench import live_benchmark
 
         _say(progress, "bench: live loop over loopback UDP …")
         result["live"] = live_benchmark(20.0 if quick else 60.0)
+    result["load_average_after"] = load_average()
     return result

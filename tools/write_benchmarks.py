@@ -25,7 +25,8 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "Measured by `companion bench --json` (this file is written by `python tools/write_benchmarks.py`"
         + (" --quick: shortened runs" if quick else "") + ").",
         "",
-        f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, {m['platform']}.",
+        f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, {m['platform']}."
+        + _load(r),
         "One process, one core (numpy single-threaded for these small matrices). A Raspberry Pi 4 core is",
         "about 3× slower.",
         "",
@@ -47,6 +48,8 @@ def render(r: dict[str, Any], quick: bool) -> str:
         f"| peak RSS, {mem['hours']:g} h at 5 kHz ({mem['samples']:,} samples; {mem['note']}) | ≤ 300 MB | "
         f"{mem['peak_rss_mb']:.0f} MB ({mem['samples_per_s']:,.0f} samples/s) |",
     ]
+    lines += _layouts(r)
+    lines += _startup(r)
     live = r.get("live")
     if live:
         lines += ["", "## Live loop", "", live["description"], "", "| figure | target | measured |",
@@ -65,7 +68,14 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "  plain floats. A chunk of windows shares one linearisation while the bias moves less than",
         "  1e-4 rad/s within it (the residuals move exactly with the state, r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀)).",
         "* Start-up: filterpy (which imports scipy.stats, 0.45 s) is imported only by the `paper` method",
-        "  and the per-sample reference; the batched path uses scipy's `expm` for Van Loan directly.",
+        "  and the per-sample reference; the batched path uses its own `expm` for Van Loan",
+        "  (`companion.estimator.kalman`, checked against scipy's in a test), so it imports no scipy.",
+        "  A replay of an .npz imports neither the MAVLink dialect, pymavlink, scipy nor filterpy (a test",
+        "  checks it). The dialect (all of common.xml, 1.8 MB of generated source) costs ~0.29 s when",
+        "  compiled from source and ~0.02 s from its .pyc: `make install` compiles the package (an",
+        "  editable install under PYTHONDONTWRITEBYTECODE would otherwise compile it on every start).",
+        "  mavutil's import no longer loads pymavlink's MAVLink 1 bundle of every dialect nor the common",
+        "  dialect as its global (~37 ms); ours is its global.",
         "* Live loop: the link is drained once per tick (200 Hz deadline grid) rather than on every",
         "  datagram, the estimator advances on ticks where an output is due (at least once per filter",
         "  window), and ticks with nothing due are slept through: each wake-up costs CPU, and outputs",
@@ -82,6 +92,54 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _replay_row(label: str, rep: dict[str, Any]) -> str:
+    out = (f", {rep['output_updates']:,} updates written ({rep['output_mb']:.1f} MB)"
+           if "output_updates" in rep else "")
+    return (f"| {label} | `{rep['command']}` | {rep['samples'] / 5000:g} s ({rep['samples']:,}) | "
+            f"{rep['samples_per_s']:,.0f} | {rep['wall_s']:.2f} s (filter {rep['filter_wall_s']:.2f} s){out} |")
+
+
+def _layouts(r: dict[str, Any]) -> list[str]:
+    """The replay on both layouts, whole process (older outputs without them: nothing)."""
+    if "replay_misaligned" not in r or "replay_output" not in r:
+        return []
+    mis = r["replay_misaligned"]
+    rows = [("seed", r["replay"]), ("seed, estimate written", r["replay_output"]),
+            (f"misaligned (`{mis['scenario']}`), estimate written", mis)]
+    return ["", "### Replay by layout", "",
+            "Whole process, start to exit. The seed layout has its sensing axes on their baselines, so ω̇",
+            "never enters; on the misaligned layout (config/layouts/misaligned.yaml, the acceptance's",
+            "`aggressive_misaligned` scenario) the centred slope of the gyro enters every sample.", "",
+            "| layout | command | data | samples/s | wall |", "|---|---|---:|---:|---|",
+            *(_replay_row(label, rep) for label, rep in rows)]
+
+
+def _startup(r: dict[str, Any]) -> list[str]:
+    st = r.get("startup")
+    if not st:
+        return []
+
+    def fig(x: dict[str, Any]) -> str:
+        if x["median_s"] is None:
+            return "unknown (no /proc)"
+        return f"{x['median_s']:.2f} s [{x['min_s']:.2f}–{x['max_s']:.2f}] over {x['starts']} starts"
+
+    return ["", "## Start-up", "",
+            "Process age (Linux /proc, 10 ms resolution) when the first sample reaches the filter (replay) or",
+            "when the service is ready for it (run: config read, link open, estimator built and warmed up).",
+            "", "| command | target | measured |", "|---|---|---:|",
+            f"| `{st['replay']['command']}` | ≤ 0.3 s | {fig(st['replay'])} |",
+            f"| `{st['run']['command']}` | ≤ 0.3 s | {fig(st['run'])} |"]
+
+
+def _load(r: dict[str, Any]) -> str:
+    before, after = r.get("load_average_before"), r.get("load_average_after")
+    if before is None or after is None:
+        return ""
+    return (f" Load average (1, 5, 15 min) {', '.join(f'{x:.2f}' for x in before)} before the run, "
+            f"{', '.join(f'{x:.2f}' for x in after)} after.")
 
 
 def main() -> int:
