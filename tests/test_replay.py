@@ -4,11 +4,14 @@ import json
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from companion.errors import InputDataError
 from companion.replay.npzstream import NpzStream
 from companion.sim.sensors import simulate
 from companion.sim.truth import make_truth
@@ -155,3 +158,74 @@ def test_npz_replay_imports_neither_mavlink_nor_scipy(layout: str, tmp_path: Pat
     assert "companion.estimator.ekf" in modules  # the probe sees what the replay imported
     heavy = [m for m in modules if any(m == p or m.startswith(p + ".") for p in _NOT_FOR_NPZ_REPLAY)]
     assert heavy == []
+
+
+@pytest.mark.parametrize("save", [np.savez, np.savez_compressed])
+def test_npz_stream_reads_stored_and_compressed_members_alike(save: Any, tmp_path: Path) -> None:
+    """Stored members are read straight from the file, compressed ones through zipfile: the same
+    float64 rows either way, whatever the dtype and however the chunks fall."""
+    rng = np.random.default_rng(5)
+    arrays = {"a": rng.standard_normal((1001, 6)), "b": rng.standard_normal((1001, 3)).astype(np.float32),
+              "c": rng.standard_normal(17).astype(">f8"), "d": np.arange(12, dtype=np.int16).reshape(4, 3)}
+    path = tmp_path / "x.npz"
+    save(path, **arrays)
+    with NpzStream(path) as s:
+        assert s.members == set(arrays)
+        for key, whole in arrays.items():
+            assert s.shape(key) == whole.shape
+            for rows in (1, 7, 1000, 5000):
+                parts = list(s.chunks(key, rows))
+                assert all(p.dtype == np.float64 and p.flags.writeable for p in parts)
+                np.testing.assert_array_equal(np.concatenate(parts), whole.astype(np.float64))
+        np.testing.assert_array_equal(s.read("c"), arrays["c"])
+
+
+def test_corrupt_npz_member_is_an_input_error(tmp_path: Path) -> None:
+    """A flipped byte in the samples is caught by the member's CRC-32 (as zipfile would), and
+    the replay says so in one line."""
+    path = tmp_path / "bad.npz"
+    n = 25_000
+    np.savez(path, t_s=np.arange(n) / 5000, gyro_rad_s=np.zeros((n, 3)), accel_m_s2=np.zeros((n, 6)))
+    raw = bytearray(path.read_bytes())
+    with NpzStream(path) as s:
+        offset = s._infos["gyro_rad_s"].header_offset
+    raw[offset + 4000] ^= 0x01  # inside the gyro member's data (past its headers)
+    path.write_bytes(bytes(raw))
+    with NpzStream(path) as s:
+        assert next(s.chunks("gyro_rad_s", 10)).shape == (10, 3)  # a partial read checks nothing
+        with pytest.raises(InputDataError, match=r"gyro_rad_s\.npy is corrupt \(CRC-32 mismatch\)"):
+            list(s.chunks("gyro_rad_s", 1000))
+    out = companion("replay", "--input", str(path), "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "CRC-32" in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_npz_replay_names_the_first_non_finite_row(bad: float, tmp_path: Path) -> None:
+    n, row = 20_000, 15_123  # past the 2 s alignment, in the second chunk of samples
+    rng = np.random.default_rng(6)
+    gyro = 1e-3 * rng.standard_normal((n, 3))
+    accel = rng.standard_normal((n, 6))
+    accel[row, 4] = bad
+    accel[row + 10, 1] = np.nan
+    path = tmp_path / "nonfinite.npz"
+    np.savez(path, t_s=np.arange(n) / 5000, gyro_rad_s=gyro, accel_m_s2=accel)
+    out = companion("replay", "--input", str(path), "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.strip().endswith(f"non-finite sample at row {row}"), out.stderr
+
+
+def test_npz_replay_accepts_finite_samples_whose_sum_overflows() -> None:
+    """The finite check sums each chunk first; an overflow to inf must not be taken for a bad sample."""
+    from companion.replay.npz import _sample_chunks
+
+    class _Stream:
+        path = "big.npz"
+
+        def chunks(self, key: str, rows: int) -> Any:
+            block = np.full((4, 3 if key == "gyro_rad_s" else 6), 1e308)
+            yield block
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nor warn about the overflow
+        parts = list(_sample_chunks(_Stream(), "big.npz", 0, None, 4))  # type: ignore[arg-type]
+    assert len(parts) == 1 and np.all(parts[0][1] == 1e308)

@@ -107,10 +107,15 @@ def _sample_chunks(npz: NpzStream, path: str, skip: int, progress: Progress | No
             continue
         cut = max(0, skip - first)
         g, a = g[cut:], a[cut:]
-        finite = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
-        if not finite.all():
-            bad = first + cut + int(np.argmax(~finite))
-            raise InputDataError(f"{path}: non-finite sample at row {bad}")
+        # A sum is finite only if every term is (NaN and ±inf propagate; an overflow to inf just
+        # takes the row-wise look): one pass instead of three.
+        with np.errstate(over="ignore", invalid="ignore"):
+            sums_finite = bool(np.isfinite(g.sum()) and np.isfinite(a.sum()))
+        if not sums_finite:
+            finite = np.isfinite(g).all(axis=1) & np.isfinite(a).all(axis=1)
+            if not finite.all():
+                bad = first + cut + int(np.argmax(~finite))
+                raise InputDataError(f"{path}: non-finite sample at row {bad}")
         done += g.shape[0]
         yield g, a
         if progress is not None:
