@@ -57,22 +57,24 @@ def centred_slope(x: Array, half_width: int, dt_s: float) -> Array:
     L = B + 2 * K  # samples each block needs
     if nb * B + 2 * K > n:  # pad the last block by repeating the final sample (its outputs are cut)
         xa = np.concatenate((xa, np.repeat(xa[-1:], nb * B + 2 * K - n, axis=0)))
-    seg = xa[(np.arange(nb) * B)[:, None] + np.arange(L)[None, :]]  # (nb, L, d), a copy
+    # Block b covers samples b·B … b·B + L − 1: a strided view, copied once when detrended.
+    seg = np.lib.stride_tricks.sliding_window_view(xa, L, axis=0)[::B].transpose(0, 2, 1)  # (nb, L, d)
     i = np.arange(L, dtype=float)[:, None]
     first = seg[:, :1].copy()
     rise = seg[:, -1:] - first
-    seg -= first
-    seg -= rise * (i / (L - 1))
-    c0 = np.cumsum(seg, axis=1)
-    seg *= i
-    c1 = np.cumsum(seg, axis=1)
+    r = seg - first
+    r -= rise * (i / (L - 1))
+    c0 = np.cumsum(r, axis=1)
+    r *= i
+    c1 = np.cumsum(r, axis=1, out=r)
     w = 2 * K + 1
     # Sums over [k, k + 2K] for the block's outputs k = 0 … B−1: c[k + 2K] − c[k − 1].
     s0 = c0[:, w - 1:].copy()
     s0[:, 1:] -= c0[:, :L - w]
     s1 = c1[:, w - 1:].copy()
     s1[:, 1:] -= c1[:, :L - w]
-    s1 -= (i[:B] + K) * s0
+    s0 *= i[:B] + K
+    s1 -= s0
     s1 /= denom
     s1 += rise / ((L - 1) * dt_s)
     return np.asarray(s1.reshape(nb * B, d)[:m], dtype=float)
