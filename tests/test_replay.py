@@ -19,7 +19,7 @@ from tests.conftest import ROOT
 
 
 def companion(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "companion", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
