@@ -19,7 +19,18 @@ Conventions (stated once here; every module follows them):
   with a scenario's `latitude_deg`.
 """
 
+import os as _os
+
 __version__ = "0.1.0"
+
+# numpy's OpenBLAS starts a thread per core for the filter's batched moment sums and keeps them
+# spinning between calls: on these small products that buys no wall time and takes a second
+# core (`companion replay` of the misaligned layout, 300 s: the same 1.8 s wall, 3.4 s of CPU
+# against 1.7 s; on a busy 2-core machine the spinning threads made it slower, 4.6–6.3 s against
+# 3.0–3.4 s for 600 s of the seed layout).  One thread unless the environment chooses; this must
+# run before numpy is first imported, hence here.
+if not any(_os.environ.get(name) for name in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")):
+    _os.environ["OPENBLAS_NUM_THREADS"] = "1"
 
 # Standard gravity (m/s²): |g_n|, and the mG of RAW_IMU/SCALED_IMU.
 STANDARD_GRAVITY_M_S2 = 9.80665

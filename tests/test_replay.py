@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -229,3 +230,33 @@ def test_npz_replay_accepts_finite_samples_whose_sum_overflows() -> None:
         warnings.simplefilter("error")  # nor warn about the overflow
         parts = list(_sample_chunks(_Stream(), "big.npz", 0, None, 4))  # type: ignore[arg-type]
     assert len(parts) == 1 and np.all(parts[0][1] == 1e308)
+
+
+def test_blas_runs_one_thread_unless_the_environment_chooses(tmp_path: Path) -> None:
+    """numpy's OpenBLAS would spin a thread per core beside the filter for no wall time: the
+    package asks for one thread before numpy loads, and a replay's CPU time stays within its wall
+    time; a thread count the user sets is left alone."""
+    code = "import os, companion, numpy; print(os.environ.get('OPENBLAS_NUM_THREADS'))"
+    base = {k: v for k, v in os.environ.items()
+            if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")}
+    for extra, want in (({}, "1"), ({"OMP_NUM_THREADS": "2"}, "None"), ({"OPENBLAS_NUM_THREADS": "2"}, "2")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                             env={**base, **extra}, check=True)
+        assert out.stdout.strip() == want, extra
+    from companion.config import load_config
+
+    config = ROOT / "config" / "layouts" / "misaligned.yaml"
+    cfg = load_config(config)
+    rng = np.random.default_rng(3)
+    truth = make_truth("aggressive", 30.0, 5000.0, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    data = tmp_path / "data.npz"
+    np.savez(data, t_s=truth.t_s, gyro_rad_s=meas.gyro_rad_s, accel_m_s2=meas.accel_m_s2, q0_nb=truth.q_nb[0])
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "replay", "--input", str(data), "--config",
+                             str(config), "--json", "--quiet"], stdout=subprocess.DEVNULL, env=base, cwd=ROOT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall_s = time.perf_counter() - t0
+    assert os.waitstatus_to_exitcode(status) == 0
+    # One thread cannot use more CPU than wall time; spinning BLAS threads took ~1.9× on 2 cores.
+    assert usage.ru_utime + usage.ru_stime < 1.15 * wall_s
