@@ -23,6 +23,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+# isort: off
+import companion  # noqa: F401  # before numpy: one BLAS thread, as the command line runs
+# isort: on
 import numpy as np
 
 from companion.bench import write_replay_file

@@ -75,7 +75,7 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "  compiled from source and ~0.02 s from its .pyc: `make install` compiles the package (an",
         "  editable install under PYTHONDONTWRITEBYTECODE would otherwise compile it on every start).",
         "  mavutil's import no longer loads pymavlink's MAVLink 1 bundle of every dialect nor the common",
-        "  dialect as its global (~37 ms); ours is its global.",
+        "  dialect as its global (43 ms → 13 ms); ours is its global.",
         "* Live loop: the link is drained once per tick (200 Hz deadline grid) rather than on every",
         "  datagram, the estimator advances on ticks where an output is due (at least once per filter",
         "  window), and ticks with nothing due are slept through: each wake-up costs CPU, and outputs",

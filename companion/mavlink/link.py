@@ -11,8 +11,9 @@ string users know: ``udpin:``, ``udpout:``, ``tcp:``, ``tcpin:``, a serial devic
   restores the environment, so the user's environment cannot affect us.  It happens on the first
   ``open_link``, not when ``companion`` is imported.  The import would also load every dialect
   of MAVLink 1 (``pymavlink.dialects.v10.all``, "for pyinstaller", an import whose failure it
-  ignores); that one is blocked for the import: with it and the common dialect as mavutil's
-  global it cost ~37 ms of the service's start-up (python -X importtime), for modules never used.
+  ignores); that one is blocked for the import.  With it and the common dialect as mavutil's
+  global, mavutil's import took 43 ms of the service's start-up, 13 ms without (numpy loaded,
+  bytecode compiled; python -X importtime), for modules never used.
 * On the first received byte 0xFD mavutil's ``auto_mavlink_version`` would switch its global
   dialect to MAVLink 2 and replace ``mav`` with one of that dialect; we mark the connection as
   already MAVLink 2 so it never does.
