@@ -154,6 +154,26 @@ def test_health_command_loads_nothing_heavy(tmp_path: Path) -> None:
     assert out.stdout.splitlines()[-1] == "[] 0", out.stdout + out.stderr
 
 
+def test_run_loads_neither_scipy_nor_the_simulator() -> None:
+    """`companion run`'s start-up (to ready for the first sample) pays only for what it runs: the
+    dialect and pymavlink, not scipy, filterpy (the `paper` method's) or the simulator."""
+    from tests.test_link import free_port
+
+    code = ("import json, sys; from companion.cli import main; rc = main(sys.argv[1:]); "
+            "print(json.dumps({'rc': rc, 'modules': sorted(sys.modules)}))")
+    out = subprocess.run([sys.executable, "-c", code, "run", "--config", str(ROOT / "config" / "default.yaml"),
+                          "--link", f"udpin:127.0.0.1:{free_port()}", "--duration", "0.2"],
+                         cwd=ROOT, capture_output=True, text=True, timeout=60)
+    probe = json.loads(out.stdout.splitlines()[-1])
+    assert probe["rc"] == 0, out.stderr
+    modules = probe["modules"]
+    assert "companion.mavlink.dialect.companion" in modules and "companion.service.loop" in modules
+    simulator = ("companion.sim.truth", "companion.sim.sensors", "companion.sim.run", "companion.sim.loopback")
+    heavy = [m for m in modules if m.split(".")[0] in ("scipy", "filterpy") or m in simulator
+             or m == "pymavlink.dialects.v10.all"]
+    assert heavy == []
+
+
 def test_config_key() -> None:
     assert parse_service({}).status_file is None
     assert parse_service({"status_file": "/run/c/status.json"}).status_file == "/run/c/status.json"
