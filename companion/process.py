@@ -1,4 +1,5 @@
-"""Facts about this process that the service and the replays report (Linux /proc; stdlib only)."""
+"""Facts about this process that the service and the replays report (Linux /proc; stdlib only, a
+leaf below every layer, like ``companion.errors``)."""
 
 from __future__ import annotations
 

@@ -33,9 +33,10 @@ ALLOWED = {
                "companion.mavlink.messages", "companion.timing"),
     "timing": ("companion.timing",),
     "replay": ("companion.replay", "companion.ingest", "companion.estimator", "companion.config",
-               "companion.errors", "companion.mavlink", "companion.progress", "companion.sim", "companion.timing"),
+               "companion.errors", "companion.mavlink", "companion.process", "companion.progress", "companion.sim",
+               "companion.timing"),
     "service": ("companion.service", "companion.ingest", "companion.estimator", "companion.config",
-                "companion.errors", "companion.mavlink", "companion.timing"),
+                "companion.errors", "companion.mavlink", "companion.process", "companion.timing"),
 }
 
 
