@@ -1,13 +1,18 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import time
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
+from companion.errors import InputDataError
 from companion.replay.npzstream import NpzStream
 from companion.sim.sensors import simulate
 from companion.sim.truth import make_truth
@@ -15,7 +20,7 @@ from tests.conftest import ROOT
 
 
 def companion(*args: str, timeout: float = 300) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "companion.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "companion", *args], capture_output=True, text=True,
                           timeout=timeout, cwd=ROOT)
 
 
@@ -114,3 +119,144 @@ def test_misaligned_layout_needs_and_gets_the_zero_phase_omega_dot(monkeypatch: 
     without, _, _, _ = replay_scenario(sc, cfg, 1, run=run)
     assert without["attitude_error_deg"]["final"]["angle"] > 5 * with_wdot["attitude_error_deg"]["final"]["angle"]
     assert without["nis_mean"] > 1.05  # the unmodelled term shows in the innovations
+
+
+# Modules a replay of an .npz has no use for (the MAVLink side, scipy, filterpy: the `paper`
+# method's and the per-sample reference's) and that cost start-up if imported at the top.
+_NOT_FOR_NPZ_REPLAY = ("companion.mavlink.dialect", "pymavlink", "scipy", "filterpy")
+_SYS_MODULES_AFTER_REPLAY = """
+import json, sys
+from companion.cli import main
+code = main(sys.argv[1:])
+print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
+"""
+
+
+@pytest.mark.parametrize("layout", ["seed", "misaligned"])
+def test_npz_replay_imports_neither_mavlink_nor_scipy(layout: str, tmp_path: Path) -> None:
+    """Start-up of `companion replay --input` (to the first sample) pays only for what it runs: a
+    top-level import of the dialect (0.3 s from source), scipy or filterpy on its path fails this."""
+    from companion.config import load_config
+
+    config = ROOT / "config" / "layouts" / f"{layout}.yaml"
+    cfg = load_config(config)
+    rng = np.random.default_rng(2)
+    truth = make_truth("aggressive", 3.0, 5000.0, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    data, est = tmp_path / "data.npz", tmp_path / "est.npz"
+    np.savez(data, t_s=truth.t_s, gyro_rad_s=meas.gyro_rad_s, accel_m_s2=meas.accel_m_s2, q0_nb=truth.q_nb[0])
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", _SYS_MODULES_AFTER_REPLAY, "replay", "--input", str(data),
+                          "--config", str(config), "--output", str(est), "--json", "--quiet"],
+                         capture_output=True, text=True, timeout=120, cwd=ROOT)
+    wall_s = time.perf_counter() - t0
+    assert out.returncode == 0, out.stderr
+    summary, probe = (json.loads(line) for line in out.stdout.splitlines()[-2:])
+    assert probe["code"] == 0 and summary["windows"] > 0 and est.is_file()
+    # Process age at the first sample, at /proc's clock-tick resolution (10 ms).
+    assert 0 < summary["startup_s"] < wall_s + 0.01
+    modules = probe["modules"]
+    assert "companion.estimator.ekf" in modules  # the probe sees what the replay imported
+    heavy = [m for m in modules if any(m == p or m.startswith(p + ".") for p in _NOT_FOR_NPZ_REPLAY)]
+    assert heavy == []
+
+
+@pytest.mark.parametrize("save", [np.savez, np.savez_compressed])
+def test_npz_stream_reads_stored_and_compressed_members_alike(save: Any, tmp_path: Path) -> None:
+    """Stored members are read straight from the file, compressed ones through zipfile: the same
+    float64 rows either way, whatever the dtype and however the chunks fall."""
+    rng = np.random.default_rng(5)
+    arrays = {"a": rng.standard_normal((1001, 6)), "b": rng.standard_normal((1001, 3)).astype(np.float32),
+              "c": rng.standard_normal(17).astype(">f8"), "d": np.arange(12, dtype=np.int16).reshape(4, 3)}
+    path = tmp_path / "x.npz"
+    save(path, **arrays)
+    with NpzStream(path) as s:
+        assert s.members == set(arrays)
+        for key, whole in arrays.items():
+            assert s.shape(key) == whole.shape
+            for rows in (1, 7, 1000, 5000):
+                parts = list(s.chunks(key, rows))
+                assert all(p.dtype == np.float64 and p.flags.writeable for p in parts)
+                np.testing.assert_array_equal(np.concatenate(parts), whole.astype(np.float64))
+        np.testing.assert_array_equal(s.read("c"), arrays["c"])
+
+
+def test_corrupt_npz_member_is_an_input_error(tmp_path: Path) -> None:
+    """A flipped byte in the samples is caught by the member's CRC-32 (as zipfile would), and
+    the replay says so in one line."""
+    path = tmp_path / "bad.npz"
+    n = 25_000
+    np.savez(path, t_s=np.arange(n) / 5000, gyro_rad_s=np.zeros((n, 3)), accel_m_s2=np.zeros((n, 6)))
+    raw = bytearray(path.read_bytes())
+    with NpzStream(path) as s:
+        offset = s._infos["gyro_rad_s"].header_offset
+    raw[offset + 4000] ^= 0x01  # inside the gyro member's data (past its headers)
+    path.write_bytes(bytes(raw))
+    with NpzStream(path) as s:
+        assert next(s.chunks("gyro_rad_s", 10)).shape == (10, 3)  # a partial read checks nothing
+        with pytest.raises(InputDataError, match=r"gyro_rad_s\.npy is corrupt \(CRC-32 mismatch\)"):
+            list(s.chunks("gyro_rad_s", 1000))
+    out = companion("replay", "--input", str(path), "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "CRC-32" in out.stderr, out.stderr
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_npz_replay_names_the_first_non_finite_row(bad: float, tmp_path: Path) -> None:
+    n, row = 20_000, 15_123  # past the 2 s alignment, in the second chunk of samples
+    rng = np.random.default_rng(6)
+    gyro = 1e-3 * rng.standard_normal((n, 3))
+    accel = rng.standard_normal((n, 6))
+    accel[row, 4] = bad
+    accel[row + 10, 1] = np.nan
+    path = tmp_path / "nonfinite.npz"
+    np.savez(path, t_s=np.arange(n) / 5000, gyro_rad_s=gyro, accel_m_s2=accel)
+    out = companion("replay", "--input", str(path), "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.strip().endswith(f"non-finite sample at row {row}"), out.stderr
+
+
+def test_npz_replay_accepts_finite_samples_whose_sum_overflows() -> None:
+    """The finite check sums each chunk first; an overflow to inf must not be taken for a bad sample."""
+    from companion.replay.npz import _sample_chunks
+
+    class _Stream:
+        path = "big.npz"
+
+        def chunks(self, key: str, rows: int) -> Any:
+            block = np.full((4, 3 if key == "gyro_rad_s" else 6), 1e308)
+            yield block
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nor warn about the overflow
+        parts = list(_sample_chunks(_Stream(), "big.npz", 0, None, 4))  # type: ignore[arg-type]
+    assert len(parts) == 1 and np.all(parts[0][1] == 1e308)
+
+
+def test_blas_runs_one_thread_unless_the_environment_chooses(tmp_path: Path) -> None:
+    """numpy's OpenBLAS would spin a thread per core beside the filter for no wall time: the
+    package asks for one thread before numpy loads, and a replay's CPU time stays within its wall
+    time; a thread count the user sets is left alone."""
+    code = "import os, companion, numpy; print(os.environ.get('OPENBLAS_NUM_THREADS'))"
+    base = {k: v for k, v in os.environ.items()
+            if k not in ("OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "OMP_NUM_THREADS")}
+    for extra, want in (({}, "1"), ({"OMP_NUM_THREADS": "2"}, "None"), ({"OPENBLAS_NUM_THREADS": "2"}, "2")):
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                             env={**base, **extra}, check=True)
+        assert out.stdout.strip() == want, extra
+    from companion.config import load_config
+
+    config = ROOT / "config" / "layouts" / "misaligned.yaml"
+    cfg = load_config(config)
+    rng = np.random.default_rng(3)
+    truth = make_truth("aggressive", 30.0, 5000.0, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, cfg.sensors.gyro, cfg.sensors.accel, rng)
+    data = tmp_path / "data.npz"
+    np.savez(data, t_s=truth.t_s, gyro_rad_s=meas.gyro_rad_s, accel_m_s2=meas.accel_m_s2, q0_nb=truth.q_nb[0])
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "replay", "--input", str(data), "--config",
+                             str(config), "--json", "--quiet"], stdout=subprocess.DEVNULL, env=base, cwd=ROOT)
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall_s = time.perf_counter() - t0
+    assert os.waitstatus_to_exitcode(status) == 0
+    # One thread cannot use more CPU than wall time; spinning BLAS threads took ~1.9× on 2 cores.
+    assert usage.ru_utime + usage.ru_stime < 1.15 * wall_s
