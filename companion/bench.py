@@ -30,9 +30,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import yaml
 from numpy.typing import NDArray
 
-from companion.config import default_config_path, load_config
+from companion.config import default_config_path, load_config, merged, read_yaml
 from companion.estimator.ekf import EkfEstimator
 
 Array = NDArray[np.float64]
@@ -251,6 +252,20 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
         _say(progress, "bench: replay, misaligned layout, with --output …")
         mis = replay_benchmark(mis_path, n_m, config=MISALIGNED_LAYOUT, output=Path(tmp) / "est.npz")
         result["replay_misaligned"] = {"scenario": scenario, **mis}
+        # The same file with the optional states changed: what each costs.
+        variants = {"replay_misaligned_self_calibration": (
+                        "self-calibration on (priors 1 mrad, 0.1 %)",
+                        {"filter": {"self_calibration": True},
+                         "sensors": {"accel": {"misalignment_sigma_rad": 1e-3, "scale_factor_sigma": 1e-3}}}),
+                    "replay_misaligned_no_gyro_errors": (
+                        "gyro error states off", {"filter": {"gyro_error_states": False}})}
+        for key, (what, overrides) in variants.items():
+            _say(progress, f"bench: replay, misaligned layout, {what}, with --output …")
+            cfg_path = Path(tmp) / f"{key}.yaml"
+            cfg_path.write_text(yaml.safe_dump(merged(read_yaml(MISALIGNED_LAYOUT), overrides)), encoding="utf-8")
+            run = replay_benchmark(mis_path, n_m, config=cfg_path, output=Path(tmp) / "est.npz")
+            run["command"] = run["command"].replace(_shown_path(cfg_path), f"misaligned.yaml + {overrides}")
+            result[key] = {"scenario": scenario, "what": what, **run}
         mis_path.unlink()
         hours = 0.1 if quick else 1.0
         _say(progress, f"bench: memory, replay of {hours:g} h at 5 kHz …")

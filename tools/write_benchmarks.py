@@ -113,10 +113,15 @@ def _layouts(r: dict[str, Any]) -> list[str]:
     mis = r["replay_misaligned"]
     rows = [("seed", r["replay"]), ("seed, estimate written", r["replay_output"]),
             (f"misaligned (`{mis['scenario']}`), estimate written", mis)]
+    for key in ("replay_misaligned_self_calibration", "replay_misaligned_no_gyro_errors"):
+        if key in r:
+            rows.append((f"misaligned, {r[key]['what']}, estimate written", r[key]))
     return ["", "### Replay by layout", "",
             "Whole process, start to exit. The seed layout has its sensing axes on their baselines, so ω̇",
             "never enters; on the misaligned layout (config/layouts/misaligned.yaml, the acceptance's",
-            "`aggressive_misaligned` scenario) the centred slope of the gyro enters every sample.", "",
+            "`aggressive_misaligned` scenario) the centred slope of the gyro enters every sample. The default",
+            "filter carries the gyro error states (9 more states, docs/design.md §4.13); the last two rows show",
+            "the misaligned replay with self-calibration added (18 more) and with the gyro error states off.", "",
             "| layout | command | data | samples/s | wall |", "|---|---|---:|---:|---|",
             *(_replay_row(label, rep) for label, rep in rows)]
 
