@@ -268,16 +268,6 @@ def error_jacobian(v: Array) -> Array:
     return B
 
 
-def rate_correction(E_flat: Array, bias_rad_s: Array) -> tuple[Array, Array]:
-    """(M, offset) with ω = M (ω_g − offset) for the state's ω = (I − E) ω_g − ε.
-
-    M = I − E and offset = (I − E)⁻¹ ε: the offset is the bias in the gyro's own frame (what the
-    gyro reads at rest), the quantity reported as the gyro bias.
-    """
-    Mx = np.eye(3) - np.asarray(E_flat, dtype=float).reshape(3, 3)
-    return Mx, np.asarray(np.linalg.solve(Mx, bias_rad_s), dtype=float)
-
-
 def jacobian_rates(omega_b_rad_s: Array, samples_per_window: int) -> Array:
     """(W·M, 3) ω̃: each window's least-squares straight line through the rates, at its samples.
 
@@ -467,7 +457,7 @@ def _cross_rows(w: Array, r: Array) -> Array:
 
 class WindowOutputs(NamedTuple):
     q_nb: Array  # (W, 4) attitude at each window end
-    gyro_bias_rad_s: Array  # (W, 3) the bias in the gyro's frame (rate_correction's offset)
+    gyro_bias_rad_s: Array  # (W, 3) the bias in the gyro's frame, (I − E)⁻¹ ε (offset_and_cov)
     gyro_bias_std_rad_s: Array  # (W, 3)
     accel_bias_m_s2: Array  # (W, k) ∇_c + ∇_r
     nis: Array  # (W,) NIS / dof of the window (1 on average when consistent)
@@ -700,9 +690,13 @@ class EkfEstimator:
         self._chunk = 1  # windows per linearisation chunk (adapted at each chunk's end)
         self._chunk_left = 0  # windows left in the current chunk
         self._chunk_moved = 0.0  # largest bias move (rad/s) from the chunk's linearisation point so far
+        self._chunk_e_moved = 0.0  # largest move of an E entry so far
+        self._chunk_rate = 0.0  # largest window-mean rate (rad/s) of the chunk so far
         self._z0 = np.zeros(3 + model.rows + self.params.layout.params)
         self._rejected = 0
         self._last_nis = float("nan")
+        self._view_state: EkfState | None = None  # the state _view was computed for
+        self._view: tuple[Array, Array, Array] = (np.zeros(3), np.zeros((3, 3)), np.eye(3))
 
     @property
     def rows(self) -> int:
@@ -716,34 +710,42 @@ class EkfEstimator:
     def q_nb(self) -> Array:
         return self.state.q_nb
 
+    def _bias_view(self) -> tuple[Array, Array, Array]:
+        """(bias in the gyro's frame, its covariance, rate matrix) of the current state.
+
+        The service reads these several times per tick at its output rates while the state
+        changes once per window: computed once per state (EkfState objects are replaced, never
+        changed), and handed out as copies."""
+        state = self.state
+        if self._view_state is not state:
+            L = self.params.layout
+            c, m, x, P = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV, state.x, state.P
+            bias = np.asarray(x[c] + x[m], dtype=float)
+            # Cov(ε_c + ε_r) = T P Tᵀ with T = [0 I I 0]: four blocks of P.
+            cov = np.asarray(P[c, c] + P[c, m] + P[m, c] + P[m, m], dtype=float)
+            matrix = np.eye(3)
+            if L.gyro_errors:
+                ge = L.GYRO_ERROR
+                o, oc = offset_and_cov(bias[None], x[ge][None], cov[None], (P[c, ge] + P[m, ge])[None],
+                                       P[ge, ge][None])
+                bias, cov = o[0], oc[0]
+                matrix = np.eye(3) - x[ge].reshape(3, 3)
+            self._view = (bias, cov, matrix)
+            self._view_state = state
+        return self._view
+
     @property
     def gyro_bias_rad_s(self) -> Array:
         """The bias in the gyro's frame: what it reads at rest (ε_c + ε_r without E states)."""
-        L = self.params.layout
-        x = self.state.x
-        bias = np.asarray(x[L.GYRO_BIAS_CONST] + x[L.GYRO_BIAS_MARKOV], dtype=float)
-        return rate_correction(x[L.GYRO_ERROR], bias)[1] if L.gyro_errors else bias
+        return self._bias_view()[0].copy()
 
     @property
     def gyro_bias_cov(self) -> Array:
-        # Cov(ε_c + ε_r) = T P Tᵀ with T = [0 I I 0]: four blocks of P (no selector matrices
-        # built; the service reads it at its output rate).
-        L = self.params.layout
-        c, m, P = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV, self.state.P
-        cov = np.asarray(P[c, c] + P[c, m] + P[m, c] + P[m, m], dtype=float)
-        if not L.gyro_errors:
-            return cov
-        ge, x = L.GYRO_ERROR, self.state.x
-        _, out = offset_and_cov((x[c] + x[m])[None], x[ge][None], cov[None], (P[c, ge] + P[m, ge])[None],
-                                P[ge, ge][None])
-        return np.asarray(out[0], dtype=float)
+        return self._bias_view()[1].copy()
 
     @property
     def gyro_rate_matrix(self) -> Array:
-        L = self.params.layout
-        if not L.gyro_errors:
-            return np.eye(3)
-        return np.asarray(np.eye(3) - self.state.x[L.GYRO_ERROR].reshape(3, 3), dtype=float)
+        return self._bias_view()[2].copy()
 
     @property
     def gyro_errors(self) -> GyroErrors | None:
@@ -860,6 +862,8 @@ class EkfEstimator:
                 self._z0 = params.T @ self.state.x
                 self._chunk_left = self._chunk
                 self._chunk_moved = 0.0
+                self._chunk_e_moved = 0.0
+                self._chunk_rate = 0.0
             c = min(self._chunk_left, nw - i)
             sl = slice(i * M, (i + c) * M)
             z0 = self._z0
@@ -872,15 +876,17 @@ class EkfEstimator:
                                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
             checks.append((info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean, out.accepted,
                            info.G_mean))
-            moved = float(np.max(np.abs(out.bias_state - z0[Z_GYRO])))
+            self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.bias_state - z0[Z_GYRO]))))
             if params.gyro_errors:
                 # A move δE changes ω̂ by δE ω_g: counted at the chunk's largest window-mean rate.
-                rate = float(np.max(np.abs(info.w_sum))) / M
-                moved = max(moved, float(np.max(np.abs(out.gyro_error - z0[params.z_gyro_error]))) * rate)
-            self._chunk_moved = max(self._chunk_moved, moved)
+                # Both maxima are kept over the whole chunk (however the pushes cut it), so the
+                # decision is the same live and in a replay.
+                self._chunk_rate = max(self._chunk_rate, float(np.max(np.abs(info.w_sum))) / M)
+                self._chunk_e_moved = max(self._chunk_e_moved,
+                                          float(np.max(np.abs(out.gyro_error - z0[params.z_gyro_error]))))
             self._chunk_left -= c
             if self._chunk_left == 0:
-                if self._chunk_moved < _RELINEARISE_RAD_S:
+                if max(self._chunk_moved, self._chunk_e_moved * self._chunk_rate) < _RELINEARISE_RAD_S:
                     self._chunk = min(2 * self._chunk, _MAX_CHUNK_WINDOWS)
                 else:
                     self._chunk = max(1, self._chunk // 2)
