@@ -17,6 +17,10 @@ Conventions (stated once here; every module follows them):
   Earth rate C_bn Ω_ie^n when the latitude is known (``navigation.latitude_deg`` or a GPS fix;
   ``companion.estimator.earth``) and otherwise treats NED as inertial.  The simulator includes it
   with a scenario's `latitude_deg`.
+* The gyro reads ω_g = (I + K) ω + b + noise (K: per-axis scale errors on the diagonal, cross-axis
+  terms off it); "the gyro bias" is always b, in the gyro's own frame (what it reads at rest).  An
+  accelerometer channel i reads (n_i + D_i)·a_i with n_i its configured unit axis and D_i its
+  error row (scale error along n_i plus axis tilt).
 """
 
 import os as _os
