@@ -25,6 +25,7 @@ import math
 import sys
 import time
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -135,6 +136,7 @@ class LiveCalibration:
                                     Address(cfg.link.system_id, cfg.link.component_id))
         self.requester = timesync.TimesyncRequester(tag=cfg.link.component_id % 1000)
         self.texts: list[str] = []  # every text said, in order
+        self._link_failed = False  # a send or receive failed (said once)
         self.messages_in = 0
         self._restarts_seen = 0
 
@@ -146,8 +148,26 @@ class LiveCalibration:
         except (OSError, LinkError) as exc:
             self.log(f"warning: STATUSTEXT not sent ({exc})")
 
+    def _send(self, send: Callable[[], None]) -> None:
+        """A send that a vanished peer must not turn into a crash (a UDP peer gone answers with
+        ICMP "port unreachable", which the next send or receive reports): said once, then quiet;
+        the timeout ends the calibration if the peer does not come back."""
+        try:
+            send()
+        except (OSError, LinkError) as exc:
+            self._link_trouble(exc)
+
+    def _link_trouble(self, exc: Exception) -> None:
+        if not self._link_failed:
+            self._link_failed = True
+            self.log(f"warning: link trouble, going on until the timeout ({exc})")
+
     def _drain(self, now: float) -> None:
-        msgs = self.link.recv_all(_MAX_MESSAGES)
+        try:
+            msgs = self.link.recv_all(_MAX_MESSAGES)
+        except (OSError, LinkError) as exc:
+            self._link_trouble(exc)
+            return
         self.messages_in += len(msgs)
         now_us = round(now * 1e6)
         reads: list[Any] = []
@@ -218,11 +238,11 @@ class LiveCalibration:
                 raise self._timeout_error(timeout_s)
             if now >= next_heartbeat:
                 next_heartbeat = now + _HEARTBEAT_S
-                self.publisher.heartbeat(Health.ALIGNING)  # MAV_STATE_CALIBRATING
+                self._send(lambda: self.publisher.heartbeat(Health.ALIGNING))  # MAV_STATE_CALIBRATING
             if self.pipe.clock is not None:
                 now_ns = link_time_us() * 1000
                 if self.requester.due(now_ns):
-                    self.publisher.timesync(*self.requester.request(now_ns))
+                    self._send(partial(self.publisher.timesync, *self.requester.request(now_ns)))
             if now >= next_advance:
                 next_advance = now + _ADVANCE_S
                 self._advance()
