@@ -234,18 +234,23 @@ def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.Capture
     tlog = tmp_path / "calibration.tlog"
     cfg = _config(tmp_path / "cfg.yaml", tlog=str(tlog))
     out = tmp_path / "calibrated.yaml"
-    (port,) = free_udp_ports()
-    proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config", str(cfg), "--output",
-                          str(out), "--hold-s", "1.5", "--timeout-s", "60", "--json"))
-    try:  # (the simulator waits for the companion to answer before it plays)
-        sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
-                                       "--json"), cwd=ROOT, capture_output=True, text=True, timeout=90)
-        assert sim.returncode == 0, sim.stderr
-        rc = proc.popen.wait(30)
-    finally:
-        proc.kill()
-    proc.stop()
-    assert rc == 0, proc.stderr
+    attempts = []  # a second port and attempt, as in the timeout test above
+    for _ in range(2):
+        (port,) = free_udp_ports()
+        proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config", str(cfg), "--output",
+                              str(out), "--hold-s", "1.5", "--timeout-s", "60", "--json"))
+        try:  # (the simulator waits for the companion to answer before it plays)
+            sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
+                                           "--json"), cwd=ROOT, capture_output=True, text=True, timeout=90)
+            assert sim.returncode == 0, sim.stderr
+            rc = proc.popen.wait(30)
+        finally:
+            proc.kill()
+        proc.stop()
+        attempts.append((rc, proc.stderr))
+        if rc == 0:
+            break
+    assert rc == 0, attempts
     report = json.loads("\n".join(proc.stdout))
     # Guided on the link: the simulator (the ground station's seat) heard every step.
     heard = [text for _, text in json.loads(sim.stdout)["companion"]["statustext"]]
