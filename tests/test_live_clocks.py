@@ -14,9 +14,11 @@ from tools.live_clocks import ROOT, live_run
 
 CONFIG = ROOT / "config" / "default.yaml"
 
-RUNS = {  # name: live_run arguments; the three pairs of processes run side by side (each is
-    # real-time and mostly idle, so the suite waits for the longest, not for the sum)
-    "offset": ("paper_clocks", 60.0, 1, CONFIG),
+# name: live_run arguments.  The offset run (its 0.2 ms bound is on the arrival stamps' floor) runs
+# alone; the reboot and delay runs, real-time and mostly idle, run side by side after it (the
+# offset run beside them measured 0.21 ms once on a loaded host).
+ALONE = {"offset": ("paper_clocks", 60.0, 1, CONFIG)}
+SIDE_BY_SIDE = {
     "reboot": ("paper_clocks_reboot", 30.0, 1, CONFIG, "--array-reboot", "15"),
     "delay": ("paper_clocks_delay", 40.0, 1, CONFIG),
 }
@@ -24,9 +26,11 @@ RUNS = {  # name: live_run arguments; the three pairs of processes run side by s
 
 @pytest.fixture(scope="module")
 def runs() -> dict[str, dict[str, Any]]:
-    with ThreadPoolExecutor(max_workers=len(RUNS)) as pool:
-        futures = {name: pool.submit(live_run, *args) for name, args in RUNS.items()}
-        return {name: f.result() for name, f in futures.items()}
+    out = {name: live_run(*args) for name, args in ALONE.items()}
+    with ThreadPoolExecutor(max_workers=len(SIDE_BY_SIDE)) as pool:
+        futures = {name: pool.submit(live_run, *args) for name, args in SIDE_BY_SIDE.items()}
+        out.update({name: f.result() for name, f in futures.items()})
+    return out
 
 
 def test_board_clock_offset_drift_and_jitter(runs: dict[str, dict[str, Any]]) -> None:
