@@ -217,6 +217,41 @@ def test_a_coherent_bias_error_is_gated_although_the_window_nis_lets_it_through(
             assert out.nis[0] * M * p.model.rows < p.nis_gate  # the window NIS alone would pass it
 
 
+@pytest.mark.parametrize("layout", ["default.yaml", "layouts/misaligned.yaml"])
+def test_batched_compressed_information_matches_the_eigendecomposition_of_each_window(layout: str) -> None:
+    """The loop's compressed NIS, s − 2 η·δz + δzᵀΛδz from the chunk's Schur-complement form
+    (compressed_information), against ηᵀΛ⁺η of each moved window by the full eigendecomposition,
+    in motion and at rest (where the bias and E blocks of Λ lose rank)."""
+    cfg = load_config(ROOT / "config" / layout)
+    flt, gyro, accel, _ = short_run(cfg, 1000.0, 4.0, seed=2, real_gyro=True)
+    est = ekf_of(flt)
+    p = est.params
+    M = p.samples_per_window
+    rng = np.random.default_rng(4)
+    still = np.tile(gyro[:1] * 0.0 + 0.004, (4 * M, 1)) + 1e-3 * rng.standard_normal((4 * M, 3))
+    for g, a in ((gyro[:16 * M], accel[:16 * M]), (still, np.tile(accel[:1], (4 * M, 1)))):
+        z0 = p.T @ est.state.x
+        wdot = None if not est.needs_omega_dot else centred_slope(
+            np.vstack((np.repeat(g[:1], 8, axis=0), g, np.repeat(g[-1:], 8, axis=0))), 8, 1e-3)
+        info = ekf.accumulate(p, z0, g, a @ p.model.P.T, wdot)
+        s, dof = ekf.compressed_information(info.Lam, info.eta, info.R, M, p.z_accel)
+        assert np.all(dof < info.Lam.shape[1])  # one window never sees E apart from ε: Λ is singular
+        for i in range(info.eta.shape[0]):
+            Lam = info.Lam[i]
+            dz = 1e-4 * rng.standard_normal(Lam.shape[0])
+            eta = info.eta[i] - Lam @ dz
+            w, V = np.linalg.eigh(Lam)
+            keep = w > 1e-12 * w[-1]
+            e = V[:, keep].T @ eta
+            want = float(e @ (e / w[keep]))
+            got = float(s[i] - 2.0 * info.eta[i] @ dz + dz @ Lam @ dz)
+            assert got == pytest.approx(want, rel=1e-6, abs=1e-6)
+            assert dof[i] == np.count_nonzero(keep)
+            # and the gate decision of the reference function agrees
+            gate = p.compressed_gate
+            assert ekf.compressed_innovation_ok(Lam, eta, 0.0, gate) == (got <= gate[dof[i]])
+
+
 def test_alignment_at_rest_seeds_the_accelerometer_bias(default_cfg: Config) -> None:
     """At rest ω = 0 and P cancels f, so the force-free rows are the accelerometer bias: the
     alignment's mean rows seed it, to the mean's own σ, where the prior knew 5 mg."""

@@ -41,8 +41,8 @@ def test_information_update_equals_stacked_joseph_update(seed: int) -> None:
     np.testing.assert_allclose(info.x, ref.x, atol=1e-9)
     np.testing.assert_allclose(info.P, ref.P, atol=1e-9)
     assert abs(info.nis - ref.nis) < 1e-7 * max(1.0, ref.nis)
-    # P stays symmetric positive definite.
-    np.testing.assert_allclose(info.P, info.P.T, atol=0)
+    # P stays symmetric (to rounding: the filter symmetrises it once per chunk) positive definite.
+    np.testing.assert_allclose(info.P, info.P.T, rtol=0, atol=1e-13 * float(np.abs(info.P).max()))
     assert np.all(np.linalg.eigvalsh(info.P) > 0)
 
 

@@ -63,6 +63,10 @@ def test_scalar_forms_match_vector_forms(q: np.ndarray, phi: np.ndarray) -> None
     qt = tuple(float(v) for v in q)
     expect = quat.normalise(quat.multiply(q, quat.from_rotation_vector(phi)))
     np.testing.assert_allclose(quat.propagate_tuple(qt, *phi), expect, atol=1e-12)  # type: ignore[arg-type]
+    mid, end = quat.propagate_half_tuple(qt, *phi)  # type: ignore[arg-type]
+    np.testing.assert_allclose(end, expect, atol=1e-12)
+    np.testing.assert_allclose(mid, quat.normalise(quat.multiply(q, quat.from_rotation_vector(0.5 * phi))),
+                               atol=1e-12)
     expect = quat.normalise(quat.multiply(quat.from_rotation_vector(phi), q))
     np.testing.assert_allclose(quat.correct_tuple(qt, *phi), expect, atol=1e-12)  # type: ignore[arg-type]
     np.testing.assert_allclose(quat.dcm_tuple(qt), quat.to_dcm(q), atol=1e-12)  # type: ignore[arg-type]

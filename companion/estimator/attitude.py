@@ -80,6 +80,24 @@ def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s
                      s[2] - M * bz + 0.5 * (X[2] + cu[2]) + (Y[2] + cv[2]) / 12.0))
 
 
+def window_rotation_affine(inc: WindowIncrements) -> tuple[Array, Array]:
+    """The rotation vector of every window as an affine function of its bias: φ_w = a_w + B_w β
+    with β = b·dt (rad), a (W, 3), B (W, 3, 3) — window_rotation written as a map, so a loop over
+    windows whose bias changes from one to the next pays one 3×3 product per window.
+
+    From φ = s − Mβ + ½(X + u×β) + (Y + v×β)/12:  a = s + X/2 + Y/12,  B = −M I + [u/2 + v/12]×.
+    """
+    a = inc.s + 0.5 * inc.X + inc.Y / 12.0
+    w = 0.5 * inc.u + inc.v / 12.0
+    nw = w.shape[0]
+    B = np.zeros((nw, 3, 3))
+    B[:, 0, 1], B[:, 0, 2] = -w[:, 2], w[:, 1]
+    B[:, 1, 0], B[:, 1, 2] = w[:, 2], -w[:, 0]
+    B[:, 2, 0], B[:, 2, 1] = -w[:, 1], w[:, 0]
+    B[:, 0, 0] = B[:, 1, 1] = B[:, 2, 2] = -float(inc.samples)
+    return np.asarray(a, dtype=float), B
+
+
 def all_window_rotations(inc: WindowIncrements, bias_b_rad_s: Array, dt_s: float) -> Array:
     """Rotation vectors (W, 3) for per-window biases (W, 3): the vectorised form of the above."""
     beta = np.asarray(bias_b_rad_s, dtype=float) * dt_s

@@ -479,25 +479,22 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     with the gyro error states also their attitude block −C (· ⊗ ∫ω_g), which changes with the
     rate).  With `earth_rate_n_rad_s` (Ω_ie^n) the NED frame turns back by −Ω_ie^n T each window
     (companion.estimator.earth: exact for a constant Ω_ie^n, one quaternion product per window).
+    Whatever does not depend on the sequential state is formed for the whole chunk before the
+    loop (the rotation as an affine map of the bias, the compressed innovation's pieces), and the
+    per-window outputs are taken from the stored covariances after it.
     """
     L = params.layout
     k = params.model.rows
-    p = L.params
     nw = info.eta.shape[0]
     dof = params.samples_per_window * k
-    d = 3 + k + p
+    n = L.size
     out_q = np.empty((nw, 4))
-    out_b = np.empty((nw, 3))
-    out_a = np.empty((nw, k))
     out_nis = np.empty(nw)
     out_ok = np.empty(nw, dtype=bool)
-    out_cov = np.empty((nw, 3, 3))
-    out_dz = np.empty((nw, d))
-    out_pzz = np.empty((nw, d, d))
-    pg = L.GYRO_ERROR.stop - L.GYRO_ERROR.start
-    out_e = np.empty((nw, pg))
-    out_pbe = np.empty((nw, 3, pg))  # Cov(ε, E) after each update (gyro error states only)
-    out_pee = np.empty((nw, pg, pg))  # Cov(E)
+    out_x = np.empty((nw, n))
+    out_P = np.empty((nw, n, n))
+    out_dz = np.empty((nw, 3 + k + L.params))
+    out_pzz = np.empty((nw, 3 + k + L.params, 3 + k + L.params))
     x, P = state.x.copy(), state.P
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
@@ -508,13 +505,20 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     phi_ab = params.Phi0[att_rows, rest]  # attitude rows of Φ for C = I (the attitude block is I)
     q_ab = params.Qd0[att_rows, rest]
     eb, er = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV
-    ac, ar = L.ACCEL_BIAS_CONST, L.ACCEL_BIAS_MARKOV
-    pe, ge = L.PARAMS, L.GYRO_ERROR
+    ge = L.GYRO_ERROR
     gyro_errors = L.gyro_errors
     dt = params.dt_s
     z0 = info.z0
     T, TT = params.T, np.ascontiguousarray(params.T.T)
     earth = None if earth_rate_n_rad_s is None else earth_turn(earth_rate_n_rad_s, params.window_s)
+    rot_a, rot_B = att.window_rotation_affine(inc)
+    rot_B = rot_B * dt  # φ = a + B (b dt): B dt maps the bias (rad/s) itself
+    s_comp, dof_comp = compressed_information(info.Lam, info.eta, info.R, params.samples_per_window,
+                                              params.z_accel)
+    # The compressed innovation's NIS at a window's prediction is s − 2 η·δz + δzᵀΛδz − prior_term
+    # = s − ρ + (ρ(δz) − prior_term) = s − ρ + NIS: both gates are a bound on the window's NIS.
+    nis_limit = np.minimum(params.compressed_gate[dof_comp] - s_comp + info.rho, params.nis_gate)
+    gyro_int = inc.s
     for i in range(nw):
         bias = x[eb] + x[er]
         if gyro_errors:
@@ -524,29 +528,28 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
             # o = (I − E)⁻¹ ε to second order in E (the third, E³ ε, is ~1e-8 rad/s at 1 % and a
             # 1 deg/s bias); the published offset (offset_and_cov) is exact.
             e1 = E @ bias
-            phi = att.window_rotation(inc, i, bias + e1 + E @ e1, dt)
-            phi = phi - E @ phi
+            phi = rot_a[i] + rot_B[i] @ (bias + e1 + E @ e1)
+            phi = (phi - E @ phi).tolist()
         else:
-            phi = att.window_rotation(inc, i, bias, dt)
+            phi = (rot_a[i] + rot_B[i] @ bias).tolist()
         # Covariance over the window at the mid-window attitude.
-        q_mid = quat.propagate_tuple(q_nb, 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2])
-        q_nb = quat.propagate_tuple(q_nb, phi[0], phi[1], phi[2])
+        q_mid, q_nb = quat.propagate_half_tuple(q_nb, phi[0], phi[1], phi[2])
         if earth is not None:
             q_nb = quat.correct_tuple(q_nb, *earth)
         C = quat.dcm_tuple(q_mid)
         Phi[att_rows, rest] = C @ phi_ab
         if gyro_errors:
             # δθ̇ = −C δE ω_g: column 3a + b is −C[:, a] ∫ω_g,b over the window.
-            Phi[att_rows, ge] = (-C[:, :, None] * inc.s[i][None, None, :]).reshape(3, 9)
+            Phi[att_rows, ge] = np.multiply.outer(-C, gyro_int[i]).reshape(3, 9)
         cq = C @ q_ab
         Qd[att_rows, rest] = cq
         Qd[rest, att_rows] = cq.T
         x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
         P = Phi @ P @ Phi.T + Qd
-        # z = T x and P Tᵀ (T sums the constant and Markov parts; a product is cheaper than slices).
+        # z = T x, P Tᵀ and T P Tᵀ (T sums the constant and Markov parts).
         dz = T @ x - z0
         PT = P @ TT
-        Pzz = np.concatenate((PT[eb] + PT[er], PT[ac] + PT[ar], PT[pe]), axis=0)
+        Pzz = T @ PT
         out_dz[i] = dz
         out_pzz[i] = Pzz
         Lam = info.Lam[i]
@@ -555,31 +558,70 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         rho = float(info.rho[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
         upd = correct_information(x, P, PT, Pzz, Lam, eta, rho)
         nis = upd.nis
-        accepted = nis <= params.nis_gate and compressed_innovation_ok(Lam, eta, upd.prior_term,
-                                                                      params.compressed_gate)
+        accepted = nis <= nis_limit[i]
         if accepted:
             x, P = upd.x, upd.P
             # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
             dth = x[att_rows]
-            q_nb = quat.correct_tuple(q_nb, dth[0], dth[1], dth[2])
+            q_nb = quat.correct_tuple(q_nb, float(dth[0]), float(dth[1]), float(dth[2]))
             x[att_rows] = 0.0
         out_q[i] = q_nb
-        out_b[i] = x[eb] + x[er]
-        out_a[i] = x[ac] + x[ar]
-        out_e[i] = x[ge]
+        out_x[i] = x
+        out_P[i] = P
         out_nis[i] = nis / dof
         out_ok[i] = accepted
-        out_cov[i] = P[eb, eb] + P[eb, er] + P[er, eb] + P[er, er]
-        if gyro_errors:  # converted to the offset's covariance after the loop
-            out_pbe[i] = P[eb, ge] + P[er, ge]
-            out_pee[i] = P[ge, ge]
+    out_b = out_x[:, eb] + out_x[:, er]
+    out_a = out_x[:, L.ACCEL_BIAS_CONST] + out_x[:, L.ACCEL_BIAS_MARKOV]
+    out_e = out_x[:, ge]
+    out_cov = out_P[:, eb, eb] + out_P[:, eb, er] + out_P[:, er, eb] + out_P[:, er, er]
     bias_state = out_b
     if gyro_errors:
-        out_b, out_cov = offset_and_cov(out_b, out_e, out_cov, out_pbe, out_pee)
+        out_pbe = out_P[:, eb, ge] + out_P[:, er, ge]  # Cov(ε, E) after each update
+        out_b, out_cov = offset_and_cov(out_b, out_e, out_cov, out_pbe, out_P[:, ge, ge])
     out_bs = np.sqrt(np.diagonal(out_cov, axis1=1, axis2=2))
-    return (EkfState(x, P, np.asarray(q_nb, dtype=float)),
+    return (EkfState(x, symmetrise(P), np.asarray(q_nb, dtype=float)),
             WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz, out_e,
                           bias_state))
+
+
+def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window: int, z_accel: slice
+                           ) -> tuple[Array, IntArray]:
+    """ηᵀΛ⁺η and rank Λ of every window of a chunk at its z0, (W,) each (compressed_innovation_ok,
+    batched).
+
+    The accelerometer block of Λ is M R⁻¹, always invertible, so through its Schur complement on
+    the other states g (the gyro bias and the parameter states), S = Λ_gg − Λ_ga (R/M) Λ_ag:
+
+        ηᵀΛ⁺η = η_aᵀ (R/M) η_a + ĝᵀ S⁺ ĝ,   ĝ = η_g − Λ_ga (R/M) η_a,   rank Λ = k + rank S
+
+    (Λ = Uᵀ diag(S, M R⁻¹) U with U unit triangular, and η = Λ v lies in Λ's range, so ηᵀΛ⁺η =
+    vᵀΛv).  S⁺ and rank S are taken through one batched solve with S + δI, δ = 1e-12 tr Λ (tr Λ ≥
+    Λ's largest eigenvalue): ĝᵀ(S + δI)⁻¹ĝ and the effective rank tr S (S + δI)⁻¹, which count
+    an eigenvalue λ by λ/(λ + δ) — 1 for the information a window carries, 0 for the directions
+    it does not see (a single window never separates E from ε, so S is always singular), as
+    an eigendecomposition with that threshold would, at a quarter of its cost.  Within the chunk
+    the loop moves η to η − Λ δz, for which the form is s − 2 η·δz + δzᵀΛδz (η and Λδz both lie
+    in the range).
+    """
+    D = Lam.shape[1]
+    ia = np.arange(D)[z_accel]
+    ig = np.setdiff1d(np.arange(D), ia)
+    q = ig.size
+    Ci = R / float(samples_per_window)
+    B = Lam[:, ig][:, :, ia]  # (W, q, k)
+    BC = B @ Ci
+    S = Lam[:, ig][:, :, ig] - BC @ B.transpose(0, 2, 1)
+    ea = eta[:, ia]
+    g = eta[:, ig] - np.einsum("wqk,wk->wq", BC, ea)
+    s = np.einsum("wk,wkl,wl->w", ea, Ci, ea)
+    delta = 1e-12 * np.trace(Lam, axis1=1, axis2=2)
+    Sd = S.copy()
+    Sd[:, np.arange(q), np.arange(q)] += delta[:, None]
+    rhs = np.concatenate((S, g[:, :, None]), axis=2)
+    X = np.linalg.solve(Sd, rhs)
+    s = s + np.einsum("wq,wq->w", g, X[:, :, q])
+    rank = np.rint(np.trace(X[:, :, :q], axis1=1, axis2=2))
+    return np.asarray(s, dtype=float), (len(ia) + rank).astype(np.intp)
 
 
 def compressed_innovation_ok(Lam: Array, eta: Array, prior_term: float, gate: Array) -> bool:
@@ -645,8 +687,12 @@ def window_innovations(params: EkfParams, r_sum: Array, w_sum: Array, R: Array, 
 # The estimator the driver runs.
 
 # Chunks of windows share one linearisation; the chunk grows while the bias moves less than this
-# (rad/s) within it, so the linearisation error stays far below the bias's own uncertainty.
-_RELINEARISE_RAD_S = 1e-4
+# (rad/s) within it.  h is exactly quadratic in ω̂, so what a linearisation δ away from the
+# estimate leaves out is δᵀ S_j δ: at 1e-3 rad/s and |S| ~ 0.1 m that is 1e-7 m/s², below 1e-4
+# of a window mean's noise (σ_a/√M ≈ 4e-3 m/s² at 100 µg/√Hz, 5 kHz, M = 250); J = 2 S ω̂ and R
+# move by δ/|ω| relative.  Longer chunks pay the per-chunk work (moment sums, rotation
+# increments) fewer times.
+_RELINEARISE_RAD_S = 1e-3
 _MAX_CHUNK_WINDOWS = 256
 # Above this ω̇ gain (m) the layout lets angular acceleration into y and ω̇ is estimated.
 OMEGA_DOT_LEAK_THRESHOLD_M = 1e-9

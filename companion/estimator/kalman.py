@@ -15,6 +15,15 @@ from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+try:
+    # numpy.linalg.solve's own gufunc, without the wrapper's type checks and errstate context:
+    # the update below calls it once per filter window, where the wrapper costs as much as the
+    # 15×15 LAPACK solve itself.  Its matrix I + Λ Pzz has eigenvalues ≥ 1 (Λ, Pzz PSD), so the
+    # singular-matrix error the wrapper raises cannot occur; a test checks it agrees.
+    from numpy.linalg._umath_linalg import solve as _solve_unchecked
+except ImportError:  # pragma: no cover - a numpy without the private module
+    _solve_unchecked = np.linalg.solve
+
 
 class Correction(NamedTuple):
     x: Array
@@ -56,27 +65,28 @@ def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, e
     The window's measurements r_k = y_k − h(x̂) ≈ H_k (z − ẑ) + v_k with H_k acting on z only
     contribute Λ = Σ H_kᵀ R_k⁻¹ H_k, η = Σ H_kᵀ R_k⁻¹ r_k and q = Σ r_kᵀ R_k⁻¹ r_k.  This is
     algebraically the stacked Kalman update (Woodbury), without inverting Λ (which is singular
-    when the array carries no information, e.g. at rest):
+    when the array carries no information, e.g. at rest).  With A = I + Λ Pzz:
 
-        G  = P Tᵀ (I + Λ T P Tᵀ)⁻¹,   x⁺ = x + G η,   P⁺ = P − G Λ T P
-        NIS = q − ηᵀ T P Tᵀ (I + Λ T P Tᵀ)⁻¹ η    (stacked innovation, dof = Σ dim r_k)
+        x⁺ = x + P Tᵀ A⁻¹ η,   P⁺ = P − P Tᵀ N T P,   N = A⁻¹ Λ = Λ (I + Pzz Λ)⁻¹ (symmetric)
+        NIS = q − ηᵀ Pzz A⁻¹ η    (stacked innovation, dof = Σ dim r_k)
 
     The caller passes PT = P Tᵀ and Pzz = T P Tᵀ (for a selector T they are sums of slices).
-    This runs once per filter window: one LAPACK solve.  Λ and Pzz are symmetric, so
-    Aᵀ = I + Pzz Λ and Pzz A⁻¹ = (Aᵀ)⁻¹ Pzz: Gᵀ and the NIS term come from one system,
-    Aᵀ [Gᵀ, u] = [PTᵀ, Pzz η], and ηᵀ Pzz A⁻¹ η = ηᵀ u.
+    This runs once per filter window: one LAPACK solve of A against [Λ, η] (d + 1 columns).  P⁺
+    is symmetric up to rounding (N is symmetrised); the caller symmetrises P now and then.
     """
-    d, n = Lam.shape[0], PT.shape[0]
-    rhs = np.empty((d, n + 1))
-    rhs[:, :n] = PT.T
-    rhs[:, n] = Pzz @ eta
-    At = Pzz @ Lam
-    At[np.diag_indices(d)] += 1.0
-    X = np.linalg.solve(At, rhs)
-    Gt = X[:, :n]
-    x_new = x + eta @ Gt
-    P_new = symmetrise(P - Gt.T @ (Lam @ PT.T))
-    prior_term = float(eta @ X[:, n])
+    d = Lam.shape[0]
+    A = Lam @ Pzz
+    A[np.diag_indices(d)] += 1.0
+    rhs = np.empty((d, d + 1))
+    rhs[:, :d] = Lam
+    rhs[:, d] = eta
+    X = _solve_unchecked(A, rhs)
+    N = X[:, :d]
+    u = X[:, d]
+    K = PT @ (0.5 * (N + N.T))
+    x_new = x + PT @ u
+    P_new = P - K @ PT.T
+    prior_term = float((Pzz @ eta) @ u)
     return InformationCorrection(x_new, P_new, float(weighted_sq_residual - prior_term), prior_term)
 
 

@@ -168,6 +168,14 @@ def propagate_tuple(q: Quat, x: float, y: float, z: float) -> Quat:
     return _unit_tuple(_mul_tuple(q, _exp_tuple(float(x), float(y), float(z))))
 
 
+def propagate_half_tuple(q: Quat, x: float, y: float, z: float) -> tuple[Quat, Quat]:
+    """(q ⊗ exp(φ/2), q ⊗ exp(φ)) for a body rotation vector φ: the window's middle and end,
+    one exponential for both (exp(φ) = exp(φ/2)²), each renormalised."""
+    half = _exp_tuple(0.5 * x, 0.5 * y, 0.5 * z)
+    mid = _unit_tuple(_mul_tuple(q, half))
+    return mid, _unit_tuple(_mul_tuple(mid, half))
+
+
 def correct_tuple(q: Quat, x: float, y: float, z: float) -> Quat:
     """exp(δθ_n) ⊗ q for a NED rotation vector δθ_n = (x, y, z), renormalised."""
     return _unit_tuple(_mul_tuple(_exp_tuple(float(x), float(y), float(z)), q))
