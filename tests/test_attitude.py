@@ -39,6 +39,27 @@ def test_window_rotation_matches_sample_by_sample_product(seed: int, M: int) -> 
     np.testing.assert_allclose(att.all_window_rotations(inc, bias[None, :], dt)[0], phi, atol=1e-15)
 
 
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 1000), st.integers(2, 40), st.integers(1, 4))
+def test_window_increments_and_the_affine_rotation_match_their_written_out_sums(seed: int, M: int, W: int) -> None:
+    rng = np.random.default_rng(seed)
+    w = rng.normal(scale=1.0, size=(W * M, 3))
+    dt = 1e-3
+    inc = att.window_increments(w, dt, M)
+    a_all, B_all = att.window_rotation_affine(inc)
+    for i in range(W):
+        a = w[i * M:(i + 1) * M] * dt
+        np.testing.assert_allclose(inc.s[i], a.sum(axis=0), atol=1e-14)
+        X = sum(np.cross(a[:j].sum(axis=0), a[j]) for j in range(M))
+        np.testing.assert_allclose(inc.X[i], X, atol=1e-14)
+        np.testing.assert_allclose(inc.u[i], ((2.0 * np.arange(M) - M + 1.0)[:, None] * a).sum(axis=0), atol=1e-13)
+        np.testing.assert_allclose(inc.Y[i], np.cross(a[:-1], a[1:]).sum(axis=0), atol=1e-14)
+        np.testing.assert_allclose(inc.v[i], a[-1] - a[0], atol=1e-15)
+        bias = rng.normal(scale=0.1, size=3)
+        np.testing.assert_allclose(a_all[i] + B_all[i] @ (bias * dt), att.window_rotation(inc, i, bias, dt),
+                                   atol=1e-15)
+
+
 def test_coning_motion_is_integrated_to_third_order() -> None:
     # Classic coning: ω = Ω(−sin a ... ) — compare against the analytic attitude.
     a, Om = 0.1, 2 * np.pi * 2.0  # half-cone angle (rad), coning frequency (rad/s)

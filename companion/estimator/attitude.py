@@ -48,18 +48,27 @@ def _cross(p: Array, q: Array) -> Array:
 
 
 def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> WindowIncrements:
-    """Split (W·M, 3) raw rates into per-window sums (the rates are not yet bias-corrected)."""
+    """Split (W·M, 3) raw rates into per-window sums (the rates are not yet bias-corrected).
+
+    The sums over a window's samples are batched products (BLAS), not reductions over the middle
+    axis (numpy's strided sum is ~20× slower on (W, M, 3)); a cross-product sum Σ p_k × q_k is
+    the antisymmetric part of Σ p_k q_kᵀ."""
     M = samples_per_window
     a = np.asarray(omega_b_rad_s, dtype=float).reshape(-1, M, 3) * dt_s
-    s = a.sum(axis=1)
-    before = np.cumsum(a, axis=1) - a  # Σ_{j<k} a_j for each k
-    X = _cross(before, a).sum(axis=1)
     k = np.arange(M, dtype=float)
-    # Σ_{j<k} (a_j×β + β×a_k) ... collected: −Σ_j (M−1−j) a_j × β − β × Σ_k k a_k = (Σ (2k−M+1) a_k) × β
-    u = np.einsum("k,wka->wa", 2.0 * k - M + 1.0, a)
-    Y = _cross(a[:, :-1], a[:, 1:]).sum(axis=1)
+    # s = Σ a_k and, collected, −Σ_j (M−1−j) a_j × β − β × Σ_k k a_k = (Σ (2k−M+1) a_k) × β
+    su = np.stack((np.ones(M), 2.0 * k - M + 1.0)) @ a  # (W, 2, 3)
+    before = np.cumsum(a, axis=1) - a  # Σ_{j<k} a_j for each k
+    X = _cross_sum(np.matmul(before.transpose(0, 2, 1), a))
+    Y = _cross_sum(np.matmul(a[:, :-1].transpose(0, 2, 1), a[:, 1:]))
     v = a[:, -1] - a[:, 0]
-    return WindowIncrements(s, X, u, Y, v, M)
+    return WindowIncrements(su[:, 0], X, su[:, 1], Y, v, M)
+
+
+def _cross_sum(outer_sum: Array) -> Array:
+    """Σ p_k × q_k (W, 3) from Σ p_k q_kᵀ (W, 3, 3)."""
+    m = outer_sum
+    return np.stack((m[:, 1, 2] - m[:, 2, 1], m[:, 2, 0] - m[:, 0, 2], m[:, 0, 1] - m[:, 1, 0]), axis=1)
 
 
 def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s: float) -> Array:

@@ -328,31 +328,32 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     nw = n // M
     # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇
     ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
-    F = np.empty((n, d))
-    F[:, Z_GYRO] = w
-    F[:, 3:] = accel_rows_m_s2 - ww @ params.S_flat.T + (params.noise_square_mean - z0[za])
+    r = accel_rows_m_s2 - ww @ params.S_flat.T
+    r += params.noise_square_mean - z0[za]
     wdot = None
     if omega_dot_rad_s2 is not None:
         # ω̇ = (I − E) ω̇_g: the centred slope is of the raw gyro (the bias drops out of it).
         wdot = omega_dot_rad_s2 @ corr.T if params.gyro_errors else omega_dot_rad_s2
-        F[:, 3:] -= wdot @ model.c.T
-    Fw = F.reshape(nw, M, d)
-    Rw = Fw[:, :, 3:]
+        r -= wdot @ model.c.T
+    Rw = r.reshape(nw, M, k)
     rr = np.matmul(Rw.transpose(0, 2, 1), Rw)  # Σ r rᵀ (W, k, k)
-    tot = Fw.sum(axis=1)  # Σ [ω̂; r] (W, d)
-    m1 = tot[:, Z_GYRO]  # Σ ω̃ = Σ ω̂
-    rs = tot[:, 3:]
-    # ω̃_i = ω̄ + s t_i with t_i the offset from the window's middle and s = Σ t ω̂ / Σ t²:
+    # Σ and Σ t of ω̂ and r over each window, t_i the offset from the window's middle: products
+    # with the (2, M) basis [1; t] (BLAS; a reduction over the middle axis is ~20× slower).
+    t = np.arange(M, dtype=float) - 0.5 * (M - 1)
+    basis = np.stack((np.ones(M), t))
+    mw = basis @ w.reshape(nw, M, 3)  # (W, 2, 3)
+    mr = basis @ Rw  # (W, 2, k)
+    m1 = mw[:, 0]  # Σ ω̃ = Σ ω̂
+    rs = mr[:, 0]
+    # ω̃_i = ω̄ + s t_i with s = Σ t ω̂ / Σ t²:
     # Σ ω̃ ω̃ᵀ = M ω̄ ω̄ᵀ + Σt² s sᵀ and Σ ω̃ rᵀ = ω̄ Σ rᵀ + s Σ t rᵀ (Σ t = 0).
     m2 = m1[:, :, None] * (m1[:, None, :] / M)  # Σ ω̃ ω̃ᵀ (W, 3, 3)
     cr = m1[:, :, None] * (rs[:, None, :] / M)  # Σ ω̃ rᵀ (W, 3, k)
     if M > 1:
-        t = np.arange(M, dtype=float) - 0.5 * (M - 1)
         tt = M * (M * M - 1) / 12.0  # Σ t²
-        tF = np.einsum("i,wid->wd", t, Fw)  # Σ t [ω̂; r] (W, d)
-        ts = tF[:, Z_GYRO]
+        ts = mw[:, 1]
         m2 += ts[:, :, None] * (ts[:, None, :] / tt)
-        cr += ts[:, :, None] * (tF[:, None, 3:] / tt)
+        cr += ts[:, :, None] * (mr[:, None, 1] / tt)
     G_self = None
     if params.layout.self_calibration:
         if accel_m_s2 is None:
@@ -397,7 +398,7 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
             Gs4 = -2.0 * np.einsum("jac,wcb->wjab", model.S, Q)
             if omega_dot_rad_s2 is not None:
                 # and through c_j·(I − E) ω̇_g: ∂/∂E_ab = −c_j,a ω̇_g,b
-                wdot_sum = omega_dot_rad_s2.reshape(nw, M, 3).sum(axis=1)
+                wdot_sum = np.ones(M) @ omega_dot_rad_s2.reshape(nw, M, 3)
                 Gs4 -= model.c[None, :, :, None] * wdot_sum[:, None, None, :]
             parts.append(Gs4.reshape(nw, k, 9))
         if G_self is not None:

@@ -8,19 +8,23 @@ and `correct_information`) does not pay.
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+_solve_unchecked: Callable[..., Any]
 try:
     # numpy.linalg.solve's own gufunc, without the wrapper's type checks and errstate context:
     # the update below calls it once per filter window, where the wrapper costs as much as the
     # 15×15 LAPACK solve itself.  Its matrix I + Λ Pzz has eigenvalues ≥ 1 (Λ, Pzz PSD), so the
     # singular-matrix error the wrapper raises cannot occur; a test checks it agrees.
-    from numpy.linalg._umath_linalg import solve as _solve_unchecked
+    from numpy.linalg import _umath_linalg
+
+    _solve_unchecked = _umath_linalg.solve
 except ImportError:  # pragma: no cover - a numpy without the private module
     _solve_unchecked = np.linalg.solve
 
