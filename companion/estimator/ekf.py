@@ -319,41 +319,51 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     d = 3 + k
     za = params.z_accel
     g = np.asarray(gyro_rad_s, dtype=float)
-    if params.gyro_errors:
-        corr = np.eye(3) - z0[params.z_gyro_error].reshape(3, 3)
-        w = g @ corr.T - z0[Z_GYRO]  # ω̂ = (I − E) ω_g − ε  (N, 3)
-    else:
-        w = g - z0[Z_GYRO]
-    n = w.shape[0]
+    n = g.shape[0]
     nw = n // M
-    # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇
-    ww = (w[:, :, None] * w[:, None, :]).reshape(n, 9)
-    r = accel_rows_m_s2 - ww @ params.S_flat.T
-    r += params.noise_square_mean - z0[za]
+    # The per-sample work runs on component-major (3, n) and (k, n) arrays: elementwise products
+    # of whole rows vectorise, those of (n, 3) columns do not (~7× slower).
+    corr = np.eye(3) - z0[params.z_gyro_error].reshape(3, 3) if params.gyro_errors else np.eye(3)
+    wT = corr @ g.T  # ω̂ = (I − E) ω_g − ε  (3, n)
+    wT -= z0[Z_GYRO][:, None]
+    # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇, the quadratic form on the six
+    # distinct products ω̂_a ω̂_b (S symmetric)
+    ww6 = np.empty((6, n))
+    np.multiply(wT, wT, out=ww6[:3])
+    np.multiply(wT[0], wT[1], out=ww6[3])
+    np.multiply(wT[0], wT[2], out=ww6[4])
+    np.multiply(wT[1], wT[2], out=ww6[5])
+    Sf = params.S_flat
+    S6 = np.stack((Sf[:, 0], Sf[:, 4], Sf[:, 8], Sf[:, 1] + Sf[:, 3], Sf[:, 2] + Sf[:, 6], Sf[:, 5] + Sf[:, 7]), axis=1)
+    rT = np.ascontiguousarray(np.asarray(accel_rows_m_s2, dtype=float).T)
+    rT -= S6 @ ww6
+    rT += (params.noise_square_mean - z0[za])[:, None]
     wdot = None
     if omega_dot_rad_s2 is not None:
         # ω̇ = (I − E) ω̇_g: the centred slope is of the raw gyro (the bias drops out of it).
-        wdot = omega_dot_rad_s2 @ corr.T if params.gyro_errors else omega_dot_rad_s2
-        r -= wdot @ model.c.T
-    Rw = r.reshape(nw, M, k)
-    rr = np.matmul(Rw.transpose(0, 2, 1), Rw)  # Σ r rᵀ (W, k, k)
+        wdotT = corr @ np.asarray(omega_dot_rad_s2, dtype=float).T
+        rT -= model.c @ wdotT
+        wdot = wdotT.T
+    Rw = rT.reshape(k, nw, M).transpose(1, 0, 2)  # (W, k, M)
+    rr = np.matmul(Rw, Rw.transpose(0, 2, 1))  # Σ r rᵀ (W, k, k)
     # Σ and Σ t of ω̂ and r over each window, t_i the offset from the window's middle: products
-    # with the (2, M) basis [1; t] (BLAS; a reduction over the middle axis is ~20× slower).
+    # with the basis [1, t] (BLAS; a reduction over the middle axis of (W, M, 3) is ~20× slower).
     t = np.arange(M, dtype=float) - 0.5 * (M - 1)
-    basis = np.stack((np.ones(M), t))
-    mw = basis @ w.reshape(nw, M, 3)  # (W, 2, 3)
-    mr = basis @ Rw  # (W, 2, k)
-    m1 = mw[:, 0]  # Σ ω̃ = Σ ω̂
-    rs = mr[:, 0]
+    basis = np.stack((np.ones(M), t), axis=1)  # (M, 2)
+    mw = wT.reshape(3, nw, M) @ basis  # (3, W, 2)
+    mr = rT.reshape(k, nw, M) @ basis  # (k, W, 2)
+    m1 = np.ascontiguousarray(mw[:, :, 0].T)  # Σ ω̃ = Σ ω̂ (W, 3)
+    rs = np.ascontiguousarray(mr[:, :, 0].T)  # Σ r (W, k)
     # ω̃_i = ω̄ + s t_i with s = Σ t ω̂ / Σ t²:
     # Σ ω̃ ω̃ᵀ = M ω̄ ω̄ᵀ + Σt² s sᵀ and Σ ω̃ rᵀ = ω̄ Σ rᵀ + s Σ t rᵀ (Σ t = 0).
     m2 = m1[:, :, None] * (m1[:, None, :] / M)  # Σ ω̃ ω̃ᵀ (W, 3, 3)
     cr = m1[:, :, None] * (rs[:, None, :] / M)  # Σ ω̃ rᵀ (W, 3, k)
     if M > 1:
         tt = M * (M * M - 1) / 12.0  # Σ t²
-        ts = mw[:, 1]
+        ts = mw[:, :, 1].T
+        tr = mr[:, :, 1].T
         m2 += ts[:, :, None] * (ts[:, None, :] / tt)
-        cr += ts[:, :, None] * (mr[:, None, 1] / tt)
+        cr += ts[:, :, None] * (tr[:, None, :] / tt)
     G_self = None
     if params.layout.self_calibration:
         if accel_m_s2 is None:
