@@ -80,7 +80,7 @@ def correct_information(x: Array, P: Array, PT: Array, Pzz: Array, Lam: Array, e
     """
     d = Lam.shape[0]
     A = Lam @ Pzz
-    A[np.diag_indices(d)] += 1.0
+    A.ravel()[:: d + 1] += 1.0  # + I (A is a fresh contiguous product: ravel is a view)
     rhs = np.empty((d, d + 1))
     rhs[:, :d] = Lam
     rhs[:, d] = eta

@@ -170,10 +170,26 @@ def propagate_tuple(q: Quat, x: float, y: float, z: float) -> Quat:
 
 def propagate_half_tuple(q: Quat, x: float, y: float, z: float) -> tuple[Quat, Quat]:
     """(q ⊗ exp(φ/2), q ⊗ exp(φ)) for a body rotation vector φ: the window's middle and end,
-    one exponential for both (exp(φ) = exp(φ/2)²), each renormalised."""
-    half = _exp_tuple(0.5 * x, 0.5 * y, 0.5 * z)
-    mid = _unit_tuple(_mul_tuple(q, half))
-    return mid, _unit_tuple(_mul_tuple(mid, half))
+    one exponential for both (exp(φ) = exp(φ/2)²), each renormalised.  Written out (it runs once
+    per filter window): the same products as _mul_tuple and _unit_tuple."""
+    hw, hx, hy, hz = _exp_tuple(0.5 * x, 0.5 * y, 0.5 * z)
+    pw, px, py, pz = q
+    mw = pw * hw - px * hx - py * hy - pz * hz
+    mx = pw * hx + px * hw + py * hz - pz * hy
+    my = pw * hy - px * hz + py * hw + pz * hx
+    mz = pw * hz + px * hy - py * hx + pz * hw
+    n = math.sqrt(mw * mw + mx * mx + my * my + mz * mz)
+    if mw < 0.0:
+        n = -n
+    mw, mx, my, mz = mw / n, mx / n, my / n, mz / n
+    ew = mw * hw - mx * hx - my * hy - mz * hz
+    ex = mw * hx + mx * hw + my * hz - mz * hy
+    ey = mw * hy - mx * hz + my * hw + mz * hx
+    ez = mw * hz + mx * hy - my * hx + mz * hw
+    n = math.sqrt(ew * ew + ex * ex + ey * ey + ez * ez)
+    if ew < 0.0:
+        n = -n
+    return (mw, mx, my, mz), (ew / n, ex / n, ey / n, ez / n)
 
 
 def correct_tuple(q: Quat, x: float, y: float, z: float) -> Quat:
