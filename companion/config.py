@@ -137,6 +137,12 @@ class NavigationConfig:
     # (7.3e-5 rad/s · (cos φ, 0, −sin φ) in NED).  A GLOBAL_POSITION_INT or GPS_RAW_INT fix from
     # the autopilot takes precedence.  None: not known, the navigation frame is taken as inertial.
     latitude_deg: float | None = None
+    # 1σ of the flight controller's own roll/pitch and heading when the filter aligns to its
+    # ATTITUDE (deg): the start of the filter's attitude covariance, and so of ODOMETRY's.
+    # Without an ATTITUDE the heading is unknown (σ = π/√3) and the tilt is the accelerometer
+    # bias over g.
+    reference_tilt_sigma_deg: float = 0.5
+    reference_yaw_sigma_deg: float = 3.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -456,7 +462,14 @@ def parse_latitude(value: Any, key: str) -> float | None:
 def parse_navigation(raw: Any, key: str = "navigation") -> NavigationConfig:
     section = _mapping(raw, key)
     _unknown_keys(section, key, _dataclass_fields(NavigationConfig))
-    return NavigationConfig(latitude_deg=parse_latitude(section.get("latitude_deg"), f"{key}.latitude_deg"))
+    d = NavigationConfig()
+    sigmas = {name: _number(section.get(name, getattr(d, name)), f"{key}.{name}", minimum=0.0, strict=True)
+              for name in ("reference_tilt_sigma_deg", "reference_yaw_sigma_deg")}
+    for name, value in sigmas.items():
+        if value > 180.0:
+            raise ConfigError(f"{key}.{name}: must be at most 180 deg, got {value:g}")
+    return NavigationConfig(latitude_deg=parse_latitude(section.get("latitude_deg"), f"{key}.latitude_deg"),
+                            **sigmas)
 
 
 def parse_link(raw: Any, key: str = "link") -> LinkConfig:

@@ -7,7 +7,9 @@ and once when J moved from each noisy gyro sample to the window's line through t
 (docs/design.md §4.6; angle 0.761860 → 0.781071 deg, yaw 0.014956 → 0.280077 deg), and once
 when the gyro scale and cross-axis error states came on by default (§4.13; the truth gyro is
 ideal here, the filter's priors 1 % and 2 mrad: angle 0.781071 → 0.658300 deg, yaw 0.280077 →
-0.250456 deg).
+0.250456 deg), and once when the chunks' linearisation was kept up to a 1e-3 rad/s move instead
+of 1e-4 (what it leaves out, δᵀSδ, stays below 1e-4 of a window mean's noise; the final bias
+moves by ~1e-8 rad/s: angle 0.658300 → 0.657849 deg, yaw 0.250456 → 0.249604 deg).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
 
 PINNED = {  # method: (final attitude angle deg, final yaw deg)
-    "ekf": (0.6582997809913333, 0.2504558817456602),
+    "ekf": (0.6578486472020961, 0.24960361374274903),
     "paper": (28.842058109785867, -355.6147599721707),
     "off": (29.325612159728134, -364.818843684737),
 }

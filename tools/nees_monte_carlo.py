@@ -50,6 +50,7 @@ def run_seed(scen: Scenario, seed: int) -> dict[str, Array]:
     q_c = quat.multiply(np.asarray(alignment.q0_nb, dtype=float), quat.conjugate(q_true[s0]))
     bias_true = run.meas.sensor_truth.gyro_bias_rad_s
     n = g.shape[0] // M
+    p_att0 = est.attitude_cov
     t_s, d_att, p_att, d_bias, p_bias = (np.empty(n), np.empty((n, 3)), np.empty((n, 3, 3)),
                                          np.empty((n, 3)), np.empty((n, 3, 3)))
     for i in range(n):
@@ -57,7 +58,8 @@ def run_seed(scen: Scenario, seed: int) -> dict[str, Array]:
         k = s0 + flt.samples_filtered - 1
         truth = quat.multiply(q_c, q_true[k])
         d_att[i] = quat.to_rotation_vector(quat.multiply(truth, quat.conjugate(est.q_nb)))
-        p_att[i] = est.attitude_cov
+        # The error is taken relative to the start attitude (q_c), so the start's own σ comes off.
+        p_att[i] = est.attitude_cov - p_att0
         d_bias[i] = est.gyro_bias_rad_s - bias_true[k]
         p_bias[i] = est.gyro_bias_cov
         t_s[i] = run.truth.t_s[k]

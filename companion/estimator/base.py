@@ -194,6 +194,10 @@ class Estimator(Protocol):
     def set_latitude(self, latitude_deg: float | None) -> None:
         """Remove Earth rate at this latitude from now on (None: treat NED as inertial)."""
 
+    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
+        """The start attitude's 1σ (3,) as a small NED rotation (north, east, down), independent of
+        everything else (startup.Alignment.attitude_sigma_rad); no-op without an attitude state."""
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Alignment at rest: the gyro bias is the mean gyro, known to `mean_var` per axis."""
 

@@ -37,6 +37,8 @@ class WindowDriver:
         self.gyro_density_rad_s_rthz = gyro_density_rad_s_rthz  # grows the attitude σ over the lag
         self.dt_s = dt_s
         self.samples_per_window = samples_per_window
+        # 1σ (3,) NED of the attitude the filter started from (startup.Alignment), once started.
+        self.start_attitude_sigma_rad: Array | None = None
         # Half width of the centred ω̇ slope; the driver lags the newest sample by this many samples.
         self.lag_samples = derivative_half_samples if estimator.needs_omega_dot else 0
         self._gyro = np.empty((0, 3))

@@ -631,7 +631,8 @@ def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window:
     rhs = np.concatenate((S, g[:, :, None]), axis=2)
     X = np.linalg.solve(Sd, rhs)
     s = s + np.einsum("wq,wq->w", g, X[:, :, q])
-    rank = np.rint(np.trace(X[:, :, :q], axis1=1, axis2=2))
+    # A non-finite window (its NIS is then NaN and fails the gate anyway) counts no rank.
+    rank = np.clip(np.rint(np.nan_to_num(np.trace(X[:, :, :q], axis1=1, axis2=2), nan=0.0)), 0, q)
     return np.asarray(s, dtype=float), (len(ia) + rank).astype(np.intp)
 
 
@@ -854,6 +855,14 @@ class EkfEstimator:
 
     def set_latitude(self, latitude_deg: float | None) -> None:
         self._earth_rate_n = earth_rate_n(latitude_deg)
+
+    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
+        a = self.params.layout.ATT
+        P = self.state.P.copy()
+        P[a, :] = 0.0
+        P[:, a] = 0.0
+        P[a, a] = np.diag(np.asarray(sigma_n_rad, dtype=float) ** 2)
+        self.state = EkfState(self.state.x, P, self.state.q_nb)
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         self.state = seed_gyro_bias(self.state, self.params, mean_gyro_rad_s, mean_var)

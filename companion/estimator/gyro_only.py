@@ -82,6 +82,9 @@ class GyroOnlyEstimator:
     def set_latitude(self, latitude_deg: float | None) -> None:
         """The raw gyro is integrated as it is: Earth rate stays in, like every other error."""
 
+    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
+        """No attitude covariance: ODOMETRY bounds it (service.odometry), from the start's σ too."""
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Nothing to seed: the raw gyro is published as it is."""
 

@@ -259,6 +259,9 @@ class PaperEstimator:
     def set_latitude(self, latitude_deg: float | None) -> None:
         self._earth_rate_n = earth_rate_n(latitude_deg)
 
+    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
+        """No attitude covariance: ODOMETRY bounds it (service.odometry), from the start's σ too."""
+
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         L = PaperLayout
         self.x[L.GYRO_BIAS_CONST] = mean_gyro_rad_s

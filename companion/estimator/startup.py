@@ -9,10 +9,19 @@ three start the same way on the same samples (docs/design.md §4.6).
   unless the flight controller's attitude is known.
 * **In flight**: the attitude comes from the flight controller (carried from its time stamp to
   the first filtered sample on the gyro); the bias must come from the array.
+
+Each start says how well its attitude is known (``Alignment.attitude_sigma_rad``, 1σ of the
+small NED rotation error, north / east / down): roll and pitch from gravity to the accelerometer
+bias over g (≈ 5 mrad at 5 mg), the heading then not at all (yaw 0 is a convention, σ = π/√3, a
+uniform heading); the flight controller's attitude to the figures the config gives it
+(``navigation.reference_*_sigma_deg``); an attitude given with the data (a replay's recorded
+start) to ``GIVEN_ATTITUDE_SIGMA_RAD``.  The filter starts its attitude covariance there, so
+ODOMETRY's yaw variance and quality tell the autopilot the truth about a heading from gravity.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,6 +41,26 @@ REST_RATE_ALLOWANCE_RAD_S = 0.005
 REST_ACCEL_TOLERANCE_M_S2 = 0.3
 REST_ACCEL_SPREAD_M_S2 = 0.5
 
+# 1σ of a heading nobody measured: uniform over the circle.
+UNKNOWN_YAW_SIGMA_RAD = math.pi / math.sqrt(3.0)
+# An attitude that comes with the data (a replay file's q0_nb, the simulator's truth).
+GIVEN_ATTITUDE_SIGMA_RAD = 1e-4
+
+
+def gravity_attitude_sigma(force_sigma_m_s2: float) -> Array:
+    """(3,) NED 1σ of an attitude from gravity alone: tilt = the force's error / g, yaw unknown."""
+    tilt = float(force_sigma_m_s2) / STANDARD_GRAVITY_M_S2
+    return np.array([tilt, tilt, UNKNOWN_YAW_SIGMA_RAD])
+
+
+def reference_attitude_sigma(tilt_sigma_rad: float, yaw_sigma_rad: float) -> Array:
+    """(3,) NED 1σ of a reference attitude known to a tilt and a heading σ."""
+    return np.array([tilt_sigma_rad, tilt_sigma_rad, yaw_sigma_rad], dtype=float)
+
+
+def given_attitude_sigma() -> Array:
+    return np.full(3, GIVEN_ATTITUDE_SIGMA_RAD)
+
 
 @dataclass(frozen=True, slots=True)
 class Alignment:
@@ -46,6 +75,8 @@ class Alignment:
     accel_rows_seed: Array | None = None
     accel_rows_seed_var: float = 0.0
     rest_force_b_m_s2: Array | None = None
+    # 1σ (rad, NED north / east / down) of q0_nb's error as a small rotation (module docstring).
+    attitude_sigma_rad: Array | None = None
 
 
 def array_specific_force(model: ArrayModel, accel_m_s2: Array) -> Array:
@@ -66,7 +97,8 @@ def mean_gyro_variance(gyro: GyroNoise, span_s: float) -> float:
 
 
 def align_at_rest(gyro: GyroNoise, sample_rate_hz: float, gyro_rad_s: Array, specific_force_b_m_s2: Array,
-                  q_nb_reference: Array | None = None, earth_rate_n_rad_s: Array | None = None) -> Alignment:
+                  q_nb_reference: Array | None = None, earth_rate_n_rad_s: Array | None = None, *,
+                  force_sigma_m_s2: float = 0.0, reference_sigma_rad: Array | None = None) -> Alignment:
     """Alignment while still: bias from the mean gyro, roll/pitch from gravity (yaw 0) unless the
     flight controller's attitude is known.  The filter starts after these samples.
 
@@ -75,19 +107,29 @@ def align_at_rest(gyro: GyroNoise, sample_rate_hz: float, gyro_rad_s: Array, spe
     the horizontal part (Ω_E cos φ, up to 7.3e-5 rad/s) needs the heading, so with yaw 0 from
     gravity alone it is removed about the wrong axis by the heading error (the MEMS bias, ~100×
     the Earth rate, rules out finding north from the gyro).
+
+    The attitude's σ: `reference_sigma_rad` with a reference attitude (given: 1e-4 rad), from
+    gravity the tilt `force_sigma_m_s2` / g (the force's bias and its mean's noise) and yaw unknown.
     """
     n = gyro_rad_s.shape[0]
     mean = np.mean(gyro_rad_s, axis=0)
     var = mean_gyro_variance(gyro, n / sample_rate_hz)
-    q0 = q_nb_reference if q_nb_reference is not None else att.gravity_alignment(specific_force_b_m_s2)
+    if q_nb_reference is not None:
+        q0 = q_nb_reference
+        sigma = given_attitude_sigma() if reference_sigma_rad is None else np.asarray(reference_sigma_rad, dtype=float)
+    else:
+        q0 = att.gravity_alignment(specific_force_b_m_s2)
+        sigma = gravity_attitude_sigma(force_sigma_m_s2)
     if earth_rate_n_rad_s is not None:
         mean = mean - earth_rate_b(np.asarray(q0, dtype=float), earth_rate_n_rad_s)
-    return Alignment(np.asarray(q0, dtype=float), n, mean, var)
+    return Alignment(np.asarray(q0, dtype=float), n, mean, var, attitude_sigma_rad=sigma)
 
 
-def in_flight(q0_nb: Array, start_sample: int = 0) -> Alignment:
-    """Start in flight from a known attitude: the bias must come from the array."""
-    return Alignment(np.asarray(q0_nb, dtype=float), start_sample, None, 0.0)
+def in_flight(q0_nb: Array, start_sample: int = 0, attitude_sigma_rad: Array | None = None) -> Alignment:
+    """Start in flight from a known attitude: the bias must come from the array.  Its σ (NED,
+    rad): as given, else GIVEN_ATTITUDE_SIGMA_RAD (an attitude that comes with the data)."""
+    sigma = given_attitude_sigma() if attitude_sigma_rad is None else np.asarray(attitude_sigma_rad, dtype=float)
+    return Alignment(np.asarray(q0_nb, dtype=float), start_sample, None, 0.0, attitude_sigma_rad=sigma)
 
 
 def is_still(gyro: GyroNoise, sample_rate_hz: float, gyro_rad_s: Array, specific_force_b_m_s2: Array,

@@ -7,6 +7,7 @@ config); the offline replays and the live service all start filters through here
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,7 +19,7 @@ from companion.estimator.driver import WindowDriver
 from companion.estimator.earth import earth_rate_n
 from companion.estimator.geometry import ArrayModel, array_model, quadratic_form
 from companion.estimator.registry import make_estimator
-from companion.estimator.startup import Alignment, align_at_rest
+from companion.estimator.startup import Alignment, align_at_rest, reference_attitude_sigma
 
 Array = NDArray[np.float64]
 
@@ -70,9 +71,19 @@ def build_driver(cfg: Config, q0_nb: Array) -> WindowDriver:
                         accel_scale=cfg.array.scales, accel_bias_m_s2=cfg.array.biases_m_s2)
 
 
+def reference_sigma(cfg: Config) -> Array:
+    """(3,) NED 1σ (rad) of the flight controller's attitude (navigation.reference_*_sigma_deg)."""
+    nav = cfg.navigation
+    return reference_attitude_sigma(math.radians(nav.reference_tilt_sigma_deg),
+                                    math.radians(nav.reference_yaw_sigma_deg))
+
+
 def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:
-    """build_driver at the alignment's attitude, its gyro bias seeded when it was at rest."""
+    """build_driver at the alignment's attitude and its σ, the gyro bias seeded when it was at rest."""
     drv = build_driver(cfg, alignment.q0_nb)
+    if alignment.attitude_sigma_rad is not None:
+        drv.estimator.set_attitude_sigma(alignment.attitude_sigma_rad)
+        drv.start_attitude_sigma_rad = np.asarray(alignment.attitude_sigma_rad, dtype=float).copy()
     if alignment.bias_seed is not None:
         drv.estimator.seed_gyro_bias(alignment.bias_seed, alignment.bias_seed_var)
     if alignment.accel_rows_seed is not None and alignment.rest_force_b_m_s2 is not None:
@@ -82,11 +93,20 @@ def start_driver(cfg: Config, alignment: Alignment) -> WindowDriver:
 
 
 def align_at_rest_cfg(cfg: Config, gyro_rad_s: Array, specific_force_b_m_s2: Array,
-                      q_nb_reference: Array | None = None, accel_m_s2: Array | None = None) -> Alignment:
+                      q_nb_reference: Array | None = None, accel_m_s2: Array | None = None,
+                      reference_sigma_rad: Array | None = None) -> Alignment:
     """startup.align_at_rest with the configured gyro model, rate and latitude; with the array's
-    readings over the same span (`accel_m_s2`) the accelerometer bias is seeded too."""
+    readings over the same span (`accel_m_s2`) the accelerometer bias is seeded too.
+
+    A reference attitude is the flight controller's (σ from navigation.reference_*_sigma_deg)
+    unless `reference_sigma_rad` says otherwise (a replay's recorded start: given); from gravity
+    the tilt σ is the accelerometer bias σ over g (the same MEMS class for the flight controller's
+    accelerometer; the mean's noise over a second of 100 µg/√Hz is 50× smaller)."""
     alignment = align_at_rest(gyro_noise(cfg), cfg.filter.sample_rate_hz, gyro_rad_s, specific_force_b_m_s2,
-                              q_nb_reference, earth_rate_n(cfg.navigation.latitude_deg))
+                              q_nb_reference, earth_rate_n(cfg.navigation.latitude_deg),
+                              force_sigma_m_s2=cfg.sensors.accel.bias_sigma_m_s2,
+                              reference_sigma_rad=reference_sigma(cfg) if reference_sigma_rad is None
+                              else reference_sigma_rad)
     if accel_m_s2 is None or np.asarray(accel_m_s2).shape[0] == 0:
         return alignment
     a = calibrated_accel(cfg, np.asarray(accel_m_s2, dtype=float))

@@ -42,6 +42,7 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 from numpy.typing import NDArray
 
+from companion import STANDARD_GRAVITY_M_S2
 from companion.config import Config
 from companion.estimator import attitude as att
 from companion.estimator import startup
@@ -55,6 +56,7 @@ from companion.ingest.build import (
     calibrated_accel,
     gyro_noise,
     layout_model,
+    reference_sigma,
     start_driver,
 )
 from companion.ingest.grid import GridBlock
@@ -321,11 +323,16 @@ class Engine:
             if attitude is not None:
                 first, q0 = startup.in_flight_from_attitude(t, g, attitude.t_us, np.asarray(attitude.q_nb), bias0,
                                                             self.interval_us)
+                sigma = reference_sigma(cfg)
             else:
                 first = 0
                 q0 = att.gravity_alignment(f_b)
-                self.notices.append("no FC attitude: roll/pitch from accel")
-            drv = start_driver(cfg, startup.in_flight(q0))
+                # In flight the force is not gravity alone: its magnitude's mismatch counts too.
+                f_mean = np.mean(np.atleast_2d(f_b), axis=0)
+                mismatch = abs(float(np.linalg.norm(f_mean)) - STANDARD_GRAVITY_M_S2)
+                sigma = startup.gravity_attitude_sigma(float(np.hypot(cfg.sensors.accel.bias_sigma_m_s2, mismatch)))
+                self.notices.append("no FC attitude: roll/pitch from accel, heading unknown")
+            drv = start_driver(cfg, startup.in_flight(q0, attitude_sigma_rad=sigma))
             resumed = resume is not None and self._resume_into(drv, resume)
         self._drv = drv
         self._filter_t0_us = int(t[first]) if first < t.shape[0] else round(float(t[-1]) + self.interval_us)
@@ -482,6 +489,12 @@ class Engine:
     def attitude_cov(self) -> Array | None:
         """(3, 3) rad² covariance of head_attitude's error (NED small rotation), when estimated."""
         return None if self._drv is None else self._drv.head_attitude_cov()
+
+    def start_attitude_var(self) -> Array | None:
+        """(3,) rad² NED variance of the attitude the filter started from (None before)."""
+        if self._drv is None or self._drv.start_attitude_sigma_rad is None:
+            return None
+        return np.asarray(self._drv.start_attitude_sigma_rad, dtype=float) ** 2
 
     def corrected_rate(self) -> Array:
         if self._drv is None:

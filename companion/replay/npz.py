@@ -11,7 +11,7 @@ from numpy.typing import NDArray
 
 from companion.errors import InputDataError
 from companion.estimator.attitude import gravity_alignment
-from companion.estimator.startup import array_specific_force, in_flight
+from companion.estimator.startup import array_specific_force, given_attitude_sigma, gravity_attitude_sigma, in_flight
 from companion.ingest.build import align_at_rest_cfg, calibrated_accel, layout_model, start_driver
 from companion.process import process_age_s
 from companion.progress import Progress
@@ -54,12 +54,16 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         # array's least-squares force over the first filter.align_s (valid at rest).
         f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
                else array_specific_force(layout_model(cfg), calibrated_accel(cfg, head_a))[None, :])
+        # A q0_nb that comes with the recording is given (startup.GIVEN_ATTITUDE_SIGMA_RAD); from
+        # gravity the heading is unknown.
         if rest:
-            alignment = align_at_rest_cfg(cfg, head_g, f_b, q0, accel_m_s2=head_a)
+            alignment = align_at_rest_cfg(cfg, head_g, f_b, q0, accel_m_s2=head_a,
+                                          reference_sigma_rad=given_attitude_sigma())
         elif q0 is not None:
             alignment = in_flight(q0)
         else:
-            alignment = in_flight(gravity_alignment(f_b))
+            alignment = in_flight(gravity_alignment(f_b),
+                                  attitude_sigma_rad=gravity_attitude_sigma(cfg.sensors.accel.bias_sigma_m_s2))
         drv = start_driver(cfg, alignment)
         total = max(1, n - alignment.start_sample)
         startup_s: list[float | None] = []  # process age when the first sample reaches the filter

@@ -7,10 +7,12 @@ packs it.
 * Variances: the filter's attitude-error covariance (``DriftFilter.attitude_cov``, a small
   rotation in NED) converted to ZYX roll / pitch / yaw variances with the Euler Jacobian at the
   current attitude (``estimator.euler``).  It is the error relative to the attitude the filter
-  was aligned to (the flight controller's own at alignment, or gravity with yaw 0).  Methods
-  without an attitude state (``paper``, ``off``) get a conservative bound instead: the gyro
-  bias prior integrated since the alignment, σ² = σ_b² T² + N² T per axis (capped at π²), and
-  quality 0 (unknown).
+  started from, whose own σ the filter starts with (``startup.Alignment.attitude_sigma_rad``:
+  the flight controller's attitude to ``navigation.reference_*_sigma_deg``; from gravity alone
+  the heading is unknown, σ = π/√3, so quality 1 and the autopilot does not take it).  Methods
+  without an attitude state (``paper``, ``off``) get a conservative bound instead: the start's
+  variance plus the gyro bias prior integrated since the alignment, σ² = σ_b² T² + N² T per axis
+  (capped at π²), and quality 0 (unknown).
 * Quality: -1 when the service has failed, 0 when the variance is not estimated, otherwise
   100 · (1 deg / σ_yaw) clipped to 1..100 (100 for σ_yaw ≤ 1 deg, 20 at 5 deg, 10 at 10 deg),
   at most 50 while degraded.  ArduPilot's VISO_QUAL_MIN and PX4's EKF2_EV_QMIN compare with it.
@@ -99,8 +101,11 @@ class OdometryTracker:
         return 0 if self._last_t_us is None else max(0, self._last_t_us + MIN_SPACING_US - t_us)
 
     def content(self, cfg: Config, health: Health, t_us: int, q_nb: Array, rate_rad_s: Array,
-                attitude_cov_n: Array | None, alignments: int, elapsed_s: float) -> OdometryContent:
-        """The next ODOMETRY while running or degraded; records it as sent."""
+                attitude_cov_n: Array | None, alignments: int, elapsed_s: float,
+                start_var_n_rad2: Array | None = None) -> OdometryContent:
+        """The next ODOMETRY while running or degraded; records it as sent.  Without an attitude
+        covariance the bound is the prior's growth plus the start attitude's variance
+        (`start_var_n_rad2`, NED; north/east/down taken as roll/pitch/yaw: a bound, not a rotation)."""
         q = np.asarray(q_nb, dtype=float)
         w, x, y, z = (float(c) for c in q)
         self._failed_told = False
@@ -118,7 +123,8 @@ class OdometryTracker:
             quality = quality_from_yaw_sigma(math.sqrt(var[2]))
         else:
             v = prior_attitude_variance(cfg, elapsed_s)
-            var = (v, v, v)
+            start = np.zeros(3) if start_var_n_rad2 is None else np.asarray(start_var_n_rad2, dtype=float)
+            var = tuple(float(min(v + float(s0), _MAX_VARIANCE_RAD2)) for s0 in start)
             quality = QUALITY_UNKNOWN
         if health is Health.DEGRADED and quality > QUALITY_UNKNOWN:
             quality = min(quality, QUALITY_DEGRADED_MAX)

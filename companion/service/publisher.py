@@ -178,7 +178,7 @@ class Publisher:
             start = engine.last_start
             elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6
             content = odo.content(engine.cfg, health, t, q, engine.corrected_rate(), engine.attitude_cov(),
-                                  engine.counters.alignments, elapsed_s)
+                                  engine.counters.alignments, elapsed_s, engine.start_attitude_var())
         self._odom_pending = False
         if content is not None:
             self._send("ODOMETRY", mm.encode_odometry(
