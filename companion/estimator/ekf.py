@@ -529,7 +529,15 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     # The compressed innovation's NIS at a window's prediction is s − 2 η·δz + δzᵀΛδz − prior_term
     # = s − ρ + (ρ(δz) − prior_term) = s − ρ + NIS: both gates are a bound on the window's NIS.
     nis_limit = np.minimum(params.compressed_gate[dof_comp] - s_comp + info.rho, params.nis_gate)
-    gyro_int = inc.s
+    if gyro_errors:
+        # The attitude rows of Φ over the rest for every window at C = I: those of Φ0 with the E
+        # block −(· ⊗ ∫ω_g) of the window (δθ̇ = −C δE ω_g: column 3a + b is −C[:, a] ∫ω_g,b);
+        # each window's rows are then C times them.
+        phi_rows = np.repeat(phi_ab[None], nw, axis=0)
+        ge_cols = slice(ge.start - att_rows.stop, ge.stop - att_rows.stop)
+        phi_rows[:, :, ge_cols] = (-np.eye(3)[None, :, :, None] * inc.s[:, None, None, :]).reshape(nw, 3, 9)
+    else:
+        phi_rows = np.broadcast_to(phi_ab, (nw, *phi_ab.shape))
     for i in range(nw):
         bias = x[eb] + x[er]
         if gyro_errors:
@@ -548,10 +556,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         if earth is not None:
             q_nb = quat.correct_tuple(q_nb, *earth)
         C = quat.dcm_tuple(q_mid)
-        Phi[att_rows, rest] = C @ phi_ab
-        if gyro_errors:
-            # δθ̇ = −C δE ω_g: column 3a + b is −C[:, a] ∫ω_g,b over the window.
-            Phi[att_rows, ge] = np.multiply.outer(-C, gyro_int[i]).reshape(3, 9)
+        Phi[att_rows, rest] = C @ phi_rows[i]
         cq = C @ q_ab
         Qd[att_rows, rest] = cq
         Qd[rest, att_rows] = cq.T
@@ -565,8 +570,9 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         out_pzz[i] = Pzz
         Lam = info.Lam[i]
         Ldz = Lam @ dz
-        eta = info.eta[i] - Ldz
-        rho = float(info.rho[i] - 2.0 * (info.eta[i] @ dz) + dz @ Ldz)
+        eta_i = info.eta[i]
+        eta = eta_i - Ldz
+        rho = float(info.rho[i] - dz @ (eta_i + eta))  # ρ − 2 η·δz + δzᵀΛδz
         upd = correct_information(x, P, PT, Pzz, Lam, eta, rho)
         nis = upd.nis
         accepted = nis <= nis_limit[i]
