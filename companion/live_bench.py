@@ -69,12 +69,12 @@ def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
     lat = score["latency_ms"]["all"]
     rates = score["output_rate_hz"]
     rows = [
-        {"figure": "service CPU, fraction of one core (steady state)", "target": "≤ 15 %",
+        {"figure": "service CPU, fraction of one core (steady state)", "target": "≤ 10 %",
          "measured": f"{100 * cpu_fraction:.1f} %"},
         {"figure": "service CPU over its whole life (incl. start-up, idle before and after)", "target": "",
          "measured": f"{100 * stats['cpu_fraction']:.1f} %"},
         {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample)",
-         "target": "p99 ≤ 10 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
+         "target": "p99 ≤ 5 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
         {"figure": "tick overruns", "target": "≤ 0.1 %",
          "measured": f"{stats['overruns']} of {stats['ticks']} ({100 * stats['overrun_fraction']:.3f} %)"},
         {"figure": "samples dropped", "target": "0", "measured": str(stats["samples_dropped"])},

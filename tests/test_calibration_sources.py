@@ -183,6 +183,31 @@ def test_pose_guide_counts_distinct_poses_held_long_enough() -> None:
     assert g.enough and len(g.poses) == 6
 
 
+def _live_calibration(calibrate_args: list[str], scenario: Path, expect_rc: int, sim_timeout_s: float
+                      ) -> tuple[Proc, subprocess.CompletedProcess[str]]:
+    """`companion calibrate --link` on a fresh port fed by `companion sim`, as two real processes.
+
+    In one of four full-suite runs on a loaded machine the calibration exited 1 without its stderr
+    being kept; a second attempt on another port tells a race of the environment (the port, the
+    start-up) from a fault, which fails both.  Returns the calibration and the simulator."""
+    attempts = []
+    for _ in range(2):
+        (port,) = free_udp_ports()
+        proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", *calibrate_args))
+        try:  # (the simulator waits for the companion to answer before it plays)
+            sim = subprocess.run(companion("sim", "--scenario", str(scenario), "--link", f"udpout:127.0.0.1:{port}",
+                                           "--json"), cwd=ROOT, capture_output=True, text=True, timeout=sim_timeout_s)
+            assert sim.returncode == 0, sim.stderr
+            rc = proc.popen.wait(30)
+        finally:
+            proc.kill()
+        proc.stop()
+        attempts.append((rc, proc.stderr))
+        if rc == expect_rc:
+            return proc, sim
+    raise AssertionError(f"calibrate exited {[rc for rc, _ in attempts]}, expected {expect_rc}: {attempts}")
+
+
 def test_live_times_out_with_one_line_when_nothing_comes(tmp_path: Path) -> None:
     (port,) = free_udp_ports()
     done = subprocess.run(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config",
@@ -200,26 +225,8 @@ def test_live_gives_up_at_the_timeout_saying_how_far_it_got(tmp_path: Path) -> N
     doc["profile"] = "static"
     del doc["poses"]
     scen.write_text(yaml.safe_dump(doc))
-    # Two real processes on a fresh port: in one of four full-suite runs on a loaded machine the
-    # calibration exited 1 without its stderr being kept; a second attempt tells a race of the
-    # environment (the port, the start-up) from a fault, which fails both.
-    attempts = []
-    for _ in range(2):
-        (port,) = free_udp_ports()
-        proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config",
-                              str(_config(tmp_path / "cfg.yaml")), "--hold-s", "1.5", "--timeout-s", "5"))
-        try:  # (the simulator waits for the companion to answer before it plays)
-            sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
-                                           "--json"), cwd=ROOT, capture_output=True, text=True, timeout=60)
-            assert sim.returncode == 0, sim.stderr
-            rc = proc.popen.wait(30)
-        finally:
-            proc.kill()
-        proc.stop()
-        attempts.append((rc, proc.stderr))
-        if rc == 2:
-            break
-    assert rc == 2, attempts
+    proc, sim = _live_calibration(["--config", str(_config(tmp_path / "cfg.yaml")), "--hold-s", "1.5",
+                                   "--timeout-s", "5"], scen, expect_rc=2, sim_timeout_s=60)
     assert "with 1 of 6 distinct poses held 1.5 s (next: place upside down)" in proc.stderr[-1]
     assert not any("Traceback" in line for line in proc.stderr)
     heard = [text for _, text in json.loads(sim.stdout)["companion"]["statustext"]]
@@ -234,23 +241,8 @@ def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.Capture
     tlog = tmp_path / "calibration.tlog"
     cfg = _config(tmp_path / "cfg.yaml", tlog=str(tlog))
     out = tmp_path / "calibrated.yaml"
-    attempts = []  # a second port and attempt, as in the timeout test above
-    for _ in range(2):
-        (port,) = free_udp_ports()
-        proc = Proc(companion("calibrate", "--link", f"udpin:127.0.0.1:{port}", "--config", str(cfg), "--output",
-                              str(out), "--hold-s", "1.5", "--timeout-s", "60", "--json"))
-        try:  # (the simulator waits for the companion to answer before it plays)
-            sim = subprocess.run(companion("sim", "--scenario", str(scen), "--link", f"udpout:127.0.0.1:{port}",
-                                           "--json"), cwd=ROOT, capture_output=True, text=True, timeout=90)
-            assert sim.returncode == 0, sim.stderr
-            rc = proc.popen.wait(30)
-        finally:
-            proc.kill()
-        proc.stop()
-        attempts.append((rc, proc.stderr))
-        if rc == 0:
-            break
-    assert rc == 0, attempts
+    proc, sim = _live_calibration(["--config", str(cfg), "--output", str(out), "--hold-s", "1.5", "--timeout-s", "60",
+                                   "--json"], scen, expect_rc=0, sim_timeout_s=90)
     report = json.loads("\n".join(proc.stdout))
     # Guided on the link: the simulator (the ground station's seat) heard every step.
     heard = [text for _, text in json.loads(sim.stdout)["companion"]["statustext"]]

@@ -186,7 +186,10 @@ def test_odometry_for_px4(default_cfg: Config, plan: Plan) -> None:
     odo = h.of("ODOMETRY")[-1]
     assert (odo.frame_id, odo.child_frame_id) == (dialect.MAV_FRAME_LOCAL_NED, dialect.MAV_FRAME_BODY_FRD)
     assert odo.estimator_type == dialect.MAV_ESTIMATOR_TYPE_VISION and np.isfinite(odo.x)
-    assert 0 < odo.pose_covariance[20] < np.radians(1.0) ** 2  # 1 s after the start: still tight
+    # 1 s after aligning to the flight controller's attitude: its heading σ (3 deg by default) and
+    # little growth since.
+    yaw_sigma = np.radians(default_cfg.navigation.reference_yaw_sigma_deg)
+    assert yaw_sigma ** 2 <= odo.pose_covariance[20] < (yaw_sigma + np.radians(0.1)) ** 2
 
 
 def test_odometry_after_a_failure_says_failed(default_cfg: Config, plan: Plan) -> None:

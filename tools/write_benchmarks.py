@@ -35,13 +35,13 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "| figure | target | measured |",
         "|---|---|---:|",
         f"| `{rep['command']}` on {rep['samples'] / 5000:g} s of 5 kHz data ({rep['samples']:,} samples), "
-        f"whole process start to exit | ≥ 1,000,000 samples/s | {rep['samples_per_s']:,.0f} samples/s "
+        f"whole process start to exit | ≥ 2,500,000 samples/s | {rep['samples_per_s']:,.0f} samples/s "
         f"({rep['wall_s']:.2f} s, {rep['realtime_factor']:.0f}× real time) |",
         f"| of which the filter itself | | {rep['filter_wall_s']:.2f} s |",
         f"| batched filter in process, per sample | | {bat['per_sample_us']:.3f} µs |",
         f"| filterpy `ExtendedKalmanFilter`, per sample, same model ({base['note']}) | | "
         f"{base['per_sample_us']:.1f} µs |",
-        f"| speed-up over filterpy, filter only | ≥ 50× | {sp['filter_only']:.0f}× |",
+        f"| speed-up over filterpy, filter only | ≥ 200× | {sp['filter_only']:.0f}× |",
         f"| speed-up over filterpy, end to end (our whole process vs. their loop alone) | | "
         f"{sp['end_to_end']:.0f}× |",
         f"| peak RSS of the replay process, {rep['samples'] / 5000:g} s | | {rep['peak_rss_mb']:.0f} MB |",
@@ -59,14 +59,20 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "",
         "## How",
         "",
-        "* Per sample, only vectorised numpy: the residual and the moment sums Σ[ω̂; r][ω̂; r]ᵀ of each",
-        "  50 ms window (one batched matmul), from which Λ, η and Σ rᵀR⁻¹r follow exactly; the",
-        "  coning-corrected rotation-vector sums of each window split into bias-free parts computed for",
-        "  all windows at once and a cheap bias-dependent part.",
-        "* Per window, one Python iteration on 15×15 matrices with the structure of Φ and Q_d written",
-        "  out (only the attitude rows change with attitude), LAPACK `dgesv` directly, quaternions as",
-        "  plain floats. A chunk of windows shares one linearisation while the bias moves less than",
-        "  1e-4 rad/s within it (the residuals move exactly with the state, r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀)).",
+        "* Per sample, only vectorised numpy on component-major (3, n) and (k, n) arrays (elementwise",
+        "  products of whole rows vectorise, those of (n, 3) columns do not): the residual on the six",
+        "  distinct products of ω̂, and the moment sums of each 50 ms window as BLAS products with the",
+        "  basis [1, t] (a reduction over the middle axis of (W, M, 3) is ~20× slower), from which Λ, η",
+        "  and Σ rᵀR⁻¹r follow exactly; the coning-corrected rotation-vector sums of each window (their",
+        "  cross-product sums as antisymmetric parts of outer-product sums) split into bias-free parts for",
+        "  all windows at once and an affine map of the bias.",
+        "* Per window, one Python iteration on 24×24 matrices (with the gyro error states): the strapdown",
+        "  step in plain floats, Φ P Φᵀ + Q_d with the attitude rows of Φ for the chunk formed before the",
+        "  loop, and one LAPACK solve of I + Λ Pzz against [Λ, η] through numpy's gufunc (its wrapper",
+        "  costs as much as the solve). The compressed-innovation gate is one batched Schur-complement",
+        "  solve per chunk, not an eigendecomposition per window. A chunk of windows shares one",
+        "  linearisation while the bias moves less than 1e-3 rad/s within it (docs/design.md §4.6). What",
+        "  remains, ~45 numpy operations per window, sets the replay speed: 60–90 µs per 50 ms window.",
         "* Start-up: filterpy (which imports scipy.stats, 0.45 s) is imported only by the `paper` method",
         "  and the per-sample reference; the batched path uses its own `expm` for Van Loan",
         "  (`companion.estimator.kalman`, checked against scipy's in a test), so it imports no scipy.",
@@ -99,10 +105,10 @@ def render(r: dict[str, Any], quick: bool) -> str:
     return "\n".join(lines)
 
 
-def _replay_row(label: str, rep: dict[str, Any]) -> str:
+def _replay_row(label: str, rep: dict[str, Any], target: str) -> str:
     out = (f", {rep['output_updates']:,} updates written ({rep['output_mb']:.1f} MB)"
            if "output_updates" in rep else "")
-    return (f"| {label} | `{rep['command']}` | {rep['samples'] / 5000:g} s ({rep['samples']:,}) | "
+    return (f"| {label} | `{rep['command']}` | {rep['samples'] / 5000:g} s ({rep['samples']:,}) | {target} | "
             f"{rep['samples_per_s']:,.0f} | {rep['wall_s']:.2f} s (filter {rep['filter_wall_s']:.2f} s){out} |")
 
 
@@ -111,19 +117,20 @@ def _layouts(r: dict[str, Any]) -> list[str]:
     if "replay_misaligned" not in r or "replay_output" not in r:
         return []
     mis = r["replay_misaligned"]
-    rows = [("seed", r["replay"]), ("seed, estimate written", r["replay_output"]),
-            (f"misaligned (`{mis['scenario']}`), estimate written", mis)]
-    for key in ("replay_misaligned_self_calibration", "replay_misaligned_no_gyro_errors"):
+    rows = [("seed", r["replay"], "≥ 2,500,000"), ("seed, estimate written", r["replay_output"], ""),
+            (f"misaligned (`{mis['scenario']}`), estimate written", mis, "≥ 2,000,000")]
+    for key, target in (("replay_misaligned_self_calibration", "≥ 1,000,000"),
+                        ("replay_misaligned_no_gyro_errors", "")):
         if key in r:
-            rows.append((f"misaligned, {r[key]['what']}, estimate written", r[key]))
+            rows.append((f"misaligned, {r[key]['what']}, estimate written", r[key], target))
     return ["", "### Replay by layout", "",
             "Whole process, start to exit. The seed layout has its sensing axes on their baselines, so ω̇",
             "never enters; on the misaligned layout (config/layouts/misaligned.yaml, the acceptance's",
             "`aggressive_misaligned` scenario) the centred slope of the gyro enters every sample. The default",
             "filter carries the gyro error states (9 more states, docs/design.md §4.13); the last two rows show",
             "the misaligned replay with self-calibration added (18 more) and with the gyro error states off.", "",
-            "| layout | command | data | samples/s | wall |", "|---|---|---:|---:|---|",
-            *(_replay_row(label, rep) for label, rep in rows)]
+            "| layout | command | data | target samples/s | samples/s | wall |", "|---|---|---:|---:|---:|---|",
+            *(_replay_row(label, rep, target) for label, rep, target in rows)]
 
 
 def _startup(r: dict[str, Any]) -> list[str]:

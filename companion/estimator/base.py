@@ -217,3 +217,31 @@ class Estimator(Protocol):
 
         `fresh_attitude`: the estimate comes from another run (a state file), whose attitude error
         and its cross-covariance do not apply to this start's attitude: those start afresh."""
+
+
+class WithoutErrorStates:
+    """What a method with none of the ekf's error states (gyro scale and cross-axis, array
+    calibration, attitude error) reports for them: `paper` and `off` inherit these."""
+
+    @property
+    def gyro_rate_matrix(self) -> Array:
+        return np.eye(3)
+
+    @property
+    def gyro_errors(self) -> None:
+        return None
+
+    @property
+    def array_errors(self) -> None:
+        return None
+
+    @property
+    def attitude_cov(self) -> None:
+        return None
+
+    @property
+    def calibration_check(self) -> None:
+        return None  # no calibration check
+
+    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
+        """No attitude covariance: ODOMETRY bounds it (service.odometry), from the start's σ too."""

@@ -631,7 +631,8 @@ def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window:
     ea = eta[:, ia]
     g = eta[:, ig] - np.einsum("wqk,wk->wq", BC, ea)
     s = np.einsum("wk,wkl,wl->w", ea, Ci, ea)
-    delta = 1e-12 * np.trace(Lam, axis1=1, axis2=2)
+    tr = np.trace(Lam, axis1=1, axis2=2)
+    delta = np.where(tr > 0.0, 1e-12 * tr, 1.0)  # (a window without information: S = 0, rank 0)
     Sd = S.copy()
     Sd[:, np.arange(q), np.arange(q)] += delta[:, None]
     rhs = np.concatenate((S, g[:, :, None]), axis=2)

@@ -8,14 +8,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
-from companion.estimator.base import FilterSettings, IntArray, Windows, identity_matrices
+from companion.estimator.base import FilterSettings, IntArray, Windows, WithoutErrorStates, identity_matrices
 from companion.estimator.geometry import ArrayModel
 from companion.estimator.methods import Method
 
 Array = NDArray[np.float64]
 
 
-class GyroOnlyEstimator:
+class GyroOnlyEstimator(WithoutErrorStates):
     """Integrates the raw gyro; its bias is zero with zero covariance (it estimates nothing)."""
 
     method: ClassVar[Method] = Method.OFF
@@ -44,24 +44,8 @@ class GyroOnlyEstimator:
         return np.zeros((3, 3))
 
     @property
-    def gyro_rate_matrix(self) -> Array:
-        return np.eye(3)
-
-    @property
-    def gyro_errors(self) -> None:
-        return None
-
-    @property
-    def array_errors(self) -> None:
-        return None
-
-    @property
     def accel_bias_m_s2(self) -> Array:
         return np.zeros(self._rows)
-
-    @property
-    def attitude_cov(self) -> None:
-        return None
 
     @property
     def last_nis(self) -> float:
@@ -75,15 +59,8 @@ class GyroOnlyEstimator:
     def clamped_total(self) -> int:
         return 0
 
-    @property
-    def calibration_check(self) -> None:
-        return None  # no calibration check
-
     def set_latitude(self, latitude_deg: float | None) -> None:
         """The raw gyro is integrated as it is: Earth rate stays in, like every other error."""
-
-    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
-        """No attitude covariance: ODOMETRY bounds it (service.odometry), from the start's σ too."""
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         """Nothing to seed: the raw gyro is published as it is."""

@@ -21,7 +21,7 @@ from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
-from companion.estimator.base import FilterSettings, IntArray, Windows, identity_matrices
+from companion.estimator.base import FilterSettings, IntArray, Windows, WithoutErrorStates, identity_matrices
 from companion.estimator.earth import earth_rate_n, nav_turn
 from companion.estimator.geometry import ArrayModel, RadialPair, radial_pairs
 from companion.estimator.kalman import correct, discretise, predict
@@ -174,7 +174,7 @@ def run_windows(params: PaperParams, x: Array, P: Array, q_nb: Array, zw: Array,
 # The estimator the driver runs.
 
 
-class PaperEstimator:
+class PaperEstimator(WithoutErrorStates):
     """The seed's filter over complete windows.  Its accelerometer state is a rate error (rad/s),
     not an accelerometer bias, so ``accel_bias_m_s2`` is NaN."""
 
@@ -216,18 +216,6 @@ class PaperEstimator:
         return np.asarray(Tb @ self.P @ Tb.T, dtype=float)
 
     @property
-    def gyro_rate_matrix(self) -> Array:
-        return np.eye(3)
-
-    @property
-    def gyro_errors(self) -> None:
-        return None
-
-    @property
-    def array_errors(self) -> None:
-        return None
-
-    @property
     def accel_bias_m_s2(self) -> Array:
         return np.full(3, np.nan)
 
@@ -235,10 +223,6 @@ class PaperEstimator:
     def rate_error_rad_s(self) -> Array:
         """The seed's ∇_r: the accelerometer-derived rate error (rad/s)."""
         return np.asarray(self.x[PaperLayout.RATE_ERROR_MARKOV], dtype=float)
-
-    @property
-    def attitude_cov(self) -> None:
-        return None  # the seed's model has no attitude states
 
     @property
     def last_nis(self) -> float:
@@ -252,15 +236,8 @@ class PaperEstimator:
     def clamped_total(self) -> int:
         return self._clamped
 
-    @property
-    def calibration_check(self) -> None:
-        return None  # no calibration check
-
     def set_latitude(self, latitude_deg: float | None) -> None:
         self._earth_rate_n = earth_rate_n(latitude_deg)
-
-    def set_attitude_sigma(self, sigma_n_rad: Array) -> None:
-        """No attitude covariance: ODOMETRY bounds it (service.odometry), from the start's σ too."""
 
     def seed_gyro_bias(self, mean_gyro_rad_s: Array, mean_var: float) -> None:
         L = PaperLayout
