@@ -217,23 +217,30 @@ def test_a_coherent_bias_error_is_gated_although_the_window_nis_lets_it_through(
             assert out.nis[0] * M * p.model.rows < p.nis_gate  # the window NIS alone would pass it
 
 
-@pytest.mark.parametrize("layout", ["default.yaml", "layouts/misaligned.yaml"])
-def test_batched_compressed_information_matches_the_eigendecomposition_of_each_window(layout: str) -> None:
+@pytest.mark.parametrize(("layout", "self_calibration"), [("default.yaml", False), ("layouts/misaligned.yaml", False),
+                                                         ("layouts/misaligned.yaml", True)])
+def test_batched_compressed_information_matches_the_eigendecomposition_of_each_window(layout: str,
+                                                                                      self_calibration: bool) -> None:
     """The loop's compressed NIS, s − 2 η·δz + δzᵀΛδz from the chunk's Schur-complement form
     (compressed_information), against ηᵀΛ⁺η of each moved window by the full eigendecomposition,
     in motion and at rest (where the bias and E blocks of Λ lose rank)."""
     cfg = load_config(ROOT / "config" / layout)
+    if self_calibration:
+        cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, self_calibration=True),
+                                  sensors=dataclasses.replace(cfg.sensors, accel=dataclasses.replace(
+                                      cfg.sensors.accel, misalignment_sigma_rad=1e-3, scale_factor_sigma=1e-3)))
     flt, gyro, accel, _ = short_run(cfg, 1000.0, 4.0, seed=2, real_gyro=True)
     est = ekf_of(flt)
     p = est.params
     M = p.samples_per_window
     rng = np.random.default_rng(4)
     still = np.tile(gyro[:1] * 0.0 + 0.004, (4 * M, 1)) + 1e-3 * rng.standard_normal((4 * M, 3))
+    checked = ambiguous = 0
     for g, a in ((gyro[:16 * M], accel[:16 * M]), (still, np.tile(accel[:1], (4 * M, 1)))):
         z0 = p.T @ est.state.x
         wdot = None if not est.needs_omega_dot else centred_slope(
             np.vstack((np.repeat(g[:1], 8, axis=0), g, np.repeat(g[-1:], 8, axis=0))), 8, 1e-3)
-        info = ekf.accumulate(p, z0, g, a @ p.model.P.T, wdot)
+        info = ekf.accumulate(p, z0, g, a @ p.model.P.T, wdot, a if self_calibration else None)
         s, dof = ekf.compressed_information(info.Lam, info.eta, info.R, M, p.z_accel)
         assert np.all(dof < info.Lam.shape[1])  # one window never sees E apart from ε: Λ is singular
         for i in range(info.eta.shape[0]):
@@ -241,15 +248,22 @@ def test_batched_compressed_information_matches_the_eigendecomposition_of_each_w
             dz = 1e-4 * rng.standard_normal(Lam.shape[0])
             eta = info.eta[i] - Lam @ dz
             w, V = np.linalg.eigh(Lam)
-            keep = w > 1e-12 * w[-1]
+            delta = 1e-12 * np.max(np.diag(Lam))
+            if np.any((w > 0.1 * delta) & (w < 10.0 * delta)):
+                ambiguous += 1  # an eigenvalue at the threshold: the rank is a matter of rounding
+                continue
+            keep = w > delta
             e = V[:, keep].T @ eta
             want = float(e @ (e / w[keep]))
             got = float(s[i] - 2.0 * info.eta[i] @ dz + dz @ Lam @ dz)
-            assert got == pytest.approx(want, rel=1e-6, abs=1e-6)
+            # To 1e-4 of itself: the weakest direction kept can be 1e-11 of Λ's largest, where the
+            # eigendecomposition is itself good to ~1e-5 (both agree to 1e-6 elsewhere).
+            assert got == pytest.approx(want, rel=1e-4, abs=1e-6)
             assert dof[i] == np.count_nonzero(keep)
-            # and the gate decision of the reference function agrees
             gate = p.compressed_gate
             assert ekf.compressed_innovation_ok(Lam, eta, 0.0, gate) == (got <= gate[dof[i]])
+            checked += 1
+    assert checked >= 18 and ambiguous <= 2
 
 
 def test_alignment_at_rest_seeds_the_accelerometer_bias(default_cfg: Config) -> None:

@@ -606,41 +606,38 @@ def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window:
     """ηᵀΛ⁺η and rank Λ of every window of a chunk at its z0, (W,) each (compressed_innovation_ok,
     batched).
 
-    The accelerometer block of Λ is M R⁻¹, always invertible, so through its Schur complement on
-    the other states g (the gyro bias and the parameter states), S = Λ_gg − Λ_ga (R/M) Λ_ag:
+    Within a window H = H₀ + t_i H₁: H₀ = [−J̄, I, Ḡ] at the window's mean and H₁ = [−2 S ṡ, 0, 0],
+    the slope of J along the window's line through ω̂ (the parameter regressor Ḡ is the window's
+    mean, R is constant), so Λ = M H₀ᵀWH₀ + Σt² H₁ᵀWH₁ with W = R⁻¹.  Its accelerometer block is
+    M W, always invertible, and the Schur complement on the other states is Σt² H₁ᵀWH₁: nonzero on
+    the gyro bias alone (one window cannot tell E or the array errors from ∇).  So
 
-        ηᵀΛ⁺η = η_aᵀ (R/M) η_a + ĝᵀ S⁺ ĝ,   ĝ = η_g − Λ_ga (R/M) η_a,   rank Λ = k + rank S
+        ηᵀΛ⁺η = η_aᵀ (R/M) η_a + ĝᵀ S⁺ ĝ,   ĝ = η_b − Λ_ba (R/M) η_a,   rank Λ = k + rank S
 
-    (Λ = Uᵀ diag(S, M R⁻¹) U with U unit triangular, and η = Λ v lies in Λ's range, so ηᵀΛ⁺η =
-    vᵀΛv).  S⁺ and rank S are taken through one batched solve with S + δI, δ = 1e-12 tr Λ (tr Λ ≥
-    Λ's largest eigenvalue): ĝᵀ(S + δI)⁻¹ĝ and the effective rank tr S (S + δI)⁻¹, which count
-    an eigenvalue λ by λ/(λ + δ) — 1 for the information a window carries, 0 for the directions
-    it does not see (a single window never separates E from ε, so S is always singular), as
-    an eigendecomposition with that threshold would, at a quarter of its cost.  Within the chunk
-    the loop moves η to η − Λ δz, for which the form is s − 2 η·δz + δzᵀΛδz (η and Λδz both lie
-    in the range).
+    with S = Λ_bb − Λ_ba (R/M) Λ_ab the 3×3 bias block (Λ = Uᵀ diag(S, M W) U with U unit
+    triangular, η = Λ v in Λ's range, so ηᵀΛ⁺η = vᵀΛv; the other states' part of ĝ is zero).  S⁺
+    and rank S come from one batched 3×3 solve with S + δI, δ = 1e-12 of Λ's largest diagonal
+    element: ĝᵀ(S + δI)⁻¹ĝ and tr S (S + δI)⁻¹, which count an eigenvalue λ by λ/(λ + δ), as an
+    eigendecomposition of Λ thresholded at δ would (a test checks both on every window).  Within
+    the chunk the loop moves η to η − Λ δz, for which the form is s − 2 η·δz + δzᵀΛδz (η and Λδz
+    both lie in the range).
     """
-    D = Lam.shape[1]
-    ia = np.arange(D)[z_accel]
-    ig = np.setdiff1d(np.arange(D), ia)
-    q = ig.size
     Ci = R / float(samples_per_window)
-    B = Lam[:, ig][:, :, ia]  # (W, q, k)
+    B = Lam[:, Z_GYRO, z_accel]  # (W, 3, k)
     BC = B @ Ci
-    S = Lam[:, ig][:, :, ig] - BC @ B.transpose(0, 2, 1)
-    ea = eta[:, ia]
-    g = eta[:, ig] - np.einsum("wqk,wk->wq", BC, ea)
+    S = Lam[:, Z_GYRO, Z_GYRO] - BC @ B.transpose(0, 2, 1)
+    ea = eta[:, z_accel]
+    g = eta[:, Z_GYRO] - np.einsum("wqk,wk->wq", BC, ea)
     s = np.einsum("wk,wkl,wl->w", ea, Ci, ea)
-    tr = np.trace(Lam, axis1=1, axis2=2)
-    delta = np.where(tr > 0.0, 1e-12 * tr, 1.0)  # (a window without information: S = 0, rank 0)
+    scale = np.max(np.diagonal(Lam, axis1=1, axis2=2), axis=1)  # within a factor D of Λ's largest eigenvalue
+    delta = np.where(scale > 0.0, 1e-12 * scale, 1.0)  # (a window without information: S = 0, rank 0)
     Sd = S.copy()
-    Sd[:, np.arange(q), np.arange(q)] += delta[:, None]
-    rhs = np.concatenate((S, g[:, :, None]), axis=2)
-    X = np.linalg.solve(Sd, rhs)
-    s = s + np.einsum("wq,wq->w", g, X[:, :, q])
+    Sd[:, np.arange(3), np.arange(3)] += delta[:, None]
+    X = np.linalg.solve(Sd, np.concatenate((S, g[:, :, None]), axis=2))
+    s = s + np.einsum("wq,wq->w", g, X[:, :, 3])
     # A non-finite window (its NIS is then NaN and fails the gate anyway) counts no rank.
-    rank = np.clip(np.rint(np.nan_to_num(np.trace(X[:, :, :q], axis1=1, axis2=2), nan=0.0)), 0, q)
-    return np.asarray(s, dtype=float), (len(ia) + rank).astype(np.intp)
+    rank = np.clip(np.rint(np.nan_to_num(np.trace(X[:, :, :3], axis1=1, axis2=2), nan=0.0)), 0, 3)
+    return np.asarray(s, dtype=float), (ea.shape[1] + rank).astype(np.intp)
 
 
 def compressed_innovation_ok(Lam: Array, eta: Array, prior_term: float, gate: Array) -> bool:
@@ -649,10 +646,11 @@ def compressed_innovation_ok(Lam: Array, eta: Array, prior_term: float, gate: Ar
     The window says δz ≈ Λ⁺η with information Λ; against the prior (covariance Pzz) that is an
     innovation of rank Λ degrees of freedom with NIS ηᵀ(Λ + Λ Pzz Λ)⁺η = ηᵀΛ⁺η − ηᵀ Pzz A⁻¹ η
     (the second term is the update's, `prior_term`).  η lies in the range of Λ, so Λ⁺ is taken on
-    the eigenvectors above 1e-12 of the largest eigenvalue.
+    the eigenvectors above 1e-12 of Λ's largest diagonal element.  The definition, one window at a
+    time: the filter loop uses its batched form, `compressed_information`.
     """
     w, V = np.linalg.eigh(Lam)
-    keep = w > 1e-12 * max(float(w[-1]), 0.0)
+    keep = w > 1e-12 * max(float(np.max(np.diag(Lam))), 0.0)
     dof = int(np.count_nonzero(keep))
     if dof == 0:
         return True
