@@ -50,9 +50,14 @@ def filter_run(cfg: Config, alignment: Alignment, gyro: Array, accel: Array,
         if progress is not None:
             progress(float(part.end_sample[-1]) / total)
     att_cov = drv.estimator.attitude_cov
+    if att_cov is not None and alignment.attitude_sigma_rad is not None:
+        # The scores align the estimate to the truth at the start, so the start's own σ (a heading
+        # from gravity is unknown) is taken off: the error since the start is what is compared.
+        att_cov = att_cov - np.diag(np.asarray(alignment.attitude_sigma_rad, dtype=float) ** 2)
     counters: dict[str, Any] = {
-        # the filter's own 1σ of the final attitude error, √trace (deg): what its information allows
-        "final_attitude_std_deg": None if att_cov is None else float(np.degrees(np.sqrt(np.trace(att_cov)))),
+        # the filter's own 1σ of the final attitude error since the start, √trace (deg): what its
+        # information allows
+        "final_attitude_std_deg": None if att_cov is None else float(np.degrees(np.sqrt(max(0.0, np.trace(att_cov))))),
         "windows": drv.windows_total, "rejected_windows": drv.estimator.rejected_total,
         "clamped_radicands": drv.estimator.clamped_total,
         "latitude_deg": cfg.navigation.latitude_deg,  # None: Earth rate not removed
