@@ -39,6 +39,10 @@ IntArray = NDArray[np.int64]
 
 # Batches whose grid → FC map is kept (8 s at 500 batches/s: pending grid samples are younger).
 _PIECES = 4096
+# The pieces are kept in buffers of this many, the newest _PIECES of them contiguous and oldest
+# first (a view, where a ring would be copied into order on every conversion); when the buffers
+# are full the newest are moved to their start.
+_PIECE_BUFFER = 2 * _PIECES
 # Gyro stamps observed before the flight controller's sample grid is set from their median step.
 _LEARN_GYRO_SAMPLES = 16
 
@@ -107,8 +111,11 @@ class ClockModel:
         self._base_us: int | None = None  # grid time of sample 0 of the current epoch
         # Grid → FC map per received batch (grid time of its first sample, its FC time, FC µs per
         # grid µs), the newest few seconds; the newest sample's pair places a reboot's new epoch.
-        self._pieces = np.zeros((_PIECES, 3))  # ring: grid µs of the first sample, its FC µs, slope
-        self._n_pieces = 0
+        self._piece_g0 = np.zeros(_PIECE_BUFFER, dtype=np.int64)  # grid µs of the batch's first sample
+        self._piece_fc = np.zeros(_PIECE_BUFFER)  # its FC µs
+        self._piece_slope = np.zeros(_PIECE_BUFFER)  # FC µs per grid µs
+        self._piece_lo = 0  # the pieces kept: [lo, hi) of the buffers
+        self._piece_hi = 0
         self._newest: tuple[int, float] | None = None
         self._conv_fc_us: float | None = None  # FC time of the newest converted grid sample
         self._delay_switch: tuple[float, float] | None = None  # (from FC µs, added delay µs)
@@ -180,8 +187,18 @@ class ClockModel:
         if start is None or end is None:
             return
         slope = (end - start) / (count * self.array_interval_us)
-        self._pieces[self._n_pieces % _PIECES] = (g0, start, slope)
-        self._n_pieces += 1
+        hi = self._piece_hi
+        if hi == _PIECE_BUFFER:
+            keep = _PIECES - 1
+            for buf in (self._piece_g0, self._piece_fc, self._piece_slope):
+                buf[:keep] = buf[hi - keep:hi]
+            self._piece_lo, hi = 0, keep
+        self._piece_g0[hi] = g0
+        self._piece_fc[hi] = start
+        self._piece_slope[hi] = slope
+        self._piece_hi = hi = hi + 1
+        if hi - self._piece_lo > _PIECES:
+            self._piece_lo = hi - _PIECES
         self._newest = (g0 + (count - 1) * self.array_interval_us, start + (count - 1) *
                         self.array_interval_us * slope)
 
@@ -230,17 +247,17 @@ class ClockModel:
     def grid_to_fc_us(self, t_grid_us: IntArray) -> IntArray:
         """FC time of grid samples: each by the map of the batch it came in (bridged samples by the
         batch before them); the identity before any map."""
-        if self._n_pieces == 0 or t_grid_us.size == 0:
+        lo, hi = self._piece_lo, self._piece_hi
+        if hi == lo or t_grid_us.size == 0:
             return t_grid_us
-        n, k = min(self._n_pieces, _PIECES), self._n_pieces % _PIECES
-        pieces = self._pieces[:n] if self._n_pieces <= _PIECES else np.concatenate(
-            (self._pieces[k:], self._pieces[:k]))  # oldest first
-        g0 = pieces[:, 0].astype(np.int64)
-        i = np.clip(np.searchsorted(g0, t_grid_us, side="right") - 1, 0, None)
-        t0 = pieces[i, 1]
-        slope = pieces[i, 2]
-        self._conv_fc_us = float(t0[-1] + (t_grid_us[-1] - g0[i[-1]]) * slope[-1])
-        return np.asarray(np.round(t0 + (t_grid_us - g0[i]) * slope), dtype=np.int64)
+        g0 = self._piece_g0[lo:hi]  # oldest first
+        i = g0.searchsorted(t_grid_us, side="right") - 1
+        np.maximum(i, 0, out=i)
+        t0 = self._piece_fc[lo:hi][i]
+        slope = self._piece_slope[lo:hi][i]
+        g0_i = g0[i]
+        self._conv_fc_us = float(t0[-1] + (t_grid_us[-1] - g0_i[-1]) * slope[-1])
+        return np.asarray(np.round(t0 + (t_grid_us - g0_i) * slope), dtype=np.int64)
 
     # -----------------------------------------------------------------------------------------
 

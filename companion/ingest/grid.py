@@ -81,7 +81,16 @@ class GridCounters:
 
 
 def _strictly_increasing(t: IntArray) -> bool:
-    return t.shape[0] < 2 or bool(np.all(t[1:] > t[:-1]))
+    return t.shape[0] < 2 or bool((t[1:] > t[:-1]).all())
+
+
+def _steps(t: IntArray, before: int) -> IntArray:
+    """``np.diff(t, prepend=before)`` without its per-call cost (it runs on every advance)."""
+    d = np.empty_like(t)
+    if t.shape[0]:
+        d[0] = t[0] - before
+        np.subtract(t[1:], t[:-1], out=d[1:])
+    return d
 
 
 def _sorted_unique(t: IntArray, values: Array) -> tuple[IntArray, Array, int]:
@@ -162,8 +171,9 @@ class GridResampler:
                 t, w = t[~old], w[~old]
                 if t.size == 0:
                     return
-            self._count_gyro_gaps(np.diff(t, prepend=last), int(t[-1]) - last)
-        else:
+            if self.count_gyro_gaps:
+                self._count_gyro_gaps(_steps(t, last), int(t[-1]) - last)
+        elif self.count_gyro_gaps:
             self._count_gyro_gaps(np.diff(t), int(t[-1]) - int(t[0]))
         self._g_t = np.concatenate((self._g_t, t))
         self._g_w = np.concatenate((self._g_w, w))
@@ -172,9 +182,9 @@ class GridResampler:
             self._g_t, self._g_w = self._g_t[keep], self._g_w[keep]
 
     def _finite(self, t: IntArray, values: Array) -> tuple[IntArray, Array]:
-        ok = np.isfinite(values).all(axis=1)
-        if bool(ok.all()):
+        if bool(np.isfinite(values).all()):
             return t, values
+        ok = np.isfinite(values).all(axis=1)
         self.counters.non_finite += int(t.shape[0] - np.count_nonzero(ok))
         return t[ok], values[ok]
 
@@ -243,7 +253,7 @@ class GridResampler:
                 # Before the first gyro sample: nothing to interpolate from (start-up).
                 self.counters.skipped += int(np.count_nonzero(early))
                 self._p_t, self._p_a = self._p_t[~early], self._p_a[~early]
-        ready = int(np.searchsorted(self._p_t, g_last, side="right"))
+        ready = int(self._p_t.searchsorted(g_last, side="right"))
         if ready == 0:
             return []
         t, a = self._p_t[:ready], self._p_a[:ready]
@@ -252,7 +262,7 @@ class GridResampler:
         self._last_t = int(t[-1])
         self._last_a = a[-1].copy()
         # Keep the gyro from the last sample at or before the newest grid time (the next bracket).
-        i0 = max(0, int(np.searchsorted(self._g_t, self._last_t, side="right")) - 1)
+        i0 = max(0, int(self._g_t.searchsorted(self._last_t, side="right")) - 1)
         self._g_t, self._g_w = self._g_t[i0:], self._g_w[i0:]
         for b in blocks:
             self.counters.grid_samples += int(b.t_us.shape[0])
@@ -266,7 +276,7 @@ class GridResampler:
         else:
             assert self._last_a is not None
             prev_t, prev_a, restart = self._last_t, self._last_a, False
-        d = np.diff(t, prepend=prev_t)
+        d = _steps(t, prev_t)
         if int(d.min()) == step == int(d.max()):
             return [(t, a, np.zeros(t.shape[0], dtype=bool), restart)]
         irregular = np.flatnonzero(d != step)

@@ -68,9 +68,9 @@ class TickInputs:
         HIGHRES_IMU without the accel bits in fields_updated (or NaN values) gives NaN rows in
         ``fc_accel_m_s2``; a NaN there would make every comparison of the stillness test false.
         """
-        ok = np.all(np.isfinite(self.fc_accel_m_s2), axis=1)
-        if bool(np.all(ok)):
+        if bool(np.isfinite(self.fc_accel_m_s2).all()):
             return self.gyro_t_us, self.fc_accel_m_s2
+        ok = np.all(np.isfinite(self.fc_accel_m_s2), axis=1)
         return self.gyro_t_us[ok], self.fc_accel_m_s2[ok]
 
 

@@ -88,7 +88,15 @@ class IngestPipeline:
         out: list[GridBlock] = []
         for b in blocks:
             t = b.t_us
-            back = np.flatnonzero(np.diff(t) < -_TIME_BASE_JUMP_US) + 1
+            steps = t[1:] - t[:-1]
+            last = self._last_fc_us
+            if (not b.restart and last is not None and int(t[0]) > last
+                    and (steps.shape[0] == 0 or int(steps.min()) >= 1)):
+                # The usual block: after the previous one, increasing: nothing to take out.
+                out.append(b)
+                self._last_fc_us = int(t[-1])
+                continue
+            back = np.flatnonzero(steps < -_TIME_BASE_JUMP_US) + 1
             first_jump = self._last_fc_us is not None and int(t[0]) < self._last_fc_us - _TIME_BASE_JUMP_US
             edges = [0, *back.tolist(), t.shape[0]]
             for k in range(len(edges) - 1):
