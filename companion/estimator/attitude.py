@@ -16,6 +16,7 @@ Then q ← q ⊗ exp(φ), renormalised.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -39,25 +40,42 @@ class WindowIncrements(NamedTuple):
 
 
 def _cross(p: Array, q: Array) -> Array:
-    """p × q over the last axis (np.cross is several times slower on large stacks)."""
-    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0] = p[..., 1] * q[..., 2] - p[..., 2] * q[..., 1]
-    out[..., 1] = p[..., 2] * q[..., 0] - p[..., 0] * q[..., 2]
-    out[..., 2] = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+    """p × q over the last axis (np.cross is several times slower on large stacks).  Each
+    component is computed in place, p_i q_j − p_j q_i, into a C-ordered result (its layout
+    decides the order of the sums over it)."""
+    out = np.empty(p.shape if p.shape == q.shape else np.broadcast_shapes(p.shape, q.shape))
+    p0, p1, p2 = p[..., 0], p[..., 1], p[..., 2]
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    o0, o1, o2 = out[..., 0], out[..., 1], out[..., 2]
+    np.multiply(p1, q2, out=o0)
+    o0 -= p2 * q1
+    np.multiply(p2, q0, out=o1)
+    o1 -= p0 * q2
+    np.multiply(p0, q1, out=o2)
+    o2 -= p1 * q0
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _u_weights(samples_per_window: int) -> Array:
+    """2k − M + 1 for k = 0 … M−1 (read only: shared between calls)."""
+    M = samples_per_window
+    w = 2.0 * np.arange(M, dtype=float) - M + 1.0
+    w.flags.writeable = False
+    return w
 
 
 def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> WindowIncrements:
     """Split (W·M, 3) raw rates into per-window sums (the rates are not yet bias-corrected)."""
     M = samples_per_window
     a = np.asarray(omega_b_rad_s, dtype=float).reshape(-1, M, 3) * dt_s
-    s = a.sum(axis=1)
-    before = np.cumsum(a, axis=1) - a  # Σ_{j<k} a_j for each k
-    X = _cross(before, a).sum(axis=1)
-    k = np.arange(M, dtype=float)
+    total = np.add.reduce  # ndarray.sum without its Python wrapper (this runs at the output rate)
+    s = total(a, axis=1)
+    before = a.cumsum(axis=1) - a  # Σ_{j<k} a_j for each k
+    X = total(_cross(before, a), axis=1)
     # Σ_{j<k} (a_j×β + β×a_k) ... collected: −Σ_j (M−1−j) a_j × β − β × Σ_k k a_k = (Σ (2k−M+1) a_k) × β
-    u = np.einsum("k,wka->wa", 2.0 * k - M + 1.0, a)
-    Y = _cross(a[:, :-1], a[:, 1:]).sum(axis=1)
+    u = np.einsum("k,wka->wa", _u_weights(M), a)
+    Y = total(_cross(a[:, :-1], a[:, 1:]), axis=1)
     v = a[:, -1] - a[:, 0]
     return WindowIncrements(s, X, u, Y, v, M)
 
