@@ -87,12 +87,13 @@ def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s
     output rate in the service, where np.cross would cost ~17 µs a call.
     """
     bx, by, bz = (float(v) * dt_s for v in bias_b_rad_s)
-    ux, uy, uz = inc.u[index]
-    vx, vy, vz = inc.v[index]
+    # Plain floats (the same operations as on numpy scalars, at a fraction of their cost).
+    ux, uy, uz = inc.u[index].tolist()
+    vx, vy, vz = inc.v[index].tolist()
     M = inc.samples
     cu = (uy * bz - uz * by, uz * bx - ux * bz, ux * by - uy * bx)  # u × β
     cv = (vy * bz - vz * by, vz * bx - vx * bz, vx * by - vy * bx)  # v × β
-    s, X, Y = inc.s[index], inc.X[index], inc.Y[index]
+    s, X, Y = inc.s[index].tolist(), inc.X[index].tolist(), inc.Y[index].tolist()
     return np.array((s[0] - M * bx + 0.5 * (X[0] + cu[0]) + (Y[0] + cv[0]) / 12.0,
                      s[1] - M * by + 0.5 * (X[1] + cu[1]) + (Y[1] + cv[1]) / 12.0,
                      s[2] - M * bz + 0.5 * (X[2] + cu[2]) + (Y[2] + cv[2]) / 12.0))

@@ -72,7 +72,15 @@ def to_rotation_vector(q: Array) -> Array:
 
 def to_dcm(q: Array) -> Array:
     """Direction cosine matrix C (…, 3, 3) with v_n = C v_b for q = q_nb."""
-    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    q = np.asarray(q, dtype=float)
+    if q.shape == (4,):
+        # One attitude (the service's outputs): the same products in plain floats, without
+        # numpy's per-operation cost on scalars.
+        w, x, y, z = q.tolist()
+        return np.array(((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+                         (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+                         (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y))))
+    w, x, y, z = np.moveaxis(q, -1, 0)
     return np.stack(
         (
             np.stack((1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)), axis=-1),

@@ -477,7 +477,7 @@ class Engine:
         if drv is None:
             return None
         q = drv.head_attitude()
-        return q if bool(np.all(np.isfinite(q))) else None
+        return q if bool(np.isfinite(q).all()) else None
 
     def attitude_cov(self) -> Array | None:
         """(3, 3) rad² covariance of head_attitude's error (NED small rotation), when estimated."""

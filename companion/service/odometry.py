@@ -66,7 +66,9 @@ def prior_attitude_variance(cfg: Config, elapsed_s: float) -> float:
 
 def _angle_between_rad(q_a: Array, q_b: Array) -> float:
     """Angle of the rotation between two unit quaternions (either sign)."""
-    dot = abs(float(q_a[0] * q_b[0] + q_a[1] * q_b[1] + q_a[2] * q_b[2] + q_a[3] * q_b[3]))
+    aw, ax, ay, az = np.asarray(q_a, dtype=float).tolist()
+    bw, bx, by, bz = np.asarray(q_b, dtype=float).tolist()
+    dot = abs(aw * bw + ax * bx + ay * by + az * bz)
     return 2.0 * math.acos(min(1.0, dot / math.sqrt(float(q_a @ q_a) * float(q_b @ q_b))))
 
 
@@ -102,19 +104,21 @@ class OdometryTracker:
                 attitude_cov_n: Array | None, alignments: int, elapsed_s: float) -> OdometryContent:
         """The next ODOMETRY while running or degraded; records it as sent."""
         q = np.asarray(q_nb, dtype=float)
-        w, x, y, z = (float(c) for c in q)
+        w, x, y, z = q.tolist()
         self._failed_told = False
         if self._alignments is not None and alignments != self._alignments:
             self.reset_counter += 1
         elif self._last_q is not None and self._last_t_us is not None:
             dt_s = max(0.0, (t_us - self._last_t_us) * 1e-6)
-            allowed = _JUMP_RATE_FACTOR * float(np.linalg.norm(rate_rad_s)) * dt_s + _JUMP_MARGIN_RAD
+            rate = np.asarray(rate_rad_s, dtype=float)
+            # |ω| as np.linalg.norm takes it (the root of the dot product), without its wrapper.
+            allowed = _JUMP_RATE_FACTOR * math.sqrt(float(rate.dot(rate))) * dt_s + _JUMP_MARGIN_RAD
             if _angle_between_rad(q, self._last_q) > allowed:
                 self.reset_counter += 1
         self._alignments = alignments
-        if attitude_cov_n is not None and bool(np.all(np.isfinite(attitude_cov_n))):
+        if attitude_cov_n is not None and bool(np.isfinite(attitude_cov_n).all()):
             cov = euler_covariance_one((w, x, y, z), attitude_cov_n)
-            var = tuple(float(min(max(v, 0.0), _MAX_VARIANCE_RAD2)) for v in np.diag(cov))
+            var = tuple(min(max(v, 0.0), _MAX_VARIANCE_RAD2) for v in cov.diagonal().tolist())
             quality = quality_from_yaw_sigma(math.sqrt(var[2]))
         else:
             v = prior_attitude_variance(cfg, elapsed_s)
