@@ -359,10 +359,21 @@ def _time_boot_ms(t_us: int) -> int:
 # Decoding
 
 
+# (message class, field name) → whether the class has that field: a generated message class's
+# fields are fixed (its `fieldnames`), so it is looked up once per class, not per message.
+_FIELD_OF_CLASS: dict[tuple[type, str], bool] = {}
+
+
 def _has_field(msg: Any, name: str) -> bool:
     # Not getattr(): the message class has an `id` class attribute (the message id) that a
     # missing `id` extension field would silently fall back to.
-    return name in msg.get_fieldnames()
+    cls = type(msg)
+    known = _FIELD_OF_CLASS.get((cls, name))
+    if known is None:
+        known = name in msg.get_fieldnames()
+        if isinstance(msg, dialect.MAVLink_message):
+            _FIELD_OF_CLASS[(cls, name)] = known
+    return known
 
 
 def _imu(msg: Any, t_us: int, imu_id: int, gyro_scale: float, accel_scale: float,

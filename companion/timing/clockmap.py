@@ -230,7 +230,14 @@ class ClockMap:
 
     def fit(self) -> ClockFit | None:
         """The best map available: TIMESYNC when the peer answers, else arrivals, else None."""
-        return self.timesync_fit() or self.arrival_fit()
+        # timesync_fit() or arrival_fit(), without their calls while neither has changed (this
+        # runs several times per received message).
+        ts = self._timesync
+        f = ts.fit() if ts._dirty else ts._fit
+        if f is not None:
+            return f
+        arrival = self._arrival
+        return arrival.fit() if arrival._dirty else arrival._fit
 
     def fitted(self) -> ClockFit | None:
         """``fit`` as it was last computed, without refitting: a read that cannot change the map

@@ -179,13 +179,22 @@ class SampleCounter:
         """Classify one batch of `count` samples whose first sample is stamped `stamp_us`."""
         if count < 1:
             raise ValueError(f"count must be >= 1, got {count}")
+        stamp = int(stamp_us)
+        if not self.synced:
+            self.stats.batches += 1
+            return self._sync(stamp, count, Kind.FIRST, 0.0)
+        return self.observe_deviation(stamp, count, stamp - self.stamp_us(self._next))
+
+    def observe_deviation(self, stamp_us: int, count: int, deviation_us: float) -> Verdict:
+        """``observe`` on a synchronised counter, with the batch's ``deviation_us`` already taken
+        (a caller that checked it first: the same verdict without computing it twice)."""
+        if count < 1:
+            raise ValueError(f"count must be >= 1, got {count}")
         st = self.stats
         st.batches += 1
         stamp = int(stamp_us)
-        if not self.synced:
-            return self._sync(stamp, count, Kind.FIRST, 0.0)
-        T = self.interval_us
-        deviation = stamp - self.stamp_us(self._next)
+        deviation = deviation_us
+        T = self._interval
         if deviation > self.max_gap_us or deviation < -self.max_back_us:
             return self._sync(stamp, count, Kind.RESET, deviation)
         steps = math.floor(deviation / T + 0.5)

@@ -152,26 +152,32 @@ class SourceClock:
 
     def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
         """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
-        newest_raw = stamp_us + (count - 1) * self.counter.interval_us
-        if self.counter.synced:
+        c = self.counter
+        newest_raw = stamp_us + (count - 1) * c.interval_us
+        if c.synced:
             if self._ahead_us(newest_raw, local_arrival_us) > self.max_ahead_us:
                 self.implausible += 1
                 return self._refused(stamp_us)
-            if self.counter.would_reset(stamp_us) and not self.clock.consistent(newest_raw, local_arrival_us):
+            # c.would_reset(stamp_us), its deviation kept for c.observe.
+            deviation = float(int(stamp_us) - c.stamp_us(c.next_index))
+            if ((deviation > c.max_gap_us or deviation < -c.max_back_us)
+                    and not self.clock.consistent(newest_raw, local_arrival_us)):
                 confirmed = self._hold(stamp_us, count, local_arrival_us)
                 return self._refused(stamp_us) if confirmed is None else confirmed
-        v = self.counter.observe(stamp_us, count)
+            v = c.observe_deviation(stamp_us, count, deviation)
+        else:
+            v = c.observe(stamp_us, count)
         if v.kind is Kind.RESET:
             if self.clock.consistent(newest_raw, local_arrival_us):
                 self.silences += 1
             else:
                 self.reboots += 1
                 self.clock.reset(keep_rate=True)
-        if v.accepted:
+        if self._candidate is not None and v.accepted:
             self._drop_candidate()  # the stream went on on its grid: the jump was a stray stamp
         # Late and duplicate batches are valid clock observations too (a larger delay never
         # moves the minimum-delay envelope).
-        self.clock.add_arrival(self.counter.stamp_us(v.index + count - 1), local_arrival_us)
+        self.clock.add_arrival(c.stamp_us(v.index + count - 1), local_arrival_us)
         return v
 
     def on_round_trip(self, rt: RoundTrip) -> None:
