@@ -181,3 +181,40 @@ def test_config_key() -> None:
         parse_service({"status_file": " "})
     with pytest.raises(ConfigError, match=r"must differ from service\.state_file"):
         parse_service({"status_file": "/x.json", "state_file": "/x.json"})
+
+
+_TRAFFIC_AFTER_WARM_UP = """
+import json, sys
+import numpy as np
+from companion.config import default_config_path, load_config
+from companion.ingest.build import warm_up
+from companion.ingest.pipeline import IngestPipeline
+from companion.mavlink import messages as mm
+cfg = load_config(str(default_config_path()))
+warm_up(cfg)
+pipe = IngestPipeline(cfg)
+rng = np.random.default_rng(1)
+gyro = (0.01 + 1e-3 * rng.standard_normal((3000, 3))).tolist()
+accel = (1e-2 * rng.standard_normal((1500, 60))).tolist()
+before = set(sys.modules)
+for k in range(3000):  # 3 s: gyro at 1 kHz, the array at 5 kHz in batches of 10, 1 ms in transit
+    t_us = 1_000_000 + 1000 * k
+    arrival_us = 5_000_000 + t_us + 1000
+    pipe.route(mm.ImuSample(t_us, 1, 1, 0, tuple(gyro[k]), (0.0, 0.0, -9.80665)), arrival_us * 1e-6, arrival_us)
+    if k % 2 == 0:
+        pipe.route(mm.AccelArrayFlat(t_us, 200, 1, 2, 6, 10, accel[k // 2]), arrival_us * 1e-6, arrival_us)
+    if k % 20 == 19:
+        pipe.advance()
+print(json.dumps({"phase": pipe.engine.phase.value, "imported": sorted(set(sys.modules) - before)}))
+"""
+
+
+def test_traffic_after_the_warm_up_imports_nothing() -> None:
+    """What the ingest path first uses on live traffic (the clock maps, the alignment, the
+    filter) is loaded by the warm-up: an import during the run is a stall of tens of ms in a
+    tick (numpy's first median imports numpy.ma)."""
+    out = subprocess.run([sys.executable, "-c", _TRAFFIC_AFTER_WARM_UP], cwd=ROOT, capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    probe = json.loads(out.stdout.splitlines()[-1])
+    assert probe == {"phase": "running", "imported": []}
