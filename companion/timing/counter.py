@@ -31,6 +31,7 @@ import enum
 import math
 from collections import deque
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 # Default bounds, µs and ppm.
 DEFAULT_MAX_GAP_US = 2_000_000  # a longer silence re-synchronises (too long to count through)
@@ -56,11 +57,13 @@ class Kind(enum.Enum):
     IMPLAUSIBLE = "implausible"
 
 
-@dataclass(frozen=True, slots=True)
-class Verdict:
+class Verdict(NamedTuple):
+    """What the counter made of one batch (immutable; a tuple: one is made per received message,
+    and a frozen dataclass costs three times as much to build)."""
+
     kind: Kind
     epoch: int  # increments at every RESET
-    index: int  # sample index of the batch's first sample in this epoch
+    index: int  # type: ignore[assignment]  # sample index of the batch's first sample in this epoch (shadows tuple.index)
     missing: int  # samples missing before this batch (GAP), else 0
     deviation_us: float  # stamp minus the predicted stamp of the next expected sample
 
