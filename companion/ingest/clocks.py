@@ -257,7 +257,7 @@ class ClockModel:
         slope = self._piece_slope[lo:hi][i]
         g0_i = g0[i]
         self._conv_fc_us = float(t0[-1] + (t_grid_us[-1] - g0_i[-1]) * slope[-1])
-        return np.asarray(np.round(t0 + (t_grid_us - g0_i) * slope), dtype=np.int64)
+        return np.rint(t0 + (t_grid_us - g0_i) * slope).astype(np.int64)  # np.round(·) without its wrapper
 
     # -----------------------------------------------------------------------------------------
 
