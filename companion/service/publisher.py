@@ -32,6 +32,9 @@ from __future__ import annotations
 import math
 from collections import Counter
 
+import numpy as np
+from numpy.typing import NDArray
+
 from companion.config import OutputsConfig
 from companion.ingest.engine import Engine
 from companion.mavlink import messages as mm
@@ -43,6 +46,8 @@ from companion.service.odometry import OdometryContent, OdometryTracker
 # sample will be far enough from the previous stamp (sensor time runs with ours), at least this
 # much later (s).
 _ODOMETRY_RETRY_MIN_S = 0.001
+
+Array = NDArray[np.float64]
 
 
 class RateTimer:
@@ -75,6 +80,7 @@ class Publisher:
         self._last_out_t: int | None = None
         self._last_drift_t: int | None = None
         self._last_drift_health: Health | None = None
+        self._head_now: tuple[Array | None, Array] | None = None  # _head's, during one publish
 
     def reconfigure(self, outputs: OutputsConfig, now_s: float) -> None:
         if outputs.rate_hz != self.outputs.rate_hz:
@@ -111,7 +117,21 @@ class Publisher:
         self.link.send(msg)
         self.sent[name] += 1
 
+    def _head(self, engine: Engine) -> tuple[Array | None, Array]:
+        """The head attitude and the corrected rate, computed once per publish: the ODOMETRY and
+        the attitude outputs of one tick are of the same estimator state."""
+        if self._head_now is None:
+            self._head_now = (engine.head_attitude(), engine.corrected_rate())
+        return self._head_now
+
     def publish(self, now_s: float, health: Health, engine: Engine) -> None:
+        self._head_now = None
+        try:
+            self._publish(now_s, health, engine)
+        finally:
+            self._head_now = None
+
+    def _publish(self, now_s: float, health: Health, engine: Engine) -> None:
         # The timers run whatever the state, so the output phase (and next_due_s) stays regular.
         out_due = self._out.due(now_s)
         drift_due = self._drift.due(now_s)
@@ -128,10 +148,10 @@ class Publisher:
             self._odom_retry_s = now_s + max(_ODOMETRY_RETRY_MIN_S, wait_us * 1e-6)
         o, mav = self.outputs, self.link.mav
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
-            q = engine.head_attitude()
-            if q is not None:
-                rate = engine.corrected_rate().tolist()
-                q = q.tolist()
+            head, corrected = self._head(engine)
+            if head is not None:
+                rate = corrected.tolist()
+                q = head.tolist()
                 # HIGHRES_IMU first: it carries the µs stamp a listener can pair the attitude
                 # messages (ms stamps) of the same tick with.
                 if o.highres_imu:
@@ -171,13 +191,13 @@ class Publisher:
         elif not odo.spaced(t):
             return odo.spacing_wait_us(t)  # stays pending
         else:
-            q = engine.head_attitude()
+            q, corrected = self._head(engine)
             if q is None or engine.driver is None:
                 self._odom_pending = False
                 return 0
             start = engine.last_start
             elapsed_s = 0.0 if start is None else (t - start.t_us) * 1e-6
-            content = odo.content(engine.cfg, health, t, q, engine.corrected_rate(), engine.attitude_cov(),
+            content = odo.content(engine.cfg, health, t, q, corrected, engine.attitude_cov(),
                                   engine.counters.alignments, elapsed_s)
         self._odom_pending = False
         if content is not None:
