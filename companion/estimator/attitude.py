@@ -16,6 +16,7 @@ Then q ← q ⊗ exp(φ), renormalised.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -39,12 +40,29 @@ class WindowIncrements(NamedTuple):
 
 
 def _cross(p: Array, q: Array) -> Array:
-    """p × q over the last axis (np.cross is several times slower on large stacks)."""
-    out = np.empty(np.broadcast_shapes(p.shape, q.shape))
-    out[..., 0] = p[..., 1] * q[..., 2] - p[..., 2] * q[..., 1]
-    out[..., 1] = p[..., 2] * q[..., 0] - p[..., 0] * q[..., 2]
-    out[..., 2] = p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0]
+    """p × q over the last axis (np.cross is several times slower on large stacks).  Each
+    component is computed in place, p_i q_j − p_j q_i, into a C-ordered result (its layout
+    decides the order of the sums over it)."""
+    out = np.empty(p.shape if p.shape == q.shape else np.broadcast_shapes(p.shape, q.shape))
+    p0, p1, p2 = p[..., 0], p[..., 1], p[..., 2]
+    q0, q1, q2 = q[..., 0], q[..., 1], q[..., 2]
+    o0, o1, o2 = out[..., 0], out[..., 1], out[..., 2]
+    np.multiply(p1, q2, out=o0)
+    o0 -= p2 * q1
+    np.multiply(p2, q0, out=o1)
+    o1 -= p0 * q2
+    np.multiply(p0, q1, out=o2)
+    o2 -= p1 * q0
     return out
+
+
+@functools.lru_cache(maxsize=16)
+def _sum_basis(samples_per_window: int) -> Array:
+    """(2, M) rows 1 and 2k − M + 1 for k = 0 … M−1 (read only: shared between calls)."""
+    M = samples_per_window
+    w = np.stack((np.ones(M), 2.0 * np.arange(M, dtype=float) - M + 1.0))
+    w.flags.writeable = False
+    return w
 
 
 def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> WindowIncrements:
@@ -55,9 +73,8 @@ def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int
     the antisymmetric part of Σ p_k q_kᵀ."""
     M = samples_per_window
     a = np.asarray(omega_b_rad_s, dtype=float).reshape(-1, M, 3) * dt_s
-    k = np.arange(M, dtype=float)
     # s = Σ a_k and, collected, −Σ_j (M−1−j) a_j × β − β × Σ_k k a_k = (Σ (2k−M+1) a_k) × β
-    su = np.stack((np.ones(M), 2.0 * k - M + 1.0)) @ a  # (W, 2, 3)
+    su = _sum_basis(M) @ a  # (W, 2, 3)
     before = np.cumsum(a, axis=1) - a  # Σ_{j<k} a_j for each k
     X = _cross_sum(np.matmul(before.transpose(0, 2, 1), a))
     Y = _cross_sum(np.matmul(a[:, :-1].transpose(0, 2, 1), a[:, 1:]))
@@ -78,12 +95,13 @@ def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s
     output rate in the service, where np.cross would cost ~17 µs a call.
     """
     bx, by, bz = (float(v) * dt_s for v in bias_b_rad_s)
-    ux, uy, uz = inc.u[index]
-    vx, vy, vz = inc.v[index]
+    # Plain floats (the same operations as on numpy scalars, at a fraction of their cost).
+    ux, uy, uz = inc.u[index].tolist()
+    vx, vy, vz = inc.v[index].tolist()
     M = inc.samples
     cu = (uy * bz - uz * by, uz * bx - ux * bz, ux * by - uy * bx)  # u × β
     cv = (vy * bz - vz * by, vz * bx - vx * bz, vx * by - vy * bx)  # v × β
-    s, X, Y = inc.s[index], inc.X[index], inc.Y[index]
+    s, X, Y = inc.s[index].tolist(), inc.X[index].tolist(), inc.Y[index].tolist()
     return np.array((s[0] - M * bx + 0.5 * (X[0] + cu[0]) + (Y[0] + cv[0]) / 12.0,
                      s[1] - M * by + 0.5 * (X[1] + cu[1]) + (Y[1] + cv[1]) / 12.0,
                      s[2] - M * bz + 0.5 * (X[2] + cu[2]) + (Y[2] + cv[2]) / 12.0))
