@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as np
@@ -78,6 +79,32 @@ def test_bad_shapes() -> None:
         estimate_delay(np.zeros((100, 3)), np.zeros((100, 5)), model, DT)
     with pytest.raises(ValueError):
         estimate_delay(np.zeros((100, 3)), np.zeros((100, 6)), model, DT)  # too short
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_a_stuck_stream_gives_no_delay_and_no_error(seed: int) -> None:
+    """Constant gyro and array readings (a stuck sensor, a noise-free still simulator): every shift
+    fits alike up to rounding, and a cost a hair below zero once took the service down
+    (math domain error in the σ).  Now: no estimate worth the name, σ infinite."""
+    _, model = _layout("misaligned")
+    rng = np.random.default_rng(seed)
+    n = 20_000
+    est = estimate_delay(np.tile(0.3 * rng.normal(size=3), (n, 1)), np.tile(rng.normal(size=6), (n, 1)), model, DT)
+    assert est.std_s == math.inf
+
+
+def test_a_noise_free_moving_stream_still_finds_its_delay() -> None:
+    """The same guard keeps a real, noise-free estimate: the simulator's truth without sensor noise."""
+    cfg, model = _layout("misaligned")
+    quiet = dataclasses.replace(cfg.sensors.accel, noise_density_m_s2_rthz=0.0, bias_sigma_m_s2=0.0,
+                                markov_sigma_m_s2=0.0)
+    gyro = dataclasses.replace(cfg.sensors.gyro, noise_density_rad_s_rthz=0.0, bias_sigma_rad_s=0.0,
+                               markov_sigma_rad_s=0.0, scale_factor_sigma=0.0, misalignment_sigma_rad=0.0)
+    rng = np.random.default_rng(3)
+    truth = make_truth("paper", 10.0, FS, rng)
+    meas = simulate(truth, cfg.array.positions_b_m, cfg.array.axes_b, gyro, quiet, rng)
+    est = estimate_delay(*_delayed(meas, 10), model, DT)
+    assert est.delay_s == pytest.approx(10 * DT, abs=0.2e-3) and math.isfinite(est.std_s)
 
 
 def test_online_tracker_equals_the_batch_estimate() -> None:

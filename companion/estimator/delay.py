@@ -180,9 +180,14 @@ class DelayTracker:
             c2, c1, _ = np.polyfit(x, cost[lo_i:hi_i], 2)
         else:
             c2, c1 = 0.0, 0.0
-        if c2 > 0:
+        # A negative cost (a sum of squares) shows the costs are rounding: a degenerate stream (a
+        # stuck sensor, nothing moving) whose singular normal equations fit every shift alike,
+        # which says nothing of the delay.
+        degenerate = bool(np.min(cost) < 0.0)
+        if c2 > 0 and not degenerate:
             vertex = float(np.clip(-c1 / (2.0 * c2), -L, L))
-            sigma2 = float(cost[best]) / max(self._wsum * self.model.rows - p, 1.0)
+            # max(·, 0): a noise-free stream's best cost is zero up to rounding, either sign.
+            sigma2 = max(float(cost[best]), 0.0) / max(self._wsum * self.model.rows - p, 1.0)
             # SSR(δ) ≈ SSR_min + c2·(δ − δ̂)² in samples: var(δ̂) = σ² / c2.
             std = math.sqrt(sigma2 / c2) * self.dt_s
         else:
