@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -57,6 +56,8 @@ def write_status(path: str | Path, status: Status) -> None:
     """Replace the file atomically; raises OSError."""
     p = Path(path)
     doc = {"health": status.health, "t_unix_s": status.t_unix_s, "pid": status.pid}
+    import tempfile  # here: 10 ms of every command's start-up otherwise (the CLI imports this module)
+
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.resolve().parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
