@@ -14,7 +14,7 @@ from tools.live_clocks import ROOT, live_run
 
 CONFIG = ROOT / "config" / "default.yaml"
 
-# name: live_run arguments.  The offset run (its 0.2 ms bound is on the arrival stamps' floor) runs
+# name: live_run arguments.  The offset run (its bound is on the arrival stamps' floor) runs
 # alone; the reboot and delay runs, real-time and mostly idle, run side by side after it (the
 # offset run beside them measured 0.21 ms once on a loaded host).
 ALONE = {"offset": ("paper_clocks", 60.0, 1, CONFIG)}
@@ -41,8 +41,11 @@ def test_board_clock_offset_drift_and_jitter(runs: dict[str, dict[str, Any]]) ->
     assert f["alignments"] == 1 and f["restarts"] == 0  # no re-alignment after the first
     assert f["statustext"] < 10
     # The flight controller on TIMESYNC, the board on its (kernel-stamped) arrivals: what is left
-    # in the offset is the board link's floor and the maps' noise.
-    assert abs(f["offset_error_ms"]) <= 0.2
+    # in the offset is the board link's floor — the simulator's own send latency, which no arrival
+    # map can tell from the clock (0.05 ms on one host, 0.23 ms median on a slower one, where the
+    # offset error measured 0.24–0.35 ms) — and the maps' noise, 0.2 ms.
+    send_lag_ms = float(score["sim_send_lag_ms"]["p50"])
+    assert abs(f["offset_error_ms"]) <= 0.2 + send_lag_ms, (f["offset_error_ms"], send_lag_ms)
     assert abs(f["drift_error_ppm"]) <= 5.0
     assert stats["discontinuities"] == 0
 
@@ -66,4 +69,7 @@ def test_array_transport_delay_is_estimated_and_compensated(runs: dict[str, dict
     # current estimate of what is left (a coarse early step is refined later; 40 s may end
     # between the two).
     assert f["delay_compensated_ms"] >= 2.0  # moved in, not only estimated
-    assert f["delay_compensated_ms"] + f["delay_estimate_ms"] == pytest.approx(3.0, abs=0.5)
+    # 3 ms of transport delay plus the simulator's own send latency, which the arrival map takes
+    # for delay as well (the offset test above).
+    send_lag_ms = float(r["score"]["sim_send_lag_ms"]["p50"])
+    assert f["delay_compensated_ms"] + f["delay_estimate_ms"] == pytest.approx(3.0 + send_lag_ms, abs=0.5)
