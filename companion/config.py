@@ -209,7 +209,8 @@ class OutputsConfig:
     # ODOMETRY (external yaw for the autopilot): sent when `odometry` is on and `autopilot` is
     # not "none"; its rate is at most ODOMETRY_MAX_RATE_HZ (ArduPilot drops anything closer).
     odometry: bool = True
-    odometry_rate_hz: float = 40.0
+    # 25 Hz: every other tick of the 50 Hz outputs, so ODOMETRY needs no estimator advance of its own.
+    odometry_rate_hz: float = 25.0
     autopilot: str = "ardupilot"
 
 

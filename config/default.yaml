@@ -62,7 +62,7 @@ outputs:
   drift_estimate: true
   drift_estimate_rate_hz: 10.0
   odometry: true         # ODOMETRY: our attitude and its covariance as external yaw for the autopilot
-  odometry_rate_hz: 40.0 # at most 50 (ArduPilot keeps one sample per 20 ms)
+  odometry_rate_hz: 25.0 # at most 50 (ArduPilot keeps one sample per 20 ms); 25 rides the 50 Hz outputs' ticks
   autopilot: ardupilot   # ardupilot | px4 | none: frames and fields of ODOMETRY (none: not sent)
 
 service:

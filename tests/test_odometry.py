@@ -85,11 +85,11 @@ def _ardupilot_ang_err(msg: Any) -> float:
 
 
 def test_odometry_is_sent_at_its_rate(live: Live) -> None:
-    """40 Hz (outputs.odometry_rate_hz) in the sensor time of its stamps, from the end of the
+    """25 Hz (outputs.odometry_rate_hz) in the sensor time of its stamps, from the end of the
     alignment (2 s) to the end of the run: enough samples to judge the other conditions."""
     t = np.asarray([int(m.time_usec) for m in live.odometry]) * 1e-6
-    assert t[0] == pytest.approx(2.0, abs=0.1) and len(t) > 200
-    assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(40.0, rel=0.1)
+    assert t[0] == pytest.approx(2.0, abs=0.1) and len(t) > 150
+    assert (len(t) - 1) / (t[-1] - t[0]) == pytest.approx(25.0, rel=0.1)
 
 
 def test_mavlink2_packets(live: Live) -> None:

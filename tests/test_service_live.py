@@ -161,7 +161,7 @@ def test_outputs_arrive_at_the_configured_rates(e2e: E2E) -> None:
     assert rates["GYRO_DRIFT_ESTIMATE"] == pytest.approx(10.0, rel=0.05)
     assert rates["HEARTBEAT"] == pytest.approx(1.0, rel=0.1)
     assert rates["SYS_STATUS"] == pytest.approx(1.0, rel=0.1)
-    assert rates["ODOMETRY"] == pytest.approx(40.0, rel=0.05)  # on by default, its own rate
+    assert rates["ODOMETRY"] == pytest.approx(25.0, rel=0.05)  # on by default, its own rate
 
 
 def test_attitude_and_bias_are_accurate(e2e: E2E) -> None:

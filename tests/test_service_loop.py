@@ -168,8 +168,8 @@ def test_odometry_by_default_and_off_with_autopilot_none(default_cfg: Config, pl
     h.run_until(4.0)
     odo, imu = h.of("ODOMETRY"), h.of("HIGHRES_IMU")
     assert odo and not h.of("ATTITUDE")
-    # 40 Hz from the start of running at 2 s (the outputs run at 50 Hz).
-    assert 0.7 * len(imu) < len(odo) < 0.9 * len(imu)
+    # 25 Hz from the start of running at 2 s (the outputs run at 50 Hz): every other output tick.
+    assert 0.4 * len(imu) < len(odo) < 0.6 * len(imu)
     assert np.all(np.diff([m.time_usec for m in odo]) >= 21_000)
     assert odo[-1].frame_id == dialect.MAV_FRAME_LOCAL_FRD and odo[-1].child_frame_id == dialect.MAV_FRAME_BODY_FRD
     assert 1 <= odo[-1].quality <= 100 and all(m.time_usec % 200 == 0 for m in odo)  # grid stamps
