@@ -32,7 +32,7 @@ class FakeLink:
         msg.pack(self.mav)
         self.outbox.append(msg)
 
-    def recv_all(self, max_messages: int) -> list[Any]:
+    def recv_all(self, max_messages: int, *, frames: bool = False) -> list[Any]:  # messages only
         out, self.inbox = self.inbox, []
         return out
 

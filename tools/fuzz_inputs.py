@@ -3,7 +3,9 @@
 Each generated input is a short sequence (1-12) of datagrams, fed through a fresh pipeline built
 exactly as the service builds it:
 
-* ``Link.recv_all`` over an in-memory transport, with our dialect's parser
+* ``Link.recv_all(frames=True)`` over an in-memory datagram transport, as the service calls it:
+  whole unsigned HIGHRES_IMU / ACCEL_ARRAY packets decoded from their bytes
+  (``messages.decode_frame``), everything else by our dialect's parser
   (``companion.mavlink.link.make_parser``: robust parsing, our signature check); half the inputs
   go to a link with a signing key, and some frames are signed with it so they get through;
 * ``messages.decode_stream`` / ``decode_control`` (a ``MessageError`` is the expected answer to
@@ -271,6 +273,7 @@ class _MemoryTransport:
     """What Link needs of a mavutil connection: recv() of queued datagrams ("" when none)."""
 
     fd = None
+    datagrams = True  # as UDP: each recv() is one datagram (Link decodes whole hot frames itself)
 
     def __init__(self) -> None:
         self.queue: list[bytes] = []
@@ -318,7 +321,7 @@ class Pipeline:
             now += 0.002
             self.transport.queue.append(data)
             tally.datagrams += 1
-            msgs = self.link.recv_all(1000)
+            msgs = self.link.recv_all(1000, frames=True)  # as the service
             tally.messages += len(msgs)
             for msg in msgs:
                 try:

@@ -164,7 +164,7 @@ class LiveCalibration:
 
     def _drain(self, now: float) -> None:
         try:
-            msgs = self.link.recv_all(_MAX_MESSAGES)
+            msgs = self.link.recv_all(_MAX_MESSAGES, frames=True)
         except (OSError, LinkError) as exc:
             self._link_trouble(exc)
             return

@@ -61,6 +61,7 @@ from types import ModuleType, TracebackType
 from typing import Any
 
 from companion.errors import LinkError
+from companion.mavlink import messages as mm
 from companion.mavlink import signing as sig
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import MessageError
@@ -245,7 +246,7 @@ class Link:
         # mavutil's tcpin: never notices a client hanging up (see _drop_tcp_client).
         self._tcp_server = type(conn).__name__ == "mavtcpin"
         # Each datagram holds whole packets: an incomplete one at its end is dropped (_drop_partial).
-        self._datagrams = type(conn).__name__ in ("mavudp", "mavmcast")
+        self._datagrams = type(conn).__name__ in ("mavudp", "mavmcast") or getattr(conn, "datagrams", False) is True
         self._kernel_stamps = _enable_kernel_stamps(conn)
         self._datagram_rx_us: int | None = None  # kernel arrival of the datagram being parsed
         self.url = url
@@ -308,13 +309,20 @@ class Link:
             for a in [a for a in alive if a not in conn.clients]:
                 del alive[a]
 
-    def recv_all(self, max_messages: int) -> list[Any]:
-        """Every message received so far, up to ``max_messages``; never blocks."""
+    def recv_all(self, max_messages: int, *, frames: bool = False) -> list[Any]:
+        """Every message received so far, up to ``max_messages``; never blocks.
+
+        With `frames`, a datagram that is one whole unsigned HIGHRES_IMU or ACCEL_ARRAY packet
+        comes as ``messages.Arrived``, decoded from its bytes (``messages.decode_frame``) without
+        the parser's message object: those two streams are nearly all the traffic, and the parser
+        cost ~3× the decode (the tlog gets the same bytes, so a replay parses what was decoded)."""
         if max_messages < 1:
             raise ValueError(f"max_messages must be >= 1, got {max_messages}")
         mav, conn, tlog = self._mav, self._conn, self._tlog
         out: list[Any] = []
         stamped = self._kernel_stamps
+        # Only datagrams hold whole packets; with signing every packet goes through the check.
+        frames = frames and self._datagrams and mav.signing.secret_key is None
         now_us = link_time_us()
         wall_minus_link_us = time.time_ns() // 1000 - now_us
         try:
@@ -331,6 +339,15 @@ class Link:
                         if self._tcp_server and isinstance(data, bytes):
                             self._drop_tcp_client()
                         break
+                    if frames:
+                        sample = mm.decode_frame(data)
+                        if sample is not None:
+                            rx = self._datagram_rx_us
+                            t_rx = rx if stamped and rx is not None else link_time_us()
+                            out.append(mm.Arrived(sample, t_rx))
+                            if tlog is not None:
+                                tlog.write(t_rx, data)
+                            continue
                     msg = mav.parse_char(data)
                     if msg is None:
                         continue

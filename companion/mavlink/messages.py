@@ -506,9 +506,91 @@ _STREAM_DECODERS: dict[str, Callable[[Any], Decoded | AccelArrayFlat]] = {
 
 
 def decode_stream(msg: Any) -> Decoded | AccelArrayFlat | None:
-    """``decode``, except that ACCEL_ARRAY comes back as ``AccelArrayFlat`` (the service's hot path)."""
+    """``decode``, except that ACCEL_ARRAY comes back as ``AccelArrayFlat`` (the service's hot path);
+    an ``Arrived`` (decoded by the link from its frame) gives its sample."""
+    if type(msg) is Arrived:
+        return msg.sample
     decoder = _STREAM_DECODERS.get(msg.get_type())
     return None if decoder is None else decoder(msg)
+
+
+# --------------------------------------------------------------------------------------------
+# The two high-rate streams straight from their frames
+
+
+@dataclass(frozen=True, slots=True)
+class Arrived:
+    """A HIGHRES_IMU or ACCEL_ARRAY the link decoded from its frame (``decode_frame``), with its
+    arrival on the link's clock (µs).  ``decode_stream`` and ``arrival_us`` take it like a
+    message; it is what ``decode_stream`` of the parsed message would give."""
+
+    sample: ImuSample | AccelArrayFlat
+    rx_us: int
+
+
+_MAGIC_V2 = 0xFD
+_HEADER_LEN_V2 = 10
+_IMU_CLASS = dialect.MAVLink_highres_imu_message
+_ARRAY_CLASS = dialect.MAVLink_accel_array_message
+_IMU_UNPACK = _IMU_CLASS.unpacker
+_ARRAY_UNPACK = _ARRAY_CLASS.unpacker
+_IMU_EXTRA = bytes((_IMU_CLASS.crc_extra,))
+_ARRAY_EXTRA = bytes((_ARRAY_CLASS.crc_extra,))
+_ZEROS = bytes(max(_IMU_UNPACK.size, _ARRAY_UNPACK.size))
+# Positions in the unpacked tuples (wire order: mavgen sorts the fields by type size).
+_IMU_AT = {name: i for i, name in enumerate(_IMU_CLASS.ordered_fieldnames)}
+_IMU_T, _IMU_FIELDS, _IMU_ID = _IMU_AT["time_usec"], _IMU_AT["fields_updated"], _IMU_AT["id"]
+_IMU_GYRO = slice(_IMU_AT["xgyro"], _IMU_AT["zgyro"] + 1)
+_IMU_ACCEL = slice(_IMU_AT["xacc"], _IMU_AT["zacc"] + 1)
+assert _IMU_GYRO.stop - _IMU_GYRO.start == 3 and _IMU_ACCEL.stop - _IMU_ACCEL.start == 3
+_ARRAY_ACCEL_AT = _ARRAY_CLASS.ordered_fieldnames.index("accel")
+_ARRAY_AFTER = _ARRAY_ACCEL_AT + ACCEL_ARRAY_CAPACITY  # sample_interval_us, channels, count follow
+
+
+def _crc_ok(frame: bytes, extra: bytes) -> bool:
+    c = dialect.x25crc(frame[1:-2])
+    c.accumulate(extra)
+    return bool(c.crc == frame[-2] | (frame[-1] << 8))
+
+
+def _payload(frame: bytes, size: int) -> bytes:
+    # MAVLink 2 drops a payload's trailing zeros; the receiver puts them back.
+    p = frame[_HEADER_LEN_V2:-2]
+    return p + _ZEROS[:size - len(p)] if len(p) < size else p
+
+
+def decode_frame(frame: bytes) -> ImuSample | AccelArrayFlat | None:
+    """``decode_stream`` of the message in `frame` without a pymavlink message object, for the
+    two streams that make most of the traffic (HIGHRES_IMU, ACCEL_ARRAY): `frame` must be exactly
+    one unsigned MAVLink 2 packet with a valid CRC (our dialect's CRC_EXTRA).  None for any other
+    frame, and for content ``decode_stream`` refuses: the parser then takes it, so counts, BAD_DATA
+    and MessageError are as they always are.  Same result as the parser's (``tests/test_frames``)."""
+    n = len(frame)
+    if n < _HEADER_LEN_V2 + 2 or frame[0] != _MAGIC_V2 or frame[2] or frame[1] + _HEADER_LEN_V2 + 2 != n:
+        return None
+    msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    if msg_id == dialect.MAVLINK_MSG_ID_HIGHRES_IMU:
+        if not _crc_ok(frame, _IMU_EXTRA):
+            return None
+        v = _IMU_UNPACK.unpack_from(_payload(frame, _IMU_UNPACK.size))
+        t, gyro = v[_IMU_T], v[_IMU_GYRO]
+        if t >= TIME_LIMIT_US or not all(map(math.isfinite, gyro)):
+            return None
+        accel = v[_IMU_ACCEL]
+        valid = (v[_IMU_FIELDS] & _HIGHRES_ACCEL_UPDATED) == _HIGHRES_ACCEL_UPDATED and all(map(math.isfinite, accel))
+        return ImuSample(t, frame[5], frame[6], v[_IMU_ID], gyro, accel if valid else (math.nan, math.nan, math.nan),
+                         "HIGHRES_IMU", valid)
+    if msg_id == dialect.MAVLINK_MSG_ID_ACCEL_ARRAY:
+        if not _crc_ok(frame, _ARRAY_EXTRA):
+            return None
+        v = _ARRAY_UNPACK.unpack_from(_payload(frame, _ARRAY_UNPACK.size))
+        t, (interval, channels, count) = v[0], v[_ARRAY_AFTER:_ARRAY_AFTER + 3]
+        if (t >= TIME_LIMIT_US or not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS or count < 1
+                or channels * count > ACCEL_ARRAY_CAPACITY):
+            return None
+        return AccelArrayFlat(t, interval, frame[5], frame[6], channels, count,
+                              list(v[_ARRAY_ACCEL_AT:_ARRAY_ACCEL_AT + channels * count]))
+    return None
 
 
 def message_name(msg: Any) -> str:
@@ -812,6 +894,8 @@ def encode_param_set(mav: Any, target_system: int, target_component: int, name: 
 
 def arrival_us(msg: Any, default_us: int) -> int:
     """When the link received `msg` (µs on the link's clock), or `default_us` if not recorded."""
+    if type(msg) is Arrived:
+        return msg.rx_us
     t = getattr(msg, "_link_rx_us", None)
     return int(t) if isinstance(t, int) else int(default_us)
 

@@ -184,7 +184,7 @@ class Service:
     # -----------------------------------------------------------------------------------------
 
     def _drain(self, now: float) -> None:
-        msgs = self.link.recv_all(_MAX_MESSAGES)
+        msgs = self.link.recv_all(_MAX_MESSAGES, frames=True)
         if not msgs:
             return
         self.stats.drains += 1

@@ -1,0 +1,161 @@
+"""The two hot streams decoded from their frames (``messages.decode_frame``) give exactly what the
+parser and ``decode_stream`` give, for any content, and decline every frame they must not take."""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from companion.mavlink import messages as mm
+from companion.mavlink.dialect import companion as dialect
+from companion.mavlink.link import Link
+from companion.mavlink.tlog import read_tlog
+from tests.test_link import _open, free_port
+
+FLOATS = st.floats(width=32, allow_nan=True, allow_infinity=True)
+TIMES = st.one_of(st.integers(0, 2**64 - 1), st.integers(mm.TIME_LIMIT_US - 3, mm.TIME_LIMIT_US + 3),
+                  st.integers(0, 10**12))
+IDS = st.integers(0, 255)
+
+
+def _sender(system_id: int, component_id: int) -> Any:
+    return dialect.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+
+
+def _parsed(frame: bytes) -> mm.ImuSample | mm.AccelArrayFlat | mm.MessageError | None:
+    """What the service gets from the parser: the decoded sample, the error, or None."""
+    parser = dialect.MAVLink(None)
+    parser.robust_parsing = True  # as the link's
+    msg = parser.parse_char(frame)
+    if msg is None or msg.get_type() == "BAD_DATA":
+        return None
+    try:
+        item = mm.decode_stream(msg)
+    except mm.MessageError as exc:
+        return exc
+    assert item is None or isinstance(item, mm.ImuSample | mm.AccelArrayFlat)
+    return item
+
+
+def _same(frame: bytes) -> None:
+    fast, slow = mm.decode_frame(frame), _parsed(frame)
+    if fast is not None:
+        # repr: NaN equal to NaN, -0.0 told from 0.0.
+        assert repr(fast) == repr(slow)
+    else:
+        # Declined: the parser must not have a sample either (it then takes the frame itself).
+        assert not isinstance(slow, mm.ImuSample | mm.AccelArrayFlat)
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=TIMES, values=st.lists(FLOATS, min_size=13, max_size=13), fields=st.integers(0, 0xFFFF), imu=IDS,
+       system=IDS, component=IDS)
+def test_highres_imu_as_the_parser_decodes_it(t: int, values: list[float], fields: int, imu: int, system: int,
+                                              component: int) -> None:
+    frame = bytes(dialect.MAVLink_highres_imu_message(t, *values, fields, imu).pack(_sender(system, component)))
+    _same(frame)
+    gyro_ok = all(math.isfinite(v) for v in values[3:6])
+    assert (mm.decode_frame(frame) is not None) == (gyro_ok and t < mm.TIME_LIMIT_US)
+
+
+@settings(max_examples=300, deadline=None)
+@given(t=TIMES, interval=st.integers(0, 0xFFFF), channels=st.integers(0, 255), count=st.integers(0, 255),
+       values=st.lists(FLOATS, min_size=60, max_size=60), system=IDS, component=IDS)
+def test_accel_array_as_the_parser_decodes_it(t: int, interval: int, channels: int, count: int, values: list[float],
+                                              system: int, component: int) -> None:
+    frame = bytes(dialect.MAVLink_accel_array_message(t, interval, channels, count, values).pack(
+        _sender(system, component)))
+    _same(frame)
+    shape_ok = 1 <= channels <= 12 and count >= 1 and channels * count <= 60
+    assert (mm.decode_frame(frame) is not None) == (shape_ok and t < mm.TIME_LIMIT_US)
+
+
+def _imu_frame(t_us: int = 1_000_000, mav: Any = None) -> bytes:
+    msg = dialect.MAVLink_highres_imu_message(t_us, 0.1, 0.2, -9.8, 0.01, 0.02, 0.03, 0, 0, 0, 0, 0, 0, 0.0,
+                                              0x3F, 0)
+    return bytes(msg.pack(mav or _sender(1, 1)))
+
+
+@settings(max_examples=300, deadline=None)
+@given(position=st.integers(0, 200), value=st.integers(0, 255))
+def test_a_corrupt_frame_is_declined_or_read_as_the_parser_reads_it(position: int, value: int) -> None:
+    frame = bytearray(_imu_frame())
+    frame[position % len(frame)] = value
+    _same(bytes(frame))
+
+
+def test_frames_it_must_leave_to_the_parser() -> None:
+    frame = _imu_frame()
+    assert mm.decode_frame(frame) is not None
+    assert mm.decode_frame(frame + frame) is None  # two packets in one datagram
+    assert mm.decode_frame(frame[:-1]) is None  # truncated
+    bad_crc = bytearray(frame)
+    bad_crc[-1] ^= 0xFF
+    assert mm.decode_frame(bytes(bad_crc)) is None
+    heartbeat = bytes(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(_sender(1, 1)))
+    assert mm.decode_frame(heartbeat) is None  # not a hot stream
+    v1 = bytes(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(_sender(1, 1), force_mavlink1=True))
+    assert mm.decode_frame(v1) is None
+    signer = _sender(1, 1)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.sign_outgoing = True
+    signer.signing.timestamp = 1
+    assert mm.decode_frame(_imu_frame(mav=signer)) is None  # signed: the parser's check decides
+
+
+def _receive(link: Link, n: int, frames: bool) -> list[Any]:
+    got: list[Any] = []
+    deadline = time.monotonic() + 2.0
+    while len(got) < n and time.monotonic() < deadline:
+        if link.wait_readable(0.05):
+            got.extend(link.recv_all(100, frames=frames))
+    return got
+
+
+@pytest.mark.parametrize("frames", [False, True])
+def test_link_gives_the_same_samples_and_the_same_tlog_either_way(tmp_path: Path, frames: bool) -> None:
+    port = free_port()
+    tlog = tmp_path / "in.tlog"
+    server = _open(f"udpin:127.0.0.1:{port}", tlog_path=str(tlog))
+    client = _open(f"udpout:127.0.0.1:{port}", component_id=42)
+    try:
+        samples = [[0.1 * k + c for c in range(6)] for k in range(10)]
+        client.send(mm.encode_accel_array(client.mav, 5_000_000, 200, samples))
+        client.send(mm.encode_highres_imu(client.mav, 5_000_000, (0.01, 0.02, 0.03), (0.1, 0.2, -9.8), 0))
+        client.send(mm.encode_heartbeat(client.mav, 0))
+        got = _receive(server, 3, frames)
+    finally:
+        client.close()
+        server.close()
+    assert len(got) == 3
+    kinds = [type(m) is mm.Arrived for m in got]
+    assert kinds == ([True, True, False] if frames else [False, False, False])
+    decoded = [mm.decode_stream(m) for m in got[:2]]
+    assert isinstance(decoded[0], mm.AccelArrayFlat) and decoded[0].values_m_s2 == pytest.approx(
+        [v for row in samples for v in row], abs=1e-6)
+    assert isinstance(decoded[1], mm.ImuSample) and decoded[1].component_id == 42
+    assert all(mm.arrival_us(m, -1) > 0 for m in got)
+    # The tlog holds the datagrams as they came: its replay decodes the same samples.
+    replayed = [mm.decode_stream(msg) for _t, msg in read_tlog(tlog)][:2]
+    assert repr(replayed) == repr(decoded)
+
+
+def test_link_leaves_frames_to_the_parser_when_signing(tmp_path: Path) -> None:
+    port = free_port()
+    key = bytes(range(32))
+    server = _open(f"udpin:127.0.0.1:{port}", signing_key=key)
+    client = _open(f"udpout:127.0.0.1:{port}", component_id=42)  # unsigned: must be refused
+    try:
+        client.send(mm.encode_highres_imu(client.mav, 5_000_000, (0.01, 0.02, 0.03), (0.1, 0.2, -9.8), 0))
+        time.sleep(0.2)
+        got = server.recv_all(100, frames=True)
+    finally:
+        client.close()
+        server.close()
+    assert got == [] and server.bad_packets == 1
