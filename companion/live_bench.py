@@ -34,6 +34,14 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
+def _split(stats: dict[str, Any]) -> str:
+    by = stats.get("cpu_s_by_stage")
+    total = stats.get("cpu_s")
+    if not by or not total:
+        return "not reported"
+    return " / ".join(f"{100 * by[k] / total:.0f} %" for k in ("receive", "estimator", "outputs", "rest"))
+
+
 def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
     port = free_udp_port()
     with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp:
@@ -73,6 +81,9 @@ def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
          "measured": f"{100 * cpu_fraction:.1f} %"},
         {"figure": "service CPU over its whole life (incl. start-up, idle before and after)", "target": "",
          "measured": f"{100 * stats['cpu_fraction']:.1f} %"},
+        {"figure": "of the service's CPU (its own per-thread count, whole life): receiving (reads, decoding, "
+                   "routing, clock models) / estimator (grid, filter) / outputs (health, publishing) / rest",
+         "target": "", "measured": _split(stats)},
         {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample)",
          "target": "p99 ≤ 5 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
         {"figure": "tick overruns", "target": "≤ 0.1 %",

@@ -184,6 +184,13 @@ class Service:
     # -----------------------------------------------------------------------------------------
 
     def _drain(self, now: float) -> None:
+        cpu0 = time.thread_time()
+        try:
+            self._drain_link(now)
+        finally:
+            self.stats.cpu_receive_s += time.thread_time() - cpu0
+
+    def _drain_link(self, now: float) -> None:
         msgs = self.link.recv_all(_MAX_MESSAGES, frames=True)
         if not msgs:
             return
@@ -234,8 +241,17 @@ class Service:
             self._last_grid_s = now
 
     def _tick(self, now: float) -> None:
+        cpu0 = time.thread_time()
         if now >= self._next_process_s or self._requests:
             self._process(now)
+        cpu1 = time.thread_time()
+        self.stats.cpu_estimator_s += cpu1 - cpu0
+        try:
+            self._tick_outputs(now)
+        finally:
+            self.stats.cpu_outputs_s += time.thread_time() - cpu1
+
+    def _tick_outputs(self, now: float) -> None:
         c = self.pipe.grid.counters
         dropped_total = c.accel_dropped + c.gyro_dropped
         dropped_now = dropped_total - self._dropped_seen

@@ -35,6 +35,12 @@ class LoopStats:
     drains: int = 0
     messages_in: int = 0
     malformed: int = 0  # messages of a known type with impossible content
+    # CPU time (s, this thread's) by stage: receiving (the link's reads, decoding, routing, the
+    # per-message clock models), the estimator (grid and filter, ``_process``), and the rest of
+    # each tick (health, parameters, outputs, status).  Where the service's CPU goes.
+    cpu_receive_s: float = 0.0
+    cpu_estimator_s: float = 0.0
+    cpu_outputs_s: float = 0.0
 
 
 def age_s(last_s: float | None, now: float) -> float:
@@ -95,6 +101,9 @@ def final_stats(*, wall_s: float, cpu_s: float, stats: LoopStats, link: Link, pi
         "max_tick_ms": round(stats.max_tick_ms, 3), "max_tick_running_ms": round(stats.max_tick_running_ms, 3),
         "max_tick_running_at_s": None if stats.max_tick_running_at_s is None else round(stats.max_tick_running_at_s, 3),
         "drains": stats.drains,
+        "cpu_s_by_stage": {"receive": round(stats.cpu_receive_s, 3), "estimator": round(stats.cpu_estimator_s, 3),
+                           "outputs": round(stats.cpu_outputs_s, 3),
+                           "rest": round(cpu_s - stats.cpu_receive_s - stats.cpu_estimator_s - stats.cpu_outputs_s, 3)},
         "packets_in": link.packets_received, "packets_out": link.packets_sent,
         "bad_packets": link.bad_packets, "malformed": stats.malformed,
         "malformed_by_reason": malformed_by_reason or {},
