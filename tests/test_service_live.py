@@ -205,6 +205,11 @@ def test_sigterm_after_a_run_exits_0_within_a_second_with_stats(e2e: E2E) -> Non
     assert st["ticks"] + st["idle_ticks"] + st["skipped_ticks"] > 180 * E2E_DURATION_S
     assert st["ticks"] > 50 * E2E_DURATION_S  # at least every output
     assert st["outputs"]["HEARTBEAT"] >= E2E_DURATION_S - 1
+    # Its CPU by stage: every stage worked, and the stages are the CPU it counted (rest ≥ 0 up
+    # to the rounding of each to 1 ms).
+    by = st["cpu_s_by_stage"]
+    assert min(by["receive"], by["estimator"], by["outputs"]) > 0 and by["rest"] >= -0.002
+    assert sum(by.values()) == pytest.approx(st["cpu_s"], abs=0.003)
 
 
 def test_mavlogdump_prints_our_messages_by_name(e2e: E2E) -> None:
