@@ -55,6 +55,14 @@ def test_fc_reboot_to_time_zero_gives_no_negative_times(default_cfg: Config) -> 
     pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 0, 6)], fuzz_inputs.Tally())
 
 
+def test_fc_time_going_back_below_zero_gives_no_negative_times(default_cfg: Config) -> None:
+    """Found by the fuzzer (100,000-input run): the FC and array times start at 0, then go back
+    5 s, stuck at 0 from there (a sender clamping its clock); the grid block after the restart
+    was mapped to FC times of -132.8 ms, which no output stamp (uint64) can carry."""
+    pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)
+    pipeline.run([data for data, _ in fuzz_inputs.make_case("stream", 854, 10)], fuzz_inputs.Tally())
+
+
 def test_delay_estimate_survives_a_degenerate_stream(default_cfg: Config) -> None:
     """Found by the fuzzer: a crash (traceback), whatever the fuzzer's own invariants say."""
     pipeline = fuzz_inputs.Pipeline(fuzz_inputs.fuzz_config(default_cfg), False)

@@ -293,3 +293,24 @@ def test_stock_hardware_stamp_ahead_is_refused(stock: tuple[SimulatedRun, Any], 
     _same_as_clean((clean_pipe, clean_blocks), pipe, blocks)
     assert pipe.implausible_stamps == len(imu_ids)
     assert pipe.notices.count("FC time implausible: stamp refused") == 1
+
+
+def _block(t_us: list[int], restart: bool) -> GridBlock:
+    n = len(t_us)
+    return GridBlock(np.asarray(t_us, dtype=np.int64), np.zeros((n, 3)), np.zeros((n, 6)), np.zeros(n, dtype=bool),
+                     restart)
+
+
+def test_samples_before_fc_time_zero_are_dropped_and_a_restart_kept(default_cfg: Any) -> None:
+    """Hand case of IngestPipeline._after_fc_zero: negative FC times are skipped (counted), and a
+    restart whose samples were all dropped passes to the next sample kept, in a later call too."""
+    pipe = IngestPipeline(default_cfg)
+    skipped = pipe.grid.counters.skipped
+    out = pipe._after_fc_zero([_block([-400, -200, 0, 200], True), _block([400], False)])
+    assert [b.t_us.tolist() for b in out] == [[0, 200], [400]] and [b.restart for b in out] == [True, False]
+    out = pipe._after_fc_zero([_block([-600, -400], True)])
+    assert out == [] and pipe.grid.counters.skipped == skipped + 4
+    out = pipe._after_fc_zero([_block([600, 800], False), _block([1000], False)])
+    assert [b.restart for b in out] == [True, False]
+    out = pipe._after_fc_zero([_block([1200], False)])
+    assert [b.restart for b in out] == [False]

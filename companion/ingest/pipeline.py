@@ -53,6 +53,7 @@ class IngestPipeline:
         self.unmapped_gyro = 0  # gyro samples before the clocks were mapped (start-up)
         self._unmapped_seen = 0
         self._last_fc_us: int | None = None  # FC time of the newest sample handed to the engine
+        self._restart_pending = False  # a restart whose samples were all before FC time 0 (_after_fc_zero)
         self._implausible_said: set[str] = set()  # sources whose refused stamps were announced
 
     @property
@@ -108,6 +109,29 @@ class IngestPipeline:
                 self._last_fc_us = int(seg[-1])
         return out
 
+    def _after_fc_zero(self, blocks: list[GridBlock]) -> list[GridBlock]:
+        """The blocks without samples mapped before the FC's time 0 (counted as skipped): no
+        output stamp (uint64) can carry them.  Only a degenerate time base gets there (a flight
+        controller whose clock went back and stuck at 0, found by the fuzzer).  A block's restart
+        passes to the next sample kept, in this call or a later one."""
+        if not self._restart_pending and all(int(b.t_us.min()) >= 0 for b in blocks):
+            return blocks
+        out: list[GridBlock] = []
+        restart = self._restart_pending
+        for b in blocks:
+            keep = b.t_us >= 0
+            restart = restart or b.restart
+            lost = int(np.count_nonzero(~keep))
+            self.grid.counters.skipped += lost
+            if lost == keep.shape[0]:
+                continue
+            if lost:
+                b = GridBlock(b.t_us[keep], b.gyro_rad_s[keep], b.accel_m_s2[keep], b.filled[keep], b.restart)
+            out.append(b._replace(restart=restart))
+            restart = False
+        self._restart_pending = restart
+        return out
+
     def on_round_trip(self, system_id: int, component_id: int, rt: RoundTrip) -> None:
         """A TIMESYNC round trip answered by `system_id`/`component_id`, into that device's clock
         map: the flight controller's (the gyro's source) or the accelerometer board's."""
@@ -155,7 +179,8 @@ class IngestPipeline:
             self.grid.counters.gyro_dropped = self.clock.gyro_missing
         blocks = self.grid.take()
         if self.clock is not None:
-            blocks = self._in_fc_time([b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks])
+            blocks = self._in_fc_time(self._after_fc_zero(
+                [b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks]))
             if self.delay is not None:
                 decided = self.delay.update(blocks, self.clock)
                 if decided is not None:
