@@ -138,6 +138,4 @@ def warm_up(cfg: Config) -> None:
     accel = np.einsum("ni,mij,nj->nm", gyro, S_i, gyro) + model.axes_b @ f_b
     drv.push(gyro, accel)
     drv.head_attitude()
-    # The clock maps and the gyro's interval take medians; numpy's first median imports numpy.ma
-    # (for its NaN check), a stall of 10-50 ms that would otherwise land in the first ticks.
-    np.median(gyro[:, 0])
+    # (The clock maps' medians are companion.timing.median: no first-call import of numpy.ma.)

@@ -30,6 +30,7 @@ from companion.estimator.geometry import ArrayModel
 from companion.ingest.grid import GridBlock
 from companion.timing.clockmap import ClockMap
 from companion.timing.counter import Kind, Verdict
+from companion.timing.median import median
 from companion.timing.timebase import SourceClock, TimeBase, status_text
 from companion.timing.timesync import RoundTrip
 
@@ -84,7 +85,7 @@ class StampGate:
             if len(self._learning) < _LEARN_GYRO_SAMPLES:
                 return True
             steps = np.diff([t for t, _ in self._learning])
-            interval = max(float(np.median(steps)), 1.0) if steps.size else 1000.0
+            interval = max(median(steps), 1.0) if steps.size else 1000.0
             self.source = SourceClock(interval, clock=self._clock)
             learnt, self._learning = self._learning, None
             v: Verdict | None = None
@@ -132,7 +133,7 @@ class ClockModel:
             if len(self._fc_learning) < _LEARN_GYRO_SAMPLES:
                 return None
             steps = np.diff([t for t, _ in self._fc_learning])
-            interval = float(np.median(steps)) if steps.size else 1000.0
+            interval = median(steps) if steps.size else 1000.0
             self.fc = SourceClock(max(interval, 1.0), clock=self.fc.clock)
             self.timebase.fc = self.fc
             learnt, self._fc_learning = self._fc_learning, None

@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.ingest.phase import FAIL_FACTOR
+from companion.timing.median import median
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -195,7 +196,7 @@ class GridResampler:
         period = self._g_period_us
         if period is None:
             if steps.size >= 3:
-                self._g_period_us = float(np.median(steps))
+                self._g_period_us = median(steps)
             return
         limit = _GYRO_GAP_FACTOR * period
         if int(steps.max()) > limit:

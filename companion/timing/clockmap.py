@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.timing.median import median
+
 DEFAULT_WINDOW_US = 500_000
 DEFAULT_WINDOWS = 120  # a minute of windows in the fit
 DEFAULT_MIN_RATE_WINDOWS = 4  # fewer closed windows: the rate is the prior
@@ -163,8 +165,8 @@ class _WindowedLine:
         for _ in range(2):
             rate, xc, yc, var_c, var_rate = _line(x[keep], y[keep], self.prior_rate, closed >= self.min_rate_windows)
             res = y - (yc + rate * (x - xc))
-            med = float(np.median(res[keep]))
-            scale = max(1.4826 * float(np.median(np.abs(res[keep] - med))), _SIGMA_FLOOR_US)
+            med = median(res[keep])
+            scale = max(1.4826 * median(np.abs(res[keep] - med)), _SIGMA_FLOOR_US)
             new_keep = res <= med + _TRIM_SIGMA * scale
             if np.array_equal(new_keep, keep) or np.count_nonzero(new_keep) < 2:
                 break
