@@ -109,6 +109,44 @@ def test_frames_it_must_leave_to_the_parser() -> None:
     assert mm.decode_frame(_imu_frame(mav=signer)) is None  # signed: the parser's check decides
 
 
+def _with_crc(frame: bytearray) -> bytes:
+    """The frame with its CRC recomputed for the message id it now carries (0 extra if unknown)."""
+    msg_id = frame[7] | (frame[8] << 8) | (frame[9] << 16)
+    cls = dialect.mavlink_map.get(msg_id)
+    c = dialect.x25crc(bytes(frame[1:-2]))
+    c.accumulate(bytes((cls.crc_extra if cls is not None else 0,)))
+    frame[-2], frame[-1] = c.crc & 0xFF, c.crc >> 8
+    return bytes(frame)
+
+
+@pytest.mark.parametrize("incompat", [0x02, 0x04, 0x80])
+def test_unknown_incompat_flags_are_left_to_the_parser(incompat: int) -> None:
+    frame = bytearray(_imu_frame())
+    frame[2] = incompat
+    frame = bytearray(_with_crc(frame))
+    assert mm.decode_frame(bytes(frame)) is None and _parsed(bytes(frame)) is None  # BAD_DATA there
+
+
+def test_compat_flags_payload_length_and_message_id_as_the_parser() -> None:
+    base = bytearray(_imu_frame())
+    compat = bytearray(base)
+    compat[3] = 0x01  # compat flags: ignored by both
+    _same(_with_crc(compat))
+    assert mm.decode_frame(_with_crc(compat)) is not None
+    other_id = bytearray(base)
+    other_id[9] = 0x01  # msgid high byte: not HIGHRES_IMU any more
+    assert mm.decode_frame(_with_crc(other_id)) is None
+    # A payload longer than the message's (a newer dialect's extensions): the extra bytes ignored.
+    longer = bytearray(base[:-2]) + bytearray(b"\x07\x08\x09") + bytearray(2)
+    longer[1] += 3
+    _same(_with_crc(longer))
+    assert mm.decode_frame(_with_crc(longer)) is not None
+    # Cut to its first 20 bytes of payload (MAVLink 2 truncation): the rest reads as zeros.
+    short = bytearray(base[:10 + 20]) + bytearray(2)
+    short[1] = 20
+    _same(_with_crc(short))
+
+
 def _receive(link: Link, n: int, frames: bool) -> list[Any]:
     got: list[Any] = []
     deadline = time.monotonic() + 2.0

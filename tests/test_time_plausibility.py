@@ -314,3 +314,24 @@ def test_samples_before_fc_time_zero_are_dropped_and_a_restart_kept(default_cfg:
     assert [b.restart for b in out] == [True, False]
     out = pipe._after_fc_zero([_block([1200], False)])
     assert [b.restart for b in out] == [False]
+
+
+def _fc_blocks(pipe: IngestPipeline, blocks: list[GridBlock]) -> list[tuple[list[int], bool]]:
+    """The blocks as take() hands them on: reboots found on the full times, then what is before
+    FC time 0 dropped."""
+    return [(b.t_us.tolist(), b.restart) for b in pipe._after_fc_zero(pipe._in_fc_time(blocks))]
+
+
+def test_a_reboot_below_fc_time_zero_keeps_its_restart(default_cfg: Any) -> None:
+    """The jump back that marks a reboot is found before the negative samples are dropped, across
+    blocks and inside one; a small step back is still taken out, not dropped."""
+    pipe = IngestPipeline(default_cfg)
+    assert _fc_blocks(pipe, [_block([100_000, 150_000], False)]) == [([100_000, 150_000], False)]
+    assert _fc_blocks(pipe, [_block([-200_000, -100_000, 60_000, 62_500], False)]) == [([60_000, 62_500], True)]
+    pipe = IngestPipeline(default_cfg)
+    out = _fc_blocks(pipe, [_block([100_000, 150_000, -200_000, -100_000, 60_000, 62_500], False)])
+    assert out == [([100_000, 150_000], False), ([60_000, 62_500], True)]
+    pipe = IngestPipeline(default_cfg)
+    _fc_blocks(pipe, [_block([40_000, 50_000], False)])
+    assert _fc_blocks(pipe, [_block([-30_000, -10_000, 10_000, 30_000], False)]) == [
+        ([50_001, 50_002, 50_003, 50_004], False)]

@@ -110,18 +110,20 @@ class IngestPipeline:
         return out
 
     def _after_fc_zero(self, blocks: list[GridBlock]) -> list[GridBlock]:
-        """The blocks without samples mapped before the FC's time 0 (counted as skipped): no
-        output stamp (uint64) can carry them.  Only a degenerate time base gets there (a flight
-        controller whose clock went back and stuck at 0, found by the fuzzer).  A block's restart
-        passes to the next sample kept, in this call or a later one."""
+        """The blocks (as ``_in_fc_time`` made them: restarts found on the full times) without
+        samples mapped before the FC's time 0, counted as skipped: no output stamp (uint64) can
+        carry them.  Only a degenerate time base gets there (a flight controller whose clock went
+        back and stuck at 0, found by the fuzzer).  A block's restart passes to the next sample
+        kept, in this call or a later one, and samples dropped before a kept one make it a restart
+        too (the gap is not continuous)."""
         if not self._restart_pending and all(int(b.t_us.min()) >= 0 for b in blocks):
             return blocks
         out: list[GridBlock] = []
         restart = self._restart_pending
         for b in blocks:
             keep = b.t_us >= 0
-            restart = restart or b.restart
             lost = int(np.count_nonzero(~keep))
+            restart = restart or b.restart or lost > 0
             self.grid.counters.skipped += lost
             if lost == keep.shape[0]:
                 continue
@@ -179,7 +181,7 @@ class IngestPipeline:
             self.grid.counters.gyro_dropped = self.clock.gyro_missing
         blocks = self.grid.take()
         if self.clock is not None:
-            blocks = self._in_fc_time(self._after_fc_zero(
+            blocks = self._after_fc_zero(self._in_fc_time(
                 [b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks]))
             if self.delay is not None:
                 decided = self.delay.update(blocks, self.clock)
