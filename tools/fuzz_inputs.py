@@ -3,9 +3,10 @@
 Each generated input is a short sequence (1-12) of datagrams, fed through a fresh pipeline built
 exactly as the service builds it:
 
-* ``Link.recv_all(frames=True)`` over an in-memory datagram transport, as the service calls it:
-  whole unsigned HIGHRES_IMU / ACCEL_ARRAY packets decoded from their bytes
-  (``messages.decode_frame``), everything else by our dialect's parser
+* ``Link.recv_all(frames=True)`` over an in-memory transport, as the service calls it: half the
+  inputs as datagrams (UDP: whole unsigned HIGHRES_IMU / ACCEL_ARRAY packets decoded from their
+  bytes by ``messages.decode_frame``), half as a byte stream (serial, TCP: packets split across
+  reads put back together); everything else by our dialect's parser
   (``companion.mavlink.link.make_parser``: robust parsing, our signature check); half the inputs
   go to a link with a signing key, and some frames are signed with it so they get through;
 * ``messages.decode_stream`` / ``decode_control`` (a ``MessageError`` is the expected answer to
@@ -273,10 +274,13 @@ class _MemoryTransport:
     """What Link needs of a mavutil connection: recv() of queued datagrams ("" when none)."""
 
     fd = None
-    datagrams = True  # as UDP: each recv() is one datagram (Link decodes whole hot frames itself)
 
-    def __init__(self) -> None:
+    def __init__(self, datagrams: bool = True) -> None:
         self.queue: list[bytes] = []
+        # True: as UDP, each recv() is one datagram (Link decodes whole hot frames itself and
+        # drops a partial packet at a datagram's end); False: a byte stream (serial, TCP), where
+        # the parser puts packets split across reads back together.
+        self.datagrams = datagrams
 
     def recv(self, n: int = 0) -> bytes | str:
         return self.queue.pop(0) if self.queue else ""
@@ -304,8 +308,8 @@ class Tally:
 class Pipeline:
     """A fresh service input path (one per generated input)."""
 
-    def __init__(self, cfg: Config, signing: bool) -> None:
-        self.transport = _MemoryTransport()
+    def __init__(self, cfg: Config, signing: bool, datagrams: bool = True) -> None:
+        self.transport = _MemoryTransport(datagrams)
         mav = make_parser(self.transport, system_id=cfg.link.system_id, component_id=cfg.link.component_id,
                           signing_key=KEY if signing else None)
         self.link = Link(self.transport, mav, "fuzz")
@@ -384,9 +388,9 @@ def fuzz(cfg: Config, count: int, progress: Callable[[Tally, float], None] | Non
     @settings(max_examples=count, deadline=None, database=None, derandomize=derandomize,
               phases=[Phase.generate, Phase.shrink],
               suppress_health_check=list(HealthCheck))
-    @given(case=case_strategy, signing=st.booleans())
-    def one(case: list[tuple[bytes, bool]], signing: bool) -> None:
-        Pipeline(cfg, signing).run([data for data, _ in case], tally)
+    @given(case=case_strategy, signing=st.booleans(), datagrams=st.booleans())
+    def one(case: list[tuple[bytes, bool]], signing: bool, datagrams: bool) -> None:
+        Pipeline(cfg, signing, datagrams).run([data for data, _ in case], tally)
         tally.cases += 1
         if progress is not None and tally.cases % progress_every == 0:
             progress(tally, time.perf_counter() - t0)
