@@ -21,10 +21,12 @@ import pytest
 import yaml
 
 from companion.calibration.live import PoseGuide
+from companion.calibration.recording import GridRecording
 from companion.cli import main
 from companion.config import load_config
 from companion.errors import ConfigError
 from companion.estimator import calibration as cal
+from companion.ingest.grid import GridBlock
 from companion.mavlink.tlog import TlogWriter, read_tlog
 from companion.sim.run import play
 from companion.sim.scenario import load_scenario
@@ -259,3 +261,28 @@ def test_live_calibration_guided_over_udp(tmp_path: Path, capsys: pytest.Capture
     again = _calibrate(capsys, "--tlog", str(tlog), "--config", str(cfg))
     for a, b in zip(again["channels"], report["channels"], strict=True):
         assert _angle_rad(a["axis_b"], b["axis_b"]) < 2e-5
+
+
+def test_a_recording_shorter_than_one_block_has_no_still_segment() -> None:
+    """Fewer samples than one stillness block: no segment (the fit then refuses), not a reshape error."""
+    gyro, accel = np.zeros((5, 3)), np.tile([0.0, 0.0, -9.80665], (5, 1))
+    assert cal.still_segments(gyro, accel, 5000.0, gyro_noise_density=1e-4, accel_noise_density=1e-3) == []
+
+
+def _grid_block(t0_us: int, n: int, restart: bool) -> GridBlock:
+    t = t0_us + 200 * np.arange(n, dtype=np.int64)
+    return GridBlock(t, np.zeros((n, 3)), np.zeros((n, 6)), np.zeros(n, dtype=bool), restart)
+
+
+@pytest.mark.parametrize("keep_longest", [False, True])
+def test_after_a_discontinuity_a_tlog_keeps_its_longest_part(keep_longest: bool) -> None:
+    """A tlog whose last few samples follow a gap (datagrams lost while the live fit ran) still
+    gives the poses before it; live, the recording restarts (the guidance counts from there)."""
+    cfg = load_config(DEFAULT_CONFIG)
+    rec = GridRecording(cfg, keep_longest=keep_longest)
+    fc_t = np.arange(0, 1_000_000, 1000, dtype=np.int64)
+    rec.add([_grid_block(0, 4000, True)], fc_t, np.zeros((fc_t.shape[0], 3)))
+    rec.add([_grid_block(2_000_000, 5, True)], np.array([2_000_000], dtype=np.int64), np.zeros((1, 3)))
+    data = rec.arrays("test")
+    assert data["gyro_rad_s"].shape[0] == (4000 if keep_longest else 5) and rec.restarts == 1
+    assert data["fc_accel_m_s2"].shape == (data["gyro_rad_s"].shape[0], 3)

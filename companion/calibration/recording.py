@@ -31,8 +31,15 @@ IntArray = NDArray[np.int64]
 class GridRecording:
     """Grid blocks and the flight controller's accelerometer in, a pose recording out."""
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, cfg: Config, *, keep_longest: bool = False) -> None:
         self.cfg = cfg
+        # After a discontinuity the recording starts again; with keep_longest the longest
+        # continuous part is what it gives (a tlog: a gap after the poses, e.g. datagrams lost
+        # while the live fit ran, must not leave only the last few samples), else the newest
+        # (live: the guidance counts the poses of the part being recorded).
+        self.keep_longest = keep_longest
+        self._best: tuple[int, int, int, list[IntArray], list[Array], list[Array], list[IntArray],
+                          list[Array]] | None = None  # samples, filled, fc_samples and the parts
         self.channels = len(cfg.array.accelerometers)
         self.interval_us = 1e6 / cfg.filter.sample_rate_hz
         self._t: list[IntArray] = []
@@ -56,6 +63,9 @@ class GridRecording:
         for b in blocks:
             if b.restart and self.samples:
                 self.restarts += 1
+                if self.keep_longest and (self._best is None or self.samples > self._best[0]):
+                    self._best = (self.samples, self.filled, self.fc_samples, self._t, self._gyro, self._accel,
+                                  self._fc_t, self._fc_f)
                 self.reset()
             self._t.append(b.t_us)
             self._gyro.append(b.gyro_rad_s)
@@ -77,6 +87,10 @@ class GridRecording:
         """`t_s`, `gyro_rad_s`, `accel_m_s2`, `fc_accel_m_s2` on the array's grid (t_s from the
         first sample); InputDataError when there is nothing to fit.  The samples are one continuous
         grid: the pipeline marks a discontinuity with `restart`, after which `add` starts again."""
+        if self._best is not None and self._best[0] > self.samples:
+            (self.samples, self.filled, self.fc_samples, self._t, self._gyro, self._accel, self._fc_t,
+             self._fc_f) = self._best
+            self._best = None
         self._consolidate()
         if not self.samples:
             raise InputDataError(f"{source}: no array samples on the grid")
@@ -107,7 +121,7 @@ def from_tlog(path: str, cfg: Config) -> tuple[dict[str, Array], dict[str, Any]]
         raise InputDataError(f"{path}: the calibration reads the array from ACCEL_ARRAY; the config takes it "
                              f"from {cfg.inputs.accel.message}")
     pipe = IngestPipeline(cfg)
-    rec = GridRecording(cfg)
+    rec = GridRecording(cfg, keep_longest=True)
 
     def push() -> None:
         blocks, inputs = pipe.take()

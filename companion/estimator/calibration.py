@@ -133,8 +133,9 @@ def correct_array(accel_m_s2: Array, scale: Array, bias_m_s2: Array) -> Array:
 
 
 def _block_means(x: Array, block: int) -> Array:
+    """Means of whole blocks of `block` rows, (nb, columns); none (0 rows) for a shorter x."""
     nb = x.shape[0] // block
-    return np.asarray(x[: nb * block].reshape(nb, block, -1).mean(axis=1), dtype=float)
+    return np.asarray(x[: nb * block].reshape(nb, block, x.shape[1]).mean(axis=1), dtype=float)
 
 
 def _quiet_blocks(means: Array, window: int, threshold: float) -> NDArray[np.bool_]:
