@@ -376,13 +376,20 @@ def _has_field(msg: Any, name: str) -> bool:
     return known
 
 
+def _measured_accel(accel: Vector3, flagged: bool) -> tuple[Vector3, bool]:
+    """The accelerometer of an IMU message and whether it is a measurement: flagged as one and
+    finite, else NaN (it must not be used)."""
+    if flagged and all(map(math.isfinite, accel)):
+        return accel, True
+    return (math.nan, math.nan, math.nan), False
+
+
 def _imu(msg: Any, t_us: int, imu_id: int, gyro_scale: float, accel_scale: float,
          accel_valid: bool = True) -> ImuSample:
     gyro = (msg.xgyro * gyro_scale, msg.ygyro * gyro_scale, msg.zgyro * gyro_scale)
     _finite(msg, gyro, "gyro")
-    accel = (msg.xacc * accel_scale, msg.yacc * accel_scale, msg.zacc * accel_scale)
-    if not (accel_valid and all(map(math.isfinite, accel))):
-        accel, accel_valid = (math.nan, math.nan, math.nan), False
+    accel, accel_valid = _measured_accel((msg.xacc * accel_scale, msg.yacc * accel_scale, msg.zacc * accel_scale),
+                                         accel_valid)
     return ImuSample(
         t_us=_sensor_time_us(msg, t_us), system_id=msg.get_srcSystem(), component_id=msg.get_srcComponent(),
         imu_id=imu_id, omega_b_rad_s=gyro, accel_b_m_s2=accel, message=msg.get_type(), accel_valid=accel_valid)
@@ -407,10 +414,13 @@ def _decode_scaled_imu(msg: Any) -> ImuSample:
     return _imu(msg, int(msg.time_boot_ms) * 1000, imu_id, MRAD_S_TO_RAD_S, MG_TO_M_S2)
 
 
+def _accel_array_shape_ok(channels: int, count: int) -> bool:
+    return 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS and count >= 1 and channels * count <= ACCEL_ARRAY_CAPACITY
+
+
 def _accel_array_shape(msg: Any) -> tuple[int, int]:
     channels, count = int(msg.channels), int(msg.count)
-    if not (1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS and count >= 1
-            and channels * count <= ACCEL_ARRAY_CAPACITY):
+    if not _accel_array_shape_ok(channels, count):
         where = f"ACCEL_ARRAY from {msg.get_srcSystem()}/{msg.get_srcComponent()}"
         if not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS:
             raise MessageError(f"{where}: channels must be in 1..{ACCEL_ARRAY_MAX_CHANNELS}, got {channels}",
@@ -576,17 +586,15 @@ def decode_frame(frame: bytes) -> ImuSample | AccelArrayFlat | None:
         t, gyro = v[_IMU_T], v[_IMU_GYRO]
         if t >= TIME_LIMIT_US or not all(map(math.isfinite, gyro)):
             return None
-        accel = v[_IMU_ACCEL]
-        valid = (v[_IMU_FIELDS] & _HIGHRES_ACCEL_UPDATED) == _HIGHRES_ACCEL_UPDATED and all(map(math.isfinite, accel))
-        return ImuSample(t, frame[5], frame[6], v[_IMU_ID], gyro, accel if valid else (math.nan, math.nan, math.nan),
-                         "HIGHRES_IMU", valid)
+        accel, valid = _measured_accel(v[_IMU_ACCEL],
+                                       (v[_IMU_FIELDS] & _HIGHRES_ACCEL_UPDATED) == _HIGHRES_ACCEL_UPDATED)
+        return ImuSample(t, frame[5], frame[6], v[_IMU_ID], gyro, accel, "HIGHRES_IMU", valid)
     if msg_id == dialect.MAVLINK_MSG_ID_ACCEL_ARRAY:
         if not _crc_ok(frame, _ARRAY_EXTRA):
             return None
         v = _ARRAY_UNPACK.unpack_from(_payload(frame, _ARRAY_UNPACK.size))
         t, (interval, channels, count) = v[0], v[_ARRAY_AFTER:_ARRAY_AFTER + 3]
-        if (t >= TIME_LIMIT_US or not 1 <= channels <= ACCEL_ARRAY_MAX_CHANNELS or count < 1
-                or channels * count > ACCEL_ARRAY_CAPACITY):
+        if t >= TIME_LIMIT_US or not _accel_array_shape_ok(channels, count):
             return None
         return AccelArrayFlat(t, interval, frame[5], frame[6], channels, count,
                               list(v[_ARRAY_ACCEL_AT:_ARRAY_ACCEL_AT + channels * count]))
