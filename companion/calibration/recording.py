@@ -15,6 +15,7 @@ same recorder from the link.
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -28,6 +29,20 @@ from companion.ingest.pipeline import IngestPipeline
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+@dataclass(slots=True)
+class _Part:
+    """One continuous part of a recording: its grid blocks and the FC's accelerometer, in pieces."""
+
+    t: list[IntArray] = field(default_factory=list)
+    gyro: list[Array] = field(default_factory=list)
+    accel: list[Array] = field(default_factory=list)
+    fc_t: list[IntArray] = field(default_factory=list)
+    fc_f: list[Array] = field(default_factory=list)
+    samples: int = 0
+    filled: int = 0  # grid samples bridging a short gap of the array (linear)
+    fc_samples: int = 0
+
+
 class GridRecording:
     """Grid blocks and the flight controller's accelerometer in, a pose recording out."""
 
@@ -38,67 +53,65 @@ class GridRecording:
         # while the live fit ran, must not leave only the last few samples), else the newest
         # (live: the guidance counts the poses of the part being recorded).
         self.keep_longest = keep_longest
-        self._best: tuple[int, int, int, list[IntArray], list[Array], list[Array], list[IntArray],
-                          list[Array]] | None = None  # samples, filled, fc_samples and the parts
         self.channels = len(cfg.array.accelerometers)
         self.interval_us = 1e6 / cfg.filter.sample_rate_hz
-        self._t: list[IntArray] = []
-        self._gyro: list[Array] = []
-        self._accel: list[Array] = []
-        self._fc_t: list[IntArray] = []
-        self._fc_f: list[Array] = []
-        self.samples = 0
-        self.filled = 0  # grid samples bridging a short gap of the array (linear)
+        self._part = _Part()
+        self._best: _Part | None = None  # keep_longest: the longest part before the current one
         self.restarts = 0  # discontinuities after which the recording started again
-        self.fc_samples = 0
+
+    @property
+    def samples(self) -> int:
+        return self._part.samples
+
+    @property
+    def filled(self) -> int:
+        return self._part.filled
+
+    @property
+    def fc_samples(self) -> int:
+        return self._part.fc_samples
 
     def reset(self) -> None:
         """Forget everything (after a discontinuity: the recording starts again)."""
-        self._t, self._gyro, self._accel = [], [], []
-        self._fc_t, self._fc_f = [], []
-        self.samples = self.filled = self.fc_samples = 0
+        self._part = _Part()
 
     def add(self, blocks: list[GridBlock], fc_t_us: IntArray, fc_accel_m_s2: Array) -> None:
         """One `IngestPipeline.take` (its blocks and ``inputs.fc_accel()``)."""
         for b in blocks:
-            if b.restart and self.samples:
+            if b.restart and self._part.samples:
                 self.restarts += 1
-                if self.keep_longest and (self._best is None or self.samples > self._best[0]):
-                    self._best = (self.samples, self.filled, self.fc_samples, self._t, self._gyro, self._accel,
-                                  self._fc_t, self._fc_f)
+                if self.keep_longest and (self._best is None or self._part.samples > self._best.samples):
+                    self._best = self._part
                 self.reset()
-            self._t.append(b.t_us)
-            self._gyro.append(b.gyro_rad_s)
-            self._accel.append(b.accel_m_s2)
-            self.samples += int(b.t_us.shape[0])
-            self.filled += int(np.count_nonzero(b.filled))
+            part = self._part
+            part.t.append(b.t_us)
+            part.gyro.append(b.gyro_rad_s)
+            part.accel.append(b.accel_m_s2)
+            part.samples += int(b.t_us.shape[0])
+            part.filled += int(np.count_nonzero(b.filled))
         if fc_t_us.size:
-            self._fc_t.append(np.asarray(fc_t_us, dtype=np.int64))
-            self._fc_f.append(np.asarray(fc_accel_m_s2, dtype=float).reshape(-1, 3))
-            self.fc_samples += int(fc_t_us.shape[0])
-
-    def _consolidate(self) -> None:
-        for name in ("_t", "_gyro", "_accel", "_fc_t", "_fc_f"):
-            parts = getattr(self, name)
-            if len(parts) > 1:
-                setattr(self, name, [np.concatenate(parts)])
+            self._part.fc_t.append(np.asarray(fc_t_us, dtype=np.int64))
+            self._part.fc_f.append(np.asarray(fc_accel_m_s2, dtype=float).reshape(-1, 3))
+            self._part.fc_samples += int(fc_t_us.shape[0])
 
     def arrays(self, source: str) -> dict[str, Array]:
         """`t_s`, `gyro_rad_s`, `accel_m_s2`, `fc_accel_m_s2` on the array's grid (t_s from the
         first sample); InputDataError when there is nothing to fit.  The samples are one continuous
         grid: the pipeline marks a discontinuity with `restart`, after which `add` starts again."""
-        if self._best is not None and self._best[0] > self.samples:
-            (self.samples, self.filled, self.fc_samples, self._t, self._gyro, self._accel, self._fc_t,
-             self._fc_f) = self._best
-            self._best = None
-        self._consolidate()
-        if not self.samples:
+        if self._best is not None and self._best.samples > self._part.samples:
+            self._part, self._best = self._best, None
+        part = self._part
+        if not part.samples:
             raise InputDataError(f"{source}: no array samples on the grid")
-        if not self.fc_samples:
+        if not part.fc_samples:
             raise InputDataError(f"{source}: no flight-controller accelerometer ({self.cfg.inputs.gyro.message} "
                                  f"without its acceleration fields)")
-        t_us = self._t[0]
-        fc_t, fc_f = self._fc_t[0], self._fc_f[0]
+        for name in ("t", "gyro", "accel", "fc_t", "fc_f"):
+            pieces = getattr(part, name)
+            if len(pieces) > 1:
+                setattr(part, name, [np.concatenate(pieces)])
+        t_us = part.t[0]
+        fc_t, fc_f = part.fc_t[0], part.fc_f[0]
         order = np.argsort(fc_t, kind="stable")
         fc_t, fc_f = fc_t[order].astype(np.float64), fc_f[order]
         grid = t_us.astype(np.float64)
@@ -106,7 +119,7 @@ class GridRecording:
         # The grid is uniform by construction (the array's sample count); its stamps in the FC's
         # time base move a little with each refit of the clock maps, the uniform grid does not.
         t_s = np.arange(t_us.shape[0], dtype=np.float64) * (self.interval_us * 1e-6)
-        return {"t_s": t_s, "gyro_rad_s": self._gyro[0], "accel_m_s2": self._accel[0], "fc_accel_m_s2": fc_on_grid}
+        return {"t_s": t_s, "gyro_rad_s": part.gyro[0], "accel_m_s2": part.accel[0], "fc_accel_m_s2": fc_on_grid}
 
     def summary(self) -> dict[str, Any]:
         return {"grid_samples": self.samples, "filled_samples": self.filled, "restarts": self.restarts,
