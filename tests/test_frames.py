@@ -14,9 +14,8 @@ from hypothesis import strategies as st
 
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
-from companion.mavlink.link import Link
 from companion.mavlink.tlog import read_tlog
-from tests.test_link import _open, free_port
+from tests.test_link import _open, free_port, receive
 
 FLOATS = st.floats(width=32, allow_nan=True, allow_infinity=True)
 TIMES = st.one_of(st.integers(0, 2**64 - 1), st.integers(mm.TIME_LIMIT_US - 3, mm.TIME_LIMIT_US + 3),
@@ -147,15 +146,6 @@ def test_compat_flags_payload_length_and_message_id_as_the_parser() -> None:
     _same(_with_crc(short))
 
 
-def _receive(link: Link, n: int, frames: bool) -> list[Any]:
-    got: list[Any] = []
-    deadline = time.monotonic() + 2.0
-    while len(got) < n and time.monotonic() < deadline:
-        if link.wait_readable(0.05):
-            got.extend(link.recv_all(100, frames=frames))
-    return got
-
-
 @pytest.mark.parametrize("frames", [False, True])
 def test_link_gives_the_same_samples_and_the_same_tlog_either_way(tmp_path: Path, frames: bool) -> None:
     port = free_port()
@@ -167,7 +157,7 @@ def test_link_gives_the_same_samples_and_the_same_tlog_either_way(tmp_path: Path
         client.send(mm.encode_accel_array(client.mav, 5_000_000, 200, samples))
         client.send(mm.encode_highres_imu(client.mav, 5_000_000, (0.01, 0.02, 0.03), (0.1, 0.2, -9.8), 0))
         client.send(mm.encode_heartbeat(client.mav, 0))
-        got = _receive(server, 3, frames)
+        got = receive(server, 3, frames=frames)
     finally:
         client.close()
         server.close()

@@ -30,13 +30,13 @@ def free_port(kind: int = socket.SOCK_DGRAM) -> int:
         return port
 
 
-def receive(link: Link, n: int, timeout_s: float = 2.0) -> list[Any]:
+def receive(link: Link, n: int, timeout_s: float = 2.0, *, frames: bool = False) -> list[Any]:
     """Wait for n messages (or the timeout) with wait_readable + recv_all, as the service will."""
     got: list[Any] = []
     deadline = time.monotonic() + timeout_s
     while len(got) < n and time.monotonic() < deadline:
         if link.wait_readable(0.05):
-            got.extend(link.recv_all(100))
+            got.extend(link.recv_all(100, frames=frames))
     return got
 
 

@@ -127,9 +127,8 @@ class IngestPipeline:
             self.grid.counters.skipped += lost
             if lost == keep.shape[0]:
                 continue
-            if lost:
-                b = GridBlock(b.t_us[keep], b.gyro_rad_s[keep], b.accel_m_s2[keep], b.filled[keep], b.restart)
-            out.append(b._replace(restart=restart))
+            out.append(GridBlock(b.t_us[keep], b.gyro_rad_s[keep], b.accel_m_s2[keep], b.filled[keep], restart)
+                       if lost else b._replace(restart=restart))
             restart = False
         self._restart_pending = restart
         return out
