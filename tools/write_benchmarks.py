@@ -27,8 +27,8 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "",
         f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, {m['platform']}."
         + _load(r),
-        "One process, one core (numpy single-threaded for these small matrices). A Raspberry Pi 4 core is",
-        "about 3× slower.",
+        "One process, one core (numpy single-threaded for these small matrices). Every figure is this",
+        "machine's; none was measured on a Raspberry Pi class computer, which is slower per core.",
         "",
         "## Replay",
         "",
