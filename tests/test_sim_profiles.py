@@ -1,4 +1,4 @@
-"""The fixed_wing and calibration_poses profiles, and Earth rate in the truth."""
+"""The fixed_wing, fixed_wing_cruise and calibration_poses profiles, and Earth rate in the truth."""
 
 from __future__ import annotations
 
@@ -39,6 +39,35 @@ def test_fixed_wing_manoeuvres_like_aggressive_and_the_rates_load_the_specific_f
         assert np.all(rms > 0.3) and np.abs(tr.omega_b_rad_s).max() < 3.0
         # ω × v at 15 m/s: the lateral and normal specific force swing by several m/s²
         assert np.std(tr.f_b_m_s2[:, 1]) > 3.0 and np.std(tr.f_b_m_s2[:, 2]) > 3.0
+
+
+def test_fixed_wing_cruise_turns_are_coordinated_and_the_legs_gentle() -> None:
+    fs, airspeed = 100.0, 15.0
+    for seed in range(3):
+        tr = make_truth("fixed_wing_cruise", 300.0, fs, np.random.default_rng(seed), airspeed_m_s=airspeed)
+        drawn = _draw_profile("fixed_wing_cruise", 300.0, np.random.default_rng(seed), airspeed)
+        euler, velocity = drawn.evaluate(_Grid(0.0, 1.0 / fs, tr.t_s.shape[0]))
+        assert not velocity[1].x.any() and not velocity[2].x.any()  # along x_b: no sideslip
+        assert len(drawn.turns) >= 5
+        for turn in drawn.turns:
+            assert math.radians(20.0) <= abs(turn.bank_rad) <= math.radians(45.0)
+            assert turn.yaw_rate_rad_s == pytest.approx(9.80665 * math.tan(turn.bank_rad) / airspeed)
+            # At full bank the specific force is the load factor along −z_b and no side force:
+            # f_y = ψ̇ V cos φ cos θ − g sin φ cos θ = 0, f_z = −g cos θ / cos φ, up to the
+            # turbulence and the slow climbs (their pitch rate, ±0.04 rad/s, gives ∓q V ≈ 0.6 m/s²).
+            i0 = round((turn.start_s + turn.transition_s + 1.0) * fs)
+            i1 = round((turn.start_s + turn.transition_s + turn.hold_s - 1.0) * fs)
+            if i1 <= i0 or i1 >= tr.t_s.shape[0]:
+                continue
+            bank = euler[0].x[i0:i1]
+            assert np.median(np.abs(tr.f_b_m_s2[i0:i1, 1])) < 0.5
+            pitch = euler[1].x[i0:i1]
+            np.testing.assert_allclose(np.median(tr.f_b_m_s2[i0:i1, 2] * np.cos(bank) / np.cos(pitch)),
+                                       -9.80665, atol=0.7)
+        # the straight legs are gentle: most of the time |ω| stays under a few tenths of rad/s, and
+        # there is no aerobatics anywhere
+        assert np.abs(tr.omega_b_rad_s).max() < 1.0
+        assert np.abs(tr.f_b_m_s2[:, 1]).max() < 3.0
 
 
 def test_calibration_poses_hold_still_in_every_face() -> None:

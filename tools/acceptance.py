@@ -41,10 +41,21 @@ CASES = (
     ("paper_earth_rate", "the paper case with Earth rate at 47.4 deg N in the sensors, 600 s, latitude not given"),
     ("paper_earth_rate_given", "the same with the latitude given (navigation.latitude_deg): Earth rate removed"),
     ("aggressive_misaligned_gyro_errors", "aggressive_misaligned with gyro scale 1 % and cross-axis 2 mrad (1σ)"),
+    ("aggressive_misaligned_gyro_errors_unmodelled", "the same with `filter.gyro_error_states: false`: the gyro's "
+                                                     "scale and cross-axis errors not modelled"),
     ("fixed_wing_array_errors_self_calibration", "`fixed_wing_array_errors` with `filter.self_calibration` on "
                                                  "(priors 1 mrad, 0.1 %)"),
-    ("aggressive_misaligned_array_errors_self_calibration", "the same array errors and self-calibration on the "
-                                                            "aggressive (no airspeed) profile"),
+    ("aggressive_misaligned_array_errors", "the same array errors (axes 1 mrad, scale factors 0.1 %, 1σ) on the "
+                                           "aggressive (no airspeed) profile, no calibration"),
+    ("aggressive_misaligned_array_errors_self_calibration", "the same with `filter.self_calibration` on "
+                                                            "(priors 1 mrad, 0.1 %)"),
+    ("fixed_wing_cruise", "fixed wing cruising at 15 m/s: straight legs in light turbulence, coordinated turns at "
+                          "20–45 deg of bank, misaligned layout given truthfully, 300 s: less rotation, less "
+                          "information"),
+    ("fixed_wing_cruise_array_errors", "the same with axes 1 mrad and scale factors 0.1 % off the config (1σ), "
+                                       "no calibration"),
+    ("fixed_wing_cruise_array_errors_self_calibration", "the same with `filter.self_calibration` on "
+                                                        "(priors 1 mrad, 0.1 %)"),
 )
 
 

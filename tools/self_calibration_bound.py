@@ -1,7 +1,7 @@
 """How much the array's residual calibration uncertainty costs: the filter's own final attitude σ
 against the self-calibration prior, on an exactly known array.
 
-    python tools/self_calibration_bound.py [--scenarios fixed_wing,aggressive_misaligned]
+    python tools/self_calibration_bound.py [--scenarios fixed_wing,fixed_wing_cruise,aggressive_misaligned]
                                            [--priors 0,1e-5,1e-4,1e-3] [--seed 1] [--duration 300]
                                            [--readme]
 
@@ -33,7 +33,7 @@ from reproduce_paper import splice  # noqa: E402
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenarios", default="fixed_wing,aggressive_misaligned")
+    ap.add_argument("--scenarios", default="fixed_wing,fixed_wing_cruise,aggressive_misaligned")
     ap.add_argument("--priors", default="0,1e-5,1e-4,1e-3")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=300.0)

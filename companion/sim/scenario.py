@@ -1,6 +1,6 @@
 """Scenario files (config/scenarios/*.yaml): what the simulator plays and the sensors' truth.
 
-    profile: paper            # paper | level | static | aggressive | fixed_wing | calibration_poses
+    profile: paper            # paper | level | static | aggressive | fixed_wing | fixed_wing_cruise | calibration_poses
     duration_s: 600
     sample_rate_hz: 5000
     start: flight             # flight (attitude from the flight controller, no rest) | rest
@@ -8,7 +8,7 @@
     config: null              # filter config for this scenario, relative to this file
     config_overrides: {}      # merged into that config's YAML before it is validated, e.g.
                               # {filter: {self_calibration: true}, sensors: {accel: {...}}}
-    airspeed_m_s: 15          # fixed_wing only: airspeed along the body x axis
+    airspeed_m_s: 15          # fixed_wing, fixed_wing_cruise only: airspeed along the body x axis
     latitude_deg: null        # Earth rate on at this latitude (null: the Earth is inertial)
     latitude_given: false     # the filter is told latitude_deg (navigation.latitude_deg), as an
                               # autopilot's GLOBAL_POSITION_INT would tell it
@@ -42,7 +42,7 @@ from companion.config import (
 )
 from companion.errors import ConfigError
 from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock
-from companion.sim.truth import DEFAULT_AIRSPEED_M_S, POSE_HOLD_S, POSE_MOVE_S, PROFILES
+from companion.sim.truth import AIRSPEED_PROFILES, DEFAULT_AIRSPEED_M_S, POSE_HOLD_S, POSE_MOVE_S, PROFILES
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 
@@ -100,8 +100,9 @@ def parse_scenario(raw: Any, name: str, base_dir: Path) -> Scenario:
     if rest >= duration:
         raise ConfigError(f"rest_s: must be shorter than duration_s ({duration:g})")
     airspeed = _number(top.get("airspeed_m_s", DEFAULT_AIRSPEED_M_S), "airspeed_m_s", minimum=0.0, strict=True)
-    if "airspeed_m_s" in top and profile != "fixed_wing":
-        raise ConfigError(f"airspeed_m_s: only the fixed_wing profile uses it (profile is {profile})")
+    if "airspeed_m_s" in top and profile not in AIRSPEED_PROFILES:
+        raise ConfigError(f"airspeed_m_s: only the {' and '.join(AIRSPEED_PROFILES)} profiles use it "
+                          f"(profile is {profile})")
     latitude = top.get("latitude_deg")
     if latitude is not None:
         latitude = _number(latitude, "latitude_deg")

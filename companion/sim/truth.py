@@ -32,8 +32,9 @@ from companion import EARTH_RATE_RAD_S, STANDARD_GRAVITY_M_S2
 FloatArray = NDArray[np.float64]
 
 GRAVITY_M_S2 = STANDARD_GRAVITY_M_S2  # magnitude of g_n = (0, 0, g) in NED
-PROFILES = ("paper", "level", "static", "aggressive", "fixed_wing", "calibration_poses")
-DEFAULT_AIRSPEED_M_S = 15.0  # fixed_wing: airspeed when the scenario gives none
+PROFILES = ("paper", "level", "static", "aggressive", "fixed_wing", "fixed_wing_cruise", "calibration_poses")
+AIRSPEED_PROFILES = ("fixed_wing", "fixed_wing_cruise")  # the profiles that fly at an airspeed
+DEFAULT_AIRSPEED_M_S = 15.0  # fixed_wing, fixed_wing_cruise: airspeed when the scenario gives none
 
 # After a rest, the Euler-angle deviations are blended in over this long with a quintic
 # smooth step, which is C² so ω and ω̇ stay continuous (and exact).
@@ -349,6 +350,19 @@ _FIXED_WING = dataclasses.replace(
     _SPECS["aggressive"], speed_m_s=(0.0, 0.0),  # the airspeed comes from the scenario
     surge=(_Band(0.2, 0.6, 5.0, 30.0),), sway=(), heave=())
 
+# fixed_wing_cruise: an aeroplane flying a survey or loiter pattern as autopilots fly it: straight
+# legs in light turbulence (that of `level`), gentle climbs and descents, and coordinated turns at
+# 20–45 deg of bank (ψ̇ = g tan φ / V: 0.24–0.65 rad/s at 15 m/s), rolled into and out of in
+# 2–3 s.  The velocity stays along the body x axis, so in a turn the specific force is along
+# −z_b at g / cos φ (no side force), as it is for a real aeroplane; ω × v carries the turbulence.
+_CRUISE = dataclasses.replace(
+    _SPECS["level"], pitch=(*_SPECS["level"].pitch, _Band(2 * _DEG, 5 * _DEG, 15.0, 40.0)),
+    speed_m_s=(0.0, 0.0), surge=(_Band(0.2, 0.6, 5.0, 30.0),), sway=(), heave=(), turns=True)
+_CRUISE_BANK_RAD = (20 * _DEG, 45 * _DEG)
+_CRUISE_ROLL_IN_S = (2.0, 3.0)
+_CRUISE_HOLD_S = (5.0, 25.0)  # at full bank
+_CRUISE_LEG_S = (5.0, 20.0)  # straight between turns
+
 # calibration_poses: the vehicle set down still in each of these (roll, pitch) attitudes in turn
 # (deg; roll is not wrapped so each move is the short hand turn), as for an autopilot's
 # accelerometer calibration: the six faces and three oblique poses, each followed by its opposite
@@ -398,6 +412,24 @@ def _draw_fixed_wing(heading_rad: float, airspeed_m_s: float, rng: np.random.Gen
     return _Profile(euler, velocity, ())
 
 
+def _draw_cruise(heading_rad: float, airspeed_m_s: float, motion_s: float, rng: np.random.Generator) -> _Profile:
+    spec = _CRUISE
+    trim_rad = float(rng.uniform(*spec.pitch_trim_rad))
+    euler = (_draw_sines(spec.roll, rng), _draw_sines(spec.pitch, rng, offset=trim_rad),
+             _draw_sines(spec.yaw, rng, offset=heading_rad))
+    velocity = (_draw_sines(spec.surge, rng, offset=airspeed_m_s), _constant(0.0), _constant(0.0))
+    turns: list[_Turn] = []
+    start_s = float(rng.uniform(*_CRUISE_LEG_S))
+    while start_s < motion_s:
+        bank_rad = float(rng.uniform(*_CRUISE_BANK_RAD)) * _sign(rng)
+        roll_in_s = float(rng.uniform(*_CRUISE_ROLL_IN_S))
+        hold_s = float(rng.uniform(*_CRUISE_HOLD_S))
+        rate_rad_s = GRAVITY_M_S2 * math.tan(bank_rad) / airspeed_m_s
+        turns.append(_Turn(start_s, hold_s, roll_in_s, bank_rad, rate_rad_s))
+        start_s += 2.0 * roll_in_s + hold_s + float(rng.uniform(*_CRUISE_LEG_S))
+    return _Profile(euler, velocity, tuple(turns))
+
+
 def _draw_poses(heading_rad: float, motion_s: float, rng: np.random.Generator,
                 hold_s: tuple[float, float] = POSE_HOLD_S, move_s: tuple[float, float] = POSE_MOVE_S) -> _Profile:
     def pose(i: int) -> tuple[float, float]:
@@ -431,6 +463,8 @@ def _draw_profile(profile: str, motion_s: float, rng: np.random.Generator,
     still = (_constant(0.0), _constant(0.0), _constant(0.0))
     if profile == "fixed_wing":
         return _draw_fixed_wing(heading_rad, airspeed_m_s, rng)
+    if profile == "fixed_wing_cruise":
+        return _draw_cruise(heading_rad, airspeed_m_s, motion_s, rng)
     if profile == "calibration_poses":
         return _draw_poses(heading_rad, motion_s, rng, pose_hold_s, pose_move_s)
     if profile == "static":
@@ -505,8 +539,8 @@ def make_truth(profile: str, duration_s: float, sample_rate_hz: float, rng: np.r
     stands still (ω = ω̇ = 0, v = 0, attitude = the profile's attitude at the start of motion)
     for ``t <= rest_s``; then the profile's Euler-angle deviations ramp in over
     ``ATTITUDE_RAMP_S`` and the speed over ``SPEED_RAMP_S`` with C² windows, so ω and ω̇ are
-    continuous and still exact.  ``airspeed_m_s`` is the fixed_wing profile's airspeed (default
-    15 m/s; only that profile uses it).  ``latitude_deg`` turns Earth rate on (module docstring).
+    continuous and still exact.  ``airspeed_m_s`` is the fixed_wing and fixed_wing_cruise profiles' airspeed
+    (default 15 m/s; only they use it).  ``latitude_deg`` turns Earth rate on (module docstring).
     ``pose_hold_s`` and ``pose_move_s`` are the (low, high) bounds of the calibration_poses
     profile's still and turn durations.
     Raises ValueError for an unknown profile or a bad argument.
