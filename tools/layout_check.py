@@ -1,6 +1,6 @@
 """`companion layout` against the `ekf`'s own replays: predicted final attitude σ vs errors.
 
-    python tools/layout_check.py [--seeds 1,2,3,4,5] [--duration 600]
+    python tools/layout_check.py [--seeds 1,2,3,4,5] [--duration 600] [--readme]
 
 For each seed of the paper scenario, the `ekf` replay (`companion replay --scenario paper
 --seed N`) gives the final attitude error; `companion layout --profile paper --seed N` (the same
@@ -15,6 +15,7 @@ import dataclasses
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -22,6 +23,10 @@ from companion.analysis.layout_cli import analyse, profile_motion
 from companion.replay.scenario import replay_scenario
 from companion.sim.run import scenario_config
 from companion.sim.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tools"))
+from reproduce_paper import splice  # noqa: E402
 
 
 def check(seeds: list[int], duration_s: float) -> tuple[list[tuple[int, float, float]], float]:
@@ -43,20 +48,23 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     ap.add_argument("--seeds", default="1,2,3,4,5")
     ap.add_argument("--duration", type=float, default=600.0)
+    ap.add_argument("--readme", action="store_true", help="write the table into README.md (layout-check)")
     args = ap.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     t0 = time.perf_counter()
     rows, ratio = check(seeds, args.duration)
-    print(f"Paper scenario, {args.duration:.0f} s (`python tools/layout_check.py --duration {args.duration:.0f}`, "
-          f"{time.perf_counter() - t0:.0f} s):\n")
-    print("| seed | `ekf` replay final attitude error (deg) | `companion layout` predicted σ (deg) |")
-    print("|---:|---:|---:|")
-    for seed, err, pred in rows:
-        print(f"| {seed} | {err:.2f} | {pred:.2f} |")
+    lines = [f"Paper scenario, {args.duration:.0f} s (`python tools/layout_check.py --duration {args.duration:.0f}`, "
+             f"{time.perf_counter() - t0:.0f} s):", "",
+             "| seed | `ekf` replay final attitude error (deg) | `companion layout` predicted σ (deg) |",
+             "|---:|---:|---:|"]
+    lines += [f"| {seed} | {err:.2f} | {pred:.2f} |" for seed, err, pred in rows]
     rms_e = math.sqrt(float(np.mean([r[1] ** 2 for r in rows])))
     rms_p = math.sqrt(float(np.mean([r[2] ** 2 for r in rows])))
-    print(f"| rms | {rms_e:.2f} | {rms_p:.2f} |")
-    print(f"\nrms error / rms predicted σ = {ratio:.2f}")
+    lines += [f"| rms | {rms_e:.2f} | {rms_p:.2f} |", "", f"rms error / rms predicted σ = {ratio:.2f}"]
+    text = "\n".join(lines) + "\n"
+    print(text, end="")
+    if args.readme:
+        splice(ROOT / "README.md", "layout-check", text)
     return 0
 
 
