@@ -94,6 +94,50 @@ def test_bad_inputs_exit_2_with_one_line(tmp_path: Path) -> None:
     assert "accel_m_s2 must have shape (10, 6)" in companion("replay", "--input", str(bad)).stderr
 
 
+def _with_stamps(src: Path, dst: Path, t_s: np.ndarray, keep: Any = slice(None)) -> Path:
+    with np.load(src) as d:
+        np.savez(dst, t_s=t_s, gyro_rad_s=d["gyro_rad_s"][keep], accel_m_s2=d["accel_m_s2"][keep], q0_nb=d["q0_nb"])
+    return dst
+
+
+def test_npz_replay_takes_jittered_stamps_on_their_grid(recorded: tuple[Path, np.ndarray], tmp_path: Path) -> None:
+    """Stamps with a few µs of jitter (a logger's clock, float32 rounding) are still one grid: the
+    samples are the same and so is the estimate; the rate is the whole recording's."""
+    path, _ = recorded
+    with np.load(path) as d:
+        t = d["t_s"]
+    jitter = np.random.default_rng(2).normal(0.0, 2e-6, t.shape[0])
+    jittered = _with_stamps(path, tmp_path / "jitter.npz", t + 30.0 + jitter)
+    args = ("--config", "config/default.yaml", "--method", "ekf", "--json", "--quiet")
+    clean = companion("replay", "--input", str(path), *args)
+    out = companion("replay", "--input", str(jittered), *args)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["final_gyro_bias_rad_s"] == json.loads(clean.stdout)["final_gyro_bias_rad_s"]
+
+
+@pytest.mark.parametrize("fault", ["gap", "repeat", "back"])
+def test_npz_replay_refuses_stamps_off_the_grid_and_names_the_row(fault: str, recorded: tuple[Path, np.ndarray],
+                                                                 tmp_path: Path) -> None:
+    """A gap (samples missing), a repeated or a backward stamp is not one grid: filtering the
+    samples as consecutive would integrate the wrong rotation, so the replay refuses and says where."""
+    path, _ = recorded
+    with np.load(path) as d:
+        t = d["t_s"]
+    n, row = t.shape[0], 40_000
+    if fault == "gap":  # 500 samples (0.1 s) lost
+        keep = np.r_[0:row, row + 500:n]
+        bad = _with_stamps(path, tmp_path / "gap.npz", t[keep], keep)
+        expected = f"t_s jumps by 0.1002 s at row {row} (500 samples missing at 5000 Hz)"
+    else:
+        t2 = t.copy()
+        t2[row] = t2[row - 1] if fault == "repeat" else t2[row - 1] - 1e-4
+        bad = _with_stamps(path, tmp_path / f"{fault}.npz", t2)
+        expected = f"t_s does not increase at row {row}"
+    out = companion("replay", "--input", str(bad), "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.count("\n") == 1 and expected in out.stderr, out.stderr
+
+
 def test_npz_stream_chunks_equal_whole(recorded: tuple[Path, np.ndarray]) -> None:
     path, _ = recorded
     with NpzStream(path) as s, np.load(path) as whole:

@@ -16,6 +16,7 @@ from companion import EARTH_RATE_RAD_S
 from companion.config import Config, load_config, parse_config, read_yaml
 from companion.errors import ConfigError, InputDataError
 from companion.estimator import calibration as cal
+from companion.replay.grid import check_grid
 
 Array = NDArray[np.float64]
 
@@ -65,10 +66,10 @@ def load_recording(path: str, channels: int) -> dict[str, Array]:
             raise InputDataError(f"{path}: {key} holds non-finite values")
     if n < 2:
         raise InputDataError(f"{path}: fewer than 2 samples")
-    dt = np.diff(data["t_s"])
-    step = float(np.median(dt))
-    if not step > 0 or np.max(np.abs(dt - step)) > 1e-3 * step:
-        raise InputDataError(f"{path}: t_s must be one uniform, increasing grid")
+    step = float(np.median(np.diff(data["t_s"])))
+    if not step > 0:
+        raise InputDataError(f"{path}: t_s must increase (its median step is {step:g} s)")
+    check_grid([data["t_s"]], 1.0 / step, path)
     return data
 
 

@@ -15,6 +15,7 @@ from companion.estimator.startup import array_specific_force, given_attitude_sig
 from companion.ingest.build import align_at_rest_cfg, calibrated_accel, layout_model, start_driver
 from companion.process import process_age_s
 from companion.progress import Progress
+from companion.replay.grid import check_grid
 from companion.replay.npzstream import NpzStream
 from companion.replay.output import write_estimate
 from companion.replay.summary import (
@@ -41,11 +42,7 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
     with NpzStream(path) as npz:
         n = _check_shapes(npz, m)
         t_head = next(npz.chunks("t_s", 2))
-        if t_head.shape[0] >= 2:
-            fs = 1.0 / float(t_head[1] - t_head[0])
-            if abs(fs - cfg.filter.sample_rate_hz) > 1e-3 * cfg.filter.sample_rate_hz:
-                raise InputDataError(f"{path}: samples are at {fs:.6g} Hz but filter.sample_rate_hz is "
-                                     f"{cfg.filter.sample_rate_hz:g}; resample or change the config")
+        check_grid(npz.chunks("t_s", CHUNK_SAMPLES), cfg.filter.sample_rate_hz, path)
         n_align = min(n, round(cfg.filter.align_s * cfg.filter.sample_rate_hz))
         head_g = next(npz.chunks("gyro_rad_s", max(1, n_align)))
         head_a = next(npz.chunks("accel_m_s2", max(1, n_align)))
