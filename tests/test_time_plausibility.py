@@ -335,3 +335,76 @@ def test_a_reboot_below_fc_time_zero_keeps_its_restart(default_cfg: Any) -> None
     _fc_blocks(pipe, [_block([40_000, 50_000], False)])
     assert _fc_blocks(pipe, [_block([-30_000, -10_000, 10_000, 30_000], False)]) == [
         ([50_001, 50_002, 50_003, 50_004], False)]
+
+
+@pytest.mark.parametrize("bump_us", [60_000.0, 150_000.0])
+def test_source_clock_relearns_its_map_after_the_link_delay_drops(bump_us: float) -> None:
+    """A link whose delay rises for a while (a radio buffering) moves the map's lower envelope with
+    it; when the delay drops back, genuine stamps look ahead of their own arrival.  They continue
+    the counter's grid, so it is the map that is wrong, not the stamps: after a few such batches it
+    is learned again, instead of refusing the source for the rest of the run."""
+    c = SourceClock(1000.0)
+    kinds = []
+    for k in range(40_000):  # 40 s at 1 kHz; 0.3 ms of delay, bump_us more from 10 s for 15 s
+        t = 1000 * k
+        delay = 300.0 + (bump_us if 10_000 <= k < 25_000 else 0.0)
+        kinds.append(c.on_batch(t, 1, t + delay).kind)
+    after = kinds[25_000:]
+    # about 10 ms of batches (timebase.DEFAULT_RELEARN_SPAN_US) refused while they show the map stale
+    assert sum(k is Kind.IMPLAUSIBLE for k in kinds) <= 30 and sum(k is Kind.IMPLAUSIBLE for k in after) <= 15
+    assert all(k is Kind.NEXT for k in after[1000:])
+    assert c.relearned >= 1 and c.implausible == 0  # the refused batches were genuine: not counted as stray
+    fit = c.fit()
+    assert fit is not None and abs(fit.to_local_us(39_999_000) - (39_999_000 + 300.0)) < 1_000.0
+    assert c.counter.epoch == 0  # the stream itself never broke: no restart
+
+
+def test_source_clock_stamps_ahead_that_do_not_continue_the_grid_are_still_refused() -> None:
+    """The map is re-learned only from batches that continue the counter's own grid: forged
+    future stamps, however consistent among themselves, never move it."""
+    c, _ = _source(3000)
+    for k in range(3000, 3100):
+        t = 1000 * k
+        assert c.on_batch(t + 400_000, 1, t + 300.0).kind is Kind.IMPLAUSIBLE  # 0.4 s ahead, consistent
+        assert c.on_batch(t, 1, t + 310.0).kind is Kind.NEXT
+    fit = c.fit()
+    assert fit is not None and abs(fit.to_local_us(3_099_000) - (3_099_000 + 300.0)) < 50.0
+    assert c.implausible == 100
+
+
+def _records(path: Any) -> list[tuple[int, bytes]]:
+    """(stamp µs, raw packet) of each record of a tlog (8-byte big-endian stamp, then the packet)."""
+    data, out, i = path.read_bytes(), [], 0
+    while i < len(data):
+        stamp = int.from_bytes(data[i:i + 8], "big")
+        magic, plen = data[i + 8], data[i + 9]
+        size = (12 + plen + (13 if data[i + 10] & 1 else 0)) if magic == 0xFD else 8 + plen
+        out.append((stamp, data[i + 8:i + 8 + size]))
+        i += 8 + size
+    return out
+
+
+def test_replay_tlog_keeps_its_samples_through_a_spell_of_link_delay(tmp_path: Any) -> None:
+    """The recording's arrival stamps carry 150 ms more delay for 4 s (a radio buffering), then
+    drop back: the packets sent just after the drop arrive before those still in the buffer.
+    Before the map could be learned again, every flight-controller sample after the drop was
+    refused as 'from the future' (two thirds of this recording lost, silently)."""
+    from companion.replay.tlog import replay_tlog
+    from companion.sim.record import record
+
+    clean = tmp_path / "clean.tlog"
+    record("paper", str(clean), seed=2, duration_s=30.0)
+    recs = _records(clean)
+    t0 = recs[0][0]
+    bumped = []
+    for stamp, packet in recs:
+        age_s = (stamp - t0) * 1e-6
+        bumped.append((stamp + (150_000 if 10.0 <= age_s < 14.0 else 0), packet))
+    bumped.sort(key=lambda r: r[0])  # as the log was written: in order of arrival
+    delayed = tmp_path / "delayed.tlog"
+    delayed.write_bytes(b"".join(stamp.to_bytes(8, "big") + packet for stamp, packet in bumped))
+    config = str(load_scenario("paper").config_path or "config/default.yaml")
+    base = replay_tlog(str(clean), config, None, None, None)
+    out = replay_tlog(str(delayed), config, None, None, None)
+    assert out["samples"] >= 0.99 * base["samples"], (out["samples"], base["samples"])
+    np.testing.assert_allclose(out["final_gyro_bias_rad_s"], base["final_gyro_bias_rad_s"], atol=2e-4)

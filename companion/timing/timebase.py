@@ -51,6 +51,13 @@ DEFAULT_CONFIRM_BATCHES = 2
 # A confirming batch may be ahead of the candidate's continuation by the wall time since it plus
 # this (µs): losses between them are allowed, a stamp racing ahead of time is not.
 _CONFIRM_SLACK_US = 50_000
+# Stamps ahead of their arrival that continue the counter's own grid, batch after batch with no
+# accepted batch between them, for this long (µs of arrival time) mean the map is stale (the link's
+# delay dropped after a spell of a larger one), not the stamps: the map is learned again from
+# them.  Short enough that the samples refused meanwhile are bridged on the grid
+# (service.max_gap_fill_s, 20 ms); an interleaved forger never gets there (any genuine batch
+# accepted in between ends the run).
+DEFAULT_RELEARN_SPAN_US = 10_000
 
 
 @dataclass(slots=True)
@@ -77,13 +84,20 @@ class SourceClock:
       the grid bridges them as lost) and the map restarts (a reboot).  A batch that continues the old grid in
       the meantime drops the candidate, and its batches are counted in ``implausible``.
 
+    Stamps ahead of their arrival that still continue the counter's grid, with nothing accepted in
+    between, for ``relearn_span_us`` of arrivals, are the map's fault (the link's delay dropped
+    after a spell of a larger one, which the map's lower envelope had followed): the map restarts
+    from them (``relearned``), keeping its rate, and the counter carries on (the refused samples
+    are a gap the grid bridges).
+
     A genuine reboot so loses its first ``confirm_batches`` batches (a few ms, bridged like any
     loss); a stray or forged stamp loses nothing of the real stream.
     """
 
     def __init__(self, interval_us: float, *, counter: SampleCounter | None = None,
                  clock: ClockMap | None = None, max_ahead_us: float = DEFAULT_MAX_AHEAD_US,
-                 confirm_batches: int = DEFAULT_CONFIRM_BATCHES) -> None:
+                 confirm_batches: int = DEFAULT_CONFIRM_BATCHES,
+                 relearn_span_us: float = DEFAULT_RELEARN_SPAN_US) -> None:
         self.counter = counter if counter is not None else SampleCounter(interval_us)
         self.clock = clock if clock is not None else ClockMap()
         self.max_ahead_us = float(max_ahead_us)
@@ -91,7 +105,10 @@ class SourceClock:
         self.reboots = 0  # resets whose arrival disagreed with the map (the clock jumped)
         self.silences = 0  # resets after a long silence with the clock unchanged
         self.implausible = 0  # batches refused by the clock model and not confirmed (stray stamps)
+        self.relearned = 0  # map restarts from stamps ahead of their arrival on the counter's grid
+        self.relearn_span_us = float(relearn_span_us)
         self._candidate: _Candidate | None = None
+        self._ahead_run: _Candidate | None = None  # batches ahead of arrival on the counter's grid
 
     @property
     def holding(self) -> int:
@@ -150,12 +167,48 @@ class SourceClock:
         self.clock.add_arrival(self.counter.stamp_us(v.index + count - 1), local_arrival_us)
         return v
 
+    def _map_is_stale(self, stamp_us: int, count: int, local_arrival_us: float) -> bool:
+        """A batch ahead of its arrival: True once it completes a run that shows the map stale
+        (then the map has restarted from the run); False: refused."""
+        c = self.counter
+        run = self._ahead_run
+        continues = run is not None and self._continues(run, stamp_us, local_arrival_us)
+        if not continues:
+            deviation = float(int(stamp_us) - c.stamp_us(c.next_index))
+            # Past the counter's next stamp by as much as the counter itself takes as a gap: the
+            # batches between (sent before the delay dropped, arriving after the newer ones) may
+            # have been accepted meanwhile, or refused as ahead too.
+            if not -0.5 * c.interval_us <= deviation <= c.max_gap_us:
+                self._ahead_run = None  # off the grid too: a stray or forged stamp
+                return False
+            run = self._ahead_run = _Candidate([], 0.0, 0.0)
+        assert run is not None
+        run.held.append((stamp_us, count, local_arrival_us))
+        run.next_stamp_us = stamp_us + count * c.interval_us
+        run.local_us = local_arrival_us
+        if (len(run.held) <= self.confirm_batches
+                or local_arrival_us - run.held[0][2] < self.relearn_span_us):
+            return False
+        # The stream went on on its grid while the map put it in the future: re-learn the map.
+        self._ahead_run = None
+        self.relearned += 1
+        self.implausible -= len(run.held) - 1  # genuine after all (this batch was not counted)
+        self.clock.reset(keep_rate=True)
+        for stamp, n, local in run.held[:-1]:
+            self.clock.add_arrival(stamp + (n - 1) * c.interval_us, local)
+        return True
+
+    def _continues(self, run: _Candidate, stamp_us: int, local_arrival_us: float) -> bool:
+        ahead = stamp_us - run.next_stamp_us
+        return -0.5 * self.counter.interval_us <= ahead <= max(0.0, local_arrival_us - run.local_us) + _CONFIRM_SLACK_US
+
     def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
         """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
         c = self.counter
         newest_raw = stamp_us + (count - 1) * c.interval_us
         if c.synced:
-            if self._ahead_us(newest_raw, local_arrival_us) > self.max_ahead_us:
+            if (self._ahead_us(newest_raw, local_arrival_us) > self.max_ahead_us
+                    and not self._map_is_stale(stamp_us, count, local_arrival_us)):
                 self.implausible += 1
                 return self._refused(stamp_us)
             # c.would_reset(stamp_us), its deviation kept for c.observe.
@@ -175,6 +228,8 @@ class SourceClock:
                 self.clock.reset(keep_rate=True)
         if self._candidate is not None and v.accepted:
             self._drop_candidate()  # the stream went on on its grid: the jump was a stray stamp
+        if v.accepted:
+            self._ahead_run = None  # the map explains the stream: the batches ahead were stray
         # Late and duplicate batches are valid clock observations too (a larger delay never
         # moves the minimum-delay envelope).
         self.clock.add_arrival(c.stamp_us(v.index + count - 1), local_arrival_us)
@@ -207,6 +262,7 @@ class SourceClock:
             "clock_windows": None if f is None else f.windows,
             "one_way_delay_us": _round(self.clock.one_way_delay_us()),
             "reboots": self.reboots, "silences": self.silences, "implausible": self.implausible,
+            "relearned": self.relearned,
             "gaps": st.gaps, "missing": st.missing,
             "late": st.late, "duplicates": st.duplicates, "resets": st.resets,
             "max_abs_deviation_us": round(st.max_abs_deviation_us, 3),
