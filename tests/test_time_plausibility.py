@@ -408,3 +408,24 @@ def test_replay_tlog_keeps_its_samples_through_a_spell_of_link_delay(tmp_path: A
     out = replay_tlog(str(delayed), config, None, None, None)
     assert out["samples"] >= 0.99 * base["samples"], (out["samples"], base["samples"])
     np.testing.assert_allclose(out["final_gyro_bias_rad_s"], base["final_gyro_bias_rad_s"], atol=2e-4)
+
+
+def test_replay_tlog_of_every_packet_twice_drops_nothing(tmp_path: Any) -> None:
+    """A log of two links to the same vehicle (MAVProxy with two masters, a router forwarding one
+    stream twice) holds every packet twice.  The duplicates are dropped as such; the flight
+    controller's sample interval, learnt from its first stamps, must not come out as 0 (it did:
+    the median step of doubled stamps is 0, so the interval became 1 µs and samples_dropped
+    counted every µs of the run as a lost sample)."""
+    from companion.replay.tlog import replay_tlog
+    from companion.sim.record import record
+
+    clean = tmp_path / "clean.tlog"
+    record("paper", str(clean), seed=3, duration_s=20.0)
+    twice = tmp_path / "twice.tlog"
+    twice.write_bytes(b"".join(2 * (stamp.to_bytes(8, "big") + packet) for stamp, packet in _records(clean)))
+    config = str(load_scenario("paper").config_path or "config/default.yaml")
+    base = replay_tlog(str(clean), config, None, None, None)
+    out = replay_tlog(str(twice), config, None, None, None)
+    assert out["samples"] == base["samples"]
+    assert out["samples_dropped"] <= base["samples_dropped"] + 10, (out["samples_dropped"], base["samples_dropped"])
+    np.testing.assert_allclose(out["final_gyro_bias_rad_s"], base["final_gyro_bias_rad_s"], atol=1e-6)

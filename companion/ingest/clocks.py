@@ -62,6 +62,13 @@ class ClockCounters:
     array_implausible: int = 0
 
 
+def _forward_steps(stamps: list[int]) -> IntArray:
+    """The steps between successive stamps that go forward: a duplicated packet (two links to one
+    vehicle, a router forwarding twice) or a reordered one says nothing of the sample interval."""
+    steps: IntArray = np.diff(np.asarray(stamps, dtype=np.int64))
+    return np.asarray(steps[steps > 0], dtype=np.int64)
+
+
 class StampGate:
     """Plausibility of one stream's stamps where no clock model is kept for it (stock hardware:
     the flight controller's IMU messages, gyro and accelerometer channels on its one clock): a
@@ -84,7 +91,7 @@ class StampGate:
             self._clock.add_arrival(float(t_us), local_us)
             if len(self._learning) < _LEARN_GYRO_SAMPLES:
                 return True
-            steps = np.diff([t for t, _ in self._learning])
+            steps = _forward_steps([t for t, _ in self._learning])
             interval = max(median(steps), 1.0) if steps.size else 1000.0
             self.source = SourceClock(interval, clock=self._clock)
             learnt, self._learning = self._learning, None
@@ -132,7 +139,7 @@ class ClockModel:
             self.fc.clock.add_arrival(float(t_fc_us), local_us)  # mapped from the first stamp
             if len(self._fc_learning) < _LEARN_GYRO_SAMPLES:
                 return None
-            steps = np.diff([t for t, _ in self._fc_learning])
+            steps = _forward_steps([t for t, _ in self._fc_learning])
             interval = median(steps) if steps.size else 1000.0
             self.fc = SourceClock(max(interval, 1.0), clock=self.fc.clock)
             self.timebase.fc = self.fc
