@@ -65,7 +65,8 @@ class ClockCounters:
 def _forward_steps(stamps: list[int]) -> IntArray:
     """The steps between successive stamps that go forward: a duplicated packet (two links to one
     vehicle, a router forwarding twice) or a reordered one says nothing of the sample interval."""
-    steps: IntArray = np.diff(np.asarray(stamps, dtype=np.int64))
+    t = np.asarray(stamps, dtype=np.int64)
+    steps = np.asarray(t[1:] - t[:-1], dtype=np.int64)
     return np.asarray(steps[steps > 0], dtype=np.int64)
 
 
