@@ -229,6 +229,10 @@ class ServiceConfig:
     max_rejections: int = 25
     # DEGRADED returns to RUNNING after this long without a degrading condition.
     recover_s: float = 1.0
+    # More than this fraction of the samples of the last second dropped (lost, late, refused)
+    # makes the service degraded.  A few lost packets are bridged on the grid and cost nothing:
+    # degrading on every one kept a link with 1 % loss DEGRADED for good.
+    max_drop_fraction: float = 0.05
     # Accelerometer gaps up to this long are bridged for the filter; longer ones are crossed on
     # the gyro alone (the filter is restarted after them, keeping its estimate).
     max_gap_fill_s: float = 0.02
@@ -548,6 +552,8 @@ def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
         value = getattr(cfg, name)
         if value is not None and (not isinstance(value, str) or not value.strip()):
             raise ConfigError(f"{key}.{name}: must be a file path or null, got {value!r}")
+    if not cfg.max_drop_fraction <= 1.0:
+        raise ConfigError(f"{key}.max_drop_fraction: must be within (0, 1], got {cfg.max_drop_fraction!r}")
     if cfg.status_file is not None and cfg.status_file == cfg.state_file:
         raise ConfigError(f"{key}.status_file: must differ from {key}.state_file ({cfg.state_file})")
     return cfg

@@ -72,6 +72,7 @@ service:
   state_save_interval_s: 10.0
   max_rejections: 25         # NIS-gate rejections in a row before DEGRADED
   recover_s: 1.0             # DEGRADED -> RUNNING after this long without a problem
+  max_drop_fraction: 0.05    # more than this of the last second's samples dropped: DEGRADED
   max_gap_fill_s: 0.02       # accel gaps up to this are bridged; longer: gyro only across them
   drain_on_arrival: false    # true: drain each datagram on arrival between ticks (more CPU)
   skip_idle_ticks: true      # sleep through ticks at which nothing is due (less CPU)

@@ -64,14 +64,30 @@ def test_fewer_rejections_than_the_limit_do_not_degrade() -> None:
 
 
 def test_degraded_recovers_only_after_recover_s_without_problems() -> None:
-    m = _monitor(Health.RUNNING)
+    m = _monitor(Health.RUNNING)  # max_dropped_per_s 0: any drop degrades
     m.update(_inp(now=10.0, dropped=1))
     assert m.state is Health.DEGRADED
     assert m.update(_inp(now=10.5)) is None
     m.update(_inp(now=10.8, dropped=1))  # the hold restarts
+    # the drop at 10.8 still counts at 11.7 (within DROP_SPAN_S): recover_s (1.0) runs from there
     assert m.update(_inp(now=11.7)) is None
-    tr = m.update(_inp(now=11.8))
+    assert m.update(_inp(now=12.6)) is None
+    tr = m.update(_inp(now=12.7))
     assert tr is not None and tr.new is Health.RUNNING and tr.reason == "recovered"
+
+
+def test_a_few_samples_dropped_a_second_do_not_degrade_many_do() -> None:
+    """1 % of a 5 kHz stream lost, a batch of 10 every 0.2 s, is bridged on the grid and costs the
+    estimate nothing: it must not keep the service DEGRADED (it did, for the whole flight)."""
+    m = HealthMonitor(T, 25, 1.0, max_dropped_per_s=0.05 * 5000)
+    m.state = Health.RUNNING
+    for k in range(100):  # 20 s at 50 Hz, 10 samples lost every 0.2 s: 50 a second, 1 %
+        assert m.update(_inp(now=0.02 * k, dropped=10 if k % 10 == 0 else 0)) is None
+    # 300 of the last second's 5000 samples (6 %) lost: degraded
+    tr = None
+    for k in range(100, 150):
+        tr = m.update(_inp(now=0.02 * k, dropped=6)) or tr
+    assert tr is not None and tr.new is Health.DEGRADED and "samples dropped in 1 s" in tr.reason
 
 
 @pytest.mark.parametrize("state", [Health.RUNNING, Health.DEGRADED])

@@ -148,15 +148,20 @@ def test_stale_inputs_degrade_then_fail_and_the_service_realigns(default_cfg: Co
     assert odo[0].reset_counter == 0 and odo[-1].reset_counter == 1
 
 
-def test_a_lost_batch_is_counted_and_degrades_for_a_while(default_cfg: Config, plan: Plan) -> None:
-    h0 = Harness(default_cfg, plan)
+@pytest.mark.parametrize("max_drop_fraction", [0.05, 1e-6])
+def test_a_lost_batch_is_counted_and_said_and_degrades_only_past_the_drop_fraction(
+        default_cfg: Config, plan: Plan, max_drop_fraction: float) -> None:
+    cfg = replace(default_cfg, service=replace(default_cfg.service, max_drop_fraction=max_drop_fraction))
+    h0 = Harness(cfg, plan)
     lost = next(i for i, (t, m) in enumerate(h0.events) if t > 3.0 and m.get_type() == "ACCEL_ARRAY")
-    h = Harness(default_cfg, plan, skip={lost})
+    h = Harness(cfg, plan, skip={lost})
     h.run_until(3.1)
-    assert h.state() is Health.DEGRADED
     assert h.svc.pipe.grid.counters.accel_dropped == 10
-    h.run_until(4.5)
-    assert h.state() is Health.RUNNING  # recovered after service.recover_s
+    # 10 of the last second's 5000 samples: bridged, not degraded by default; degraded for a while
+    # when any drop is to degrade
+    assert h.state() is (Health.RUNNING if max_drop_fraction == 0.05 else Health.DEGRADED)
+    h.run_until(5.5)
+    assert h.state() is Health.RUNNING  # the drop out of the span, then service.recover_s
     status = h.of("SYS_STATUS")[-1]
     assert status.errors_count1 == 10 and status.errors_count2 == 0
     assert any("10 samples dropped" in t for t in h.texts())

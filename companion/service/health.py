@@ -6,7 +6,7 @@ States (``Health``) and their GYRO_DRIFT_ESTIMATE.health code / HEARTBEAT.system
     ALIGNING  1 aligning / CALIBRATING  both streams flowing; collecting filter.align_s of samples
     RUNNING   0 ok       / ACTIVE       estimating; corrected outputs published
     DEGRADED  2 degraded / CRITICAL     estimating, but an input is stale, the NIS gate rejected
-                                        many windows in a row, or samples were dropped
+                                        many windows in a row, or many samples were dropped
     FAILED    3 failed   / EMERGENCY    the estimate is not finite, or an input has been silent
                                         for 10x the stale timeout (the attitude is lost)
 
@@ -21,7 +21,8 @@ when their time bases disagree or a sensor rebooted):
    ALIGNING -> RUNNING when the estimator has finished the alignment;
 4. RUNNING -> FAILED when a stream is older than 10 T;
    RUNNING -> DEGRADED when a stream is older than T, the NIS gate rejected
-   service.max_rejections windows in a row, samples were dropped, or the filter's calibration
+   service.max_rejections windows in a row, more than service.max_drop_fraction of the last
+   second's samples were dropped, or the filter's calibration
    check finds residuals that follow the specific force ("array calibration suspect");
 5. DEGRADED -> FAILED as RUNNING; DEGRADED -> RUNNING after service.recover_s without any of
    the DEGRADED conditions;
@@ -66,8 +67,11 @@ if TYPE_CHECKING:
     from companion.config import Config
     from companion.ingest.state_file import SavedState
 
-__all__ = ["FAIL_FACTOR", "Escalation", "Health", "HealthInputs", "HealthMonitor", "Phase", "RejectionWindow",
-           "Transition", "inflate_covariance", "inflate_state"]
+__all__ = ["DROP_SPAN_S", "FAIL_FACTOR", "Escalation", "Health", "HealthInputs", "HealthMonitor", "Phase",
+           "RejectionWindow", "Transition", "inflate_covariance", "inflate_state"]
+
+# Dropped samples are judged over this span (s) against service.max_drop_fraction.
+DROP_SPAN_S = 1.0
 
 
 class Health(enum.Enum):
@@ -208,10 +212,14 @@ class HealthMonitor:
     """Pure state machine: inputs in, a Transition out when the state changes."""
 
     def __init__(self, stale_timeout_s: float, max_rejections: int, recover_s: float,
-                 escalation: Escalation | None = None) -> None:
+                 escalation: Escalation | None = None, max_dropped_per_s: float = 0.0) -> None:
         self.stale_timeout_s = stale_timeout_s
         self.max_rejections = max_rejections
         self.recover_s = recover_s
+        # More samples than this dropped within the last DROP_SPAN_S degrade (0: any drop).
+        self.max_dropped_per_s = max_dropped_per_s
+        self._drops: deque[tuple[float, int]] = deque()
+        self._dropped_recent = 0
         self.escalation = escalation or Escalation()
         self.state = Health.WAITING
         self._last_bad_s = -math.inf
@@ -237,16 +245,24 @@ class HealthMonitor:
             return f"no aligned sample {inp.grid_age_s:.1f} s"
         if inp.rejections_in_a_row >= self.max_rejections:
             return f"{inp.rejections_in_a_row} NIS rejections"
-        if inp.dropped > 0:
-            return f"{inp.dropped} samples dropped"
+        if self._dropped_recent > self.max_dropped_per_s * DROP_SPAN_S:
+            return f"{self._dropped_recent} samples dropped in {DROP_SPAN_S:g} s"
         if inp.calibration_suspect:
             return "array calibration suspect"
         if inp.method == Method.OFF:
             return "method off: raw gyro"
         return None
 
+    def _count_drops(self, now_s: float, dropped: int) -> None:
+        if dropped > 0:
+            self._drops.append((now_s, dropped))
+            self._dropped_recent += dropped
+        while self._drops and self._drops[0][0] <= now_s - DROP_SPAN_S:
+            self._dropped_recent -= self._drops.popleft()[1]
+
     def update(self, inp: HealthInputs) -> Transition | None:
         old = self.state
+        self._count_drops(inp.now_s, inp.dropped)
         self._rejections.update(inp.windows_total, inp.rejected_total)
         self._escalated = False
         new, reason = self._next(inp)

@@ -76,7 +76,8 @@ class Service:
         self.pipe = IngestPipeline(cfg, resume=resume)
         self.engine = self.pipe.engine
         self.monitor = HealthMonitor(cfg.service.stale_timeout_s, cfg.service.max_rejections,
-                                     cfg.service.recover_s, Escalation.for_config(cfg))
+                                     cfg.service.recover_s, Escalation.for_config(cfg),
+                                     max_dropped_per_s=cfg.service.max_drop_fraction * cfg.filter.sample_rate_hz)
         self.malformed = mm.MalformedCounter()
         self.publisher = Publisher(link, cfg.outputs, now)
         self.param_protocol = ParamProtocol(self.params, self.publisher,
