@@ -138,6 +138,46 @@ def test_npz_replay_refuses_stamps_off_the_grid_and_names_the_row(fault: str, re
     assert out.stderr.count("\n") == 1 and expected in out.stderr, out.stderr
 
 
+@pytest.mark.parametrize(("fault", "expected"), [
+    ("empty", "0 samples"),
+    ("q0_shape", "q0_nb must have shape (4,)"),
+    ("q0_zero", "q0_nb must be a unit quaternion"),
+    ("q0_nan", "q0_nb must be a unit quaternion"),
+    ("fc_shape", "fc_accel_m_s2 must have shape (75000, 3)"),
+    ("fc_nan", "fc_accel_m_s2 holds non-finite values at row 3"),
+    ("fc_zero", "not a specific force in m/s²"),
+])
+def test_npz_replay_refuses_bad_optional_keys_with_one_line(fault: str, expected: str,
+                                                            recorded: tuple[Path, np.ndarray], tmp_path: Path) -> None:
+    """The optional keys are checked like the required ones: a wrong q0_nb or fc_accel_m_s2 used to
+    give a traceback, or every window rejected and a zero bias with exit 0."""
+    path, _ = recorded
+    with np.load(path) as d:
+        data = {k: d[k] for k in d.files}
+    n = data["t_s"].shape[0]
+    fc = np.tile([0.0, 0.0, -9.80665], (n, 1))
+    data["fc_accel_m_s2"] = fc
+    if fault == "empty":
+        data = {k: (v[:0] if v.ndim and v.shape[0] == n else v) for k, v in data.items()}
+    elif fault == "q0_shape":
+        data["q0_nb"] = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
+    elif fault == "q0_zero":
+        data["q0_nb"] = np.zeros(4)
+    elif fault == "q0_nan":
+        data["q0_nb"] = np.full(4, np.nan)
+    elif fault == "fc_shape":
+        data["fc_accel_m_s2"] = fc[:, :2]
+    elif fault == "fc_nan":
+        fc[3, 1] = np.nan
+    elif fault == "fc_zero":
+        data["fc_accel_m_s2"] = np.zeros((n, 3))
+    bad = tmp_path / f"{fault}.npz"
+    np.savez(bad, **data)
+    out = companion("replay", "--input", str(bad), "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2, out.stderr
+    assert out.stderr.count("\n") == 1 and expected in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
 def test_npz_stream_chunks_equal_whole(recorded: tuple[Path, np.ndarray]) -> None:
     path, _ = recorded
     with NpzStream(path) as s, np.load(path) as whole:

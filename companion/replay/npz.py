@@ -46,10 +46,11 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         n_align = min(n, round(cfg.filter.align_s * cfg.filter.sample_rate_hz))
         head_g = next(npz.chunks("gyro_rad_s", max(1, n_align)))
         head_a = next(npz.chunks("accel_m_s2", max(1, n_align)))
-        q0 = npz.read("q0_nb").reshape(4) if "q0_nb" in npz.members else None
+        q0 = _unit_quaternion(npz.read("q0_nb").reshape(4), path) if "q0_nb" in npz.members else None
         # Specific force for alignment: the flight controller's accelerometer if recorded, else the
         # array's least-squares force over the first filter.align_s (valid at rest).
-        f_b = (next(npz.chunks("fc_accel_m_s2", max(1, n_align))) if "fc_accel_m_s2" in npz.members
+        f_b = (_finite_force(next(npz.chunks("fc_accel_m_s2", max(1, n_align))), path)
+               if "fc_accel_m_s2" in npz.members
                else array_specific_force(layout_model(cfg), calibrated_accel(cfg, head_a))[None, :])
         # A q0_nb that comes with the recording is given (startup.GIVEN_ATTITUDE_SIGMA_RAD); from
         # gravity the heading is unknown.
@@ -87,6 +88,25 @@ def replay_npz(path: str, config_path: str | None, method: str | None, output: s
         "output": output, "wall_s": time.perf_counter() - t_start, "peak_rss_mb": peak_rss_mb(),
         "startup_s": startup_s[0] if startup_s else None,
     }
+
+
+def _unit_quaternion(q: Array, path: str) -> Array:
+    """q0_nb as given, if it is one: finite and of unit norm (to 1e-3; it is normalised)."""
+    norm = float(np.linalg.norm(q))
+    if not (np.all(np.isfinite(q)) and abs(norm - 1.0) <= 1e-3):
+        raise InputDataError(f"{path}: q0_nb must be a unit quaternion (scalar first), got {q.tolist()}")
+    return np.asarray(q / norm, dtype=float)
+
+
+def _finite_force(f_b: Array, path: str) -> Array:
+    """The flight controller's specific force used for the alignment: finite, and not zero."""
+    if not np.all(np.isfinite(f_b)):
+        raise InputDataError(f"{path}: fc_accel_m_s2 holds non-finite values at row "
+                             f"{int(np.argmax(~np.isfinite(f_b).all(axis=1)))}")
+    if not float(np.linalg.norm(f_b.mean(axis=0))) > 1.0:
+        raise InputDataError(f"{path}: fc_accel_m_s2 averages {float(np.linalg.norm(f_b.mean(axis=0))):.3g} m/s² "
+                             "over the alignment: not a specific force in m/s² (gravity alone is 9.8)")
+    return f_b
 
 
 def _first_noted(parts: Iterator[tuple[Array, Array]], note: list[float | None]) -> Iterator[tuple[Array, Array]]:
@@ -130,6 +150,13 @@ def _check_shapes(npz: NpzStream, m: int) -> int:
     if len(t_shape) != 1:
         raise InputDataError(f"{npz.path}: t_s must have shape (n,), got {t_shape}")
     n = t_shape[0]
+    if n < 2:
+        raise InputDataError(f"{npz.path}: {n} samples; a replay needs at least one filter window of them")
+    if "q0_nb" in npz.members and npz.shape("q0_nb") not in ((4,), (1, 4)):
+        raise InputDataError(f"{npz.path}: q0_nb must have shape (4,) (a unit quaternion, scalar first), "
+                             f"got {npz.shape('q0_nb')}")
+    if "fc_accel_m_s2" in npz.members and npz.shape("fc_accel_m_s2") != (n, 3):
+        raise InputDataError(f"{npz.path}: fc_accel_m_s2 must have shape ({n}, 3), got {npz.shape('fc_accel_m_s2')}")
     g_shape = npz.shape("gyro_rad_s")
     if g_shape != (n, 3):
         raise InputDataError(f"{npz.path}: gyro_rad_s must have shape ({n}, 3), got {g_shape}")
