@@ -202,3 +202,29 @@ def test_allan_reads_a_tlog_like_the_npz(tmp_path: Path, capsys: pytest.CaptureF
         for key, value in from_npz[sensor].items():
             if key != "channels":
                 assert from_tlog[sensor][key] == pytest.approx(value, rel=1e-3), (sensor, key)
+
+
+def test_allan_takes_its_rate_from_the_grid_not_from_two_stamps(tmp_path: Path) -> None:
+    """Jittered stamps give the figures of clean ones (the rate came from the first two stamps,
+    so 40 µs of jitter moved every density by several percent); a gap, and stamps that are not
+    in seconds, are refused with one line."""
+    from companion.analysis.allan_cli import read_npz
+    from companion.errors import InputDataError
+
+    clean = tmp_path / "clean.npz"
+    _still_npz(clean, 20.0, seed=3)
+    with np.load(clean) as d:
+        data = {k: d[k] for k in d.files}
+    step = 1.0 / FS
+    jittered = dict(data, t_s=data["t_s"] + np.random.default_rng(1).uniform(-0.2, 0.2, data["t_s"].shape) * step)
+    np.savez(tmp_path / "jitter.npz", **jittered)
+    a, b = read_npz(str(clean)), read_npz(str(tmp_path / "jitter.npz"))
+    assert a.gyro_base_rate_hz == pytest.approx(b.gyro_base_rate_hz, rel=1e-6)
+    np.testing.assert_array_equal(a.gyro_means, b.gyro_means)
+    keep = np.r_[0:1000, 1100:data["t_s"].shape[0]]
+    np.savez(tmp_path / "gap.npz", **{k: v[keep] for k, v in data.items()})
+    with pytest.raises(InputDataError, match=r"t_s jumps by .* at row 1000 \(100 samples missing"):
+        read_npz(str(tmp_path / "gap.npz"))
+    np.savez(tmp_path / "ms.npz", **dict(data, t_s=data["t_s"] * 1e3))
+    with pytest.raises(InputDataError, match=r"in seconds"):
+        read_npz(str(tmp_path / "ms.npz"))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,6 +22,9 @@ from companion.progress import Progress, progress_printer
 
 Array = NDArray[np.float64]
 _CHUNK_ROWS = 200_000
+# A still recording's sample rate (Hz) outside these bounds means t_s is not in seconds.
+_MIN_RATE_HZ = 10.0
+_MAX_RATE_HZ = 1e6
 _TLOG_FLUSH = 20_000  # samples collected from messages before they are block-averaged
 
 
@@ -37,8 +41,27 @@ class StillRecording:
     accel_rate_hz: float
 
 
+def _grid_step(t_chunks: Iterator[Array], n: int) -> float:
+    """Least-squares slope of the stamps against their index, streamed (µs-safe: t − t₀, i − n/2)."""
+    t0: float | None = None
+    s_t = s_it = 0.0
+    row = 0
+    for c in t_chunks:
+        if not c.shape[0]:
+            continue
+        t0 = float(c[0]) if t0 is None else t0
+        i = np.arange(row, row + c.shape[0], dtype=float) - 0.5 * (n - 1)
+        dt = np.asarray(c, dtype=float) - t0
+        s_t += float(dt.sum())
+        s_it += float(i @ dt)
+        row += c.shape[0]
+    s_ii = n * (n * n - 1) / 12.0  # Σ (i − (n−1)/2)²
+    return float(s_it / s_ii) if s_ii > 0 and np.isfinite(s_t) else float("nan")
+
+
 def read_npz(path: str, progress: Progress | None = None) -> StillRecording:
     """`t_s` (n,), `gyro_rad_s` (n, 3), `accel_m_s2` (n, channels) on one grid, streamed."""
+    from companion.replay.grid import check_grid
     from companion.replay.npzstream import NpzStream
 
     with NpzStream(path) as npz:
@@ -46,15 +69,25 @@ def read_npz(path: str, progress: Progress | None = None) -> StillRecording:
             if key not in npz.members:
                 raise InputDataError(f"{path}: missing array {key!r} (a still recording needs t_s, gyro_rad_s, "
                                      "accel_m_s2)")
-        n = npz.shape("t_s")[0]
+        t_shape = npz.shape("t_s")
+        if len(t_shape) != 1 or t_shape[0] < 2:
+            raise InputDataError(f"{path}: t_s must have shape (n,) with at least two samples, got {t_shape}")
+        n = t_shape[0]
         g_shape, a_shape = npz.shape("gyro_rad_s"), npz.shape("accel_m_s2")
         if g_shape != (n, 3) or len(a_shape) != 2 or a_shape[0] != n:
             raise InputDataError(f"{path}: gyro_rad_s {g_shape} and accel_m_s2 {a_shape} must have {n} rows "
                                  "(gyro 3 columns)")
-        t = next(npz.chunks("t_s", 2))
-        if t.shape[0] < 2 or not t[1] > t[0]:
-            raise InputDataError(f"{path}: t_s must increase (at least two samples)")
-        fs = 1.0 / float(t[1] - t[0])
+        # The step is the least-squares slope of t_s over the sample index, the whole recording's
+        # (the stamps' jitter averages out); check_grid then finds any gap.
+        step = _grid_step(npz.chunks("t_s", _CHUNK_ROWS), n)
+        if not (step > 0 and np.isfinite(step) and _MIN_RATE_HZ <= 1.0 / step <= _MAX_RATE_HZ):
+            raise InputDataError(f"{path}: t_s steps by {step:g} on average: it must increase, in seconds, at "
+                                 f"{_MIN_RATE_HZ:g} Hz to {_MAX_RATE_HZ:g} Hz")
+        fs = 1.0 / step
+        # Gaps are judged (and counted) on the typical step; the rate itself is the fit's.
+        head = next(npz.chunks("t_s", _CHUNK_ROWS))
+        typical = float(np.median(np.diff(head))) if head.shape[0] >= 2 else step
+        check_grid(npz.chunks("t_s", _CHUNK_ROWS), 1.0 / typical if typical > 0 else fs, path, rate_tolerance=None)
         block = allan.base_block(fs)
         g_avg, a_avg = allan.BlockAverager(block, 3), allan.BlockAverager(block, a_shape[1])
         done = 0

@@ -27,10 +27,12 @@ RATE_TOLERANCE = 1e-3
 ONE_GRID = "samples must be on one grid"
 
 
-def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float, source: str) -> None:
+def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float, source: str,
+               rate_tolerance: float | None = RATE_TOLERANCE) -> None:
     """Raise InputDataError unless the stamps, given in consecutive chunks, lie on one grid at
     `sample_rate_hz` (each step within GRID_TOLERANCE of a grid step, the whole span within
-    RATE_TOLERANCE of the rate).  One pass; memory is one chunk (and the first HEAD_SAMPLES)."""
+    `rate_tolerance` of the rate; None: the rate is only approximate, its span not checked).
+    One pass; memory is one chunk (and the first HEAD_SAMPLES)."""
     step = 1.0 / float(sample_rate_hz)
     first: float | None = None
     prev: float | None = None
@@ -51,9 +53,9 @@ def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float, source: str) ->
             raise InputDataError(_off_grid(source, rows + i, float(t[i]), before, step, sample_rate_hz))
         prev = float(t[-1])
         rows += t.shape[0]
-    if first is not None and prev is not None and rows >= 2:
+    if rate_tolerance is not None and first is not None and prev is not None and rows >= 2:
         span_rate = (rows - 1) / (prev - first)
-        if abs(span_rate - sample_rate_hz) > RATE_TOLERANCE * sample_rate_hz:
+        if abs(span_rate - sample_rate_hz) > rate_tolerance * sample_rate_hz:
             raise InputDataError(f"{source}: samples are at {span_rate:.6g} Hz over the whole recording but "
                                  f"filter.sample_rate_hz is {sample_rate_hz:g}; resample or change the config")
 
