@@ -76,8 +76,33 @@ def test_read_tlog_errors(tmp_path: Path, tlog: Path) -> None:
     corrupt[8 + 12] ^= 0xFF  # a payload byte of the first packet: CRC mismatch
     bad_crc = tmp_path / "crc.tlog"
     bad_crc.write_bytes(bytes(corrupt))
-    with pytest.raises(InputDataError, match="CRC"):
-        list(read_tlog(bad_crc))
+    with pytest.raises(InputDataError, match="byte 8: invalid MAVLink CRC"):
+        list(read_tlog(bad_crc, strict=True))
+
+
+def test_read_tlog_skips_a_damaged_record_to_the_next_good_one(tmp_path: Path, tlog: Path) -> None:
+    """A bad CRC, stray bytes, or a record torn by a crashed writer that later appended: the
+    damaged record is skipped (and reported), the rest of the file is read, not refused."""
+    good = tlog.read_bytes()
+    whole = [(t, m.get_msgbuf()) for t, m in read_tlog(tlog)]
+    first = 8 + len(whole[0][1])  # offset of the second record
+    bad_crc = bytearray(good)
+    bad_crc[first + 8 + 12] ^= 0xFF
+    stray = good[:first] + b"\x00" * 64 + good[first:]
+    torn = good[:first + 13] + good[first:]  # the second record cut after 13 bytes, then written again
+    # torn: the cut record's length, read from its header, takes in the record written after it
+    for name, data, lost in (("crc", bytes(bad_crc), 1), ("stray", stray, 0), ("torn", torn, 1)):
+        path = tmp_path / f"{name}.tlog"
+        path.write_bytes(data)
+        skipped: list[tuple[int, str]] = []
+        # (A torn prefix can read as a message of an id outside the dialect, whose CRC pymavlink
+        # cannot check; such UNKNOWN_ messages are ignored by every reader, as here.)
+        got = [(t, m.get_msgbuf()) for t, m in read_tlog(path, on_skipped=lambda o, r, out=skipped: out.append((o, r)))
+               if not m.get_type().startswith("UNKNOWN")]
+        assert got == whole[:1] + whole[1 + lost:], name
+        assert len(skipped) == 1 and skipped[0][0] >= first, (name, skipped)
+        with pytest.raises(InputDataError, match=f"byte {skipped[0][0] + 8}"):
+            list(read_tlog(path, strict=True))
 
 
 def _run_logdump(args: list[str], **env: str) -> str:

@@ -196,14 +196,25 @@ def _next_packet(f: BinaryIO, path: Path, offset: int) -> bytes:
     return head + _read_exact(f, size - _STAMP.size - 3)
 
 
+# A damaged record (bad CRC, stray bytes, a torn record followed by an appended one) is skipped:
+# the reader looks for the next record within this many bytes whose packet decodes and whose
+# stamp is within _RESYNC_STAMP_US of the last good one.
+_RESYNC_WINDOW = 1 << 20
+_RESYNC_STAMP_US = 3600 * 1_000_000
+
+
 def read_tlog(path: str | Path, *, strict: bool = False,
-              on_torn: Callable[[int], None] | None = None) -> Iterator[tuple[int, Any]]:
+              on_torn: Callable[[int], None] | None = None,
+              on_skipped: Callable[[int, str], None] | None = None) -> Iterator[tuple[int, Any]]:
     """Yield ``(t_unix_us, message)`` for each record, decoded with our dialect, one at a time.
 
     Messages of ids outside the dialect come back as pymavlink's ``UNKNOWN_<id>`` objects.  A
     file that ends inside a record (killed writer, power cut) is read up to its last whole
     record and ``on_torn`` is told the byte offset of the torn one (``strict``: InputDataError
-    instead).  A corrupt record raises InputDataError naming its byte offset.
+    instead).  A damaged record (a bad CRC, bytes that are no MAVLink packet: a writer that crashed
+    mid-record and appended later) is skipped up to the next good record and ``on_skipped`` told
+    its byte offset and why (``strict``, or no good record within 1 MiB: InputDataError naming the
+    offset).
     """
     p = Path(path)
     mav = dialect.MAVLink(None)
@@ -215,6 +226,7 @@ def read_tlog(path: str | Path, *, strict: bool = False,
         raise InputDataError(f"{p}: cannot read ({exc.strerror})") from None
     try:
         offset = 0
+        last_stamp: int | None = None
         while True:
             stamp = f.read(_STAMP.size)
             if not stamp:
@@ -223,17 +235,53 @@ def read_tlog(path: str | Path, *, strict: bool = False,
                 if len(stamp) != _STAMP.size:
                     raise _TornError
                 packet = _next_packet(f, p, offset)
+                msg = mav.decode(bytearray(packet))
             except _TornError:
                 if strict:
                     raise InputDataError(f"{p}: truncated record at byte {offset} (file cut short?)") from None
                 if on_torn is not None:
                     on_torn(offset)
                 return
-            try:
-                msg = mav.decode(bytearray(packet))
-            except dialect.MAVError as exc:
-                raise InputDataError(f"{p}: byte {offset + 8}: {exc.message}") from None
-            yield _STAMP.unpack(stamp)[0], msg
+            except (InputDataError, dialect.MAVError) as exc:
+                reason = exc.message if isinstance(exc, dialect.MAVError) else str(exc).rsplit(": ", 1)[-1]
+                if strict:
+                    raise InputDataError(f"{p}: byte {offset + 8}: {reason}") from None
+                found = _resync(f, offset + 1, last_stamp)
+                if found is None:
+                    raise InputDataError(f"{p}: byte {offset + 8}: {reason}, and no whole record follows within "
+                                         f"{_RESYNC_WINDOW >> 20} MiB") from None
+                if on_skipped is not None:
+                    on_skipped(offset, reason)
+                offset = found
+                f.seek(offset)
+                continue
+            t_us = _STAMP.unpack(stamp)[0]
+            last_stamp = t_us
+            yield t_us, msg
             offset += _STAMP.size + len(packet)
     finally:
         f.close()
+
+
+def _resync(f: BinaryIO, start: int, last_stamp: int | None) -> int | None:
+    """File offset of the first record at or after `start` (within _RESYNC_WINDOW) whose packet
+    decodes, with a stamp near `last_stamp`; None if there is none."""
+    f.seek(start)
+    buf = f.read(_RESYNC_WINDOW)
+    probe = dialect.MAVLink(None)  # its own parser: a failed probe leaves the reader's untouched
+    i = 8
+    while i + 3 <= len(buf):
+        if buf[i] in (dialect.PROTOCOL_MARKER_V2, dialect.PROTOCOL_MARKER_V1):
+            r = i - 8
+            size = _record_size(buf[r:r + 11])
+            stamp = _STAMP.unpack(buf[r:r + 8])[0]
+            near = last_stamp is None or abs(stamp - last_stamp) <= _RESYNC_STAMP_US
+            if size is not None and near and r + size <= len(buf):
+                try:
+                    probe.decode(bytearray(buf[r + 8:r + size]))
+                except dialect.MAVError:
+                    pass
+                else:
+                    return start + r
+        i += 1
+    return None

@@ -58,7 +58,9 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
         if not engine.finite:
             engine.reset(keep_state=False)
 
-    records, malformed = route_tlog(path, cfg, pipe, push, on_own=live.add, progress=progress)
+    damaged: list[int] = []  # byte offsets of the records skipped as damaged
+    records, malformed = route_tlog(path, cfg, pipe, push, on_own=live.add, progress=progress,
+                                    on_skipped=lambda offset, _reason: damaged.append(offset))
     if progress is not None:
         progress(1.0)
     c = pipe.grid.counters
@@ -80,6 +82,7 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
     agreement = compare(live, t_end_us, win, lag_us, grid, 1.0 / cfg.filter.sample_rate_hz)
     return {
         "input": path, "method": cfg.filter.method, "records": records, "malformed": malformed,
+        "damaged_records": {"skipped": len(damaged), "first_at_byte": damaged[0] if damaged else None},
         "samples": int(c.grid_samples), "samples_dropped": int(c.accel_dropped + c.gyro_dropped),
         **estimate_summary(win), "rejected_windows": engine.counters.rejected_windows,
         "alignments": engine.counters.alignments, "start": None if start is None else start.text(),
@@ -96,11 +99,13 @@ def replay_tlog(path: str, config_path: str | None, method: str | None, output: 
 
 def route_tlog(path: str, cfg: Config, pipe: IngestPipeline, push: Callable[[], None], *,
                on_own: Callable[[Any], None] | None = None,
-               progress: Progress | None = None) -> tuple[int, int]:
+               progress: Progress | None = None,
+               on_skipped: Callable[[int, str], None] | None = None) -> tuple[int, int]:
     """Route every input message of a recording into `pipe` as the live service routed it (its
     arrival stamps feed the clock maps, the service's TIMESYNC round trips are rebuilt), calling
     `push` every ``_CHUNK_MESSAGES`` records and once at the end.  The service's own outputs go to
-    `on_own` instead.  Returns (records, malformed messages)."""
+    `on_own` instead; `on_skipped` is told of each damaged record skipped (``read_tlog``).
+    Returns (records, malformed messages)."""
     try:
         size = max(1, os.path.getsize(path))
     except OSError:
@@ -108,7 +113,7 @@ def route_tlog(path: str, cfg: Config, pipe: IngestPipeline, push: Callable[[], 
     ours = (cfg.link.system_id, cfg.link.component_id)
     requests = TimesyncRequester(tag=cfg.link.component_id % 1000)
     records = consumed = malformed = 0
-    for t_unix_us, msg in read_tlog(path):
+    for t_unix_us, msg in read_tlog(path, on_skipped=on_skipped):
         records += 1
         consumed += _TLOG_RECORD_HEADER + mm.wire_length(msg)
         try:
