@@ -27,6 +27,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
     result = replay_cli.main(args, terminal_progress("replay", args.quiet))
     _emit(result, args.json)
+    warning = replay_cli.fit_warning(result)
+    if warning:
+        print(f"companion: warning: {warning}", file=sys.stderr)
     return 0
 
 

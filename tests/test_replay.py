@@ -178,6 +178,24 @@ def test_npz_replay_refuses_bad_optional_keys_with_one_line(fault: str, expected
     assert out.stderr.count("\n") == 1 and expected in out.stderr and "Traceback" not in out.stderr, out.stderr
 
 
+def test_npz_replay_warns_when_the_samples_do_not_fit_the_config(recorded: tuple[Path, np.ndarray],
+                                                                 tmp_path: Path) -> None:
+    """Accelerometers recorded in mm/s²: every window is rejected; the run still ends (exit 0,
+    the JSON says so) but a warning says why the estimate is worthless."""
+    path, _ = recorded
+    with np.load(path) as d:
+        data = {k: d[k] for k in d.files}
+    np.savez(tmp_path / "mm.npz", **dict(data, accel_m_s2=1000.0 * data["accel_m_s2"]))
+    out = companion("replay", "--input", str(tmp_path / "mm.npz"), "--config", "config/default.yaml", "--json",
+                    "--quiet")
+    assert out.returncode == 0, out.stderr
+    res = json.loads(out.stdout)
+    assert res["rejected_windows"] >= 0.5 * res["windows"]
+    assert "filter windows were rejected by the NIS gate" in out.stderr
+    clean = companion("replay", "--input", str(path), "--config", "config/default.yaml", "--json", "--quiet")
+    assert "warning" not in clean.stderr
+
+
 def test_npz_stream_chunks_equal_whole(recorded: tuple[Path, np.ndarray]) -> None:
     path, _ = recorded
     with NpzStream(path) as s, np.load(path) as whole:

@@ -25,6 +25,22 @@ def main(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
                        check_live=bool(getattr(args, "check_live", False)))
 
 
+# Rejected by the NIS gate on at least this fraction of the filter windows: the samples do not fit
+# the config at all (units, layout, rate), which the summary alone would not say.
+MOSTLY_REJECTED = 0.5
+
+
+def fit_warning(summary: dict[str, Any]) -> str | None:
+    """A line for stderr when most filter windows were rejected (None: nothing to say)."""
+    windows, rejected = summary.get("windows"), summary.get("rejected_windows")
+    if not isinstance(windows, int) or not isinstance(rejected, int) or windows <= 0:
+        return None
+    if rejected < MOSTLY_REJECTED * windows:
+        return None
+    return (f"{rejected} of {windows} filter windows were rejected by the NIS gate: the samples do not fit "
+            "the config (rad/s and m/s²? the array's layout and axes? filter.sample_rate_hz?)")
+
+
 def _scenario(args: argparse.Namespace, progress: Progress | None) -> dict[str, Any]:
     from companion.replay.output import write_estimate
     from companion.replay.scenario import replay_scenario
