@@ -65,8 +65,9 @@ def summary(r: dict[str, Any]) -> str:
                  + ", ".join(f"{v * 100:+.3f} ± {s * 100:.3f} %" for v, s in
                              zip(g["scale_factor"], g["scale_factor_sigma"], strict=True)))
     if g["priors_written"]:
-        lines.append("priors written: " + ", ".join(f"sensors.gyro.{k} = {v:.3g}"
-                                                     for k, v in g["priors_written"].items()))
+        # Written only with --output; without it they are what would be written.
+        lines.append(("priors written: " if r["output"] else "priors (not written, no --output): ")
+                     + ", ".join(f"sensors.gyro.{k} = {v:.3g}" for k, v in g["priors_written"].items()))
     if g["not_determined"]:
         lines.append("not determined (not written): " + ", ".join(g["not_determined"]))
     lines += [f"warning: {w}" for w in r["warnings"]]
