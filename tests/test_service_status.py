@@ -218,3 +218,31 @@ def test_traffic_after_the_warm_up_imports_nothing() -> None:
     assert out.returncode == 0, out.stderr
     probe = json.loads(out.stdout.splitlines()[-1])
     assert probe == {"phase": "running", "imported": []}
+
+
+def test_bad_packets_while_waiting_are_said_once_a_second() -> None:
+    """A signed link hearing only unsigned or MAVLink 1 frames (or a wrong key) refuses every
+    packet: the service stayed WAITING without a word.  Now each second with bad packets and no
+    input says so; once input is accepted, bad packets are only counted (SYS_STATUS errors_comm)."""
+    from types import SimpleNamespace
+
+    from companion.ingest.grid import GridCounters
+    from companion.service.health import Health
+    from companion.service.status import LoopStats, StatusReporter
+
+    texts: list[str] = []
+    link = SimpleNamespace(bad_packets=0)
+    publisher = SimpleNamespace(link=link, statustext=lambda severity, text: texts.append(text),
+                                sys_status=lambda **kwargs: None)
+    pipe = SimpleNamespace(grid=SimpleNamespace(counters=GridCounters()),
+                           router=SimpleNamespace(last_gyro_s=None, last_accel_s=None),
+                           engine=SimpleNamespace(counters=SimpleNamespace(rejected_windows=0)))
+    rep = StatusReporter(pipe, publisher, 0.5, 0.0)  # type: ignore[arg-type]
+    rep.send(1.0, Health.WAITING, LoopStats())
+    assert texts == []
+    link.bad_packets = 1500
+    rep.send(2.0, Health.WAITING, LoopStats())
+    assert texts == ["CMP: 1500 bad packets, no input (signing?)"]
+    link.bad_packets = 1600
+    rep.send(3.0, Health.RUNNING, LoopStats())
+    assert len(texts) == 1

@@ -56,6 +56,7 @@ class StatusReporter:
         self.publisher = publisher
         self.stale_timeout_s = stale_timeout_s
         self._prev = (0, 0, 0, 0)  # dropped, grid, gyro in, gyro dropped at the last SYS_STATUS
+        self._bad_prev = 0  # the link's bad packets at the last SYS_STATUS
         self._cpu_prev = (time.process_time(), now)
         self.load = 0.0
 
@@ -77,6 +78,13 @@ class StatusReporter:
         drop_rate = d[0] / expected if expected > 0 else 0.0
         if d[0] > 0:
             self.publisher.statustext(dialect.MAV_SEVERITY_WARNING, f"CMP: {d[0]} samples dropped (total {cur[0]})")
+        bad = self.publisher.link.bad_packets
+        if health is Health.WAITING and bad > self._bad_prev:
+            # Nothing accepted, packets refused: a signed link hearing unsigned or MAVLink 1 frames,
+            # a wrong key, or corrupt bytes; said once a second until input is accepted.
+            self.publisher.statustext(dialect.MAV_SEVERITY_WARNING,
+                                      f"CMP: {bad - self._bad_prev} bad packets, no input (signing?)")
+        self._bad_prev = bad
         router = self.pipe.router
         self.publisher.sys_status(
             gyro_ok=age_s(router.last_gyro_s, now) <= self.stale_timeout_s,
