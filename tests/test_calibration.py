@@ -201,3 +201,25 @@ def test_the_pose_scenario_is_the_same_vehicle_as_its_flight() -> None:
     assert flight.config_path == poses.config_path and flight.latitude_deg == poses.latitude_deg
     assert flight.truth_array is not None
     assert np.abs(flight.truth_array.scales - 1.0).max() == pytest.approx(0.01)
+
+
+def test_a_recording_whose_header_lies_about_its_length_is_refused_in_one_line(tmp_path: Path) -> None:
+    """A .npy header promising 10¹² rows over a few bytes of data: refused as truncated, never
+    allocated (np.load allocated it first: a MemoryError traceback)."""
+    import io
+    import zipfile
+
+    def npy(shape: tuple[int, ...], data: bytes) -> bytes:
+        buf = io.BytesIO()
+        np.lib.format.write_array_header_1_0(buf, {"descr": "<f8", "fortran_order": False, "shape": shape})
+        return buf.getvalue() + data
+
+    n = 10
+    path = tmp_path / "lying.npz"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("t_s.npy", npy((10**12,), np.arange(n, dtype="<f8").tobytes()))
+        z.writestr("gyro_rad_s.npy", npy((10**12, 3), np.zeros((n, 3)).tobytes()))
+        z.writestr("accel_m_s2.npy", npy((10**12, 6), np.zeros((n, 6)).tobytes()))
+        z.writestr("fc_accel_m_s2.npy", npy((10**12, 3), np.zeros((n, 3)).tobytes()))
+    with pytest.raises(InputDataError, match="truncated"):
+        calibrate(str(path), str(default_config_path()), None)

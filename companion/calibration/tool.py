@@ -4,7 +4,6 @@ recording that cannot determine the fit, write the calibrated config and the rep
 from __future__ import annotations
 
 import math
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +16,7 @@ from companion.config import Config, load_config, parse_config, read_yaml
 from companion.errors import ConfigError, InputDataError
 from companion.estimator import calibration as cal
 from companion.replay.grid import check_grid
+from companion.replay.npzstream import NpzStream
 
 Array = NDArray[np.float64]
 
@@ -44,24 +44,22 @@ _FACE_HINT = {0: "nose up / nose down", 1: "on the right / left side", 2: "level
 
 def load_recording(path: str, channels: int) -> dict[str, Array]:
     """The four arrays of a pose recording, checked for shape, finiteness and a uniform grid."""
-    p = Path(path)
-    try:
-        with np.load(p, allow_pickle=False) as npz:
-            missing = [k for k in RECORDING_KEYS if k not in npz.files]
-            if missing:
-                raise InputDataError(f"{path}: missing {', '.join(missing)} (a pose recording has "
-                                     f"{', '.join(RECORDING_KEYS)})")
-            data = {k: np.asarray(npz[k], dtype=np.float64) for k in RECORDING_KEYS}
-    except FileNotFoundError:
-        raise InputDataError(f"{path}: file not found") from None
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise InputDataError(f"{path}: not a readable .npz ({exc})") from None
-    n = data["t_s"].shape[0]
-    expected = {"t_s": (n,), "gyro_rad_s": (n, 3), "accel_m_s2": (n, channels), "fc_accel_m_s2": (n, 3)}
-    for key, shape in expected.items():
-        if data[key].shape != shape:
-            raise InputDataError(f"{path}: {key} must have shape {shape} (the config has {channels} "
-                                 f"accelerometers), got {data[key].shape}")
+    # Read as replay --input reads (headers checked before any array is allocated, members
+    # streamed and CRC-checked, no pickles), so a header that lies about its shape is an error.
+    with NpzStream(path) as npz:
+        missing = [k for k in RECORDING_KEYS if k not in npz.members]
+        if missing:
+            raise InputDataError(f"{path}: missing {', '.join(missing)} (a pose recording has "
+                                 f"{', '.join(RECORDING_KEYS)})")
+        t_shape = npz.shape("t_s")
+        n = t_shape[0] if len(t_shape) == 1 else -1
+        expected = {"t_s": (n,), "gyro_rad_s": (n, 3), "accel_m_s2": (n, channels), "fc_accel_m_s2": (n, 3)}
+        for key, shape in expected.items():
+            if npz.shape(key) != shape:
+                raise InputDataError(f"{path}: {key} must have shape {shape if n >= 0 else '(n,)'} (the config "
+                                     f"has {channels} accelerometers), got {npz.shape(key)}")
+        data = {k: npz.read(k) for k in RECORDING_KEYS}
+    for key in RECORDING_KEYS:
         if not np.all(np.isfinite(data[key])):
             raise InputDataError(f"{path}: {key} holds non-finite values")
     if n < 2:
