@@ -220,29 +220,37 @@ def test_traffic_after_the_warm_up_imports_nothing() -> None:
     assert probe == {"phase": "running", "imported": []}
 
 
-def test_bad_packets_while_waiting_are_said_once_a_second() -> None:
+def test_bad_packets_while_nothing_is_accepted_are_said_in_the_log() -> None:
     """A signed link hearing only unsigned or MAVLink 1 frames (or a wrong key) refuses every
-    packet: the service stayed WAITING without a word.  Now each second with bad packets and no
-    input says so; once input is accepted, bad packets are only counted (SYS_STATUS errors_comm)."""
+    packet: the service stayed WAITING without a word.  Now the operator's log says so, at most
+    every BAD_PACKETS_LOG_S; nothing goes back on the link (a refused sender gets no answer), and
+    once input is accepted bad packets are only counted (SYS_STATUS errors_comm)."""
     from types import SimpleNamespace
 
     from companion.ingest.grid import GridCounters
     from companion.service.health import Health
-    from companion.service.status import LoopStats, StatusReporter
+    from companion.service.status import BAD_PACKETS_LOG_S, LoopStats, StatusReporter
 
     texts: list[str] = []
+    log: list[str] = []
     link = SimpleNamespace(bad_packets=0)
     publisher = SimpleNamespace(link=link, statustext=lambda severity, text: texts.append(text),
                                 sys_status=lambda **kwargs: None)
     pipe = SimpleNamespace(grid=SimpleNamespace(counters=GridCounters()),
                            router=SimpleNamespace(last_gyro_s=None, last_accel_s=None),
                            engine=SimpleNamespace(counters=SimpleNamespace(rejected_windows=0)))
-    rep = StatusReporter(pipe, publisher, 0.5, 0.0)  # type: ignore[arg-type]
+    rep = StatusReporter(pipe, publisher, 0.5, 0.0, log=log.append)  # type: ignore[arg-type]
     rep.send(1.0, Health.WAITING, LoopStats())
-    assert texts == []
+    assert log == []
     link.bad_packets = 1500
     rep.send(2.0, Health.WAITING, LoopStats())
-    assert texts == ["CMP: 1500 bad packets, no input (signing?)"]
-    link.bad_packets = 1600
-    rep.send(3.0, Health.RUNNING, LoopStats())
-    assert len(texts) == 1
+    assert len(log) == 1 and "1500 bad packets in 1 s and no input accepted" in log[0]
+    link.bad_packets = 3000
+    rep.send(3.0, Health.WAITING, LoopStats())  # within BAD_PACKETS_LOG_S: not again
+    assert len(log) == 1
+    link.bad_packets = 20000
+    rep.send(2.0 + BAD_PACKETS_LOG_S, Health.WAITING, LoopStats())
+    assert len(log) == 2 and "18500 bad packets in 10 s" in log[1]
+    link.bad_packets = 21000
+    rep.send(30.0, Health.RUNNING, LoopStats())
+    assert len(log) == 2 and texts == []

@@ -82,7 +82,7 @@ class Service:
         self.publisher = Publisher(link, cfg.outputs, now)
         self.param_protocol = ParamProtocol(self.params, self.publisher,
                                             Address(cfg.link.system_id, cfg.link.component_id))
-        self.status = StatusReporter(self.pipe, self.publisher, cfg.service.stale_timeout_s, now)
+        self.status = StatusReporter(self.pipe, self.publisher, cfg.service.stale_timeout_s, now, log=self.log)
         self.stats = LoopStats()
         self._stop = False
         self._requests: list[ParamRequest] = []

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -48,15 +49,23 @@ def age_s(last_s: float | None, now: float) -> float:
     return math.inf if last_s is None else now - last_s
 
 
+# While nothing is accepted, bad packets are said in the log at most this often (s).
+BAD_PACKETS_LOG_S = 10.0
+
+
 class StatusReporter:
     """SYS_STATUS arithmetic (per-second differences of the counters) and the final statistics."""
 
-    def __init__(self, pipe: IngestPipeline, publisher: Publisher, stale_timeout_s: float, now: float) -> None:
+    def __init__(self, pipe: IngestPipeline, publisher: Publisher, stale_timeout_s: float, now: float,
+                 log: Callable[[str], None] | None = None) -> None:
         self.pipe = pipe
         self.publisher = publisher
         self.stale_timeout_s = stale_timeout_s
         self._prev = (0, 0, 0, 0)  # dropped, grid, gyro in, gyro dropped at the last SYS_STATUS
-        self._bad_prev = 0  # the link's bad packets at the last SYS_STATUS
+        self._bad_prev = 0  # the link's bad packets when last said (or last seen without new ones)
+        self._bad_at_s = now
+        self._bad_said_s = -math.inf
+        self.log = log or (lambda text: None)
         self._cpu_prev = (time.process_time(), now)
         self.load = 0.0
 
@@ -79,12 +88,15 @@ class StatusReporter:
         if d[0] > 0:
             self.publisher.statustext(dialect.MAV_SEVERITY_WARNING, f"CMP: {d[0]} samples dropped (total {cur[0]})")
         bad = self.publisher.link.bad_packets
-        if health is Health.WAITING and bad > self._bad_prev:
+        if health is Health.WAITING and bad > self._bad_prev and now - self._bad_said_s >= BAD_PACKETS_LOG_S:
             # Nothing accepted, packets refused: a signed link hearing unsigned or MAVLink 1 frames,
-            # a wrong key, or corrupt bytes; said once a second until input is accepted.
-            self.publisher.statustext(dialect.MAV_SEVERITY_WARNING,
-                                      f"CMP: {bad - self._bad_prev} bad packets, no input (signing?)")
-        self._bad_prev = bad
+            # a wrong key, or corrupt bytes.  Said in the operator's log, not on the link: a refused
+            # sender gets nothing back.
+            self.log(f"warning: {bad - self._bad_prev} bad packets in {now - self._bad_at_s:.0f} s and no input "
+                     "accepted: unsigned or MAVLink 1 frames on a signed link, a wrong key, or corrupt bytes?")
+            self._bad_prev, self._bad_at_s, self._bad_said_s = bad, now, now
+        elif health is not Health.WAITING or bad == self._bad_prev:
+            self._bad_prev, self._bad_at_s = bad, now
         router = self.pipe.router
         self.publisher.sys_status(
             gyro_ok=age_s(router.last_gyro_s, now) <= self.stale_timeout_s,
