@@ -135,6 +135,22 @@ def test_duplicates_and_late_samples_are_dropped_and_counted() -> None:
     assert (al.counters.duplicates, al.counters.late) == (16, 3)
 
 
+def test_a_batch_arriving_after_its_gap_was_bridged_is_late_not_a_duplicate() -> None:
+    """A lost-then-late ACCEL_ARRAY (its gap already bridged on the grid) was counted as a
+    duplicate, so the statistics showed duplicates on a link that never sent one twice."""
+    al = GridResampler(2, 200, max_gap_us=1_000_000)
+    al.add_gyro(*_gyro([0, 1000, 2000, 3000, 4000, 5000], [0.0] * 6))
+    al.add_accel(*_accel(0, 10))
+    al.add_accel(*_accel(4000, 10))  # 2000–3800 missing: bridged when the grid moves on
+    blocks = al.take()
+    assert sum(int(b.filled.sum()) for b in blocks) == 10
+    al.add_accel(*_accel(2000, 10))  # the missing batch, late
+    assert al.take() == []
+    assert (al.counters.late, al.counters.duplicates) == (10, 0)
+    al.add_accel(*_accel(0, 10))  # a real repeat of a batch that was on the grid
+    assert (al.counters.late, al.counters.duplicates) == (10, 10)
+
+
 def test_missing_gyro_samples_are_counted() -> None:
     al = GridResampler(2, 200, max_gap_us=1_000_000)
     al.add_gyro(*_gyro([400, 1400, 2400, 3400], [0.0] * 4))  # learns the 1 ms period

@@ -30,6 +30,7 @@ discontinuities are handled per gap, and they are rare).
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -50,6 +51,9 @@ _GYRO_GAP_FACTOR = 1.5
 _GYRO_PERIOD_SMOOTHING = 0.1
 # Without a gyro bracket, accelerometer samples are kept this long (µs) before being discarded.
 _MAX_PENDING_US = 2_000_000
+# Bridged gaps remembered, so that their samples arriving later are counted late (each is a gap
+# of at most max_gap_us; the newest few are the ones a late batch can still belong to).
+_FILLED_KEPT = 64
 # Without accelerometer samples, gyro samples are kept this long (µs).
 _MAX_GYRO_HISTORY_US = 2_000_000
 
@@ -131,6 +135,9 @@ class GridResampler:
         self._p_a = np.empty((0, self.channels))
         self._last_t: int | None = None  # newest emitted grid time
         self._last_a: Array | None = None
+        # Grid times emitted as bridged (first, last) of each filled gap, the newest few: a sample
+        # arriving there later is late, not a duplicate.
+        self._filled: deque[tuple[int, int]] = deque(maxlen=_FILLED_KEPT)
 
     # -----------------------------------------------------------------------------------------
 
@@ -220,12 +227,18 @@ class GridResampler:
             self.counters.discontinuities += 1
             self._p_t, self._p_a = np.empty(0, dtype=np.int64), np.empty((0, self.channels))
             self._last_t, self._last_a = None, None
+            self._filled.clear()
         if self._last_t is not None:
             old = t <= self._last_t
             if old.any():
-                on_grid = (self._last_t - t[old]) % self.interval_us == 0
-                self.counters.duplicates += int(np.count_nonzero(on_grid))
-                self.counters.late += int(np.count_nonzero(~on_grid))
+                t_old = t[old]
+                on_grid = (self._last_t - t_old) % self.interval_us == 0
+                bridged = np.zeros(t_old.shape[0], dtype=bool)
+                for lo, hi in self._filled:
+                    bridged |= (t_old >= lo) & (t_old <= hi)
+                repeat = on_grid & ~bridged
+                self.counters.duplicates += int(np.count_nonzero(repeat))
+                self.counters.late += int(np.count_nonzero(~repeat))
                 t, a = t[~old], a[~old]
         if t.size == 0:
             return
@@ -317,6 +330,8 @@ class GridResampler:
                 cur_a.append(before_a[None, :] + frac * (a[i] - before_a)[None, :])
                 cur_f.append(np.ones(missing, dtype=bool))
                 self.counters.accel_dropped += missing
+                if missing > 0:
+                    self._filled.append((before_t + step, before_t + missing * step))
             start = i
         cur_t.append(t[start:])
         cur_a.append(a[start:])
