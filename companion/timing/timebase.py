@@ -62,11 +62,24 @@ DEFAULT_RELEARN_SPAN_US = 10_000
 
 @dataclass(slots=True)
 class _Candidate:
-    """A jump held until later batches confirm it: its batches, where its continuation is expected."""
+    """Batches held until later ones confirm them (a jump, or a stale map): the batches, and where
+    their continuation is expected."""
 
     held: list[tuple[int, int, float]]  # (first stamp, count, arrival) of each batch held
     next_stamp_us: float  # stamp of the sample after its newest one (source µs)
     local_us: float  # arrival of its newest batch
+
+    def add(self, stamp_us: int, count: int, local_arrival_us: float, interval_us: float) -> None:
+        self.held.append((stamp_us, count, local_arrival_us))
+        self.next_stamp_us = stamp_us + count * interval_us
+        self.local_us = local_arrival_us
+
+    def continued_by(self, stamp_us: int, local_arrival_us: float, interval_us: float) -> bool:
+        """Does a batch stamped `stamp_us` continue the held ones?  Losses between them are
+        allowed (as far ahead as the wall time since, plus _CONFIRM_SLACK_US), racing ahead is not."""
+        ahead = stamp_us - self.next_stamp_us
+        elapsed = max(0.0, local_arrival_us - self.local_us)
+        return -0.5 * interval_us <= ahead <= elapsed + _CONFIRM_SLACK_US
 
 
 class SourceClock:
@@ -133,11 +146,7 @@ class SourceClock:
 
     def _continues_candidate(self, stamp_us: int, local_arrival_us: float) -> bool:
         cand = self._candidate
-        if cand is None:
-            return False
-        ahead = stamp_us - cand.next_stamp_us
-        elapsed = max(0.0, local_arrival_us - cand.local_us)
-        return -0.5 * self.counter.interval_us <= ahead <= elapsed + _CONFIRM_SLACK_US
+        return cand is not None and cand.continued_by(stamp_us, local_arrival_us, self.counter.interval_us)
 
     def _hold(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict | None:
         """A batch of a jump: held (None: refused for now), or the jump confirmed (its verdict)."""
@@ -148,9 +157,7 @@ class SourceClock:
         cand = self._candidate
         assert cand is not None
         if len(cand.held) < self.confirm_batches:
-            cand.held.append((stamp_us, count, local_arrival_us))
-            cand.next_stamp_us = stamp_us + count * interval
-            cand.local_us = local_arrival_us
+            cand.add(stamp_us, count, local_arrival_us, interval)
             return None
         # Confirmed: the source's clock did jump (a reboot).  Restart on the first held batch;
         # the held batches are not delivered (a gap), the map learns from their arrivals.
@@ -172,8 +179,7 @@ class SourceClock:
         (then the map has restarted from the run); False: refused."""
         c = self.counter
         run = self._ahead_run
-        continues = run is not None and self._continues(run, stamp_us, local_arrival_us)
-        if not continues:
+        if run is None or not run.continued_by(stamp_us, local_arrival_us, c.interval_us):
             deviation = float(int(stamp_us) - c.stamp_us(c.next_index))
             # Past the counter's next stamp by as much as the counter itself takes as a gap: the
             # batches between (sent before the delay dropped, arriving after the newer ones) may
@@ -182,10 +188,7 @@ class SourceClock:
                 self._ahead_run = None  # off the grid too: a stray or forged stamp
                 return False
             run = self._ahead_run = _Candidate([], 0.0, 0.0)
-        assert run is not None
-        run.held.append((stamp_us, count, local_arrival_us))
-        run.next_stamp_us = stamp_us + count * c.interval_us
-        run.local_us = local_arrival_us
+        run.add(stamp_us, count, local_arrival_us, c.interval_us)
         if (len(run.held) <= self.confirm_batches
                 or local_arrival_us - run.held[0][2] < self.relearn_span_us):
             return False
@@ -197,10 +200,6 @@ class SourceClock:
         for stamp, n, local in run.held[:-1]:
             self.clock.add_arrival(stamp + (n - 1) * c.interval_us, local)
         return True
-
-    def _continues(self, run: _Candidate, stamp_us: int, local_arrival_us: float) -> bool:
-        ahead = stamp_us - run.next_stamp_us
-        return -0.5 * self.counter.interval_us <= ahead <= max(0.0, local_arrival_us - run.local_us) + _CONFIRM_SLACK_US
 
     def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
         """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
