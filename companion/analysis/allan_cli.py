@@ -85,9 +85,7 @@ def read_npz(path: str, progress: Progress | None = None) -> StillRecording:
                                  f"{_MIN_RATE_HZ:g} Hz to {_MAX_RATE_HZ:g} Hz")
         fs = 1.0 / step
         # Gaps are judged (and counted) on the typical step; the rate itself is the fit's.
-        head = next(npz.chunks("t_s", _CHUNK_ROWS))
-        typical = float(np.median(np.diff(head))) if head.shape[0] >= 2 else step
-        check_grid(npz.chunks("t_s", _CHUNK_ROWS), 1.0 / typical if typical > 0 else fs, path, rate_tolerance=None)
+        check_grid(npz.chunks("t_s", _CHUNK_ROWS), None, path)
         block = allan.base_block(fs)
         g_avg, a_avg = allan.BlockAverager(block, 3), allan.BlockAverager(block, a_shape[1])
         done = 0

@@ -9,6 +9,7 @@ integrating the wrong rotation.  Those are refused here, naming the row.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Iterator
 
 import numpy as np
@@ -27,21 +28,28 @@ RATE_TOLERANCE = 1e-3
 ONE_GRID = "samples must be on one grid"
 
 
-def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float, source: str,
-               rate_tolerance: float | None = RATE_TOLERANCE) -> None:
+def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float | None, source: str) -> None:
     """Raise InputDataError unless the stamps, given in consecutive chunks, lie on one grid at
     `sample_rate_hz` (each step within GRID_TOLERANCE of a grid step, the whole span within
-    `rate_tolerance` of the rate; None: the rate is only approximate, its span not checked).
+    RATE_TOLERANCE of the rate).  None: the rate is the recording's own, its typical step (the
+    median over the first HEAD_SAMPLES), and the span is not checked against it.
     One pass; memory is one chunk (and the first HEAD_SAMPLES)."""
-    step = 1.0 / float(sample_rate_hz)
+    step = math.nan if sample_rate_hz is None else 1.0 / float(sample_rate_hz)
     first: float | None = None
     prev: float | None = None
     rows = 0
     for t in _head_first(t_chunks):
         if first is None:
             first = float(t[0])
-            finite = np.diff(t)[np.isfinite(np.diff(t))]
-            if finite.shape[0]:  # a wholly different rate is said as such, not as a gap at row 1
+            steps = np.diff(t)
+            finite = steps[np.isfinite(steps)]
+            if sample_rate_hz is None:
+                typical = float(np.median(finite)) if finite.shape[0] else math.nan
+                if not typical > 0:
+                    raise InputDataError(f"{source}: t_s does not increase (its typical step is {typical:g} s); "
+                                         f"{ONE_GRID}")
+                step = typical
+            elif finite.shape[0]:  # a wholly different rate is said as such, not as a gap at row 1
                 _check_typical_step(float(np.median(finite)), sample_rate_hz, source)
         dt = np.diff(t, prepend=t[0] if prev is None else prev)
         if prev is None:
@@ -50,12 +58,12 @@ def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float, source: str,
         if off.any():
             i = int(np.argmax(off))
             before = float(t[i - 1]) if i > 0 else float(prev if prev is not None else t[0])
-            raise InputDataError(_off_grid(source, rows + i, float(t[i]), before, step, sample_rate_hz))
+            raise InputDataError(_off_grid(source, rows + i, float(t[i]), before, step))
         prev = float(t[-1])
         rows += t.shape[0]
-    if rate_tolerance is not None and first is not None and prev is not None and rows >= 2:
+    if sample_rate_hz is not None and first is not None and prev is not None and rows >= 2:
         span_rate = (rows - 1) / (prev - first)
-        if abs(span_rate - sample_rate_hz) > rate_tolerance * sample_rate_hz:
+        if abs(span_rate - sample_rate_hz) > RATE_TOLERANCE * sample_rate_hz:
             raise InputDataError(f"{source}: samples are at {span_rate:.6g} Hz over the whole recording but "
                                  f"filter.sample_rate_hz is {sample_rate_hz:g}; resample or change the config")
 
@@ -91,7 +99,7 @@ def _check_typical_step(dt: float, sample_rate_hz: float, source: str) -> None:
                              f"{sample_rate_hz:g}; resample or change the config")
 
 
-def _off_grid(source: str, row: int, t: float, before: float, step: float, sample_rate_hz: float) -> str:
+def _off_grid(source: str, row: int, t: float, before: float, step: float) -> str:
     dt = t - before
     if not np.isfinite(dt) or dt <= 0.0:
         # Stamps that float32 holds exactly are most likely float32: too coarse for a long recording.
@@ -102,7 +110,7 @@ def _off_grid(source: str, row: int, t: float, before: float, step: float, sampl
     if dt > step:
         missing = round(dt / step) - 1
         samples = "1 sample" if missing == 1 else f"{missing} samples"
-        return (f"{source}: t_s jumps by {dt:.4g} s at row {row} ({samples} missing at {sample_rate_hz:g} Hz); "
+        return (f"{source}: t_s jumps by {dt:.4g} s at row {row} ({samples} missing at {1.0 / step:g} Hz); "
                 f"{ONE_GRID}: split the recording at the gap (a recording of the service "
                 "replays from its tlog, `replay --tlog`, which bridges gaps)")
     return (f"{source}: t_s steps by only {dt:.3g} s at row {row} against the grid's {step:.3g} s; {ONE_GRID}")
