@@ -103,9 +103,10 @@ def _finite_force(f_b: Array, path: str) -> Array:
     if not np.all(np.isfinite(f_b)):
         raise InputDataError(f"{path}: fc_accel_m_s2 holds non-finite values at row "
                              f"{int(np.argmax(~np.isfinite(f_b).all(axis=1)))}")
-    if not float(np.linalg.norm(f_b.mean(axis=0))) > 1.0:
-        raise InputDataError(f"{path}: fc_accel_m_s2 averages {float(np.linalg.norm(f_b.mean(axis=0))):.3g} m/s² "
-                             "over the alignment: not a specific force in m/s² (gravity alone is 9.8)")
+    mean_norm = float(np.linalg.norm(f_b.mean(axis=0)))
+    if not mean_norm > 1.0:
+        raise InputDataError(f"{path}: fc_accel_m_s2 averages {mean_norm:.3g} m/s² over the alignment: not a "
+                             "specific force in m/s² (gravity alone is 9.8)")
     return f_b
 
 
