@@ -11,7 +11,8 @@ STAMP := $(VENV)/.installed
 install: $(STAMP)
 	@$(BIN)/python -m compileall -q companion
 
-$(STAMP): pyproject.toml
+# setup.py builds the compiled window loop (companion/estimator/_window_loop.c) in place.
+$(STAMP): pyproject.toml setup.py companion/estimator/_window_loop.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'

@@ -30,6 +30,7 @@ r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop appl
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 from typing import ClassVar, NamedTuple
 
 import numpy as np
@@ -56,6 +57,12 @@ from companion.estimator.kalman import correct_information, symmetrise
 from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
 from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
+
+_window_loop: ModuleType | None
+try:
+    from companion.estimator import _window_loop
+except ImportError:  # built without a C compiler (setup.py: optional): the numpy loop runs
+    _window_loop = None
 
 Array = NDArray[np.float64]
 
@@ -481,8 +488,8 @@ class WindowOutputs(NamedTuple):
 
 
 def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
-                inc: att.WindowIncrements, earth_rate_n_rad_s: Array | None = None
-                ) -> tuple[EkfState, WindowOutputs]:
+                inc: att.WindowIncrements, earth_rate_n_rad_s: Array | None = None, *,
+                compiled: bool | None = None) -> tuple[EkfState, WindowOutputs]:
     """Sequential part: per window propagate attitude and covariance, update, reset δθ.
 
     This loop is the filter's only per-window Python; it works on small matrices and uses the
@@ -493,6 +500,10 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     Whatever does not depend on the sequential state is formed for the whole chunk before the
     loop (the rotation as an affine map of the bias, the compressed innovation's pieces), and the
     per-window outputs are taken from the stored covariances after it.
+
+    The loop itself runs compiled (``_window_loop.c``, the same arithmetic in plain loops, on the
+    block structure of Φ) when the extension is built and Φ has that structure; `compiled`
+    False forces the numpy loop, True requires the compiled one.  A test holds the two equal.
     """
     L = params.layout
     k = params.model.rows
@@ -538,55 +549,75 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         phi_rows[:, :, ge_cols] = (-np.eye(3)[None, :, :, None] * inc.s[:, None, None, :]).reshape(nw, 3, 9)
     else:
         phi_rows = np.broadcast_to(phi_ab, (nw, *phi_ab.shape))
-    for i in range(nw):
-        bias = x[eb] + x[er]
-        if gyro_errors:
-            # ω = (I − E)(ω_g − o) with o = (I − E)⁻¹ ε: the window's rotation is (I − E) times
-            # that of the raw rates less o (to first order in E in the small coning terms).
-            E = x[ge].reshape(3, 3)
-            # o = (I − E)⁻¹ ε to second order in E (the third, E³ ε, is ~1e-8 rad/s at 1 % and a
-            # 1 deg/s bias); the published offset (offset_and_cov) is exact.
-            e1 = E @ bias
-            phi = rot_a[i] + rot_B[i] @ (bias + e1 + E @ e1)
-            phi = (phi - E @ phi).tolist()
-        else:
-            phi = (rot_a[i] + rot_B[i] @ bias).tolist()
-        # Covariance over the window at the mid-window attitude.
-        q_mid, q_nb = quat.propagate_half_tuple(q_nb, phi[0], phi[1], phi[2])
-        if earth is not None:
-            q_nb = quat.correct_tuple(q_nb, *earth)
-        C = quat.dcm_tuple(q_mid)
-        Phi[att_rows, rest] = C @ phi_rows[i]
-        cq = C @ q_ab
-        Qd[att_rows, rest] = cq
-        Qd[rest, att_rows] = cq.T
-        x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
-        P = Phi @ P @ Phi.T + Qd
-        # z = T x, P Tᵀ and T P Tᵀ (T sums the constant and Markov parts).
-        dz = T @ x - z0
-        PT = P @ TT
-        Pzz = T @ PT
-        out_dz[i] = dz
-        out_pzz[i] = Pzz
-        Lam = info.Lam[i]
-        Ldz = Lam @ dz
-        eta_i = info.eta[i]
-        eta = eta_i - Ldz
-        rho = float(info.rho[i] - dz @ (eta_i + eta))  # ρ − 2 η·δz + δzᵀΛδz
-        upd = correct_information(x, P, PT, Pzz, Lam, eta, rho)
-        nis = upd.nis
-        accepted = nis <= nis_limit[i]
-        if accepted:
-            x, P = upd.x, upd.P
-            # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
-            dth = x[att_rows]
-            q_nb = quat.correct_tuple(q_nb, float(dth[0]), float(dth[1]), float(dth[2]))
-            x[att_rows] = 0.0
-        out_q[i] = q_nb
-        out_x[i] = x
-        out_P[i] = P
-        out_nis[i] = nis / dof
-        out_ok[i] = accepted
+    use_compiled = _compiled_loop_usable(params) if compiled is None else compiled
+    if use_compiled:
+        if _window_loop is None:
+            raise RuntimeError("the compiled window loop (companion.estimator._window_loop) is not built")
+        x = np.ascontiguousarray(x, dtype=float)
+        P = np.array(P, dtype=float, order="C")  # written in place
+        q_out = np.array(q_nb, dtype=float)
+        out_ok_u8 = np.empty(nw, dtype=np.uint8)
+        _window_loop.run_windows(
+            n, out_dz.shape[1], nw, eb.start, er.start, ge.start if gyro_errors else -1,
+            int(phi_rows.strides[0] != 0), int(earth is not None), x, P, q_out, np.ascontiguousarray(decay),
+            np.ascontiguousarray(phi_rows[0] if phi_rows.strides[0] == 0 else phi_rows),
+            np.ascontiguousarray(params.Qd0), np.ascontiguousarray(T, dtype=float), np.ascontiguousarray(z0),
+            np.ascontiguousarray(rot_a), np.ascontiguousarray(rot_B), np.asarray(earth or (0.0, 0.0, 0.0), dtype=float),
+            np.ascontiguousarray(info.Lam), np.ascontiguousarray(info.eta), np.ascontiguousarray(info.rho, dtype=float),
+            np.ascontiguousarray(nis_limit, dtype=float), out_q, out_x, out_P, out_dz, out_pzz, out_nis, out_ok_u8)
+        out_nis /= dof
+        out_ok[:] = out_ok_u8.astype(bool)
+        q_nb = (float(q_out[0]), float(q_out[1]), float(q_out[2]), float(q_out[3]))
+    else:
+        for i in range(nw):
+            bias = x[eb] + x[er]
+            if gyro_errors:
+                # ω = (I − E)(ω_g − o) with o = (I − E)⁻¹ ε: the window's rotation is (I − E) times
+                # that of the raw rates less o (to first order in E in the small coning terms).
+                E = x[ge].reshape(3, 3)
+                # o = (I − E)⁻¹ ε to second order in E (the third, E³ ε, is ~1e-8 rad/s at 1 % and a
+                # 1 deg/s bias); the published offset (offset_and_cov) is exact.
+                e1 = E @ bias
+                phi = rot_a[i] + rot_B[i] @ (bias + e1 + E @ e1)
+                phi = (phi - E @ phi).tolist()
+            else:
+                phi = (rot_a[i] + rot_B[i] @ bias).tolist()
+            # Covariance over the window at the mid-window attitude.
+            q_mid, q_nb = quat.propagate_half_tuple(q_nb, phi[0], phi[1], phi[2])
+            if earth is not None:
+                q_nb = quat.correct_tuple(q_nb, *earth)
+            C = quat.dcm_tuple(q_mid)
+            Phi[att_rows, rest] = C @ phi_rows[i]
+            cq = C @ q_ab
+            Qd[att_rows, rest] = cq
+            Qd[rest, att_rows] = cq.T
+            x *= decay  # mean of δθ stays 0; Gauss–Markov states decay
+            P = Phi @ P @ Phi.T + Qd
+            # z = T x, P Tᵀ and T P Tᵀ (T sums the constant and Markov parts).
+            dz = T @ x - z0
+            PT = P @ TT
+            Pzz = T @ PT
+            out_dz[i] = dz
+            out_pzz[i] = Pzz
+            Lam = info.Lam[i]
+            Ldz = Lam @ dz
+            eta_i = info.eta[i]
+            eta = eta_i - Ldz
+            rho = float(info.rho[i] - dz @ (eta_i + eta))  # ρ − 2 η·δz + δzᵀΛδz
+            upd = correct_information(x, P, PT, Pzz, Lam, eta, rho)
+            nis = upd.nis
+            accepted = nis <= nis_limit[i]
+            if accepted:
+                x, P = upd.x, upd.P
+                # Reset: fold the attitude error into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂).
+                dth = x[att_rows]
+                q_nb = quat.correct_tuple(q_nb, float(dth[0]), float(dth[1]), float(dth[2]))
+                x[att_rows] = 0.0
+            out_q[i] = q_nb
+            out_x[i] = x
+            out_P[i] = P
+            out_nis[i] = nis / dof
+            out_ok[i] = accepted
     out_b = out_x[:, eb] + out_x[:, er]
     out_a = out_x[:, L.ACCEL_BIAS_CONST] + out_x[:, L.ACCEL_BIAS_MARKOV]
     out_e = out_x[:, ge]
@@ -599,6 +630,19 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     return (EkfState(x, symmetrise(P), np.asarray(q_nb, dtype=float)),
             WindowOutputs(out_q, out_b, out_bs, out_a, out_nis, out_ok, out_cov, out_dz, out_pzz, out_e,
                           bias_state))
+
+
+def _compiled_loop_usable(params: EkfParams) -> bool:
+    """Whether the compiled loop can run this model: built, and Φ of the block form it uses
+    (attitude block I, zero below it, diagonal elsewhere: the error-state model's)."""
+    if _window_loop is None:
+        return False
+    Phi, a = params.Phi0, params.layout.ATT
+    if a != slice(0, 3):
+        return False
+    rest = Phi[3:, 3:]
+    return bool(np.array_equal(Phi[:3, :3], np.eye(3)) and not np.any(Phi[3:, :3])
+                and not np.any(rest - np.diag(np.diag(rest))))
 
 
 def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window: int, z_accel: slice
