@@ -11,8 +11,8 @@ STAMP := $(VENV)/.installed
 install: $(STAMP)
 	@$(BIN)/python -m compileall -q companion
 
-# setup.py builds the compiled window loop (companion/estimator/_window_loop.c) in place.
-$(STAMP): pyproject.toml setup.py companion/estimator/_window_loop.c
+# setup.py builds the compiled window loop (companion/estimator/_kernels.c) in place.
+$(STAMP): pyproject.toml setup.py companion/estimator/_kernels.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'

@@ -1,4 +1,4 @@
-"""The compiled per-window loop of the EKF (companion/estimator/_window_loop.c).
+"""The compiled per-window loop of the EKF (companion/estimator/_kernels.c).
 
 Everything else about the package is in pyproject.toml.  The extension is optional: where no C
 compiler is available the install goes on without it and the filter runs its numpy loop (the
@@ -7,5 +7,5 @@ same arithmetic, slower: BENCHMARKS.md has both; `companion bench` says which on
 
 from setuptools import Extension, setup
 
-setup(ext_modules=[Extension("companion.estimator._window_loop", ["companion/estimator/_window_loop.c"],
+setup(ext_modules=[Extension("companion.estimator._kernels", ["companion/estimator/_kernels.c"],
                              extra_compile_args=["-O3", "-std=c99"], optional=True)])

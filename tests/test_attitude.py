@@ -1,10 +1,12 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from companion.estimator import attitude as att
+from companion.estimator import kernels
 from companion.estimator import quaternion as quat
 
 
@@ -39,13 +41,16 @@ def test_window_rotation_matches_sample_by_sample_product(seed: int, M: int) -> 
     np.testing.assert_allclose(att.all_window_rotations(inc, bias[None, :], dt)[0], phi, atol=1e-15)
 
 
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.skipif(
+    not kernels.built(), reason="the compiled kernels are not built"))])
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 1000), st.integers(2, 40), st.integers(1, 4))
-def test_window_increments_and_the_affine_rotation_match_their_written_out_sums(seed: int, M: int, W: int) -> None:
+def test_window_increments_and_the_affine_rotation_match_their_written_out_sums(compiled: bool, seed: int, M: int,
+                                                                                W: int) -> None:
     rng = np.random.default_rng(seed)
     w = rng.normal(scale=1.0, size=(W * M, 3))
     dt = 1e-3
-    inc = att.window_increments(w, dt, M)
+    inc = att.window_increments(w, dt, M, compiled=compiled)
     a_all, B_all = att.window_rotation_affine(inc)
     for i in range(W):
         a = w[i * M:(i + 1) * M] * dt

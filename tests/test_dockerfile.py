@@ -131,7 +131,7 @@ def test_install_step_gives_a_working_command(tmp_path: Path) -> None:
                     str(wheels[0])], check=True, timeout=300, capture_output=True)
     assert (site / "companion" / "mavlink" / "companion.xml").exists()
     assert (site / "companion" / "mavlink" / "dialect" / "companion.py").exists()
-    assert list((site / "companion" / "estimator").glob("_window_loop*.so")), "the compiled window loop is missing"
+    assert list((site / "companion" / "estimator").glob("_kernels*.so")), "the compiled window loop is missing"
     env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
     out = subprocess.run([sys.executable, "-m", "companion.cli", "check", "--config",
                           str(ROOT / "config" / "default.yaml"), "--json"], capture_output=True, text=True,

@@ -23,9 +23,11 @@ from typing import NamedTuple
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.estimator import kernels
 from companion.estimator import quaternion as quat
 
 Array = NDArray[np.float64]
+
 
 
 class WindowIncrements(NamedTuple):
@@ -65,13 +67,22 @@ def _sum_basis(samples_per_window: int) -> Array:
     return w
 
 
-def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int) -> WindowIncrements:
+def window_increments(omega_b_rad_s: Array, dt_s: float, samples_per_window: int, *,
+                      compiled: bool | None = None) -> WindowIncrements:
     """Split (W·M, 3) raw rates into per-window sums (the rates are not yet bias-corrected).
 
-    The sums over a window's samples are batched products (BLAS), not reductions over the middle
-    axis (numpy's strided sum is ~20× slower on (W, M, 3)); a cross-product sum Σ p_k × q_k is
-    the antisymmetric part of Σ p_k q_kᵀ."""
+    Compiled (_kernels.c), one pass with running sums.  The numpy form: the sums over a window's
+    samples are batched products (BLAS), not reductions over the middle axis (numpy's strided sum
+    is ~20× slower on (W, M, 3)); a cross-product sum Σ p_k × q_k is the antisymmetric part of
+    Σ p_k q_kᵀ."""
     M = samples_per_window
+    k_mod = kernels.choose(compiled)
+    if k_mod is not None:
+        om = np.ascontiguousarray(omega_b_rad_s, dtype=float).reshape(-1, 3)
+        nw = om.shape[0] // M
+        s, X, u, Y, v = (np.empty((nw, 3)) for _ in range(5))
+        k_mod.window_increments(M, float(dt_s), om[:nw * M], s, X, u, Y, v)
+        return WindowIncrements(s, X, u, Y, v, M)
     a = np.asarray(omega_b_rad_s, dtype=float).reshape(-1, M, 3) * dt_s
     # s = Σ a_k and, collected, −Σ_j (M−1−j) a_j × β − β × Σ_k k a_k = (Σ (2k−M+1) a_k) × β
     su = _sum_basis(M) @ a  # (W, 2, 3)

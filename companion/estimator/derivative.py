@@ -11,7 +11,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.estimator import kernels
+
 Array = NDArray[np.float64]
+
 
 
 def slope_kernel(half_width: int, dt_s: float) -> Array:
@@ -33,7 +36,7 @@ _BLOCK_HALF_WIDTHS = 8
 _MIN_BLOCK = 64
 
 
-def centred_slope(x: Array, half_width: int, dt_s: float) -> Array:
+def centred_slope(x: Array, half_width: int, dt_s: float, *, compiled: bool | None = None) -> Array:
     """Slope at samples K … n−K−1 of x (n, d): returns (n − 2K, d).
 
     O(n) with prefix sums: Σ_j j·x_{k+j} = S1(k) − k·S0(k), S0 and S1 the windowed sums of x and
@@ -45,11 +48,17 @@ def centred_slope(x: Array, half_width: int, dt_s: float) -> Array:
     K = int(half_width)
     xa = np.asarray(x, dtype=float)
     if xa.ndim == 1:
-        return centred_slope(xa[:, None], K, dt_s)[:, 0]
+        return centred_slope(xa[:, None], K, dt_s, compiled=compiled)[:, 0]
     n, d = xa.shape
     m = n - 2 * K
     if m <= 0:
         return np.empty((0, d))
+    k_mod = kernels.choose(compiled)
+    if k_mod is not None and K >= 1:
+        # The same slope by a running sum restarted exactly every 64 outputs (_kernels.c).
+        out = np.empty((m, d))
+        k_mod.centred_slope(K, float(dt_s), d, np.ascontiguousarray(xa), out)
+        return out
     j = np.arange(-K, K + 1, dtype=float)
     denom = dt_s * float(np.sum(j * j))
     B = min(max(_BLOCK_HALF_WIDTHS * K, _MIN_BLOCK), m)

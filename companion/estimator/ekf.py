@@ -30,14 +30,13 @@ r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop appl
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import ModuleType
 from typing import ClassVar, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
-from companion.estimator import leak_check
+from companion.estimator import kernels, leak_check
 from companion.estimator import quaternion as quat
 from companion.estimator.base import (
     ArrayErrors,
@@ -57,12 +56,6 @@ from companion.estimator.kalman import correct_information, symmetrise
 from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
 from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
-
-_window_loop: ModuleType | None
-try:
-    from companion.estimator import _window_loop
-except ImportError:  # built without a C compiler (setup.py: optional): the numpy loop runs
-    _window_loop = None
 
 Array = NDArray[np.float64]
 
@@ -95,6 +88,9 @@ class EkfParams:
     channel_quad_t: Array  # (9, m): channel i's ωᵀ S_i ω as m2-row @ this
     channel_c_t: Array  # (3, m): channel i's c_i·ω̇
     force_pinv_t: Array  # (m, 3): f = A⁺ (a − rotation terms), A⁺ of the configured axes
+    # Φ0 has the block form the compiled loop relies on (attitude block I, zero below it,
+    # diagonal elsewhere: the error-state model's); see _phi_block_form.
+    phi_block_form: bool = False
 
     @property
     def window_s(self) -> float:
@@ -158,7 +154,8 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         T=layout.reduction(), S_flat=S_flat, SS_flat=SS_flat, R_const=R_const,
         channel_quad_t=np.ascontiguousarray(quadratic_form(model.positions_b_m, model.axes_b).reshape(m, 9).T),
         channel_c_t=np.ascontiguousarray(angular_acceleration_gain(model.positions_b_m, model.axes_b).T),
-        force_pinv_t=np.ascontiguousarray(np.linalg.pinv(model.axes_b).T))
+        force_pinv_t=np.ascontiguousarray(np.linalg.pinv(model.axes_b).T),
+        phi_block_form=_phi_block_form(Phi0, layout))
 
 
 @dataclass(frozen=True, slots=True)
@@ -305,10 +302,14 @@ class WindowInformation(NamedTuple):
     ww_sum: Array  # (W, 3, 3) Σ ω̂ ω̂ᵀ at z0
     R: Array  # (W, k, k) per-sample measurement noise of the window
     G_mean: Array  # (W, k, p) the window's mean of ∂h/∂(parameters) (p = 0 without them)
+    # Σ t ω̂ and Σ t r, t the offset from the window's middle (information_factor); None: not kept.
+    wt_sum: Array | None = None  # (W, 3)
+    rt_sum: Array | None = None  # (W, k)
 
 
 def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
-               omega_dot_rad_s2: Array | None, accel_m_s2: Array | None = None) -> WindowInformation:
+               omega_dot_rad_s2: Array | None, accel_m_s2: Array | None = None, *,
+               compiled: bool | None = None) -> WindowInformation:
     """Information of every window in a chunk of W·M samples, linearised at z0 = [b, ∇, E].
 
     gyro_rad_s (W·M, 3) raw; accel_rows_m_s2 (W·M, k) = accelerations already projected by P;
@@ -328,54 +329,24 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     g = np.asarray(gyro_rad_s, dtype=float)
     n = g.shape[0]
     nw = n // M
-    # The per-sample work runs on component-major (3, n) and (k, n) arrays: elementwise products
-    # of whole rows vectorise, those of (n, 3) columns do not (~7× slower).
     corr = np.eye(3) - z0[params.z_gyro_error].reshape(3, 3) if params.gyro_errors else np.eye(3)
-    wT = corr @ g.T  # ω̂ = (I − E) ω_g − ε  (3, n)
-    wT -= z0[Z_GYRO][:, None]
-    # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇, the quadratic form on the six
-    # distinct products ω̂_a ω̂_b (S symmetric)
-    ww6 = np.empty((6, n))
-    np.multiply(wT, wT, out=ww6[:3])
-    np.multiply(wT[0], wT[1], out=ww6[3])
-    np.multiply(wT[0], wT[2], out=ww6[4])
-    np.multiply(wT[1], wT[2], out=ww6[5])
-    Sf = params.S_flat
-    S6 = np.stack((Sf[:, 0], Sf[:, 4], Sf[:, 8], Sf[:, 1] + Sf[:, 3], Sf[:, 2] + Sf[:, 6], Sf[:, 5] + Sf[:, 7]), axis=1)
-    rT = np.ascontiguousarray(np.asarray(accel_rows_m_s2, dtype=float).T)
-    rT -= S6 @ ww6
-    rT += (params.noise_square_mean - z0[za])[:, None]
-    wdot = None
-    if omega_dot_rad_s2 is not None:
-        # ω̇ = (I − E) ω̇_g: the centred slope is of the raw gyro (the bias drops out of it).
-        wdotT = corr @ np.asarray(omega_dot_rad_s2, dtype=float).T
-        rT -= model.c @ wdotT
-        wdot = wdotT.T
-    Rw = rT.reshape(k, nw, M).transpose(1, 0, 2)  # (W, k, M)
-    rr = np.matmul(Rw, Rw.transpose(0, 2, 1))  # Σ r rᵀ (W, k, k)
-    # Σ and Σ t of ω̂ and r over each window, t_i the offset from the window's middle: products
-    # with the basis [1, t] (BLAS; a reduction over the middle axis of (W, M, 3) is ~20× slower).
-    t = np.arange(M, dtype=float) - 0.5 * (M - 1)
-    basis = np.stack((np.ones(M), t), axis=1)  # (M, 2)
-    mw = wT.reshape(3, nw, M) @ basis  # (3, W, 2)
-    mr = rT.reshape(k, nw, M) @ basis  # (k, W, 2)
-    m1 = np.ascontiguousarray(mw[:, :, 0].T)  # Σ ω̃ = Σ ω̂ (W, 3)
-    rs = np.ascontiguousarray(mr[:, :, 0].T)  # Σ r (W, k)
+    moments = _sample_moments_numpy if kernels.choose(compiled) is None else _sample_moments_compiled
+    rr, m1, ts, rs, tr, wdot_sum = moments(params, z0, corr, g, accel_rows_m_s2, omega_dot_rad_s2)
     # ω̃_i = ω̄ + s t_i with s = Σ t ω̂ / Σ t²:
     # Σ ω̃ ω̃ᵀ = M ω̄ ω̄ᵀ + Σt² s sᵀ and Σ ω̃ rᵀ = ω̄ Σ rᵀ + s Σ t rᵀ (Σ t = 0).
     m2 = m1[:, :, None] * (m1[:, None, :] / M)  # Σ ω̃ ω̃ᵀ (W, 3, 3)
     cr = m1[:, :, None] * (rs[:, None, :] / M)  # Σ ω̃ rᵀ (W, 3, k)
     if M > 1:
         tt = M * (M * M - 1) / 12.0  # Σ t²
-        ts = mw[:, :, 1].T
-        tr = mr[:, :, 1].T
         m2 += ts[:, :, None] * (ts[:, None, :] / tt)
         cr += ts[:, :, None] * (tr[:, None, :] / tt)
+    # ω̇ = (I − E) ω̇_g, so its window mean is (I − E) times that of the raw slope.
+    wdot_mean = None if wdot_sum is None else (wdot_sum / M) @ corr.T
     G_self = None
     if params.layout.self_calibration:
         if accel_m_s2 is None:
             raise ValueError("the self-calibration states need the channels' readings (accel_m_s2)")
-        G_self = self_calibration_regressor(params, accel_m_s2, m2, wdot)
+        G_self = self_calibration_regressor(params, accel_m_s2, m2, wdot_mean)
         # Within a window the parameters add Ḡ θ to h (the model H = [−J, I, Ḡ] uses), so the
         # residual at z0 is r − u with u = Ḡ θ0: its sums follow from those of r.
         u = np.einsum("wjp,p->wj", G_self, z0[params.z_array_error])
@@ -413,9 +384,8 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
             A = np.linalg.inv(corr)
             Q = m2 @ A.T + m1[:, :, None] * (A @ z0[Z_GYRO])[None, None, :]
             Gs4 = -2.0 * np.einsum("jac,wcb->wjab", model.S, Q)
-            if omega_dot_rad_s2 is not None:
+            if wdot_sum is not None:
                 # and through c_j·(I − E) ω̇_g: ∂/∂E_ab = −c_j,a ω̇_g,b
-                wdot_sum = np.ones(M) @ omega_dot_rad_s2.reshape(nw, M, 3)
                 Gs4 -= model.c[None, :, :, None] * wdot_sum[:, None, None, :]
             parts.append(Gs4.reshape(nw, k, 9))
         if G_self is not None:
@@ -433,10 +403,120 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     else:
         G_mean = np.empty((nw, k, 0))
     return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), r_sum=rs, w_sum=m1, ww_sum=m2,
-                             R=R, G_mean=G_mean)
+                             R=R, G_mean=G_mean, wt_sum=ts, rt_sum=tr)
 
 
-def self_calibration_regressor(params: EkfParams, accel_m_s2: Array, m2: Array, omega_dot_rad_s2: Array | None
+def information_factor(params: EkfParams, info: WindowInformation) -> tuple[Array, Array]:
+    """Each window's information as a factor: U (W, q, d) and v (W, q) with Λ = UᵀU, η = Uᵀv.
+
+    Within a window H_i = H₀ + t_i H₁ (compressed_information): H₀ = [−J̄, I, Ḡ] at the window's
+    mean rate, H₁ = [−2 S ṡ, 0, 0] its slope along the window's line, R constant.  So
+
+        Λ = M H₀ᵀ W H₀ + Σt² H₁ᵀ W H₁,   η = H₀ᵀ W Σr + H₁ᵀ W Σ t r,   W = R⁻¹ = C⁻ᵀ C⁻¹
+
+    (C the Cholesky factor of R), and U = [√M C⁻¹H₀; √Σt² C⁻¹H₁], v = [C⁻¹Σr / √M; C⁻¹Σtr / √Σt²]:
+    q = 2k rows (k when M = 1), whatever the number of states d.  The window is then a q-dimensional
+    measurement of z with unit noise, and the update needs a q × q solve, not a d × d one (the
+    compiled loop's form; a test checks UᵀU and Uᵀv against Λ and η).
+    """
+    if info.wt_sum is None or info.rt_sum is None:
+        raise ValueError("information_factor needs the window's Σ t ω̂ and Σ t r (accumulate keeps them)")
+    M = params.samples_per_window
+    k = params.model.rows
+    S = params.model.S
+    nw = info.r_sum.shape[0]
+    p = params.layout.params
+    d = 3 + k + p
+    Cr = np.linalg.cholesky(info.R)  # (W, k, k) lower
+    H0 = np.empty((nw, k, d))
+    H0[:, :, Z_GYRO] = (-2.0 / M) * np.einsum("jab,wb->wja", S, info.w_sum)
+    H0[:, :, params.z_accel] = np.eye(k)
+    H0[:, :, params.z_params] = info.G_mean
+    blocks = [np.sqrt(M) * np.linalg.solve(Cr, H0)]
+    rhs = [np.linalg.solve(Cr, info.r_sum[:, :, None])[:, :, 0] / np.sqrt(M)]
+    if M > 1:
+        tt = M * (M * M - 1) / 12.0  # Σ t²
+        H1 = np.zeros((nw, k, d))
+        H1[:, :, Z_GYRO] = (-2.0 / tt) * np.einsum("jab,wb->wja", S, info.wt_sum)  # −2 S ṡ, ṡ = Σ t ω̂ / Σ t²
+        blocks.append(np.sqrt(tt) * np.linalg.solve(Cr, H1))
+        rhs.append(np.linalg.solve(Cr, info.rt_sum[:, :, None])[:, :, 0] / np.sqrt(tt))
+    return (np.ascontiguousarray(np.concatenate(blocks, axis=1)), np.ascontiguousarray(np.concatenate(rhs, axis=1)))
+
+
+Moments = tuple[Array, Array, Array, Array, Array, Array | None]
+
+
+def _moment_inputs(params: EkfParams, z0: Array) -> tuple[Array, Array]:
+    """S on the six distinct products ω̂_a ω̂_b (k, 6), and the residual's constant (k,)."""
+    Sf = params.S_flat
+    S6 = np.stack((Sf[:, 0], Sf[:, 4], Sf[:, 8], Sf[:, 1] + Sf[:, 3], Sf[:, 2] + Sf[:, 6], Sf[:, 5] + Sf[:, 7]), axis=1)
+    return np.ascontiguousarray(S6), np.asarray(params.noise_square_mean - z0[params.z_accel], dtype=float)
+
+
+def _sample_moments_numpy(params: EkfParams, z0: Array, corr: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
+                          omega_dot_rad_s2: Array | None) -> Moments:
+    """The per-sample pass of `accumulate`: per window Σ r rᵀ, Σ ω̂, Σ t ω̂, Σ r, Σ t r and Σ ω̇_g
+    (raw; None without ω̇), with ω̂ = corr ω_g − ε and r = y − h(ω̂) at z0, t the offset from the
+    window's middle.  The compiled form (_kernels.window_moments) does the same in one pass."""
+    model = params.model
+    M, k = params.samples_per_window, model.rows
+    g = np.asarray(gyro_rad_s, dtype=float)
+    n = g.shape[0]
+    nw = n // M
+    # The per-sample work runs on component-major (3, n) and (k, n) arrays: elementwise products
+    # of whole rows vectorise, those of (n, 3) columns do not (~7× slower).
+    wT = corr @ g.T  # ω̂ = (I − E) ω_g − ε  (3, n)
+    wT -= z0[Z_GYRO][:, None]
+    # r = y − h(ω̂) with h = ω̂ᵀ S_j ω̂ − tr(S_j R_g) + c_j·ω̇ + ∇, the quadratic form on the six
+    # distinct products ω̂_a ω̂_b (S symmetric)
+    ww6 = np.empty((6, n))
+    np.multiply(wT, wT, out=ww6[:3])
+    np.multiply(wT[0], wT[1], out=ww6[3])
+    np.multiply(wT[0], wT[2], out=ww6[4])
+    np.multiply(wT[1], wT[2], out=ww6[5])
+    S6, offset = _moment_inputs(params, z0)
+    rT = np.ascontiguousarray(np.asarray(accel_rows_m_s2, dtype=float).T)
+    rT -= S6 @ ww6
+    rT += offset[:, None]
+    wdot_sum = None
+    if omega_dot_rad_s2 is not None:
+        # ω̇ = (I − E) ω̇_g: the centred slope is of the raw gyro (the bias drops out of it).
+        wdot = np.asarray(omega_dot_rad_s2, dtype=float)
+        rT -= model.c @ (corr @ wdot.T)
+        wdot_sum = np.ones(M) @ wdot.reshape(nw, M, 3)
+    Rw = rT.reshape(k, nw, M).transpose(1, 0, 2)  # (W, k, M)
+    rr = np.matmul(Rw, Rw.transpose(0, 2, 1))  # Σ r rᵀ (W, k, k)
+    # Σ and Σ t of ω̂ and r over each window: products with the basis [1, t] (BLAS; a reduction
+    # over the middle axis of (W, M, 3) is ~20× slower).
+    t = np.arange(M, dtype=float) - 0.5 * (M - 1)
+    basis = np.stack((np.ones(M), t), axis=1)  # (M, 2)
+    mw = wT.reshape(3, nw, M) @ basis  # (3, W, 2)
+    mr = rT.reshape(k, nw, M) @ basis  # (k, W, 2)
+    return (rr, np.ascontiguousarray(mw[:, :, 0].T), np.ascontiguousarray(mw[:, :, 1].T),
+            np.ascontiguousarray(mr[:, :, 0].T), np.ascontiguousarray(mr[:, :, 1].T), wdot_sum)
+
+
+def _sample_moments_compiled(params: EkfParams, z0: Array, corr: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
+                             omega_dot_rad_s2: Array | None) -> Moments:
+    """_sample_moments_numpy in one compiled pass over the samples (no (6, n) or (k, n) temporaries)."""
+    k_mod = kernels.require()
+    M, k = params.samples_per_window, params.model.rows
+    g = np.ascontiguousarray(gyro_rad_s, dtype=float)
+    nw = g.shape[0] // M
+    g = g[:nw * M]
+    y = np.ascontiguousarray(np.asarray(accel_rows_m_s2, dtype=float)[:nw * M])
+    wdot = (np.empty(0) if omega_dot_rad_s2 is None
+            else np.ascontiguousarray(np.asarray(omega_dot_rad_s2, dtype=float)[:nw * M]))
+    S6, offset = _moment_inputs(params, z0)
+    rr, m1, ts = np.empty((nw, k, k)), np.empty((nw, 3)), np.empty((nw, 3))
+    rs, tr, wdot_sum = np.empty((nw, k)), np.empty((nw, k)), np.empty((nw, 3))
+    k_mod.window_moments(M, k, int(omega_dot_rad_s2 is not None), g, y, wdot, np.ascontiguousarray(corr),
+                            np.ascontiguousarray(z0[Z_GYRO], dtype=float), S6, offset,
+                            np.ascontiguousarray(params.model.c, dtype=float), rr, m1, ts, rs, tr, wdot_sum)
+    return rr, m1, ts, rs, tr, None if omega_dot_rad_s2 is None else wdot_sum
+
+
+def self_calibration_regressor(params: EkfParams, accel_m_s2: Array, m2: Array, omega_dot_mean_rad_s2: Array | None
                                ) -> Array:
     """(W, k, 3m) window mean of ∂h/∂D (§4.14): ∂y_j/∂D_ic = P_ji ā_i,c.
 
@@ -455,8 +535,8 @@ def self_calibration_regressor(params: EkfParams, accel_m_s2: Array, m2: Array, 
     rot = ww.reshape(nw, 9) @ params.channel_quad_t  # (W, m) n_i·ω×(ω×r_i)
     r = model.positions_b_m  # (m, 3)
     acc = np.einsum("wab,ib->wia", ww, r) - np.trace(ww, axis1=1, axis2=2)[:, None, None] * r[None, :, :]
-    if omega_dot_rad_s2 is not None:
-        wd = (ones @ omega_dot_rad_s2[:nw * M].reshape(nw, M, 3)) / M  # (W, 3)
+    if omega_dot_mean_rad_s2 is not None:
+        wd = omega_dot_mean_rad_s2  # (W, 3) window means of ω̇
         rot += wd @ params.channel_c_t
         acc += _cross_rows(wd, r)
     f_mean = ((ones @ a[:nw * M].reshape(nw, M, m)) / M - rot) @ params.force_pinv_t  # (W, 3)
@@ -501,7 +581,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     loop (the rotation as an affine map of the bias, the compressed innovation's pieces), and the
     per-window outputs are taken from the stored covariances after it.
 
-    The loop itself runs compiled (``_window_loop.c``, the same arithmetic in plain loops, on the
+    The loop itself runs compiled (``_kernels.c``, the same arithmetic in plain loops, on the
     block structure of Φ) when the extension is built and Φ has that structure; `compiled`
     False forces the numpy loop, True requires the compiled one.  A test holds the two equal.
     """
@@ -549,21 +629,24 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         phi_rows[:, :, ge_cols] = (-np.eye(3)[None, :, :, None] * inc.s[:, None, None, :]).reshape(nw, 3, 9)
     else:
         phi_rows = np.broadcast_to(phi_ab, (nw, *phi_ab.shape))
-    use_compiled = _compiled_loop_usable(params) if compiled is None else compiled
-    if use_compiled:
-        if _window_loop is None:
-            raise RuntimeError("the compiled window loop (companion.estimator._window_loop) is not built")
+    k_mod = kernels.choose(compiled)
+    if compiled is None and not (params.phi_block_form and info.wt_sum is not None):
+        k_mod = None
+    if k_mod is not None:
+        if not params.phi_block_form or info.wt_sum is None:
+            raise ValueError("the compiled loop needs Φ in block form and the windows' Σ t sums (accumulate's)")
         x = np.ascontiguousarray(x, dtype=float)
         P = np.array(P, dtype=float, order="C")  # written in place
         q_out = np.array(q_nb, dtype=float)
         out_ok_u8 = np.empty(nw, dtype=np.uint8)
-        _window_loop.run_windows(
-            n, out_dz.shape[1], nw, eb.start, er.start, ge.start if gyro_errors else -1,
+        k_mod.run_windows(
+            n, out_dz.shape[1], nw, k, params.samples_per_window, eb.start, er.start, ge.start if gyro_errors else -1,
             int(phi_rows.strides[0] != 0), int(earth is not None), x, P, q_out, np.ascontiguousarray(decay),
             np.ascontiguousarray(phi_rows[0] if phi_rows.strides[0] == 0 else phi_rows),
             np.ascontiguousarray(params.Qd0), np.ascontiguousarray(T, dtype=float), np.ascontiguousarray(z0),
             np.ascontiguousarray(rot_a), np.ascontiguousarray(rot_B), np.asarray(earth or (0.0, 0.0, 0.0), dtype=float),
-            np.ascontiguousarray(info.Lam), np.ascontiguousarray(info.eta), np.ascontiguousarray(info.rho, dtype=float),
+            *(np.ascontiguousarray(a, dtype=float) for a in (info.R, info.w_sum, info.wt_sum, info.G_mean, info.r_sum,
+                                                             info.rt_sum, params.S_flat, info.rho)),
             np.ascontiguousarray(nis_limit, dtype=float), out_q, out_x, out_P, out_dz, out_pzz, out_nis, out_ok_u8)
         out_nis /= dof
         out_ok[:] = out_ok_u8.astype(bool)
@@ -632,13 +715,10 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
                           bias_state))
 
 
-def _compiled_loop_usable(params: EkfParams) -> bool:
-    """Whether the compiled loop can run this model: built, and Φ of the block form it uses
-    (attitude block I, zero below it, diagonal elsewhere: the error-state model's)."""
-    if _window_loop is None:
-        return False
-    Phi, a = params.Phi0, params.layout.ATT
-    if a != slice(0, 3):
+def _phi_block_form(Phi: Array, layout: StateLayout) -> bool:
+    """Attitude block I, zero below it, diagonal elsewhere (the error-state model's Φ)."""
+    att = layout.ATT
+    if (att.start, att.stop) != (0, 3):
         return False
     rest = Phi[3:, 3:]
     return bool(np.array_equal(Phi[:3, :3], np.eye(3)) and not np.any(Phi[3:, :3])
@@ -672,7 +752,7 @@ def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window:
     S = Lam[:, Z_GYRO, Z_GYRO] - BC @ B.transpose(0, 2, 1)
     ea = eta[:, z_accel]
     g = eta[:, Z_GYRO] - np.einsum("wqk,wk->wq", BC, ea)
-    s = np.einsum("wk,wkl,wl->w", ea, Ci, ea)
+    s = np.einsum("wk,wk->w", np.einsum("wkl,wl->wk", Ci, ea), ea)
     scale = np.max(np.diagonal(Lam, axis1=1, axis2=2), axis=1)  # within a factor D of Λ's largest eigenvalue
     delta = np.where(scale > 0.0, 1e-12 * scale, 1.0)  # (a window without information: S = 0, rank 0)
     Sd = S.copy()
@@ -714,7 +794,9 @@ def offset_and_cov(bias_rad_s: Array, E_flat: Array, P_bb: Array, P_be: Array, P
     A = np.linalg.inv(np.eye(3) - E_flat.reshape(nw, 3, 3))
     o = np.einsum("wab,wb->wa", A, bias_rad_s)
     pbe = np.einsum("wacd,wd->wac", P_be.reshape(nw, 3, 3, 3), o)  # P_εE Bᵀ
-    inner = P_bb + pbe + pbe.transpose(0, 2, 1) + np.einsum("wabcd,wb,wd->wac", P_ee.reshape(nw, 3, 3, 3, 3), o, o)
+    # B P_EE Bᵀ contracted one index at a time (a three-operand einsum is several times slower).
+    ee_o = np.einsum("wabcd,wd->wabc", P_ee.reshape(nw, 3, 3, 3, 3), o)
+    inner = P_bb + pbe + pbe.transpose(0, 2, 1) + np.einsum("wabc,wb->wac", ee_o, o)
     return o, np.asarray(A @ inner @ A.transpose(0, 2, 1), dtype=float)
 
 

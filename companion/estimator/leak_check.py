@@ -145,20 +145,29 @@ class LeakCheck:
         x[:, :3] = f_mean
         x[:, 3] = 1.0
         u = np.einsum("wjl,wl->wj", S_inv, innovation_mean)
-        A_w = np.einsum("wa,wb,wjl->wajbl", x, x, S_inv).reshape(nw, 4 * k, 4 * k)
-        b_w = np.einsum("wa,wj->waj", x, u).reshape(nw, 4 * k)
+        # A_w = (x xᵀ) ⊗ S⁻¹ and b_w = x ⊗ u, as broadcast products (a three-operand einsum is
+        # several times slower).
+        xx = x[:, :, None] * x[:, None, :]
+        A_w = (xx[:, :, None, :, None] * S_inv[:, None, :, None, :]).reshape(nw, 4 * k, 4 * k)
+        b_w = (x[:, :, None] * u[:, None, :]).reshape(nw, 4 * k)
         B = self.settings.block_windows
-        # Windows (0-based within this chunk) that close a block.
+        # Windows (0-based within this chunk) that close a block; the sums up to each of them are
+        # the running sums of the segments between them.
         ends = np.flatnonzero((self._windows + np.arange(1, nw + 1)) % B == 0)
+        starts = np.concatenate(([0], ends[:-1] + 1)) if ends.size else np.zeros(0, dtype=np.intp)
         if ends.size:
-            cum_A = np.cumsum(A_w, axis=0)
-            cum_b = np.cumsum(b_w, axis=0)
-            for i in ends:
-                self._snapshots.append((self._cum_A + cum_A[i], self._cum_b + cum_b[i]))
+            seg_A = np.add.reduceat(A_w[:ends[-1] + 1], starts, axis=0)
+            seg_b = np.add.reduceat(b_w[:ends[-1] + 1], starts, axis=0)
+            for j, i in enumerate(ends):
+                self._cum_A = self._cum_A + seg_A[j]
+                self._cum_b = self._cum_b + seg_b[j]
+                self._snapshots.append((self._cum_A, self._cum_b))
                 if len(self._snapshots) == self._snapshots.maxlen:
                     self._evaluate(self._windows + int(i) + 1)
-        self._cum_A = self._cum_A + A_w.sum(axis=0)
-        self._cum_b = self._cum_b + b_w.sum(axis=0)
+        rest = int(ends[-1]) + 1 if ends.size else 0
+        if rest < nw:
+            self._cum_A = self._cum_A + A_w[rest:].sum(axis=0)
+            self._cum_b = self._cum_b + b_w[rest:].sum(axis=0)
         self._windows += nw
 
     def _evaluate(self, window: int) -> None:

@@ -1,0 +1,713 @@
+/* The per-window loop of the batched EKF (companion.estimator.ekf.run_windows), compiled.
+ *
+ * The same arithmetic as the numpy loop in ekf._run_windows_numpy, window after window:
+ * attitude propagation over the window (one exponential, mid-window and end attitudes), the
+ * attitude rows of Φ and Q_d rotated by the mid-window C_nb, P ← Φ P Φᵀ + Q_d, the reduction
+ * z = T x, the information update, the NIS gate and the attitude reset.  Only the window's matrices are touched, so there is nothing numpy
+ * gains over plain loops at these sizes (n ≤ ~50 states); what the numpy loop pays is ~45 calls
+ * of a few µs each per window.
+ *
+ * Φ has the structure the error-state model gives it (checked by the caller, which falls back
+ * to numpy otherwise): the attitude block is I, the rows below it are zero in the attitude
+ * columns and diagonal (the Gauss–Markov decays) elsewhere, so
+ *
+ *     Φ = [[I, A], [0, D]],  A = C_nb · (attitude rows of Φ at C = I),  D diagonal
+ *     Φ P Φᵀ = [[Paa + A Pra + G Aᵀ, G D], [D (Pra + Prr Aᵀ), D Prr D]],  G = Par + A Prr
+ *
+ * which is ~3·r² multiply-adds (r = n − 3) instead of 2·n³ for the dense product.
+ *
+ * The update takes the window's information as a factor (ekf.information_factor, formed here
+ * from the window's moments): Λ = UᵀU,
+ * η = Uᵀv with U of q = 2k rows, however many states z has.  The window is then a q-dimensional
+ * measurement of z with unit noise, and correct_information's d × d solve of I + Λ Pzz becomes a
+ * q × q Cholesky factorisation (push-through: (I + UᵀU Pzz)⁻¹ Uᵀ = Uᵀ (I + U Pzz Uᵀ)⁻¹):
+ *
+ *     S = I + U Pzz Uᵀ = L Lᵀ,  Y = U (P Tᵀ)ᵀ,  Z = L⁻¹ Y,  w = L⁻¹ v
+ *     x⁺ = x + Zᵀ w,  P⁺ = P − Zᵀ Z,  NIS = ρ − (|v|² − |w|²)
+ *
+ * with v, ρ moved to the chunk's current state first (v − U δz, ρ − 2 η·δz + δzᵀΛδz).
+ *
+ * Plain CPython extension over the buffer protocol (no numpy headers): every array is a
+ * C-contiguous float64 buffer whose size is checked against the dimensions passed.  The GIL is
+ * released while the loop runs.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <math.h>
+#include <string.h>
+
+#define SMALL_ANGLE_RAD 1e-6 /* companion.estimator.quaternion.SMALL_ANGLE_RAD */
+
+/* exp of a rotation vector as a unit quaternion (quaternion._exp_tuple). */
+static void quat_exp(double x, double y, double z, double e[4]) {
+    double angle = sqrt(x * x + y * y + z * z);
+    double k = angle < SMALL_ANGLE_RAD ? 0.5 - angle * angle / 48.0 : sin(0.5 * angle) / angle;
+    e[0] = cos(0.5 * angle);
+    e[1] = k * x;
+    e[2] = k * y;
+    e[3] = k * z;
+}
+
+/* out = p ⊗ q (quaternion._mul_tuple); out may not alias p or q. */
+static void quat_mul(const double p[4], const double q[4], double out[4]) {
+    out[0] = p[0] * q[0] - p[1] * q[1] - p[2] * q[2] - p[3] * q[3];
+    out[1] = p[0] * q[1] + p[1] * q[0] + p[2] * q[3] - p[3] * q[2];
+    out[2] = p[0] * q[2] - p[1] * q[3] + p[2] * q[0] + p[3] * q[1];
+    out[3] = p[0] * q[3] + p[1] * q[2] - p[2] * q[1] + p[3] * q[0];
+}
+
+/* Renormalise with a non-negative scalar part (quaternion._unit_tuple). */
+static void quat_unit(const double q[4], double out[4]) {
+    double n = sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]);
+    if (q[0] < 0.0) n = -n;
+    for (int a = 0; a < 4; a++) out[a] = q[a] / n;
+}
+
+/* q ← exp(v) ⊗ q for a NED rotation vector v (quaternion.correct_tuple). */
+static void quat_correct(double q[4], double x, double y, double z) {
+    double e[4], t[4];
+    quat_exp(x, y, z, e);
+    quat_mul(e, q, t);
+    quat_unit(t, q);
+}
+
+/* q_mid = q ⊗ exp(φ/2), q ← q_mid ⊗ exp(φ/2), each renormalised (quaternion.propagate_half_tuple). */
+static void quat_propagate_half(double q[4], const double phi[3], double q_mid[4]) {
+    double h[4], t[4];
+    quat_exp(0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2], h);
+    quat_mul(q, h, t);
+    quat_unit(t, q_mid);
+    quat_mul(q_mid, h, t);
+    quat_unit(t, q);
+}
+
+/* C_nb (row-major 3×3) of a unit quaternion (quaternion.dcm_tuple). */
+static void quat_dcm(const double q[4], double C[9]) {
+    double w = q[0], x = q[1], y = q[2], z = q[3];
+    C[0] = 1 - 2 * (y * y + z * z);
+    C[1] = 2 * (x * y - w * z);
+    C[2] = 2 * (x * z + w * y);
+    C[3] = 2 * (x * y + w * z);
+    C[4] = 1 - 2 * (x * x + z * z);
+    C[5] = 2 * (y * z - w * x);
+    C[6] = 2 * (x * z - w * y);
+    C[7] = 2 * (y * z + w * x);
+    C[8] = 1 - 2 * (x * x + y * y);
+}
+
+typedef struct {
+    Py_buffer view;
+    int held;
+} Buf;
+
+static int take(PyObject *obj, Buf *b, Py_ssize_t count, int writable, const char *name) {
+    b->held = 0;
+    if (PyObject_GetBuffer(obj, &b->view, PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0)) < 0) {
+        PyErr_Format(PyExc_TypeError, "%s: a C-contiguous%s buffer is needed", name, writable ? " writable" : "");
+        return -1;
+    }
+    b->held = 1;
+    Py_ssize_t item = strcmp(name, "out_ok") == 0 ? 1 : (Py_ssize_t)sizeof(double);
+    if (b->view.len != count * item) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, b->view.len, count * item);
+        return -1;
+    }
+    return 0;
+}
+
+enum {
+    B_X, B_P, B_Q, B_DECAY, B_PHI_ROWS, B_QD0, B_T, B_Z0, B_ROT_A, B_ROT_B, B_EARTH, B_R, B_WSUM, B_WTSUM, B_GMEAN, B_RSUM, B_RTSUM, B_SFLAT, B_RHO,
+    B_LIMIT, B_OUT_Q, B_OUT_X, B_OUT_P, B_OUT_DZ, B_OUT_PZZ, B_OUT_NIS, B_OUT_OK, B_COUNT
+};
+
+static const char *NAMES[B_COUNT] = {
+    "x", "P", "q", "decay", "phi_rows", "Qd0", "T", "z0", "rot_a", "rot_B", "earth", "R", "w_sum", "wt_sum", "G_mean", "r_sum", "rt_sum", "S_flat", "rho",
+    "nis_limit", "out_q", "out_x", "out_P", "out_dz", "out_pzz", "out_nis", "out_ok"};
+
+static const int WRITABLE[B_COUNT] = {1, 1, 1, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 1};
+
+static PyObject *run_windows(PyObject *self, PyObject *args) {
+    (void)self;
+    int n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth;
+    PyObject *obj[B_COUNT];
+    if (!PyArg_ParseTuple(args, "iiiiiiiiiiOOOOOOOOOOOOOOOOOOOOOOOOOOO", &n, &d, &nw, &k, &M, &eb, &er, &ge,
+                          &phi_per_window, &has_earth, &obj[B_X], &obj[B_P], &obj[B_Q], &obj[B_DECAY],
+                          &obj[B_PHI_ROWS], &obj[B_QD0], &obj[B_T], &obj[B_Z0], &obj[B_ROT_A], &obj[B_ROT_B],
+                          &obj[B_EARTH], &obj[B_R], &obj[B_WSUM], &obj[B_WTSUM], &obj[B_GMEAN], &obj[B_RSUM],
+                          &obj[B_RTSUM], &obj[B_SFLAT], &obj[B_RHO], &obj[B_LIMIT], &obj[B_OUT_Q], &obj[B_OUT_X],
+                          &obj[B_OUT_P], &obj[B_OUT_DZ], &obj[B_OUT_PZZ], &obj[B_OUT_NIS], &obj[B_OUT_OK]))
+        return NULL;
+    if (n < 4 || k < 1 || k > 32 || M < 1 || d < 3 + k || nw < 0 || eb < 3 || eb + 3 > n || er < 3 || er + 3 > n || ge + 9 > n ||
+        (ge >= 0 && ge < 3)) {
+        PyErr_SetString(PyExc_ValueError, "run_windows: inconsistent dimensions or state slices");
+        return NULL;
+    }
+    const int r = n - 3;
+    const Py_ssize_t counts[B_COUNT] = {
+        n, (Py_ssize_t)n * n, 4, n, (Py_ssize_t)(phi_per_window ? nw : 1) * 3 * r, (Py_ssize_t)n * n,
+        (Py_ssize_t)d * n, d, (Py_ssize_t)nw * 3, (Py_ssize_t)nw * 9, 3, (Py_ssize_t)nw * k * k, (Py_ssize_t)nw * 3,
+        (Py_ssize_t)nw * 3, (Py_ssize_t)nw * k * (d - 3 - k), (Py_ssize_t)nw * k, (Py_ssize_t)nw * k, (Py_ssize_t)k * 9, nw, nw, (Py_ssize_t)nw * 4, (Py_ssize_t)nw * n, (Py_ssize_t)nw * n * n,
+        (Py_ssize_t)nw * d, (Py_ssize_t)nw * d * d, nw, nw};
+    Buf b[B_COUNT];
+    int ok = 1;
+    for (int i = 0; i < B_COUNT; i++) b[i].held = 0;
+    for (int i = 0; i < B_COUNT && ok; i++)
+        if (take(obj[i], &b[i], counts[i], WRITABLE[i], NAMES[i]) < 0) ok = 0;
+    /* Scratch: A, QA, G (3×r each), the propagated P (n×n), P Tᵀ (d×n, transposed), Pzz (d×d),
+     * Y and Z (q×n each), U and U Pzz (q×d), L (q×q), R's Cholesky factor (k×k), and vectors. */
+    const int q = M > 1 ? 2 * k : k, p = d - 3 - k;
+    size_t scratch = (size_t)9 * r + (size_t)n * n + (size_t)n * d + (size_t)d * d + (size_t)2 * q * n +
+                     (size_t)2 * q * d + (size_t)q * q + (size_t)k * k + (size_t)d + (size_t)4 * q;
+    double *work = ok ? (double *)PyMem_RawMalloc(scratch * sizeof(double)) : NULL;
+    int *t_col = ok ? (int *)PyMem_RawMalloc((size_t)d * n * sizeof(int) + sizeof(int)) : NULL;
+    double *t_val = ok ? (double *)PyMem_RawMalloc((size_t)d * n * sizeof(double) + sizeof(double)) : NULL;
+    int *t_start = ok ? (int *)PyMem_RawMalloc((size_t)(d + 1) * sizeof(int)) : NULL;
+    if (ok && (!work || !t_col || !t_val || !t_start)) {
+        PyErr_NoMemory();
+        ok = 0;
+    }
+    if (ok) {
+        double *x = (double *)b[B_X].view.buf, *P = (double *)b[B_P].view.buf, *q_nb = (double *)b[B_Q].view.buf;
+        const double *decay = (const double *)b[B_DECAY].view.buf;
+        const double *phi_rows = (const double *)b[B_PHI_ROWS].view.buf;
+        const double *Qd0 = (const double *)b[B_QD0].view.buf, *T = (const double *)b[B_T].view.buf;
+        const double *z0 = (const double *)b[B_Z0].view.buf;
+        const double *rot_a = (const double *)b[B_ROT_A].view.buf, *rot_B = (const double *)b[B_ROT_B].view.buf;
+        const double *earth = (const double *)b[B_EARTH].view.buf;
+        const double *R_all = (const double *)b[B_R].view.buf, *w_sum = (const double *)b[B_WSUM].view.buf;
+        const double *wt_sum = (const double *)b[B_WTSUM].view.buf, *G_mean = (const double *)b[B_GMEAN].view.buf;
+        const double *r_sum = (const double *)b[B_RSUM].view.buf, *rt_sum = (const double *)b[B_RTSUM].view.buf;
+        const double *S_flat = (const double *)b[B_SFLAT].view.buf;
+        const double sqrt_m = sqrt((double)M), tt = M * ((double)M * M - 1) / 12.0, sqrt_tt = sqrt(tt);
+        const double *rho_all = (const double *)b[B_RHO].view.buf, *limit = (const double *)b[B_LIMIT].view.buf;
+        double *out_q = (double *)b[B_OUT_Q].view.buf, *out_x = (double *)b[B_OUT_X].view.buf;
+        double *out_P = (double *)b[B_OUT_P].view.buf, *out_dz = (double *)b[B_OUT_DZ].view.buf;
+        double *out_pzz = (double *)b[B_OUT_PZZ].view.buf, *out_nis = (double *)b[B_OUT_NIS].view.buf;
+        unsigned char *out_ok = (unsigned char *)b[B_OUT_OK].view.buf;
+
+        double *A = work, *QA = A + 3 * r, *G = QA + 3 * r, *Pp = G + 3 * r, *PTt = Pp + (size_t)n * n;
+        double *Pzz = PTt + (size_t)n * d, *Y = Pzz + (size_t)d * d, *Z = Y + (size_t)q * n;
+        double *UPzz = Z + (size_t)q * n, *Lc = UPzz + (size_t)q * d, *dz = Lc + (size_t)q * q;
+        double *vv = dz + d, *Ud = vv + q, *wv = Ud + q, *v = wv + q, *U = v + q, *Cr = U + (size_t)q * d;
+        /* T's nonzeros by row (it selects and sums state entries). */
+        int nnz = 0;
+        for (int j = 0; j < d; j++) {
+            t_start[j] = nnz;
+            for (int c = 0; c < n; c++)
+                if (T[(size_t)j * n + c] != 0.0) {
+                    t_col[nnz] = c;
+                    t_val[nnz] = T[(size_t)j * n + c];
+                    nnz++;
+                }
+        }
+        t_start[d] = nnz;
+
+        Py_BEGIN_ALLOW_THREADS
+        for (int w = 0; w < nw; w++) {
+            const double *rows = phi_rows + (phi_per_window ? (size_t)w * 3 * r : 0);
+            double bias[3], phi[3], q_mid[4], C[9];
+            for (int a = 0; a < 3; a++) bias[a] = x[eb + a] + x[er + a];
+            const double *ra = rot_a + 3 * w, *rB = rot_B + 9 * w;
+            if (ge >= 0) {
+                const double *E = x + ge;
+                double e1[3], v[3], ph[3];
+                for (int a = 0; a < 3; a++) e1[a] = E[3 * a] * bias[0] + E[3 * a + 1] * bias[1] + E[3 * a + 2] * bias[2];
+                for (int a = 0; a < 3; a++)
+                    v[a] = bias[a] + e1[a] + (E[3 * a] * e1[0] + E[3 * a + 1] * e1[1] + E[3 * a + 2] * e1[2]);
+                for (int a = 0; a < 3; a++) ph[a] = ra[a] + (rB[3 * a] * v[0] + rB[3 * a + 1] * v[1] + rB[3 * a + 2] * v[2]);
+                for (int a = 0; a < 3; a++)
+                    phi[a] = ph[a] - (E[3 * a] * ph[0] + E[3 * a + 1] * ph[1] + E[3 * a + 2] * ph[2]);
+            } else {
+                for (int a = 0; a < 3; a++)
+                    phi[a] = ra[a] + (rB[3 * a] * bias[0] + rB[3 * a + 1] * bias[1] + rB[3 * a + 2] * bias[2]);
+            }
+            quat_propagate_half(q_nb, phi, q_mid);
+            if (has_earth) quat_correct(q_nb, earth[0], earth[1], earth[2]);
+            quat_dcm(q_mid, C);
+            /* Attitude rows of Φ and of Q_d over the other states, rotated by C. */
+            for (int a = 0; a < 3; a++)
+                for (int j = 0; j < r; j++) {
+                    A[a * r + j] = C[3 * a] * rows[j] + C[3 * a + 1] * rows[r + j] + C[3 * a + 2] * rows[2 * r + j];
+                    QA[a * r + j] = C[3 * a] * Qd0[3 + j] + C[3 * a + 1] * Qd0[n + 3 + j] +
+                                    C[3 * a + 2] * Qd0[2 * n + 3 + j];
+                }
+            for (int j = 0; j < n; j++) x[j] *= decay[j];
+            /* P ← Φ P Φᵀ + Q_d on the blocks (see the header). */
+            for (int a = 0; a < 3; a++) {
+                double *Ga = G + a * r;
+                memcpy(Ga, P + (size_t)a * n + 3, (size_t)r * sizeof(double));
+                for (int l = 0; l < r; l++) {
+                    const double al = A[a * r + l], *Pl = P + (size_t)(3 + l) * n + 3;
+                    for (int j = 0; j < r; j++) Ga[j] += al * Pl[j];
+                }
+            }
+            for (int a = 0; a < 3; a++)
+                for (int c = 0; c < 3; c++) {
+                    double s = P[(size_t)a * n + c];
+                    for (int l = 0; l < r; l++)
+                        s += A[a * r + l] * P[(size_t)(3 + l) * n + c] + G[a * r + l] * A[c * r + l];
+                    Pp[(size_t)a * n + c] = s + Qd0[(size_t)a * n + c];
+                }
+            for (int a = 0; a < 3; a++)
+                for (int j = 0; j < r; j++) Pp[(size_t)a * n + 3 + j] = G[a * r + j] * decay[3 + j] + QA[a * r + j];
+            for (int i = 0; i < r; i++) {
+                const double *Pi = P + (size_t)(3 + i) * n;
+                double di = decay[3 + i];
+                double s0 = Pi[0], s1 = Pi[1], s2 = Pi[2];
+                for (int l = 0; l < r; l++) {
+                    double p = Pi[3 + l];
+                    s0 += p * A[l];
+                    s1 += p * A[r + l];
+                    s2 += p * A[2 * r + l];
+                }
+                Pp[(size_t)(3 + i) * n] = di * s0 + QA[i];
+                Pp[(size_t)(3 + i) * n + 1] = di * s1 + QA[r + i];
+                Pp[(size_t)(3 + i) * n + 2] = di * s2 + QA[2 * r + i];
+                double *row = Pp + (size_t)(3 + i) * n + 3;
+                const double *q_row = Qd0 + (size_t)(3 + i) * n + 3;
+                for (int j = 0; j < r; j++) row[j] = di * Pi[3 + j] * decay[3 + j] + q_row[j];
+            }
+            memcpy(P, Pp, (size_t)n * n * sizeof(double));
+            /* z = T x: δz, P Tᵀ, T P Tᵀ. */
+            for (int j = 0; j < d; j++) {
+                double s = 0.0;
+                for (int e = t_start[j]; e < t_start[j + 1]; e++) s += t_val[e] * x[t_col[e]];
+                dz[j] = s - z0[j];
+            }
+            /* (P Tᵀ)ᵀ = T Pᵀ row by row: sums of P's columns, read along P's rows. */
+            for (int j = 0; j < d; j++) {
+                double *row = PTt + (size_t)j * n;
+                for (int i = 0; i < n; i++) {
+                    double s = 0.0;
+                    for (int e = t_start[j]; e < t_start[j + 1]; e++) s += t_val[e] * P[(size_t)i * n + t_col[e]];
+                    row[i] = s;
+                }
+            }
+            for (int j = 0; j < d; j++)
+                for (int l = 0; l < d; l++) {
+                    double s = 0.0;
+                    for (int e = t_start[j]; e < t_start[j + 1]; e++) s += t_val[e] * PTt[(size_t)l * n + t_col[e]];
+                    Pzz[(size_t)j * d + l] = s;
+                }
+            memcpy(out_dz + (size_t)w * d, dz, (size_t)d * sizeof(double));
+            memcpy(out_pzz + (size_t)w * d * d, Pzz, (size_t)d * d * sizeof(double));
+            /* The window's information as a factor (ekf.information_factor): with R = C Cᵀ,
+             * U = [√M C⁻¹H₀; √Σt² C⁻¹H₁], v = [C⁻¹Σr / √M; C⁻¹Σtr / √Σt²], H₀ = [−J̄, I, Ḡ] and
+             * H₁ = [−2 S ṡ, 0, 0] (J̄ = 2 S ω̄ at the window's mean rate, ṡ its slope). */
+            int chol_ok = 1;
+            const double *Rw = R_all + (size_t)w * k * k;
+            for (int a = 0; a < k && chol_ok; a++)
+                for (int c = 0; c <= a; c++) {
+                    double s = Rw[a * k + c];
+                    for (int e = 0; e < c; e++) s -= Cr[a * k + e] * Cr[c * k + e];
+                    if (a == c) {
+                        if (!(s > 0.0)) {
+                            chol_ok = 0;
+                            break;
+                        }
+                        Cr[a * k + a] = sqrt(s);
+                    } else {
+                        Cr[a * k + c] = s / Cr[c * k + c];
+                    }
+                }
+            {
+                const double *ws = w_sum + 3 * (size_t)w, *wts = wt_sum + 3 * (size_t)w;
+                const double *Gw = G_mean + (size_t)w * k * p, *rs = r_sum + (size_t)w * k, *rts = rt_sum + (size_t)w * k;
+                for (int j = 0; j < k; j++) {
+                    double *U0 = U + (size_t)j * d, *U1 = U + (size_t)(k + j) * d;
+                    const double *Sj = S_flat + 9 * j;
+                    for (int a = 0; a < 3; a++) {
+                        U0[a] = (-2.0 / M) * (Sj[3 * a] * ws[0] + Sj[3 * a + 1] * ws[1] + Sj[3 * a + 2] * ws[2]);
+                        if (M > 1)
+                            U1[a] = (-2.0 / tt) * (Sj[3 * a] * wts[0] + Sj[3 * a + 1] * wts[1] + Sj[3 * a + 2] * wts[2]);
+                    }
+                    for (int l = 0; l < k; l++) U0[3 + l] = j == l ? 1.0 : 0.0;
+                    for (int l = 0; l < p; l++) U0[3 + k + l] = Gw[(size_t)j * p + l];
+                    if (M > 1)
+                        for (int l = 3; l < d; l++) U1[l] = 0.0;
+                    v[j] = rs[j];
+                    if (M > 1) v[k + j] = rts[j];
+                }
+                /* Forward substitution by C, row by row, then the scale factors. */
+                for (int j = 0; j < k && chol_ok; j++) {
+                    double *U0 = U + (size_t)j * d, *U1 = U + (size_t)(k + j) * d;
+                    for (int e = 0; e < j; e++) {
+                        const double c = Cr[j * k + e], *E0 = U + (size_t)e * d, *E1 = U + (size_t)(k + e) * d;
+                        for (int l = 0; l < d; l++) U0[l] -= c * E0[l];
+                        v[j] -= c * v[e];
+                        if (M > 1) {
+                            for (int l = 0; l < 3; l++) U1[l] -= c * E1[l];
+                            v[k + j] -= c * v[k + e];
+                        }
+                    }
+                    const double inv = 1.0 / Cr[j * k + j];
+                    for (int l = 0; l < d; l++) U0[l] *= inv;
+                    v[j] *= inv;
+                    if (M > 1) {
+                        for (int l = 0; l < 3; l++) U1[l] *= inv;
+                        v[k + j] *= inv;
+                    }
+                }
+                for (int j = 0; j < k; j++) {
+                    double *U0 = U + (size_t)j * d, *U1 = U + (size_t)(k + j) * d;
+                    for (int l = 0; l < d; l++) U0[l] *= sqrt_m;
+                    v[j] /= sqrt_m;
+                    if (M > 1) {
+                        for (int l = 0; l < 3; l++) U1[l] *= sqrt_tt;
+                        v[k + j] /= sqrt_tt;
+                    }
+                }
+            }
+            /* The window's residuals at the current state: v − U δz, ρ − 2 η·δz + δzᵀΛδz. */
+            double rho = rho_all[w], vsq = 0.0;
+            for (int a = 0; a < q; a++) {
+                double s = 0.0;
+                for (int j = 0; j < d; j++) s += U[(size_t)a * d + j] * dz[j];
+                Ud[a] = s;
+                vv[a] = v[a] - s;
+                rho -= 2.0 * v[a] * s - s * s;
+                vsq += vv[a] * vv[a];
+            }
+            /* Y = U (P Tᵀ)ᵀ (q×n), U Pzz (q×d), S = I + U Pzz Uᵀ = L Lᵀ. */
+            for (int a = 0; a < q; a++) {
+                double *Ya = Y + (size_t)a * n, *Ma = UPzz + (size_t)a * d;
+                const double *Ua = U + (size_t)a * d;
+                for (int i = 0; i < n; i++) Ya[i] = 0.0;
+                for (int l = 0; l < d; l++) Ma[l] = 0.0;
+                for (int j = 0; j < d; j++) {
+                    const double u = Ua[j], *Pj = PTt + (size_t)j * n, *Zj = Pzz + (size_t)j * d;
+                    if (u == 0.0) continue;
+                    for (int i = 0; i < n; i++) Ya[i] += u * Pj[i];
+                    for (int l = 0; l < d; l++) Ma[l] += u * Zj[l];
+                }
+            }
+            int pd = chol_ok;
+            for (int a = 0; a < q && pd; a++)
+                for (int c = 0; c <= a; c++) {
+                    double s = a == c ? 1.0 : 0.0;
+                    const double *Ma = UPzz + (size_t)a * d, *Uc = U + (size_t)c * d;
+                    for (int l = 0; l < d; l++) s += Ma[l] * Uc[l];
+                    for (int e = 0; e < c; e++) s -= Lc[a * q + e] * Lc[c * q + e];
+                    if (a == c) {
+                        if (!(s > 0.0)) { /* not positive definite (non-finite input): reject */
+                            pd = 0;
+                            break;
+                        }
+                        Lc[a * q + a] = sqrt(s);
+                    } else {
+                        Lc[a * q + c] = s / Lc[c * q + c];
+                    }
+                }
+            double nis = NAN;
+            if (pd) {
+                /* Z = L⁻¹ Y, w = L⁻¹ v (forward substitution, row by row). */
+                double wsq = 0.0;
+                for (int a = 0; a < q; a++) {
+                    double *Za = Z + (size_t)a * n;
+                    memcpy(Za, Y + (size_t)a * n, (size_t)n * sizeof(double));
+                    double s = vv[a];
+                    for (int e = 0; e < a; e++) {
+                        const double l = Lc[a * q + e], *Ze = Z + (size_t)e * n;
+                        for (int i = 0; i < n; i++) Za[i] -= l * Ze[i];
+                        s -= l * wv[e];
+                    }
+                    const double inv = 1.0 / Lc[a * q + a];
+                    for (int i = 0; i < n; i++) Za[i] *= inv;
+                    wv[a] = s * inv;
+                    wsq += wv[a] * wv[a];
+                }
+                nis = rho - (vsq - wsq);
+            }
+            int accepted = nis <= limit[w]; /* NaN: rejected */
+            if (accepted) {
+                /* x += Zᵀ w, P −= Zᵀ Z (the lower triangle, mirrored). */
+                for (int a = 0; a < q; a++) {
+                    const double wa = wv[a], *Za = Z + (size_t)a * n;
+                    for (int i = 0; i < n; i++) x[i] += wa * Za[i];
+                }
+                for (int i = 0; i < n; i++) {
+                    double *Pi = P + (size_t)i * n;
+                    for (int a = 0; a < q; a++) {
+                        const double zi = Z[(size_t)a * n + i], *Za = Z + (size_t)a * n;
+                        for (int j = 0; j <= i; j++) Pi[j] -= zi * Za[j];
+                    }
+                    for (int j = 0; j < i; j++) P[(size_t)j * n + i] = Pi[j];
+                }
+                /* Reset: fold δθ into the nominal attitude (q_true = exp(δθ_n) ⊗ q̂). */
+                quat_correct(q_nb, x[0], x[1], x[2]);
+                x[0] = x[1] = x[2] = 0.0;
+            }
+            memcpy(out_q + (size_t)w * 4, q_nb, 4 * sizeof(double));
+            memcpy(out_x + (size_t)w * n, x, (size_t)n * sizeof(double));
+            memcpy(out_P + (size_t)w * n * n, P, (size_t)n * n * sizeof(double));
+            out_nis[w] = nis;
+            out_ok[w] = (unsigned char)accepted;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyMem_RawFree(work);
+    PyMem_RawFree(t_col);
+    PyMem_RawFree(t_val);
+    PyMem_RawFree(t_start);
+    for (int i = 0; i < B_COUNT; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
+/* window_moments(M, k, has_wdot, g, y, wdot, corr, bias, S6, offset, c, rr, m1, ts, rs, tr, wdot_sum)
+ *
+ * The per-sample pass of ekf.accumulate for W = n / M windows of M samples (ekf._sample_moments):
+ *     ω̂ = corr ω_g − bias,  r = y − S6 [ω̂²; products] + offset − c corr ω̇_g
+ * and per window Σ r rᵀ (rr, W×k×k), Σ ω̂ (m1), Σ t ω̂ (ts), Σ r (rs), Σ t r (tr), Σ ω̇_g (wdot_sum,
+ * raw), t the offset from the window's middle. */
+static PyObject *window_moments(PyObject *self, PyObject *args) {
+    (void)self;
+    int M, k, has_wdot;
+    PyObject *obj[14];
+    if (!PyArg_ParseTuple(args, "iiiOOOOOOOOOOOOOO", &M, &k, &has_wdot, &obj[0], &obj[1], &obj[2], &obj[3],
+                          &obj[4], &obj[5], &obj[6], &obj[7], &obj[8], &obj[9], &obj[10], &obj[11], &obj[12],
+                          &obj[13]))
+        return NULL;
+    static const char *names[14] = {"g", "y", "wdot", "corr", "bias", "S6", "offset", "c",
+                                    "rr", "m1", "ts", "rs", "tr", "wdot_sum"};
+    if (M < 1 || k < 1 || k > 64) {
+        PyErr_SetString(PyExc_ValueError, "window_moments: M ≥ 1 and 1 ≤ k ≤ 64");
+        return NULL;
+    }
+    Buf b[14];
+    for (int i = 0; i < 14; i++) b[i].held = 0;
+    int ok = 1;
+    Py_ssize_t n = 0, nw = 0;
+    if (PyObject_GetBuffer(obj[0], &b[0].view, PyBUF_C_CONTIGUOUS) < 0) {
+        ok = 0;
+    } else {
+        const Py_ssize_t len = b[0].view.len;
+        PyBuffer_Release(&b[0].view);
+        n = len / (Py_ssize_t)(3 * sizeof(double));
+        nw = n / M;
+        if (n * 3 * (Py_ssize_t)sizeof(double) != len || nw * M != n) {
+            PyErr_SetString(PyExc_ValueError, "window_moments: g must be (W·M, 3)");
+            ok = 0;
+        }
+    }
+    const Py_ssize_t counts[14] = {n * 3, n * k, has_wdot ? n * 3 : 0, 9, 3, (Py_ssize_t)k * 6, k,
+                                   (Py_ssize_t)k * 3, nw * k * k, nw * 3, nw * 3, nw * k, nw * k, nw * 3};
+    for (int i = 0; i < 14 && ok; i++)
+        if (take(obj[i], &b[i], counts[i], i >= 8, names[i]) < 0) ok = 0;
+    if (ok) {
+        const double *g = (const double *)b[0].view.buf, *y = (const double *)b[1].view.buf;
+        const double *wd = (const double *)b[2].view.buf, *C = (const double *)b[3].view.buf;
+        const double *bias = (const double *)b[4].view.buf, *S6 = (const double *)b[5].view.buf;
+        const double *off = (const double *)b[6].view.buf, *c = (const double *)b[7].view.buf;
+        double *rr = (double *)b[8].view.buf, *m1 = (double *)b[9].view.buf, *ts = (double *)b[10].view.buf;
+        double *rs = (double *)b[11].view.buf, *tr = (double *)b[12].view.buf, *wsum = (double *)b[13].view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        double r[64];
+        const double mid = 0.5 * (M - 1);
+        for (Py_ssize_t w = 0; w < nw; w++) {
+            double *rrw = rr + w * k * k, *rsw = rs + w * k, *trw = tr + w * k;
+            double s1[3] = {0, 0, 0}, st[3] = {0, 0, 0}, sd[3] = {0, 0, 0};
+            for (int j = 0; j < k * k; j++) rrw[j] = 0.0;
+            for (int j = 0; j < k; j++) rsw[j] = trw[j] = 0.0;
+            for (int i = 0; i < M; i++) {
+                const Py_ssize_t at = w * M + i;
+                const double *gi = g + 3 * at, *yi = y + k * at;
+                const double t = i - mid;
+                double o[3], q6[6];
+                for (int a = 0; a < 3; a++) o[a] = C[3 * a] * gi[0] + C[3 * a + 1] * gi[1] + C[3 * a + 2] * gi[2] - bias[a];
+                q6[0] = o[0] * o[0];
+                q6[1] = o[1] * o[1];
+                q6[2] = o[2] * o[2];
+                q6[3] = o[0] * o[1];
+                q6[4] = o[0] * o[2];
+                q6[5] = o[1] * o[2];
+                for (int j = 0; j < k; j++) {
+                    const double *Sj = S6 + 6 * j;
+                    r[j] = yi[j] - (Sj[0] * q6[0] + Sj[1] * q6[1] + Sj[2] * q6[2] + Sj[3] * q6[3] + Sj[4] * q6[4] +
+                                    Sj[5] * q6[5]) + off[j];
+                }
+                if (has_wdot) {
+                    const double *di = wd + 3 * at;
+                    double e[3];
+                    for (int a = 0; a < 3; a++) {
+                        e[a] = C[3 * a] * di[0] + C[3 * a + 1] * di[1] + C[3 * a + 2] * di[2];
+                        sd[a] += di[a];
+                    }
+                    for (int j = 0; j < k; j++) r[j] -= c[3 * j] * e[0] + c[3 * j + 1] * e[1] + c[3 * j + 2] * e[2];
+                }
+                for (int a = 0; a < 3; a++) {
+                    s1[a] += o[a];
+                    st[a] += t * o[a];
+                }
+                for (int j = 0; j < k; j++) {
+                    const double rj = r[j];
+                    rsw[j] += rj;
+                    trw[j] += t * rj;
+                    for (int l = 0; l <= j; l++) rrw[j * k + l] += rj * r[l];
+                }
+            }
+            for (int j = 0; j < k; j++)
+                for (int l = 0; l < j; l++) rrw[l * k + j] = rrw[j * k + l];
+            for (int a = 0; a < 3; a++) {
+                m1[3 * w + a] = s1[a];
+                ts[3 * w + a] = st[a];
+                wsum[3 * w + a] = sd[a];
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 14; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
+/* centred_slope(K, dt, x, out): the slope of the centred least-squares line over ±K samples at
+ * samples K … n−K−1 of x (n×d) into out ((n−2K)×d) (derivative.centred_slope).
+ *
+ * D_k = Σ_{j=1..K} j (x_{k+j} − x_{k−j}) is taken exactly at the start of each block of
+ * SLOPE_BLOCK outputs and carried along it by the recurrence
+ *     D_k = D_{k−1} + K x_{k+K} + (K + 1) x_{k−K−1} − Σ_{j=−K..K} x_{k−1+j},
+ * on x less the block's first sample (Σ j = 0, so D is unchanged), which keeps the terms at the
+ * size of the signal's change over the block and the rounding near 1e-13 of the slope's scale. */
+#define SLOPE_BLOCK 64
+static PyObject *centred_slope(PyObject *self, PyObject *args) {
+    (void)self;
+    int K;
+    double dt;
+    Py_ssize_t d;
+    PyObject *ox, *oout;
+    if (!PyArg_ParseTuple(args, "idnOO", &K, &dt, &d, &ox, &oout)) return NULL;
+    if (K < 1 || d < 1) {
+        PyErr_SetString(PyExc_ValueError, "centred_slope: K ≥ 1 and d ≥ 1");
+        return NULL;
+    }
+    Buf bx, bo;
+    bx.held = bo.held = 0;
+    if (PyObject_GetBuffer(ox, &bx.view, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    bx.held = 1;
+    const Py_ssize_t n = bx.view.len / (Py_ssize_t)(d * sizeof(double)), m = n - 2 * (Py_ssize_t)K;
+    int ok = n * d * (Py_ssize_t)sizeof(double) == bx.view.len && m >= 0;
+    if (!ok) PyErr_SetString(PyExc_ValueError, "centred_slope: x must be (n, d) with n ≥ 2K");
+    if (ok && take(oout, &bo, m * d, 1, "out") < 0) ok = 0;
+    if (ok) {
+        const double *x = (const double *)bx.view.buf;
+        double *out = (double *)bo.view.buf;
+        double jj = 0.0;
+        for (int j = 1; j <= K; j++) jj += 2.0 * j * j;
+        const double inv = 1.0 / (dt * jj);
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t col = 0; col < d; col++)
+            for (Py_ssize_t start = 0; start < m; start += SLOPE_BLOCK) {
+                const Py_ssize_t stop = start + SLOPE_BLOCK < m ? start + SLOPE_BLOCK : m;
+                const double x0 = x[start * d + col];
+                /* output i is centred on sample k = i + K */
+                const Py_ssize_t k0 = start + K;
+                double D = 0.0, S = 0.0;
+                for (int j = 1; j <= K; j++) D += j * (x[(k0 + j) * d + col] - x[(k0 - j) * d + col]);
+                for (int j = -K; j <= K; j++) S += x[(k0 + j) * d + col] - x0;
+                out[start * d + col] = D * inv;
+                for (Py_ssize_t i = start + 1; i < stop; i++) {
+                    const Py_ssize_t k = i + K; /* D at k from D at k − 1 */
+                    const double lo = x[(k - 1 - K) * d + col] - x0, hi = x[(k + K) * d + col] - x0;
+                    D += K * hi + (K + 1) * lo - S; /* S: Σ over [k − 1 − K, k − 1 + K] */
+                    S += hi - lo;
+                    out[i * d + col] = D * inv;
+                }
+            }
+        Py_END_ALLOW_THREADS
+    }
+    if (bx.held) PyBuffer_Release(&bx.view);
+    if (bo.held) PyBuffer_Release(&bo.view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
+/* window_increments(M, dt, omega, s, X, u, Y, v): attitude.window_increments in one pass.
+ * With a_k = ω_k dt over each window's M samples: s = Σ a_k, X = Σ_{j<k} a_j × a_k,
+ * u = Σ (2k − M + 1) a_k, Y = Σ a_{k−1} × a_k, v = a_{M−1} − a_0, (W, 3) each. */
+static PyObject *window_increments(PyObject *self, PyObject *args) {
+    (void)self;
+    int M;
+    double dt;
+    PyObject *obj[6];
+    if (!PyArg_ParseTuple(args, "idOOOOOO", &M, &dt, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4], &obj[5]))
+        return NULL;
+    if (M < 1) {
+        PyErr_SetString(PyExc_ValueError, "window_increments: M ≥ 1");
+        return NULL;
+    }
+    Buf b[6];
+    for (int i = 0; i < 6; i++) b[i].held = 0;
+    if (PyObject_GetBuffer(obj[0], &b[0].view, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    b[0].held = 1;
+    const Py_ssize_t n = b[0].view.len / (Py_ssize_t)(3 * sizeof(double)), nw = n / M;
+    int ok = n * 3 * (Py_ssize_t)sizeof(double) == b[0].view.len && nw * M == n;
+    if (!ok) PyErr_SetString(PyExc_ValueError, "window_increments: omega must be (W·M, 3)");
+    static const char *names[6] = {"omega", "s", "X", "u", "Y", "v"};
+    for (int i = 1; i < 6 && ok; i++)
+        if (take(obj[i], &b[i], nw * 3, 1, names[i]) < 0) ok = 0;
+    if (ok) {
+        const double *om = (const double *)b[0].view.buf;
+        double *S = (double *)b[1].view.buf, *X = (double *)b[2].view.buf, *U = (double *)b[3].view.buf;
+        double *Y = (double *)b[4].view.buf, *V = (double *)b[5].view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (Py_ssize_t w = 0; w < nw; w++) {
+            const double *o = om + 3 * w * M;
+            double pre[3] = {0, 0, 0}, x[3] = {0, 0, 0}, u[3] = {0, 0, 0}, y[3] = {0, 0, 0}, prev[3];
+            for (int kk = 0; kk < M; kk++) {
+                const double a0 = o[3 * kk] * dt, a1 = o[3 * kk + 1] * dt, a2 = o[3 * kk + 2] * dt;
+                const double c = 2.0 * kk - M + 1.0;
+                x[0] += pre[1] * a2 - pre[2] * a1;
+                x[1] += pre[2] * a0 - pre[0] * a2;
+                x[2] += pre[0] * a1 - pre[1] * a0;
+                if (kk > 0) {
+                    y[0] += prev[1] * a2 - prev[2] * a1;
+                    y[1] += prev[2] * a0 - prev[0] * a2;
+                    y[2] += prev[0] * a1 - prev[1] * a0;
+                }
+                u[0] += c * a0;
+                u[1] += c * a1;
+                u[2] += c * a2;
+                pre[0] += a0;
+                pre[1] += a1;
+                pre[2] += a2;
+                prev[0] = a0;
+                prev[1] = a1;
+                prev[2] = a2;
+            }
+            for (int i = 0; i < 3; i++) {
+                S[3 * w + i] = pre[i];
+                X[3 * w + i] = x[i];
+                U[3 * w + i] = u[i];
+                Y[3 * w + i] = y[i];
+                V[3 * w + i] = o[3 * (M - 1) + i] * dt - o[i] * dt;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 6; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef METHODS[] = {
+    {"run_windows", run_windows, METH_VARARGS,
+     "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
+     "z0, rot_a, rot_B, earth, R, w_sum, wt_sum, G_mean, r_sum, rt_sum, S_flat, rho, nis_limit, out_q, out_x, out_P, out_dz, out_pzz, out_nis, out_ok)\n"
+     "The per-window loop of ekf.run_windows; x, P, q and the out_* buffers are written in place."},
+    {"window_moments", window_moments, METH_VARARGS,
+     "window_moments(M, k, has_wdot, g, y, wdot, corr, bias, S6, offset, c, rr, m1, ts, rs, tr, wdot_sum)\n"
+     "The per-sample pass of ekf.accumulate; the last six buffers are written."},
+    {"centred_slope", centred_slope, METH_VARARGS,
+     "centred_slope(K, dt, d, x, out): slope of the centred ±K least-squares line, into out."},
+    {"window_increments", window_increments, METH_VARARGS,
+     "window_increments(M, dt, omega, s, X, u, Y, v): attitude.window_increments, into the five (W, 3) buffers."},
+    {NULL, NULL, 0, NULL}};
+
+static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_kernels",
+                                    "The EKF's per-window loop, compiled (companion.estimator.ekf).", -1, METHODS};
+
+PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&MODULE); }
