@@ -56,8 +56,10 @@ def machine() -> dict[str, Any]:
                 break
     except OSError:
         pass
+    from companion.estimator import kernels
+
     return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "platform": platform.platform()}
+            "numpy": np.__version__, "platform": platform.platform(), "compiled_kernels": kernels.built()}
 
 
 def write_replay_file(path: Path, duration_s: float, seed: int, repeat: int = 1, scenario: str = "paper") -> int:
@@ -94,15 +96,17 @@ def timed_process(args: list[str]) -> tuple[float, float, float, str]:
 
 
 def replay_benchmark(path: Path, samples: int, config: Path | None = None,
-                     output: Path | None = None) -> dict[str, Any]:
-    """`companion replay --input` on `path` as a separate process, timed from start to exit."""
+                     output: Path | None = None, runs: int = 3) -> dict[str, Any]:
+    """`companion replay --input` on `path` as a separate process, timed from start to exit; the
+    run of median wall time of `runs` (this host's speed wanders by tens of per cent)."""
     config = config or default_config_path()
     shown = _shown_path(config)
     cmd = [sys.executable, "-m", "companion", "replay", "--input", str(path), "--config", str(config),
            "--method", "ekf", "--json", "--quiet"]
     if output is not None:
         cmd += ["--output", str(output)]
-    wall, cpu, rss, out = timed_process(cmd)
+    timed = sorted((timed_process(cmd) for _ in range(runs)), key=lambda r: r[0])
+    wall, cpu, rss, out = timed[len(timed) // 2]
     inner = json.loads(out)
     result = {"command": f"companion replay --input FILE.npz --config {shown} --method ekf --json"
                          + (" --output EST.npz" if output is not None else ""),
@@ -111,7 +115,8 @@ def replay_benchmark(path: Path, samples: int, config: Path | None = None,
               "startup_s": inner.get("startup_s"),
               # The replay reports its own VmHWM: a forked child's ru_maxrss would include the
               # parent's memory at fork time.
-              "peak_rss_mb": inner["peak_rss_mb"], "ru_maxrss_mb": rss}
+              "peak_rss_mb": inner["peak_rss_mb"], "ru_maxrss_mb": rss,
+              "runs": runs, "wall_s_min_max": [timed[0][0], timed[-1][0]]}
     if output is not None:
         with np.load(output) as est:
             result["output_updates"] = int(est["t_s"].shape[0])
@@ -206,20 +211,26 @@ def filterpy_baseline(samples: int, seed: int = 1) -> dict[str, Any]:
             "note": f"timed on {samples} samples; per-sample cost extrapolated to the full replay"}
 
 
-def batched_in_process(path: Path) -> dict[str, Any]:
-    """The batched filter alone on the same file, in this process (no start-up, no reading)."""
+def batched_in_process(path: Path, config: Path | None = None, *, numpy_forms: bool = False) -> dict[str, Any]:
+    """The batched filter alone on the same file, in this process (no start-up, no reading); with
+    `numpy_forms`, on the numpy forms of the compiled kernels (what runs where they are not built)."""
+    import contextlib
+
+    from companion.estimator import kernels
     from companion.estimator.startup import in_flight
     from companion.ingest.build import start_driver
 
-    cfg = load_config(default_config_path())
+    cfg = load_config(config or default_config_path())
     with np.load(path) as z:
         gyro, accel, q0 = z["gyro_rad_s"], z["accel_m_s2"], z["q0_nb"]
-    drv = start_driver(cfg, in_flight(q0))
-    t0 = time.perf_counter()
-    for i in range(0, gyro.shape[0], 50_000):
-        drv.push(gyro[i:i + 50_000], accel[i:i + 50_000])
-    wall = time.perf_counter() - t0
-    return {"samples": int(gyro.shape[0]), "wall_s": wall, "per_sample_us": wall / gyro.shape[0] * 1e6}
+    with kernels.numpy_forms() if numpy_forms else contextlib.nullcontext():
+        drv = start_driver(cfg, in_flight(q0))
+        t0 = time.perf_counter()
+        for i in range(0, gyro.shape[0], 50_000):
+            drv.push(gyro[i:i + 50_000], accel[i:i + 50_000])
+        wall = time.perf_counter() - t0
+    return {"samples": int(gyro.shape[0]), "wall_s": wall, "per_sample_us": wall / gyro.shape[0] * 1e6,
+            "kernels": "numpy forms" if numpy_forms or not kernels.built() else "compiled"}
 
 
 def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) -> dict[str, Any]:
@@ -236,6 +247,8 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
         _say(progress, "bench: batched filter in process …")
         batched = batched_in_process(path)
         result["batched_filter"] = batched
+        _say(progress, "bench: batched filter in process, numpy forms of the kernels …")
+        result["batched_filter_numpy"] = batched_in_process(path, numpy_forms=True)
         _say(progress, "bench: filterpy ExtendedKalmanFilter per sample …")
         base = filterpy_baseline(2000 if quick else 10_000)
         result["filterpy_baseline"] = base
@@ -252,6 +265,9 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
         _say(progress, "bench: replay, misaligned layout, with --output …")
         mis = replay_benchmark(mis_path, n_m, config=MISALIGNED_LAYOUT, output=Path(tmp) / "est.npz")
         result["replay_misaligned"] = {"scenario": scenario, **mis}
+        result["batched_filter_misaligned"] = {
+            form: batched_in_process(mis_path, MISALIGNED_LAYOUT, numpy_forms=form == "numpy")
+            for form in ("compiled", "numpy")}
         # The same file with the optional states changed: what each costs.
         variants = {"replay_misaligned_self_calibration": (
                         "self-calibration on (priors 1 mrad, 0.1 %)",
@@ -271,7 +287,7 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
         _say(progress, f"bench: memory, replay of {hours:g} h at 5 kHz …")
         long_path = Path(tmp) / "long.npz"
         m = write_replay_file(long_path, 600.0 if not quick else 60.0, seed=2, repeat=6)
-        mem = replay_benchmark(long_path, m)
+        mem = replay_benchmark(long_path, m, runs=1)
         result["memory"] = {"samples": m, "hours": m / 5000.0 / 3600.0, "peak_rss_mb": mem["peak_rss_mb"],
                             "wall_s": mem["wall_s"], "samples_per_s": mem["samples_per_s"],
                             "note": "600 s of simulated data tiled 6 times"}

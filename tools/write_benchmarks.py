@@ -16,6 +16,22 @@ from companion.bench import run_bench
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _numpy_rows(r: dict[str, Any]) -> list[str]:
+    """The batched filter on the numpy forms of the kernels, beside the compiled one."""
+    rows = []
+    npf = r.get("batched_filter_numpy")
+    if npf:
+        ratio = npf["per_sample_us"] / r["batched_filter"]["per_sample_us"]
+        rows.append(f"| the same on the numpy forms of the kernels (where they are not built) | | "
+                    f"{npf['per_sample_us']:.3f} µs ({ratio:.1f}× the compiled) |")
+    mis = r.get("batched_filter_misaligned")
+    if mis:
+        c, n = mis["compiled"], mis["numpy"]
+        rows.append(f"| batched filter in process, misaligned layout, per sample: compiled / numpy forms | | "
+                    f"{c['per_sample_us']:.3f} / {n['per_sample_us']:.3f} µs |")
+    return rows
+
+
 def render(r: dict[str, Any], quick: bool) -> str:
     m, rep, base, bat = r["machine"], r["replay"], r["filterpy_baseline"], r["batched_filter"]
     sp, mem = r["speedup_vs_filterpy"], r["memory"]
@@ -27,6 +43,9 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "",
         f"Machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, {m['platform']}."
         + _load(r),
+        "Compiled kernels (`companion/estimator/_kernels.c`): "
+        + ("built, in every figure below but the numpy-forms rows." if m.get("compiled_kernels")
+           else "**not built**: every figure is of the numpy forms."),
         "One process, one core (numpy single-threaded for these small matrices). Every figure is this",
         "machine's; none was measured on a Raspberry Pi class computer, which is slower per core.",
         "",
@@ -38,7 +57,8 @@ def render(r: dict[str, Any], quick: bool) -> str:
         f"whole process start to exit | ≥ 2,500,000 samples/s | {rep['samples_per_s']:,.0f} samples/s "
         f"({rep['wall_s']:.2f} s, {rep['realtime_factor']:.0f}× real time) |",
         f"| of which the filter itself | | {rep['filter_wall_s']:.2f} s |",
-        f"| batched filter in process, per sample | | {bat['per_sample_us']:.3f} µs |",
+        f"| batched filter in process, per sample ({bat['kernels']}) | | {bat['per_sample_us']:.3f} µs |",
+        *_numpy_rows(r),
         f"| filterpy `ExtendedKalmanFilter`, per sample, same model ({base['note']}) | | "
         f"{base['per_sample_us']:.1f} µs |",
         f"| speed-up over filterpy, filter only | ≥ 200× | {sp['filter_only']:.0f}× |",
@@ -59,20 +79,19 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "",
         "## How",
         "",
-        "* Per sample, only vectorised numpy on component-major (3, n) and (k, n) arrays (elementwise",
-        "  products of whole rows vectorise, those of (n, 3) columns do not): the residual on the six",
-        "  distinct products of ω̂, and the moment sums of each 50 ms window as BLAS products with the",
-        "  basis [1, t] (a reduction over the middle axis of (W, M, 3) is ~20× slower), from which Λ, η",
-        "  and Σ rᵀR⁻¹r follow exactly; the coning-corrected rotation-vector sums of each window (their",
-        "  cross-product sums as antisymmetric parts of outer-product sums) split into bias-free parts for",
-        "  all windows at once and an affine map of the bias.",
-        "* Per window, one Python iteration on 24×24 matrices (with the gyro error states): the strapdown",
-        "  step in plain floats, Φ P Φᵀ + Q_d with the attitude rows of Φ for the chunk formed before the",
-        "  loop, and one LAPACK solve of I + Λ Pzz against [Λ, η] through numpy's gufunc (its wrapper",
-        "  costs as much as the solve). The compressed-innovation gate is one batched Schur-complement",
-        "  solve per chunk, not an eigendecomposition per window. A chunk of windows shares one",
-        "  linearisation while the bias moves less than 1e-3 rad/s within it (docs/design.md §4.6). What",
-        "  remains, ~45 numpy operations per window, sets the replay speed: 60–90 µs per 50 ms window.",
+        "* Four kernels in C (`companion/estimator/_kernels.c`, built by `setup.py` where a compiler is;",
+        "  optional) take the hot path; each has its numpy form beside it, which runs where they are not",
+        "  built (`kernels.numpy_forms()`; the numpy-forms rows above), and tests hold the two equal to",
+        "  rounding: the per-sample pass of `accumulate` (ω̂, the residual and each window's moment sums",
+        "  in one pass), the centred slope ω̇ (a running sum restarted exactly every 64 outputs), the",
+        "  strapdown sums of each window, and the per-window loop.",
+        "* The per-window loop uses the structure of Φ = [[I, A], [0, D]] (D diagonal: ~3·(n−3)²",
+        "  multiply-adds for Φ P Φᵀ, not 2n³) and takes each window's information as a factor",
+        "  Λ = UᵀU, η = Uᵀv with U of 2k rows (docs/design.md §4.6): the update is a 6 × 6 Cholesky",
+        "  whatever the number of states, instead of a d × d solve (d = 15, 33 with self-calibration).",
+        "  What is left per window in Python is the chunk's batched numpy (Λ and η for the gate, the",
+        "  compressed-innovation gate, the bias offset and its covariance): a dozen operations per chunk",
+        "  of up to 256 windows.",
         "* Start-up: filterpy (which imports scipy.stats, 0.45 s) is imported only by the `paper` method",
         "  and the per-sample reference; the batched path uses its own `expm` for Van Loan",
         "  (`companion.estimator.kalman`, checked against scipy's in a test), so it imports no scipy.",
@@ -98,8 +117,7 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "* The .npz is read in 50,000-row chunks straight from the zip member, so memory does not grow",
         "  with the recording's length; an uncompressed member is read with `readinto` into each chunk's",
         "  array (CRC-32 checked at its end), and a chunk's finite check is one sum unless it is not",
-        "  finite. The centred slope of the gyro (misaligned layouts) works on a strided view of its",
-        "  blocks, in place. No compiled kernel was needed.",
+        "  finite.",
         "* One BLAS thread (`OPENBLAS_NUM_THREADS=1`, set by the package unless the environment sets a",
         "  thread count): OpenBLAS's own threads spun beside the filter for no wall time, doubling its CPU.",
         "",
@@ -116,8 +134,12 @@ def render(r: dict[str, Any], quick: bool) -> str:
 def _replay_row(label: str, rep: dict[str, Any], target: str) -> str:
     out = (f", {rep['output_updates']:,} updates written ({rep['output_mb']:.1f} MB)"
            if "output_updates" in rep else "")
+    spread = ""
+    if rep.get("runs", 1) > 1:
+        lo, hi = rep["wall_s_min_max"]
+        spread = f"; median of {rep['runs']} runs, {lo:.2f}–{hi:.2f} s"
     return (f"| {label} | `{rep['command']}` | {rep['samples'] / 5000:g} s ({rep['samples']:,}) | {target} | "
-            f"{rep['samples_per_s']:,.0f} | {rep['wall_s']:.2f} s (filter {rep['filter_wall_s']:.2f} s){out} |")
+            f"{rep['samples_per_s']:,.0f} | {rep['wall_s']:.2f} s (filter {rep['filter_wall_s']:.2f} s{spread}){out} |")
 
 
 def _layouts(r: dict[str, Any]) -> list[str]:

@@ -572,7 +572,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
                 compiled: bool | None = None) -> tuple[EkfState, WindowOutputs]:
     """Sequential part: per window propagate attitude and covariance, update, reset δθ.
 
-    This loop is the filter's only per-window Python; it works on small matrices and uses the
+    This loop is the filter's only per-window work; it works on small matrices and uses the
     structure of Φ and Q_d (only the attitude rows change with C_nb, see models.rotate_model;
     with the gyro error states also their attitude block −C (· ⊗ ∫ω_g), which changes with the
     rate).  With `earth_rate_n_rad_s` (Ω_ie^n) the NED frame turns back by −Ω_ie^n T each window
