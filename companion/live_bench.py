@@ -42,13 +42,15 @@ def _split(stats: dict[str, Any]) -> str:
     return " / ".join(f"{100 * by[k] / total:.0f} %" for k in ("receive", "estimator", "outputs", "rest"))
 
 
-def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
+def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict[str, Any]:
+    """The service (`config`, default config/default.yaml) fed by the simulator for `duration_s`."""
+    config = config or default_config_path()
     port = free_udp_port()
     with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp:
         stats_path = Path(tmp) / "stats.json"
         score_path = Path(tmp) / "score.json"
         service = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "run", "--config", str(default_config_path()), "--link",
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--link",
              f"udpin:127.0.0.1:{port}", "--stats", str(stats_path)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         samples: list[tuple[float, float]] = []
@@ -92,8 +94,9 @@ def live_benchmark(duration_s: float = 60.0) -> dict[str, Any]:
         {"figure": "output rates (Hz)", "target": "50 ± 5 %",
          "measured": ", ".join(f"{k} {v:.2f}" for k, v in rates.items() if v is not None)},
     ]
+    shown = "config/default.yaml" if config == default_config_path() else str(config)
     return {
-        "description": (f"`companion run --config config/default.yaml` and `companion sim --scenario paper "
+        "description": (f"`companion run --config {shown}` and `companion sim --scenario paper "
                         f"--duration {duration_s:g}` (gyro 1 kHz HIGHRES_IMU, array 5 kHz in ACCEL_ARRAY "
                         "batches of 10) on loopback UDP, both on this machine's 2 cores."),
         "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats,

@@ -27,6 +27,7 @@ synthetic windows (``ingest.build.warm_up``), so no import or first-use cost lan
 
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import time
@@ -71,6 +72,12 @@ class Service:
         self.clock = clock
         self.log = log or (lambda text: print(f"companion: {text}", file=sys.stderr))
         warm_up(cfg)
+        # What start-up made (the dialect's classes, config, the warmed-up estimator: ~35,000 objects)
+        # lives as long as the service: taken out of the collector's generations, so that its full
+        # collections scan only what the loop made.  One full collection of them took 7–9 ms on the
+        # benchmark machine, a tick's worth of output latency each time it ran.
+        gc.collect()
+        gc.freeze()
         now = clock()
         self.params = ParamTable(cfg)
         self.pipe = IngestPipeline(cfg, resume=resume)
