@@ -557,10 +557,18 @@ _ARRAY_ACCEL_AT = _ARRAY_CLASS.ordered_fieldnames.index("accel")
 _ARRAY_AFTER = _ARRAY_ACCEL_AT + ACCEL_ARRAY_CAPACITY  # sample_interval_us, channels, count follow
 
 
+_MCRF4XX = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the X.25 CRC of MAVLink), or None
+
+
 def _crc_ok(frame: bytes, extra: bytes) -> bool:
-    c = dialect.x25crc(frame[1:-2])
-    c.accumulate(extra)
-    return bool(c.crc == frame[-2] | (frame[-1] << 8))
+    if _MCRF4XX is not None:
+        # Two calls into fastcrc, no CRC object: a third of the decode's time otherwise.
+        crc = _MCRF4XX(extra, _MCRF4XX(frame[1:-2]))
+    else:  # the dialect's pure-Python CRC
+        c = dialect.x25crc(frame[1:-2])
+        c.accumulate(extra)
+        crc = c.crc
+    return bool(crc == frame[-2] | (frame[-1] << 8))
 
 
 def _payload(frame: bytes, size: int) -> bytes:
