@@ -75,8 +75,8 @@ class Service:
         # What start-up made (the dialect's classes, config, the warmed-up estimator: ~35,000 objects)
         # lives as long as the service: taken out of the collector's generations, so that its full
         # collections scan only what the loop made.  One full collection of them took 7–9 ms on the
-        # benchmark machine, a tick's worth of output latency each time it ran.
-        gc.collect()
+        # benchmark machine, a tick's worth of output latency each time it ran.  (No collection
+        # first: that would be those 7–9 ms of start-up, for a few start-up cycles kept.)
         gc.freeze()
         now = clock()
         self.params = ParamTable(cfg)
