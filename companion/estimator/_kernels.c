@@ -210,11 +210,11 @@ static PyObject *run_windows(PyObject *self, PyObject *args) {
             const double *ra = rot_a + 3 * w, *rB = rot_B + 9 * w;
             if (ge >= 0) {
                 const double *E = x + ge;
-                double e1[3], v[3], ph[3];
+                double e1[3], bv[3], ph[3];
                 for (int a = 0; a < 3; a++) e1[a] = E[3 * a] * bias[0] + E[3 * a + 1] * bias[1] + E[3 * a + 2] * bias[2];
                 for (int a = 0; a < 3; a++)
-                    v[a] = bias[a] + e1[a] + (E[3 * a] * e1[0] + E[3 * a + 1] * e1[1] + E[3 * a + 2] * e1[2]);
-                for (int a = 0; a < 3; a++) ph[a] = ra[a] + (rB[3 * a] * v[0] + rB[3 * a + 1] * v[1] + rB[3 * a + 2] * v[2]);
+                    bv[a] = bias[a] + e1[a] + (E[3 * a] * e1[0] + E[3 * a + 1] * e1[1] + E[3 * a + 2] * e1[2]);
+                for (int a = 0; a < 3; a++) ph[a] = ra[a] + (rB[3 * a] * bv[0] + rB[3 * a + 1] * bv[1] + rB[3 * a + 2] * bv[2]);
                 for (int a = 0; a < 3; a++)
                     phi[a] = ph[a] - (E[3 * a] * ph[0] + E[3 * a + 1] * ph[1] + E[3 * a + 2] * ph[2]);
             } else {
@@ -255,10 +255,10 @@ static PyObject *run_windows(PyObject *self, PyObject *args) {
                 double di = decay[3 + i];
                 double s0 = Pi[0], s1 = Pi[1], s2 = Pi[2];
                 for (int l = 0; l < r; l++) {
-                    double p = Pi[3 + l];
-                    s0 += p * A[l];
-                    s1 += p * A[r + l];
-                    s2 += p * A[2 * r + l];
+                    double pl = Pi[3 + l];
+                    s0 += pl * A[l];
+                    s1 += pl * A[r + l];
+                    s2 += pl * A[2 * r + l];
                 }
                 Pp[(size_t)(3 + i) * n] = di * s0 + QA[i];
                 Pp[(size_t)(3 + i) * n + 1] = di * s1 + QA[r + i];
@@ -708,6 +708,7 @@ static PyMethodDef METHODS[] = {
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_kernels",
-                                    "The EKF's per-window loop, compiled (companion.estimator.ekf).", -1, METHODS};
+                                    "The estimator's hot path, compiled (companion.estimator.kernels).", -1, METHODS,
+                                    NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__kernels(void) { return PyModule_Create(&MODULE); }
