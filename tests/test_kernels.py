@@ -180,3 +180,12 @@ def test_the_filter_end_to_end_is_the_same_on_the_numpy_forms() -> None:
             np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=1e-8, atol=1e-12, err_msg=name)
         np.testing.assert_array_equal(a.accepted, b.accepted)
     np.testing.assert_allclose(s_c.P, s_n.P, rtol=1e-8, atol=1e-15)
+
+
+def test_a_chunk_without_windows_gives_empty_outputs() -> None:
+    p, state, g, a, _ = _running("default.yaml", False)
+    info = ekf.accumulate(p, p.T @ state.x, g[:0], (a @ p.model.P.T)[:0], None)
+    inc = att.window_increments(g[:0], p.dt_s, p.samples_per_window)
+    new_state, out = ekf.run_windows(p, state, info, inc)
+    assert out.q_nb.shape == (0, 4) and out.nis.shape == (0,)
+    np.testing.assert_array_equal(new_state.x, state.x)

@@ -630,8 +630,8 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     else:
         phi_rows = np.broadcast_to(phi_ab, (nw, *phi_ab.shape))
     k_mod = kernels.choose(compiled)
-    if compiled is None and not (params.phi_block_form and info.wt_sum is not None):
-        k_mod = None
+    if nw == 0 or (compiled is None and not (params.phi_block_form and info.wt_sum is not None)):
+        k_mod = None  # (no window: nothing to loop over)
     if k_mod is not None:
         if not params.phi_block_form or info.wt_sum is None:
             raise ValueError("the compiled loop needs Φ in block form and the windows' Σ t sums (accumulate's)")
