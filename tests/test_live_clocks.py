@@ -14,11 +14,11 @@ from tools.live_clocks import ROOT, live_run
 
 CONFIG = ROOT / "config" / "default.yaml"
 
-# name: live_run arguments.  The offset run (its bound is on the arrival stamps' floor) runs
-# alone; the reboot and delay runs, real-time and mostly idle, run side by side after it (the
-# offset run beside them measured 0.21 ms once on a loaded host).
-ALONE = {"offset": ("paper_clocks", 60.0, 1, CONFIG)}
-SIDE_BY_SIDE = {
+# name: live_run arguments.  The three runs are real-time and mostly idle: they run side by side
+# (the offset run's bound takes its own simulator's send latency, so the load they add is in it:
+# side by side it measured −0.17 ms against a bound of 0.38–0.40 ms, twice).
+RUNS = {
+    "offset": ("paper_clocks", 60.0, 1, CONFIG),
     "reboot": ("paper_clocks_reboot", 30.0, 1, CONFIG, "--array-reboot", "15"),
     "delay": ("paper_clocks_delay", 40.0, 1, CONFIG),
 }
@@ -26,11 +26,9 @@ SIDE_BY_SIDE = {
 
 @pytest.fixture(scope="module")
 def runs() -> dict[str, dict[str, Any]]:
-    out = {name: live_run(*args) for name, args in ALONE.items()}
-    with ThreadPoolExecutor(max_workers=len(SIDE_BY_SIDE)) as pool:
-        futures = {name: pool.submit(live_run, *args) for name, args in SIDE_BY_SIDE.items()}
-        out.update({name: f.result() for name, f in futures.items()})
-    return out
+    with ThreadPoolExecutor(max_workers=len(RUNS)) as pool:
+        futures = {name: pool.submit(live_run, *args) for name, args in RUNS.items()}
+        return {name: f.result() for name, f in futures.items()}
 
 
 def test_board_clock_offset_drift_and_jitter(runs: dict[str, dict[str, Any]]) -> None:
