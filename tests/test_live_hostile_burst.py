@@ -17,6 +17,7 @@ import signal
 import socket
 import subprocess
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -133,8 +134,11 @@ def _flight(tmp: Path, hostile: bool) -> tuple[dict[str, Any], dict[str, Any], I
 
 @pytest.fixture(scope="module")
 def flights(tmp_path_factory: pytest.TempPathFactory) -> Flights:
-    clean = _flight(tmp_path_factory.mktemp("clean"), hostile=False)
-    hostile = _flight(tmp_path_factory.mktemp("hostile"), hostile=True)
+    # Side by side: both are real-time and mostly idle.
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        clean_run = pool.submit(_flight, tmp_path_factory.mktemp("clean"), False)
+        hostile_run = pool.submit(_flight, tmp_path_factory.mktemp("hostile"), True)
+        clean, hostile = clean_run.result(), hostile_run.result()
     assert hostile[2] is not None and hostile[2].sent > 100
     return {"clean": clean[:2], "hostile": hostile[:2]}
 
