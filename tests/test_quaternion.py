@@ -1,7 +1,7 @@
 from __future__ import annotations
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
@@ -56,19 +56,28 @@ def test_euler_round_trip(roll: float, pitch: float, yaw: float) -> None:
         np.testing.assert_allclose(quat.to_euler(q), [roll, pitch, yaw], atol=1e-9)
 
 
+def _assert_same_rotation(actual: object, desired: np.ndarray) -> None:
+    """q and −q are one rotation: where the scalar part is ~0 the sign the two forms settle on
+    (w ≥ 0) depends on rounding, so compare up to it."""
+    a = np.asarray(actual, dtype=float)
+    d = desired if float(np.dot(a, desired)) >= 0.0 else -desired
+    np.testing.assert_allclose(a, d, atol=1e-12)
+
+
 @settings(max_examples=50)
 @given(quat4, vec3)
+# Found by hypothesis: the result's scalar part is 4e-119 in one form and 0 in the other.
+@example(q=np.array([2.56532943e-118, 2.56532943e-118, 1.0, 2.56532943e-118]), phi=np.array([1.0, 0.0, 1.0]))
 def test_scalar_forms_match_vector_forms(q: np.ndarray, phi: np.ndarray) -> None:
     q = quat.normalise(q)
     qt = tuple(float(v) for v in q)
     expect = quat.normalise(quat.multiply(q, quat.from_rotation_vector(phi)))
-    np.testing.assert_allclose(quat.propagate_tuple(qt, *phi), expect, atol=1e-12)  # type: ignore[arg-type]
+    _assert_same_rotation(quat.propagate_tuple(qt, *phi), expect)  # type: ignore[arg-type]
     mid, end = quat.propagate_half_tuple(qt, *phi)  # type: ignore[arg-type]
-    np.testing.assert_allclose(end, expect, atol=1e-12)
-    np.testing.assert_allclose(mid, quat.normalise(quat.multiply(q, quat.from_rotation_vector(0.5 * phi))),
-                               atol=1e-12)
+    _assert_same_rotation(end, expect)
+    _assert_same_rotation(mid, quat.normalise(quat.multiply(q, quat.from_rotation_vector(0.5 * phi))))
     expect = quat.normalise(quat.multiply(quat.from_rotation_vector(phi), q))
-    np.testing.assert_allclose(quat.correct_tuple(qt, *phi), expect, atol=1e-12)  # type: ignore[arg-type]
+    _assert_same_rotation(quat.correct_tuple(qt, *phi), expect)  # type: ignore[arg-type]
     np.testing.assert_allclose(quat.dcm_tuple(qt), quat.to_dcm(q), atol=1e-12)  # type: ignore[arg-type]
 
 
