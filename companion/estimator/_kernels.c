@@ -95,19 +95,36 @@ static void quat_dcm(const double q[4], double C[9]) {
     C[8] = 1 - 2 * (x * x + y * y);
 }
 
+/* L (n×n, lower triangle) with L Lᵀ = A, from A's lower triangle; 0 when A is not positive
+ * definite (a non-finite input among them). */
+static int cholesky_lower(const double *A, double *L, int n) {
+    for (int a = 0; a < n; a++)
+        for (int c = 0; c <= a; c++) {
+            double s = A[a * n + c];
+            for (int e = 0; e < c; e++) s -= L[a * n + e] * L[c * n + e];
+            if (a == c) {
+                if (!(s > 0.0)) return 0;
+                L[a * n + a] = sqrt(s);
+            } else {
+                L[a * n + c] = s / L[c * n + c];
+            }
+        }
+    return 1;
+}
+
 typedef struct {
     Py_buffer view;
     int held;
 } Buf;
 
-static int take(PyObject *obj, Buf *b, Py_ssize_t count, int writable, const char *name) {
+/* `obj`'s buffer into `b`: C-contiguous, `count` items of `item` bytes (float64: sizeof(double)). */
+static int take(PyObject *obj, Buf *b, Py_ssize_t count, Py_ssize_t item, int writable, const char *name) {
     b->held = 0;
     if (PyObject_GetBuffer(obj, &b->view, PyBUF_C_CONTIGUOUS | (writable ? PyBUF_WRITABLE : 0)) < 0) {
         PyErr_Format(PyExc_TypeError, "%s: a C-contiguous%s buffer is needed", name, writable ? " writable" : "");
         return -1;
     }
     b->held = 1;
-    Py_ssize_t item = strcmp(name, "out_ok") == 0 ? 1 : (Py_ssize_t)sizeof(double);
     if (b->view.len != count * item) {
         PyErr_Format(PyExc_ValueError, "%s: %zd bytes, expected %zd", name, b->view.len, count * item);
         return -1;
@@ -152,12 +169,13 @@ static PyObject *run_windows(PyObject *self, PyObject *args) {
     int ok = 1;
     for (int i = 0; i < B_COUNT; i++) b[i].held = 0;
     for (int i = 0; i < B_COUNT && ok; i++)
-        if (take(obj[i], &b[i], counts[i], WRITABLE[i], NAMES[i]) < 0) ok = 0;
+        if (take(obj[i], &b[i], counts[i], i == B_OUT_OK ? 1 : (Py_ssize_t)sizeof(double), WRITABLE[i], NAMES[i]) < 0)
+            ok = 0;
     /* Scratch: A, QA, G (3×r each), the propagated P (n×n), P Tᵀ (d×n, transposed), Pzz (d×d),
-     * Y and Z (q×n each), U and U Pzz (q×d), L (q×q), R's Cholesky factor (k×k), and vectors. */
+     * Y and Z (q×n each), U and U Pzz (q×d), S and its factor L (q×q), R's factor (k×k), vectors. */
     const int q = M > 1 ? 2 * k : k, p = d - 3 - k;
     size_t scratch = (size_t)9 * r + (size_t)n * n + (size_t)n * d + (size_t)d * d + (size_t)2 * q * n +
-                     (size_t)2 * q * d + (size_t)q * q + (size_t)k * k + (size_t)d + (size_t)4 * q;
+                     (size_t)2 * q * d + (size_t)2 * q * q + (size_t)k * k + (size_t)d + (size_t)4 * q;
     double *work = ok ? (double *)PyMem_RawMalloc(scratch * sizeof(double)) : NULL;
     int *t_col = ok ? (int *)PyMem_RawMalloc((size_t)d * n * sizeof(int) + sizeof(int)) : NULL;
     double *t_val = ok ? (double *)PyMem_RawMalloc((size_t)d * n * sizeof(double) + sizeof(double)) : NULL;
@@ -189,6 +207,7 @@ static PyObject *run_windows(PyObject *self, PyObject *args) {
         double *Pzz = PTt + (size_t)n * d, *Y = Pzz + (size_t)d * d, *Z = Y + (size_t)q * n;
         double *UPzz = Z + (size_t)q * n, *Lc = UPzz + (size_t)q * d, *dz = Lc + (size_t)q * q;
         double *vv = dz + d, *Ud = vv + q, *wv = Ud + q, *v = wv + q, *U = v + q, *Cr = U + (size_t)q * d;
+        double *Sm = Cr + (size_t)k * k;
         /* T's nonzeros by row (it selects and sums state entries). */
         int nnz = 0;
         for (int j = 0; j < d; j++) {
@@ -294,22 +313,7 @@ static PyObject *run_windows(PyObject *self, PyObject *args) {
             /* The window's information as a factor (ekf.information_factor): with R = C Cᵀ,
              * U = [√M C⁻¹H₀; √Σt² C⁻¹H₁], v = [C⁻¹Σr / √M; C⁻¹Σtr / √Σt²], H₀ = [−J̄, I, Ḡ] and
              * H₁ = [−2 S ṡ, 0, 0] (J̄ = 2 S ω̄ at the window's mean rate, ṡ its slope). */
-            int chol_ok = 1;
-            const double *Rw = R_all + (size_t)w * k * k;
-            for (int a = 0; a < k && chol_ok; a++)
-                for (int c = 0; c <= a; c++) {
-                    double s = Rw[a * k + c];
-                    for (int e = 0; e < c; e++) s -= Cr[a * k + e] * Cr[c * k + e];
-                    if (a == c) {
-                        if (!(s > 0.0)) {
-                            chol_ok = 0;
-                            break;
-                        }
-                        Cr[a * k + a] = sqrt(s);
-                    } else {
-                        Cr[a * k + c] = s / Cr[c * k + c];
-                    }
-                }
+            const int chol_ok = cholesky_lower(R_all + (size_t)w * k * k, Cr, k);
             {
                 const double *ws = w_sum + 3 * (size_t)w, *wts = wt_sum + 3 * (size_t)w;
                 const double *Gw = G_mean + (size_t)w * k * p, *rs = r_sum + (size_t)w * k, *rts = rt_sum + (size_t)w * k;
@@ -381,23 +385,15 @@ static PyObject *run_windows(PyObject *self, PyObject *args) {
                     for (int l = 0; l < d; l++) Ma[l] += u * Zj[l];
                 }
             }
-            int pd = chol_ok;
-            for (int a = 0; a < q && pd; a++)
+            for (int a = 0; a < q; a++)
                 for (int c = 0; c <= a; c++) {
                     double s = a == c ? 1.0 : 0.0;
                     const double *Ma = UPzz + (size_t)a * d, *Uc = U + (size_t)c * d;
                     for (int l = 0; l < d; l++) s += Ma[l] * Uc[l];
-                    for (int e = 0; e < c; e++) s -= Lc[a * q + e] * Lc[c * q + e];
-                    if (a == c) {
-                        if (!(s > 0.0)) { /* not positive definite (non-finite input): reject */
-                            pd = 0;
-                            break;
-                        }
-                        Lc[a * q + a] = sqrt(s);
-                    } else {
-                        Lc[a * q + c] = s / Lc[c * q + c];
-                    }
+                    Sm[a * q + c] = s;
                 }
+            /* Not positive definite (a non-finite input): NIS NaN, the window rejected. */
+            const int pd = chol_ok && cholesky_lower(Sm, Lc, q);
             double nis = NAN;
             if (pd) {
                 /* Z = L⁻¹ Y, w = L⁻¹ v (forward substitution, row by row). */
@@ -479,22 +475,22 @@ static PyObject *window_moments(PyObject *self, PyObject *args) {
     for (int i = 0; i < 14; i++) b[i].held = 0;
     int ok = 1;
     Py_ssize_t n = 0, nw = 0;
+    /* g sets the sizes: n samples, W = n / M windows. */
     if (PyObject_GetBuffer(obj[0], &b[0].view, PyBUF_C_CONTIGUOUS) < 0) {
         ok = 0;
     } else {
-        const Py_ssize_t len = b[0].view.len;
-        PyBuffer_Release(&b[0].view);
-        n = len / (Py_ssize_t)(3 * sizeof(double));
+        b[0].held = 1;
+        n = b[0].view.len / (Py_ssize_t)(3 * sizeof(double));
         nw = n / M;
-        if (n * 3 * (Py_ssize_t)sizeof(double) != len || nw * M != n) {
+        if (n * 3 * (Py_ssize_t)sizeof(double) != b[0].view.len || nw * M != n) {
             PyErr_SetString(PyExc_ValueError, "window_moments: g must be (W·M, 3)");
             ok = 0;
         }
     }
     const Py_ssize_t counts[14] = {n * 3, n * k, has_wdot ? n * 3 : 0, 9, 3, (Py_ssize_t)k * 6, k,
                                    (Py_ssize_t)k * 3, nw * k * k, nw * 3, nw * 3, nw * k, nw * k, nw * 3};
-    for (int i = 0; i < 14 && ok; i++)
-        if (take(obj[i], &b[i], counts[i], i >= 8, names[i]) < 0) ok = 0;
+    for (int i = 1; i < 14 && ok; i++)
+        if (take(obj[i], &b[i], counts[i], (Py_ssize_t)sizeof(double), i >= 8, names[i]) < 0) ok = 0;
     if (ok) {
         const double *g = (const double *)b[0].view.buf, *y = (const double *)b[1].view.buf;
         const double *wd = (const double *)b[2].view.buf, *C = (const double *)b[3].view.buf;
@@ -590,7 +586,7 @@ static PyObject *centred_slope(PyObject *self, PyObject *args) {
     const Py_ssize_t n = bx.view.len / (Py_ssize_t)(d * sizeof(double)), m = n - 2 * (Py_ssize_t)K;
     int ok = n * d * (Py_ssize_t)sizeof(double) == bx.view.len && m >= 0;
     if (!ok) PyErr_SetString(PyExc_ValueError, "centred_slope: x must be (n, d) with n ≥ 2K");
-    if (ok && take(oout, &bo, m * d, 1, "out") < 0) ok = 0;
+    if (ok && take(oout, &bo, m * d, (Py_ssize_t)sizeof(double), 1, "out") < 0) ok = 0;
     if (ok) {
         const double *x = (const double *)bx.view.buf;
         double *out = (double *)bo.view.buf;
@@ -647,7 +643,7 @@ static PyObject *window_increments(PyObject *self, PyObject *args) {
     if (!ok) PyErr_SetString(PyExc_ValueError, "window_increments: omega must be (W·M, 3)");
     static const char *names[6] = {"omega", "s", "X", "u", "Y", "v"};
     for (int i = 1; i < 6 && ok; i++)
-        if (take(obj[i], &b[i], nw * 3, 1, names[i]) < 0) ok = 0;
+        if (take(obj[i], &b[i], nw * 3, (Py_ssize_t)sizeof(double), 1, names[i]) < 0) ok = 0;
     if (ok) {
         const double *om = (const double *)b[0].view.buf;
         double *S = (double *)b[1].view.buf, *X = (double *)b[2].view.buf, *U = (double *)b[3].view.buf;
