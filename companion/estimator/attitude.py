@@ -29,7 +29,6 @@ from companion.estimator import quaternion as quat
 Array = NDArray[np.float64]
 
 
-
 class WindowIncrements(NamedTuple):
     """Bias-independent parts of each window's rotation vector, (W, 3) each."""
 

@@ -16,7 +16,6 @@ from companion.estimator import kernels
 Array = NDArray[np.float64]
 
 
-
 def slope_kernel(half_width: int, dt_s: float) -> Array:
     """Weights w_j (j = −K..K) with slope = Σ w_j x_{k+j}: w_j = j / (dt Σ j²)."""
     j = np.arange(-half_width, half_width + 1, dtype=float)

@@ -601,17 +601,14 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
     decay = np.diag(params.Phi0).copy()
-    Phi = params.Phi0.copy()
-    Qd = params.Qd0.copy()
     att_rows, rest = L.ATT, slice(L.ATT.stop, None)
     phi_ab = params.Phi0[att_rows, rest]  # attitude rows of Φ for C = I (the attitude block is I)
-    q_ab = params.Qd0[att_rows, rest]
     eb, er = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV
     ge = L.GYRO_ERROR
     gyro_errors = L.gyro_errors
     dt = params.dt_s
     z0 = info.z0
-    T, TT = params.T, np.ascontiguousarray(params.T.T)
+    T = params.T
     earth = None if earth_rate_n_rad_s is None else earth_turn(earth_rate_n_rad_s, params.window_s)
     rot_a, rot_B = att.window_rotation_affine(inc)
     rot_B = rot_B * dt  # φ = a + B (b dt): B dt maps the bias (rad/s) itself
@@ -630,15 +627,15 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     else:
         phi_rows = np.broadcast_to(phi_ab, (nw, *phi_ab.shape))
     k_mod = kernels.choose(compiled)
-    if nw == 0 or (compiled is None and not (params.phi_block_form and info.wt_sum is not None)):
-        k_mod = None  # (no window: nothing to loop over)
+    usable = params.phi_block_form and info.wt_sum is not None
+    if compiled and not usable:
+        raise ValueError("the compiled loop needs Φ in block form and the windows' Σ t sums (accumulate's)")
+    if not usable or nw == 0:
+        k_mod = None  # the numpy loop (with no window there is nothing to loop over)
     if k_mod is not None:
-        if not params.phi_block_form or info.wt_sum is None:
-            raise ValueError("the compiled loop needs Φ in block form and the windows' Σ t sums (accumulate's)")
         x = np.ascontiguousarray(x, dtype=float)
         P = np.array(P, dtype=float, order="C")  # written in place
         q_out = np.array(q_nb, dtype=float)
-        out_ok_u8 = np.empty(nw, dtype=np.uint8)
         k_mod.run_windows(
             n, out_dz.shape[1], nw, k, params.samples_per_window, eb.start, er.start, ge.start if gyro_errors else -1,
             int(phi_rows.strides[0] != 0), int(earth is not None), x, P, q_out, np.ascontiguousarray(decay),
@@ -647,11 +644,14 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
             np.ascontiguousarray(rot_a), np.ascontiguousarray(rot_B), np.asarray(earth or (0.0, 0.0, 0.0), dtype=float),
             *(np.ascontiguousarray(a, dtype=float) for a in (info.R, info.w_sum, info.wt_sum, info.G_mean, info.r_sum,
                                                              info.rt_sum, params.S_flat, info.rho)),
-            np.ascontiguousarray(nis_limit, dtype=float), out_q, out_x, out_P, out_dz, out_pzz, out_nis, out_ok_u8)
+            np.ascontiguousarray(nis_limit, dtype=float), out_q, out_x, out_P, out_dz, out_pzz, out_nis,
+            out_ok.view(np.uint8))  # numpy's bool is one byte, 0 or 1: what the loop writes
         out_nis /= dof
-        out_ok[:] = out_ok_u8.astype(bool)
         q_nb = (float(q_out[0]), float(q_out[1]), float(q_out[2]), float(q_out[3]))
     else:
+        Phi, Qd = params.Phi0.copy(), params.Qd0.copy()
+        q_ab = params.Qd0[att_rows, rest]
+        TT = np.ascontiguousarray(T.T)
         for i in range(nw):
             bias = x[eb] + x[er]
             if gyro_errors:

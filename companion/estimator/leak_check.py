@@ -154,8 +154,8 @@ class LeakCheck:
         # Windows (0-based within this chunk) that close a block; the sums up to each of them are
         # the running sums of the segments between them.
         ends = np.flatnonzero((self._windows + np.arange(1, nw + 1)) % B == 0)
-        starts = np.concatenate(([0], ends[:-1] + 1)) if ends.size else np.zeros(0, dtype=np.intp)
         if ends.size:
+            starts = np.concatenate(([0], ends[:-1] + 1))
             seg_A = np.add.reduceat(A_w[:ends[-1] + 1], starts, axis=0)
             seg_b = np.add.reduceat(b_w[:ends[-1] + 1], starts, axis=0)
             for j, i in enumerate(ends):
