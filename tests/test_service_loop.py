@@ -243,3 +243,22 @@ def test_run_ticks_on_monotonic_deadlines_and_stops_on_request(default_cfg: Conf
     svc2 = Service(default_cfg, link, log=lambda text: None)  # type: ignore[arg-type]
     svc2.request_stop()
     assert svc2.run(10.0)["ticks"] == 0
+
+
+def test_rate_timers_keep_their_common_phase_through_a_stall() -> None:
+    """Timers started together stay on one grid after a stall (each skips whole periods): the
+    25 Hz ODOMETRY then rides every other 50 Hz output tick instead of waking the loop itself.
+    Re-phased to `now + period` each, they parted after one long tick (an alignment) and the
+    loop woke 25 times a second more."""
+    from companion.service.publisher import RateTimer
+
+    fast, slow = RateTimer(50.0, 0.0), RateTimer(25.0, 0.0)
+    assert fast.due(0.0) and slow.due(0.0)
+    stall = 0.075  # one long tick
+    assert fast.due(stall) and slow.due(stall)
+    assert fast.next_s == pytest.approx(0.08) and slow.next_s == pytest.approx(0.08)
+    for now in np.arange(0.08, 1.0, 0.02):
+        fast_due, slow_due = fast.due(now + 1e-4), slow.due(now + 1e-4)
+        assert fast_due
+        assert not slow_due or fast_due
+    assert slow.next_s == pytest.approx(fast.next_s) or slow.next_s == pytest.approx(fast.next_s + 0.02)

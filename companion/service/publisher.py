@@ -51,7 +51,8 @@ Array = NDArray[np.float64]
 
 
 class RateTimer:
-    """Due at `rate_hz` on the monotonic clock: next += period, re-phased after a long stall."""
+    """Due at `rate_hz` on the monotonic clock: next += period; after a stall of more than a
+    period the periods missed are skipped, not made up (no burst), and the phase is kept."""
 
     def __init__(self, rate_hz: float, now_s: float) -> None:
         self.period_s = 1.0 / rate_hz
@@ -61,8 +62,11 @@ class RateTimer:
         if now_s < self.next_s:
             return False
         self.next_s += self.period_s
-        if now_s - self.next_s > self.period_s:
-            self.next_s = now_s + self.period_s  # more than a period behind: do not burst
+        behind = now_s - self.next_s
+        if behind > self.period_s:
+            # Onto the first instant of its own grid after now: timers started together stay in
+            # phase (the ODOMETRY's every other output tick), where `now + period` parted them.
+            self.next_s += (math.floor(behind / self.period_s) + 1) * self.period_s
         return True
 
 
