@@ -241,6 +241,10 @@ class ServiceConfig:
     # nearly the same; draining on arrival costs a wake-up per datagram (measured +5 % of a core
     # at 1.5 k datagrams/s on a 2-core VM).
     drain_on_arrival: bool = False
+    # Without drain_on_arrival: also drain this long before each deadline (s), so the tick itself
+    # drains only what came in since.  The output latency is the tick's own work after its newest
+    # sample arrived; a drain of 20 ms of traffic was about 1 ms of it on the benchmark machine.
+    early_drain_s: float = 0.002
     # Skip the ticks at which nothing is due (no output, estimator update, heartbeat, status or
     # save): the loop then wakes ~60 times a second instead of tick_hz, on the same deadline grid
     # (not with drain_on_arrival, which waits on the link between deadlines anyway).

@@ -248,6 +248,17 @@ class Engine:
     # -----------------------------------------------------------------------------------------
     # Input
 
+    def window_due(self, new_samples: int) -> bool:
+        """Would `new_samples` more grid samples complete a filter window (or the alignment)?"""
+        drv = self._drv
+        if self.phase is Phase.RUNNING and drv is not None:
+            waiting = drv.samples_seen - drv.lag_samples - drv.samples_filtered
+            return waiting + new_samples >= drv.samples_per_window
+        if self.phase is Phase.ALIGNING:
+            need = max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)) - self._align_samples
+            return new_samples >= need
+        return False
+
     def feed(self, blocks: list[GridBlock], fc_t_us: IntArray, fc_accel_m_s2: Array,
              attitudes: list[AttitudeSample]) -> None:
         self._attitudes.extend(attitudes)

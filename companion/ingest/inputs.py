@@ -254,6 +254,11 @@ class InputRouter:
             self._announced.add(reason)
             self._unannounced.append(reason)
 
+    @property
+    def accel_samples_routed(self) -> int:
+        """Array samples routed since the last ``collect`` (0 for channels combined from IMU messages)."""
+        return sum(self._b_n)
+
     def take_new_reasons(self) -> list[str]:
         """Rejection reasons not reported yet (each distinct one once), to say by STATUSTEXT.
 

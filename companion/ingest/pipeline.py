@@ -144,6 +144,12 @@ class IngestPipeline:
         elif system_id == a.system_id and a.component_id in (None, component_id):
             self.clock.array.on_round_trip(rt)
 
+    def window_due(self) -> bool:
+        """Would an advance now complete a filter window (or the alignment)?  A forecast from the
+        sample counts (the samples the grid still holds back make it a little late at worst),
+        for the loop's early advance: it decides when the work is done, never what it computes."""
+        return self.engine.window_due(self.grid.pending_accel + self.router.accel_samples_routed)
+
     def advance(self) -> list[GridBlock]:
         """Put everything routed so far on the grid and feed it to the engine; returns the blocks
         (their times in the flight controller's time base)."""

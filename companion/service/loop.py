@@ -17,9 +17,11 @@ through) the service
 
 Waiting for the next deadline: with ``service.drain_on_arrival`` the loop blocks in
 ``Link.wait_readable`` for the time left and drains each datagram as it arrives; by default it
-sleeps until the deadline and drains once per tick.  Outputs are produced only on ticks, from
-everything received up to that tick, so the two give nearly the same output latency; draining on
-arrival costs a wake-up per datagram (the figures are in BENCHMARKS.md).
+sleeps until ``service.early_drain_s`` before the deadline, drains, sleeps to the deadline and
+drains what came in since, so the tick's own drain (on the output latency path) is short.
+Outputs are produced only on ticks, from everything received up to that tick, so the two give
+nearly the same output latency; draining on arrival costs a wake-up per datagram (the figures
+are in BENCHMARKS.md).
 
 Before the first sample is accepted the configured estimator is built and run over a few
 synthetic windows (``ingest.build.warm_up``), so no import or first-use cost lands in a tick.
@@ -148,17 +150,29 @@ class Service:
         deadline = start + period
         on_arrival = self.cfg.service.drain_on_arrival
         skip_idle = self.cfg.service.skip_idle_ticks and not on_arrival
+        early_s = self.cfg.service.early_drain_s
         self.publisher.heartbeat(self.health)
         while not self._stop:
+            drained_early = on_arrival
             while not self._stop:
-                remaining = deadline - clock()
+                now = clock()
+                remaining = deadline - now
                 if remaining <= 0:
                     break
-                if not on_arrival:
+                if on_arrival:
+                    if link.wait_readable(remaining):
+                        self._drain(clock())
+                elif not drained_early and remaining <= early_s:
+                    # What arrived until shortly before the deadline, off the tick's latency path;
+                    # and the filter window it completes, if it does.
+                    self._drain(now)
+                    if self.pipe.window_due():
+                        self._process_early(now)
+                    drained_early = True
+                else:
                     # Bounded, so a stop request (from a signal handler) is seen soon.
-                    time.sleep(min(remaining, _MAX_SLEEP_S))
-                elif link.wait_readable(remaining):
-                    self._drain(clock())
+                    wake = remaining if drained_early else remaining - early_s
+                    time.sleep(min(wake, _MAX_SLEEP_S))
             if self._stop:
                 break
             t_tick = clock()
@@ -247,6 +261,13 @@ class Service:
         self._last_process_s = now
         if blocks:
             self._last_grid_s = now
+
+    def _process_early(self, now: float) -> None:
+        cpu0 = time.thread_time()
+        try:
+            self._process(now)
+        finally:
+            self.stats.cpu_estimator_s += time.thread_time() - cpu0
 
     def _tick(self, now: float) -> None:
         cpu0 = time.thread_time()
