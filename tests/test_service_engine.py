@@ -175,3 +175,27 @@ def test_a_bridged_gap_grows_the_attitude_covariance_as_the_prediction_would() -
     grew = float(np.trace(after) - np.trace(before))
     # at least the bias term over the 1 s gap (bias σ² T² per axis, three axes, minus rounding)
     assert grew > 0.5 * 3 * bias_var * 1.0**2
+
+
+def test_window_due_forecasts_exactly_the_push_that_completes_a_window() -> None:
+    """The loop's early advance runs when `window_due(n)` says n more samples complete a window
+    (or the alignment): at every sample count it says so exactly when pushing them does."""
+    cfg, run = _run("paper", 3.2)
+    fs = cfg.filter.sample_rate_hz
+    eng = Engine(cfg)
+    align = round(cfg.filter.align_s * fs)
+    assert eng.phase is Phase.IDLE and not eng.window_due(align)  # no sample yet: nothing to forecast
+    _feed(eng, run, 0, 10, chunk=10)
+    assert eng.phase is Phase.ALIGNING
+    assert not eng.window_due(align - 11) and eng.window_due(align - 10)
+    _feed(eng, run, 10, align, chunk=align - 10)
+    assert eng.phase is Phase.RUNNING
+    drv = eng.driver
+    assert drv is not None
+    i = align
+    for n in (37, 1, 99, 180, 13, 250, 7, 60):
+        before = drv.windows_total
+        due = eng.window_due(n)
+        _feed(eng, run, i, i + n, chunk=n)
+        i += n
+        assert due == (drv.windows_total > before), (i, n)
