@@ -109,7 +109,7 @@ def render(r: dict[str, Any], quick: bool) -> str:
         "  every other tick of the 50 Hz outputs (at 40 Hz it needed 40 more estimator advances a second).",
         "* Latency: the loop also wakes 2 ms before each deadline (`service.early_drain_s`), drains, and",
         "  runs the filter window then complete, so the tick itself drains 2 ms of traffic and rarely runs",
-        "  a window: before, the window ticks (about one in three) made the p99 (9.02 ms at 15.4 % CPU).",
+        "  a window: before, the ticks that ran one (about one in three) made the p99.",
         "  It costs one wake-up more per tick; the outputs still carry every window complete at their",
         "  newest sample (the estimate does not depend on how the samples were chunked).",
         "* Receiving: a datagram that is one whole unsigned HIGHRES_IMU or ACCEL_ARRAY packet is decoded",
