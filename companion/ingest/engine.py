@@ -248,6 +248,10 @@ class Engine:
     # -----------------------------------------------------------------------------------------
     # Input
 
+    def _align_needed(self) -> int:
+        """Grid samples still wanted by the alignment (``filter.align_s`` of them in all)."""
+        return max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)) - self._align_samples
+
     def window_due(self, new_samples: int) -> bool:
         """Would `new_samples` more grid samples complete a filter window (or the alignment)?"""
         drv = self._drv
@@ -255,8 +259,7 @@ class Engine:
             waiting = drv.samples_seen - drv.lag_samples - drv.samples_filtered
             return waiting + new_samples >= drv.samples_per_window
         if self.phase is Phase.ALIGNING:
-            need = max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)) - self._align_samples
-            return new_samples >= need
+            return new_samples >= self._align_needed()
         return False
 
     def feed(self, blocks: list[GridBlock], fc_t_us: IntArray, fc_accel_m_s2: Array,
@@ -280,7 +283,7 @@ class Engine:
             if self.phase is Phase.ALIGNING:
                 # Exactly `align_s` of samples, whatever the blocks' lengths: the start is the same
                 # however the input was chunked (the live loop and the tlog replay chunk differently).
-                need = max(1, round(self.cfg.filter.align_s * self.cfg.filter.sample_rate_hz)) - self._align_samples
+                need = self._align_needed()
                 rest = min(need, block.t_us.shape[0])
                 self._align_t_us.append(block.t_us[:rest])
                 self._align_gyro.append(block.gyro_rad_s[:rest])

@@ -167,7 +167,7 @@ class Service:
                     # and the filter window it completes, if it does.
                     self._drain(now)
                     if self.pipe.window_due():
-                        self._process_early(now)
+                        self._process(now)
                     drained_early = True
                 else:
                     # Bounded, so a stop request (from a signal handler) is seen soon.
@@ -256,29 +256,25 @@ class Service:
             clock.array.on_round_trip(rt)  # a board that answers TIMESYNC too
 
     def _process(self, now: float) -> None:
-        """Put everything received so far on the grid and advance the estimator over it."""
-        blocks = self.pipe.advance()
+        """Put everything received so far on the grid and advance the estimator over it (its CPU
+        counted as the estimator's, on the tick or before it)."""
+        cpu0 = time.thread_time()
+        try:
+            blocks = self.pipe.advance()
+        finally:
+            self.stats.cpu_estimator_s += time.thread_time() - cpu0
         self._last_process_s = now
         if blocks:
             self._last_grid_s = now
 
-    def _process_early(self, now: float) -> None:
-        cpu0 = time.thread_time()
-        try:
-            self._process(now)
-        finally:
-            self.stats.cpu_estimator_s += time.thread_time() - cpu0
-
     def _tick(self, now: float) -> None:
-        cpu0 = time.thread_time()
         if now >= self._next_process_s or self._requests:
             self._process(now)
-        cpu1 = time.thread_time()
-        self.stats.cpu_estimator_s += cpu1 - cpu0
+        cpu0 = time.thread_time()
         try:
             self._tick_outputs(now)
         finally:
-            self.stats.cpu_outputs_s += time.thread_time() - cpu1
+            self.stats.cpu_outputs_s += time.thread_time() - cpu0
 
     def _tick_outputs(self, now: float) -> None:
         c = self.pipe.grid.counters
