@@ -13,6 +13,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 
@@ -89,3 +90,24 @@ def test_replay_does_not_depend_on_how_the_recording_is_cut(misaligned_run: tupl
     for pieces in (7, 1000):
         for key in ("t_s", "q_nb", "bias_rad_s", "bias_std_rad_s"):
             np.testing.assert_allclose(outputs[pieces][key], outputs[100][key], rtol=0, atol=1e-12)
+
+
+def test_the_check_counts_a_window_complete_at_its_sample_whatever_the_microsecond_rounding() -> None:
+    """A window ends K samples before the publication's newest sample, but the two stamps, grid
+    times mapped to the flight controller's µs and rounded, are K·dt less 1 µs apart (found in a
+    live run: t − lag = 9,400,398 µs, the window's end 9,400,399 µs).  The service had filtered
+    it, rightly; the check must count it as complete too, not compare with the window before."""
+    from companion.estimator.base import Windows
+    from companion.replay.live_check import LiveOutputs, compare
+
+    dt_s, lag_us = 1 / 5000, 25_000.0
+    ends = np.array([9_350_399, 9_400_399], dtype=np.int64)
+    bias = np.array([[1e-3, 2e-3, 3e-3], [1.5e-3, 2.5e-3, 3.5e-3]])
+    n = bias.shape[0]
+    win = Windows(np.array([250, 500]), np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)), bias, np.full((n, 3), 1e-4),
+                  np.zeros((n, 3)), np.ones(n), np.ones(n, dtype=bool), np.tile(np.eye(3) * 1e-8, (n, 1, 1)),
+                  np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)), 0)
+    live = LiveOutputs(drift_t_us=[9_425_398], drift_bias_rad_s=[tuple(bias[1])])
+    agree = compare(live, ends, win, lag_us, None, dt_s)
+    assert agree["drift_estimates"] == 1
+    assert agree["max_bias_diff_sigma"] < 0.01

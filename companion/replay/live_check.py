@@ -8,7 +8,8 @@ chunked, the replay's estimate after the same samples must equal the published o
 * GYRO_DRIFT_ESTIMATE stamped t (the newest grid sample at publication; health ok or degraded,
   i.e. the filter running) carries the bias after
   every window the service had completed by then: the windows whose last sample is at or before
-  t − lag (the filter runs ``lag`` samples behind the newest sample when ω̇ is used);
+  t − lag, to within half a sample (the filter runs ``lag`` samples behind the newest sample when
+  ω̇ is used; the stamps are grid times rounded to µs of the flight controller's clock);
 * ATTITUDE_QUATERNION (paired with the HIGHRES_IMU of the same tick, which carries its µs stamp)
   is the head attitude at t: the attitude at that window's end carried over the grid samples up
   to t with the bias.
@@ -75,9 +76,13 @@ def compare(outputs: LiveOutputs, window_end_t_us: NDArray[np.int64], win: Windo
                               "max_attitude_diff_deg": None}
     if not outputs.drift_t_us or win.end_sample.size == 0:
         return result
+    # A window is complete once `lag` samples follow its last one.  In µs that is t − lag only to
+    # within the rounding of the stamps (grid times mapped to the flight controller's clock and
+    # rounded: one pair measured K·dt − 1 µs apart), so the boundary is taken half a sample later.
+    complete_us = lag_us - 0.5 * dt_s * 1e6
     t_pub = np.asarray(outputs.drift_t_us, dtype=np.int64)
     # Index of the last window complete at each publication (−1: none yet).
-    idx = np.searchsorted(window_end_t_us, t_pub - lag_us, side="right") - 1
+    idx = np.searchsorted(window_end_t_us, t_pub - complete_us, side="right") - 1
     ok = idx >= 0
     if np.any(ok):
         pub = np.asarray(outputs.drift_bias_rad_s, dtype=float)[ok]
@@ -92,7 +97,7 @@ def compare(outputs: LiveOutputs, window_end_t_us: NDArray[np.int64], win: Windo
     g_t = np.concatenate(grid.t_us)
     g_w = np.concatenate(grid.gyro_rad_s)
     t_att = np.asarray(outputs.att_t_us, dtype=np.int64)
-    a_idx = np.searchsorted(window_end_t_us, t_att - lag_us, side="right") - 1
+    a_idx = np.searchsorted(window_end_t_us, t_att - complete_us, side="right") - 1
     worst = 0.0
     n = 0
     for k in np.flatnonzero(a_idx >= 0):
