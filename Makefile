@@ -22,11 +22,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check companion tests tools
 	$(BIN)/mypy companion tools
 
-# Two workers, a test file each (--dist loadfile: a module's fixture flights run once): the
-# real-time flights dominate the suite's time and leave the cores mostly idle.  At most one
-# worker per core (-n auto), so a one-core machine runs them one after another.
+# The modules that only compute on two workers (at most one per core), a module each so its
+# fixtures run once; then the real-time ones (processes, sockets, clocks) one after another, with
+# the cores to themselves (tests/conftest.py tells them apart).
 test: install lint
-	$(BIN)/pytest -q -n auto --maxprocesses 2 --dist loadfile
+	$(BIN)/pytest -q -n auto --maxprocesses 2 --dist loadfile -m "not realtime"
+	$(BIN)/pytest -q -m realtime
 
 # The image built with podman and run against the simulator (tests/test_container.py).  Installs
 # podman, runc and mmdebstrap from Debian's packages when they are missing (needs root); the
