@@ -1,11 +1,15 @@
-"""The compiled per-window loop of the EKF (companion/estimator/_kernels.c).
+"""The compiled parts: the EKF's per-window loop (companion/estimator/_kernels.c) and the
+receive path's per-datagram steps (companion/mavlink/_fastrx.c, Linux: recvmmsg).
 
-Everything else about the package is in pyproject.toml.  The extension is optional: where no C
-compiler is available the install goes on without it and the filter runs its numpy loop (the
-same arithmetic, slower: BENCHMARKS.md has both; `companion bench` says which one ran).
+Everything else about the package is in pyproject.toml.  Both extensions are optional: where no
+C compiler is available (or no recvmmsg) the install goes on without them and the same work runs
+in Python (the same arithmetic, slower: BENCHMARKS.md has both; `companion bench` says which
+filter loop ran).
 """
 
 from setuptools import Extension, setup
 
 setup(ext_modules=[Extension("companion.estimator._kernels", ["companion/estimator/_kernels.c"],
-                             extra_compile_args=["-O3", "-std=c99"], optional=True)])
+                             extra_compile_args=["-O3", "-std=c99"], optional=True),
+                   Extension("companion.mavlink._fastrx", ["companion/mavlink/_fastrx.c"],
+                             extra_compile_args=["-O2", "-std=gnu99"], optional=True)])

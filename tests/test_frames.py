@@ -42,14 +42,24 @@ def _parsed(frame: bytes) -> mm.ImuSample | mm.AccelArrayFlat | mm.MessageError 
     return item
 
 
+# The Python decoder, and the compiled one (_fastrx.c) where it was built: each must agree with
+# the parser, so with each other.
+DECODERS = [mm.decode_frame_py] + ([mm.decode_frame] if mm.decode_frame is not mm.decode_frame_py else [])
+
+
 def _same(frame: bytes) -> None:
-    fast, slow = mm.decode_frame(frame), _parsed(frame)
-    if fast is not None:
-        # repr: NaN equal to NaN, -0.0 told from 0.0.
-        assert repr(fast) == repr(slow)
-    else:
-        # Declined: the parser must not have a sample either (it then takes the frame itself).
-        assert not isinstance(slow, mm.ImuSample | mm.AccelArrayFlat)
+    slow = _parsed(frame)
+    for decode in DECODERS:
+        fast = decode(frame)
+        if fast is not None:
+            # repr: NaN equal to NaN, -0.0 told from 0.0.
+            assert repr(fast) == repr(slow)
+        else:
+            # Declined: the parser must not have a sample either (it then takes the frame itself).
+            assert not isinstance(slow, mm.ImuSample | mm.AccelArrayFlat)
+    results = [decode(frame) for decode in DECODERS]
+    assert len({repr(r) for r in results}) == 1
+    assert all(r == results[0] for r in results)  # equal as objects too (NaN: the same math.nan)
 
 
 @settings(max_examples=300, deadline=None)
@@ -89,23 +99,40 @@ def test_a_corrupt_frame_is_declined_or_read_as_the_parser_reads_it(position: in
     _same(bytes(frame))
 
 
-def test_frames_it_must_leave_to_the_parser() -> None:
+@pytest.mark.parametrize("decode", DECODERS)
+def test_frames_it_must_leave_to_the_parser(decode: Any) -> None:
     frame = _imu_frame()
-    assert mm.decode_frame(frame) is not None
-    assert mm.decode_frame(frame + frame) is None  # two packets in one datagram
-    assert mm.decode_frame(frame[:-1]) is None  # truncated
+    assert decode(frame) is not None
+    assert decode(frame + frame) is None  # two packets in one datagram
+    assert decode(frame[:-1]) is None  # truncated
+    assert decode(b"") is None and decode(frame[:11]) is None
     bad_crc = bytearray(frame)
     bad_crc[-1] ^= 0xFF
-    assert mm.decode_frame(bytes(bad_crc)) is None
+    assert decode(bytes(bad_crc)) is None
     heartbeat = bytes(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(_sender(1, 1)))
-    assert mm.decode_frame(heartbeat) is None  # not a hot stream
+    assert decode(heartbeat) is None  # not a hot stream
     v1 = bytes(dialect.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(_sender(1, 1), force_mavlink1=True))
-    assert mm.decode_frame(v1) is None
+    assert decode(v1) is None
     signer = _sender(1, 1)
     signer.signing.secret_key = bytes(range(32))
     signer.signing.sign_outgoing = True
     signer.signing.timestamp = 1
-    assert mm.decode_frame(_imu_frame(mav=signer)) is None  # signed: the parser's check decides
+    assert decode(_imu_frame(mav=signer)) is None  # signed: the parser's check decides
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(min_size=0, max_size=300), prefix=st.sampled_from([b"", b"\xfd"]))
+def test_any_bytes_decode_alike_in_python_and_compiled(data: bytes, prefix: bytes) -> None:
+    frame = prefix + data
+    assert len({repr(decode(frame)) for decode in DECODERS}) == 1
+
+
+def test_the_compiled_decoder_is_used_where_it_was_built() -> None:
+    import importlib.util
+
+    if importlib.util.find_spec("companion.mavlink._fastrx") is None:
+        pytest.skip("the _fastrx extension was not built here")
+    assert mm.decode_frame is not mm.decode_frame_py
 
 
 def _with_crc(frame: bytearray) -> bytes:
@@ -146,8 +173,17 @@ def test_compat_flags_payload_length_and_message_id_as_the_parser() -> None:
     _same(_with_crc(short))
 
 
+@pytest.mark.parametrize("compiled_receive", [False, True])
 @pytest.mark.parametrize("frames", [False, True])
-def test_link_gives_the_same_samples_and_the_same_tlog_either_way(tmp_path: Path, frames: bool) -> None:
+def test_link_gives_the_same_samples_and_the_same_tlog_either_way(tmp_path: Path, frames: bool,
+                                                                  compiled_receive: bool,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    from companion.mavlink import link as link_module
+
+    if compiled_receive and link_module._recv_batch is None:
+        pytest.skip("the _fastrx extension was not built here")
+    if not compiled_receive:
+        monkeypatch.setattr(link_module, "_recv_batch", None)
     port = free_port()
     tlog = tmp_path / "in.tlog"
     server = _open(f"udpin:127.0.0.1:{port}", tlog_path=str(tlog))

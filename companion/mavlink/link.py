@@ -68,6 +68,12 @@ from companion.mavlink.messages import MessageError
 from companion.mavlink.reconnect import Reconnecting, TcpClient, tcp_reopener
 from companion.mavlink.tlog import TlogWriter
 
+_recv_batch: Callable[[int, int], list[tuple[bytes, Any, int]]] | None
+try:  # the compiled receive (Linux recvmmsg); without it one socket.recvmsg per datagram
+    from companion.mavlink._fastrx import recv_batch as _recv_batch
+except ImportError:
+    _recv_batch = None
+
 # A udpin: peer silent this long stops receiving our packets (s); a GCS heartbeats at 1 Hz.
 UDP_PEER_TIMEOUT_S = 10.0
 MAX_UDP_PEERS = 8
@@ -89,6 +95,9 @@ _UDP_MAX_DATAGRAM = 65535
 # A kernel stamp further than this from the drain is not believed (the wall clock was stepped
 # between the datagram's arrival and now): the drain time is used instead (µs).
 _KERNEL_STAMP_MAX_AGE_US = 1_000_000
+# Datagrams taken per recvmmsg (the compiled receive): a 20 ms tick at 1.5k datagrams a second
+# brings ~30.
+_RX_BATCH = 64
 _NETWORK_PREFIXES = ("udpin:", "udpout:", "udpbcast:", "udp:", "tcp:", "tcpin:", "uds:", "unix:",
                      "mcast:", "ws:", "wss:", "wsserver:")
 # mavlink_connection() would open these as log files (or run executables), not as links.
@@ -249,6 +258,10 @@ class Link:
         self._datagrams = type(conn).__name__ in ("mavudp", "mavmcast") or getattr(conn, "datagrams", False) is True
         self._kernel_stamps = _enable_kernel_stamps(conn)
         self._datagram_rx_us: int | None = None  # kernel arrival of the datagram being parsed
+        # Datagrams received by the last recv_batch and not parsed yet, newest first (popped from
+        # the end), and the wall time of that call.
+        self._rx_queue: list[tuple[bytes, Any, int]] = []
+        self._rx_wall_s = 0.0
         self.url = url
         self.packets_received = 0
         self.packets_sent = 0
@@ -388,8 +401,35 @@ class Link:
 
     def _recv_stamped(self, now_us: int, wall_minus_link_us: int) -> bytes:
         """One datagram with its kernel receive stamp (``_datagram_rx_us``, link clock), doing
-        the peer bookkeeping of mavutil's ``mavudp.recv`` that it replaces; b"" when none waits."""
+        the peer bookkeeping of mavutil's ``mavudp.recv`` that it replaces; b"" when none waits.
+
+        With the compiled receive (``_fastrx.recv_batch``) one system call takes every datagram
+        waiting (up to ``_RX_BATCH``) and they are handed out one by one."""
         conn = self._conn
+        if _recv_batch is not None:
+            queue = self._rx_queue
+            if not queue:
+                try:
+                    batch = _recv_batch(conn.port.fileno(), _RX_BATCH)
+                except InterruptedError:
+                    return b""
+                if not batch:
+                    return b""
+                queue.extend(reversed(batch))
+                self._rx_wall_s = time.time()  # mavutil stamps its peers with the wall clock
+            data, addr, stamp_ns = queue.pop()
+            if conn.udp_server:
+                conn.clients.add(addr)
+                conn.clients_last_alive[addr] = self._rx_wall_s
+            elif conn.broadcast:
+                conn.last_address = addr
+            rx: int | None = None
+            if stamp_ns >= 0:
+                t = stamp_ns // 1000 - wall_minus_link_us
+                if abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US:
+                    rx = t & ~_TLOG_LINK_BITS
+            self._datagram_rx_us = rx
+            return data
         try:
             data, ancillary, _flags, addr = conn.port.recvmsg(_UDP_MAX_DATAGRAM, _ANCILLARY_SIZE)
         except (BlockingIOError, InterruptedError, ConnectionRefusedError):
@@ -399,7 +439,7 @@ class Link:
             conn.clients_last_alive[addr] = time.time()
         elif conn.broadcast:
             conn.last_address = addr
-        rx: int | None = None
+        rx = None
         for level, kind, payload in ancillary:
             if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
                 sec, nsec = _TIMESPEC.unpack_from(payload)

@@ -376,12 +376,15 @@ def _has_field(msg: Any, name: str) -> bool:
     return known
 
 
+_NAN_VECTOR = (math.nan, math.nan, math.nan)  # an accelerometer that did not measure
+
+
 def _measured_accel(accel: Vector3, flagged: bool) -> tuple[Vector3, bool]:
     """The accelerometer of an IMU message and whether it is a measurement: flagged as one and
     finite, else NaN (it must not be used)."""
     if flagged and all(map(math.isfinite, accel)):
         return accel, True
-    return (math.nan, math.nan, math.nan), False
+    return _NAN_VECTOR, False
 
 
 def _imu(msg: Any, t_us: int, imu_id: int, gyro_scale: float, accel_scale: float,
@@ -577,7 +580,7 @@ def _payload(frame: bytes, size: int) -> bytes:
     return p + _ZEROS[:size - len(p)] if len(p) < size else p
 
 
-def decode_frame(frame: bytes) -> ImuSample | AccelArrayFlat | None:
+def decode_frame_py(frame: bytes) -> ImuSample | AccelArrayFlat | None:
     """``decode_stream`` of the message in `frame` without a pymavlink message object, for the
     two streams that make most of the traffic (HIGHRES_IMU, ACCEL_ARRAY): `frame` must be exactly
     one unsigned MAVLink 2 packet with a valid CRC (our dialect's CRC_EXTRA).  None for any other
@@ -607,6 +610,30 @@ def decode_frame(frame: bytes) -> ImuSample | AccelArrayFlat | None:
         return AccelArrayFlat(t, interval, frame[5], frame[6], channels, count,
                               list(v[_ARRAY_ACCEL_AT:_ARRAY_ACCEL_AT + channels * count]))
     return None
+
+
+def _compiled_frame_decoder() -> Callable[[bytes], ImuSample | AccelArrayFlat | None] | None:
+    """``decode_frame_py`` compiled (``_fastrx.c``), where the extension was built and the wire
+    layouts it was written for are our dialect's; else None."""
+    try:
+        from companion.mavlink import _fastrx
+    except ImportError:
+        return None
+    layouts = (_IMU_UNPACK.format, _IMU_CLASS.ordered_fieldnames[:7], _IMU_CLASS.ordered_fieldnames[-2:],
+               _ARRAY_UNPACK.format, _ARRAY_CLASS.ordered_fieldnames, ACCEL_ARRAY_CAPACITY)
+    if layouts != ("<QfffffffffffffHB", ["time_usec", "xacc", "yacc", "zacc", "xgyro", "ygyro", "zgyro"],
+                   ["fields_updated", "id"], "<Q60fHBB",
+                   ["time_usec", "accel", "sample_interval_us", "channels", "count"], 60):
+        return None
+    _fastrx.configure(ImuSample, AccelArrayFlat, "HIGHRES_IMU", _NAN_VECTOR, dialect.MAVLINK_MSG_ID_HIGHRES_IMU,
+                      dialect.MAVLINK_MSG_ID_ACCEL_ARRAY, _IMU_CLASS.crc_extra, _ARRAY_CLASS.crc_extra,
+                      TIME_LIMIT_US, ACCEL_ARRAY_MAX_CHANNELS, _HIGHRES_ACCEL_UPDATED)
+    decoder: Callable[[bytes], ImuSample | AccelArrayFlat | None] = _fastrx.decode_frame
+    return decoder
+
+
+# The link's decoder: the compiled one (about 8x faster) where there is one.
+decode_frame: Callable[[bytes], ImuSample | AccelArrayFlat | None] = _compiled_frame_decoder() or decode_frame_py
 
 
 def message_name(msg: Any) -> str:

@@ -1,0 +1,9 @@
+# The compiled receive steps (_fastrx.c): recv_batch replaces socket.recvmsg per datagram,
+# decode_frame is messages.decode_frame_py.
+from typing import Any
+
+def recv_batch(fd: int, max_count: int) -> list[tuple[bytes, Any, int]]: ...
+def decode_frame(frame: bytes) -> Any: ...
+def configure(imu_cls: type, array_cls: type, highres_name: str, nan_vector: tuple[float, float, float],
+              imu_msg_id: int, array_msg_id: int, imu_crc_extra: int, array_crc_extra: int,
+              time_limit_us: int, max_channels: int, accel_updated_mask: int) -> None: ...
