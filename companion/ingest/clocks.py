@@ -190,11 +190,10 @@ class ClockModel:
     def _add_piece(self, g0: int, index: int, count: int) -> None:
         """The grid → FC map over this batch, from the clock maps as they are on its arrival: the
         same messages give the same stamps whenever they are converted."""
-        tb = self.timebase
-        start = tb.array_index_to_fc_us(float(index))
-        end = tb.array_index_to_fc_us(float(index + count))
-        if start is None or end is None:
+        span = self.timebase.array_span_to_fc_us(float(index), float(index + count))
+        if span is None:
             return
+        start, end = span
         slope = (end - start) / (count * self.array_interval_us)
         hi = self._piece_hi
         if hi == _PIECE_BUFFER:

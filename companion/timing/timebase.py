@@ -60,6 +60,11 @@ _CONFIRM_SLACK_US = 50_000
 DEFAULT_RELEARN_SPAN_US = 10_000
 
 
+# Verdict.accepted's kinds (a tuple: its membership test compares by identity first; an enum's
+# hash is a Python call).
+_ACCEPTED = tuple(k for k in Kind if Verdict(k, 0, 0, 0, 0.0).accepted)
+
+
 @dataclass(slots=True)
 class _Candidate:
     """Batches held until later ones confirm them (a jump, or a stale map): the batches, and where
@@ -203,10 +208,15 @@ class SourceClock:
 
     def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
         """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
+        # Called for every received message: the checks of _ahead_us and Verdict.accepted are
+        # written out here (the same arithmetic), a fifth of this path's time as calls.
         c = self.counter
         newest_raw = stamp_us + (count - 1) * c.interval_us
         if c.synced:
-            if (self._ahead_us(newest_raw, local_arrival_us) > self.max_ahead_us
+            f = self.clock.fitted()
+            if (f is not None
+                    and f.local_c_us + f.rate * (float(newest_raw) - f.source_c_us) - local_arrival_us
+                    > self.max_ahead_us
                     and not self._map_is_stale(stamp_us, count, local_arrival_us)):
                 self.implausible += 1
                 return self._refused(stamp_us)
@@ -225,9 +235,9 @@ class SourceClock:
             else:
                 self.reboots += 1
                 self.clock.reset(keep_rate=True)
-        if self._candidate is not None and v.accepted:
-            self._drop_candidate()  # the stream went on on its grid: the jump was a stray stamp
-        if v.accepted:
+        if v.kind in _ACCEPTED:
+            if self._candidate is not None:
+                self._drop_candidate()  # the stream went on on its grid: the jump was a stray stamp
             self._ahead_run = None  # the map explains the stream: the batches ahead were stray
         # Late and duplicate batches are valid clock observations too (a larger delay never
         # moves the minimum-delay envelope).
@@ -336,6 +346,21 @@ class TimeBase:
         stamp = c.stamp_us(0.0) + float(array_index) * c.interval_us
         local = fa.local_c_us + fa.rate * (stamp - fa.source_c_us)
         return ff.source_c_us + (local - ff.local_c_us) / ff.rate - self.array_delay_us
+
+    def array_span_to_fc_us(self, first_index: float, end_index: float) -> tuple[float, float] | None:
+        """``array_index_to_fc_us`` of two indices (a batch's first sample and the one after it)
+        from one reading of the maps: each by the same operations, so the same result to the bit."""
+        fa, ff = self._fits()
+        if fa is None or ff is None:
+            return None
+        c = self.array.counter
+        origin, interval, delay = c.stamp_us(0.0), c.interval_us, self.array_delay_us
+        stamp = origin + float(first_index) * interval
+        local = fa.local_c_us + fa.rate * (stamp - fa.source_c_us)
+        first = ff.source_c_us + (local - ff.local_c_us) / ff.rate - delay
+        stamp = origin + float(end_index) * interval
+        local = fa.local_c_us + fa.rate * (stamp - fa.source_c_us)
+        return first, ff.source_c_us + (local - ff.local_c_us) / ff.rate - delay
 
     def array_to_fc_std_us(self, array_index: float) -> float | None:
         """1σ (µs) of array_to_fc_us at one index: both maps' statistics (not the one-way delay)."""
