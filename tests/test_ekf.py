@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from companion.config import Config, load_config
-from companion.estimator import ekf, reference
+from companion.estimator import ekf, kernels, reference
 from companion.estimator.derivative import centred_slope, slope_variance_factor
 from companion.estimator.driver import WindowDriver
 from companion.estimator.ekf import EkfEstimator
@@ -217,13 +217,17 @@ def test_a_coherent_bias_error_is_gated_although_the_window_nis_lets_it_through(
             assert out.nis[0] * M * p.model.rows < p.nis_gate  # the window NIS alone would pass it
 
 
+@pytest.mark.parametrize("compiled", [False, True])
 @pytest.mark.parametrize(("layout", "self_calibration"), [("default.yaml", False), ("layouts/misaligned.yaml", False),
                                                          ("layouts/misaligned.yaml", True)])
 def test_batched_compressed_information_matches_the_eigendecomposition_of_each_window(layout: str,
-                                                                                      self_calibration: bool) -> None:
+                                                                                      self_calibration: bool,
+                                                                                      compiled: bool) -> None:
     """The loop's compressed NIS, s − 2 η·δz + δzᵀΛδz from the chunk's Schur-complement form
     (compressed_information), against ηᵀΛ⁺η of each moved window by the full eigendecomposition,
     in motion and at rest (where the bias and E blocks of Λ lose rank)."""
+    if compiled and not kernels.built():
+        pytest.skip("the compiled kernels were not built here")
     cfg = load_config(ROOT / "config" / layout)
     if self_calibration:
         cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, self_calibration=True),
@@ -241,7 +245,13 @@ def test_batched_compressed_information_matches_the_eigendecomposition_of_each_w
         wdot = None if not est.needs_omega_dot else centred_slope(
             np.vstack((np.repeat(g[:1], 8, axis=0), g, np.repeat(g[-1:], 8, axis=0))), 8, 1e-3)
         info = ekf.accumulate(p, z0, g, a @ p.model.P.T, wdot, a if self_calibration else None)
-        s, dof = ekf.compressed_information(info.Lam, info.eta, info.R, M, p.z_accel)
+        s, dof = ekf.compressed_information(info.Lam, info.eta, info.R, M, p.z_accel, compiled=compiled)
+        s_other, dof_other = ekf.compressed_information(info.Lam, info.eta, info.R, M, p.z_accel,
+                                                        compiled=not compiled)
+        # The two forms: the same ranks; the same s but for the rounding of a solve with S + δI,
+        # whose condition reaches 1e12 at rest (where S loses rank).
+        assert np.array_equal(dof, dof_other)
+        assert s == pytest.approx(s_other, rel=1e-6, abs=1e-6)
         assert np.all(dof < info.Lam.shape[1])  # one window never sees E apart from ε: Λ is singular
         for i in range(info.eta.shape[0]):
             Lam = info.Lam[i]

@@ -689,6 +689,130 @@ static PyObject *window_increments(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* Solve the 3×3 system A X = B (B 3×m, row-major, m ≤ 4) by Gaussian elimination with partial
+ * pivoting (LAPACK's dgesv on 3×3: the same pivots, its rounding to a few ulps). */
+static void solve3(const double A_in[9], double *B, int m) {
+    double A[9];
+    memcpy(A, A_in, sizeof A);
+    for (int c = 0; c < 3; c++) {
+        int piv = c;
+        for (int r = c + 1; r < 3; r++)
+            if (fabs(A[3 * r + c]) > fabs(A[3 * piv + c])) piv = r;
+        if (piv != c) {
+            for (int j = 0; j < 3; j++) {
+                double t = A[3 * c + j];
+                A[3 * c + j] = A[3 * piv + j];
+                A[3 * piv + j] = t;
+            }
+            for (int j = 0; j < m; j++) {
+                double t = B[m * c + j];
+                B[m * c + j] = B[m * piv + j];
+                B[m * piv + j] = t;
+            }
+        }
+        for (int r = c + 1; r < 3; r++) {
+            const double f = A[3 * r + c] / A[3 * c + c];
+            for (int j = c; j < 3; j++) A[3 * r + j] -= f * A[3 * c + j];
+            for (int j = 0; j < m; j++) B[m * r + j] -= f * B[m * c + j];
+        }
+    }
+    for (int c = 2; c >= 0; c--) {
+        for (int j = 0; j < m; j++) {
+            double v = B[m * c + j];
+            for (int i = c + 1; i < 3; i++) v -= A[3 * c + i] * B[m * i + j];
+            B[m * c + j] = v / A[3 * c + c];
+        }
+    }
+}
+
+/* compressed_information(nw, D, k, a0, M, Lam, eta, R, out_s, out_rank): ekf.compressed_information
+ * window by window.  Lam (W, D, D), eta (W, D), R (W, k, k); the accelerometer states are
+ * z[a0 : a0 + k], the gyro bias z[0:3].  out_s (W,) float64, out_rank (W,) int64. */
+static PyObject *compressed_information(PyObject *self, PyObject *args) {
+    (void)self;
+    int nw, D, k, a0, M;
+    PyObject *obj[5];
+    if (!PyArg_ParseTuple(args, "iiiiiOOOOO", &nw, &D, &k, &a0, &M, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4]))
+        return NULL;
+    if (nw < 0 || k < 1 || k > 64 || M < 1 || a0 < 3 || a0 + k > D) {
+        PyErr_SetString(PyExc_ValueError, "compressed_information: bad dimensions");
+        return NULL;
+    }
+    static const char *names[5] = {"Lam", "eta", "R", "out_s", "out_rank"};
+    const Py_ssize_t counts[5] = {(Py_ssize_t)nw * D * D, (Py_ssize_t)nw * D, (Py_ssize_t)nw * k * k, nw, nw};
+    Buf b[5];
+    int ok = 1;
+    for (int i = 0; i < 5; i++) b[i].held = 0;
+    for (int i = 0; i < 5 && ok; i++)
+        if (take(obj[i], &b[i], counts[i], i == 4 ? (Py_ssize_t)sizeof(long long) : (Py_ssize_t)sizeof(double),
+                 i >= 3, names[i]) < 0)
+            ok = 0;
+    if (ok) {
+        const double *LamA = (const double *)b[0].view.buf, *etaA = (const double *)b[1].view.buf;
+        const double *RA = (const double *)b[2].view.buf;
+        double *out_s = (double *)b[3].view.buf;
+        long long *out_rank = (long long *)b[4].view.buf;
+        const double Mf = (double)M;
+        Py_BEGIN_ALLOW_THREADS
+        double Ci[64 * 64], BC[3 * 64];
+        for (int w = 0; w < nw; w++) {
+            const double *L = LamA + (size_t)w * D * D, *e = etaA + (size_t)w * D, *R = RA + (size_t)w * k * k;
+            for (int i = 0; i < k * k; i++) Ci[i] = R[i] / Mf;
+            /* BC = B Ci, B = Λ[0:3, a0:a0+k] */
+            for (int q = 0; q < 3; q++)
+                for (int j = 0; j < k; j++) {
+                    double v = 0.0;
+                    for (int l = 0; l < k; l++) v += L[D * q + a0 + l] * Ci[k * l + j];
+                    BC[k * q + j] = v;
+                }
+            double S[9], g[3];
+            for (int q = 0; q < 3; q++) {
+                for (int r = 0; r < 3; r++) {
+                    double v = 0.0;
+                    for (int j = 0; j < k; j++) v += BC[k * q + j] * L[D * r + a0 + j];
+                    S[3 * q + r] = L[D * q + r] - v;
+                }
+                double v = 0.0;
+                for (int j = 0; j < k; j++) v += BC[k * q + j] * e[a0 + j];
+                g[q] = e[q] - v;
+            }
+            double s = 0.0;
+            for (int j = 0; j < k; j++) {
+                double v = 0.0;
+                for (int l = 0; l < k; l++) v += Ci[k * j + l] * e[a0 + l];
+                s += v * e[a0 + j];
+            }
+            /* δ = 1e-12 of Λ's largest diagonal element (NaN propagates, as np.max does). */
+            double scale = L[0];
+            for (int i = 1; i < D && !isnan(scale); i++) {
+                const double v = L[(D + 1) * i];
+                if (isnan(v) || v > scale) scale = v;
+            }
+            const double delta = scale > 0.0 ? 1e-12 * scale : 1.0;
+            double Sd[9], X[12];
+            memcpy(Sd, S, sizeof Sd);
+            for (int i = 0; i < 3; i++) Sd[4 * i] += delta;
+            for (int q = 0; q < 3; q++) {
+                for (int r = 0; r < 3; r++) X[4 * q + r] = S[3 * q + r];
+                X[4 * q + 3] = g[q];
+            }
+            solve3(Sd, X, 4);
+            s += g[0] * X[3] + g[1] * X[7] + g[2] * X[11];
+            const double tr = X[0] + X[5] + X[10];
+            /* A non-finite window counts no rank (np.nan_to_num, then clip to 0..3). */
+            double rank = isnan(tr) ? 0.0 : rint(tr);
+            rank = rank < 0.0 ? 0.0 : (rank > 3.0 ? 3.0 : rank);
+            out_s[w] = s;
+            out_rank[w] = (long long)k + (long long)rank;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 5; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef METHODS[] = {
     {"run_windows", run_windows, METH_VARARGS,
      "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
@@ -701,6 +825,9 @@ static PyMethodDef METHODS[] = {
      "centred_slope(K, dt, d, x, out): slope of the centred ±K least-squares line, into out."},
     {"window_increments", window_increments, METH_VARARGS,
      "window_increments(M, dt, omega, s, X, u, Y, v): attitude.window_increments, into the five (W, 3) buffers."},
+    {"compressed_information", compressed_information, METH_VARARGS,
+     "compressed_information(nw, D, k, a0, M, Lam, eta, R, out_s, out_rank): ekf.compressed_information, "
+     "into out_s (W,) and out_rank (W,) int64."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_kernels",

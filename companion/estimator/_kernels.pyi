@@ -1,5 +1,6 @@
 # The compiled kernels (_kernels.c); each one's numpy form documents its arguments:
-# ekf.run_windows, ekf._sample_moments_numpy, derivative.centred_slope, attitude.window_increments.
+# ekf.run_windows, ekf._sample_moments_numpy, derivative.centred_slope, attitude.window_increments,
+# ekf.compressed_information.
 from typing import Any
 
 def run_windows(n: int, d: int, nw: int, k: int, M: int, eb: int, er: int, ge: int, phi_per_window: int,
@@ -7,3 +8,5 @@ def run_windows(n: int, d: int, nw: int, k: int, M: int, eb: int, er: int, ge: i
 def window_moments(M: int, k: int, has_wdot: int, *buffers: Any) -> None: ...
 def centred_slope(K: int, dt: float, d: int, x: Any, out: Any) -> None: ...
 def window_increments(M: int, dt: float, omega: Any, s: Any, X: Any, u: Any, Y: Any, v: Any) -> None: ...
+def compressed_information(nw: int, D: int, k: int, a0: int, M: int, Lam: Any, eta: Any, R: Any, out_s: Any,
+                           out_rank: Any) -> None: ...

@@ -613,7 +613,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     rot_a, rot_B = att.window_rotation_affine(inc)
     rot_B = rot_B * dt  # φ = a + B (b dt): B dt maps the bias (rad/s) itself
     s_comp, dof_comp = compressed_information(info.Lam, info.eta, info.R, params.samples_per_window,
-                                              params.z_accel)
+                                              params.z_accel, compiled=compiled)
     # The compressed innovation's NIS at a window's prediction is s − 2 η·δz + δzᵀΛδz − prior_term
     # = s − ρ + (ρ(δz) − prior_term) = s − ρ + NIS: both gates are a bound on the window's NIS.
     nis_limit = np.minimum(params.compressed_gate[dof_comp] - s_comp + info.rho, params.nis_gate)
@@ -725,8 +725,8 @@ def _phi_block_form(Phi: Array, layout: StateLayout) -> bool:
                 and not np.any(rest - np.diag(np.diag(rest))))
 
 
-def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window: int, z_accel: slice
-                           ) -> tuple[Array, IntArray]:
+def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window: int, z_accel: slice, *,
+                           compiled: bool | None = None) -> tuple[Array, IntArray]:
     """ηᵀΛ⁺η and rank Λ of every window of a chunk at its z0, (W,) each (compressed_innovation_ok,
     batched).
 
@@ -745,7 +745,21 @@ def compressed_information(Lam: Array, eta: Array, R: Array, samples_per_window:
     eigendecomposition of Λ thresholded at δ would (a test checks both on every window).  Within
     the chunk the loop moves η to η − Λ δz, for which the form is s − 2 η·δz + δzᵀΛδz (η and Λδz
     both lie in the range).
+
+    Compiled (``_kernels.compressed_information``, window by window, the 3×3 solve by Gaussian
+    elimination with partial pivoting) where the kernels are built: the live loop runs one window
+    at a time, where these dozen batched numpy calls cost ~260 µs (a test holds the two equal).
     """
+    k_mod = kernels.choose(compiled)
+    if k_mod is not None:
+        nw, D = eta.shape
+        k = R.shape[1]
+        out_s = np.empty(nw)
+        out_rank = np.empty(nw, dtype=np.int64)
+        k_mod.compressed_information(nw, D, k, z_accel.start, int(samples_per_window),
+                                     np.ascontiguousarray(Lam, dtype=float), np.ascontiguousarray(eta, dtype=float),
+                                     np.ascontiguousarray(R, dtype=float), out_s, out_rank)
+        return out_s, out_rank.astype(np.intp)
     Ci = R / float(samples_per_window)
     B = Lam[:, Z_GYRO, z_accel]  # (W, 3, k)
     BC = B @ Ci
