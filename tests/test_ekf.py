@@ -301,3 +301,30 @@ def test_alignment_at_rest_seeds_the_accelerometer_bias(default_cfg: Config) -> 
     err = est.accel_bias_m_s2 - P_rows @ bias
     assert np.all(np.abs(err) < 4 * sigma)
     assert np.all(sigma < 0.05 * cfg.sensors.accel.bias_sigma_m_s2)  # from 5 mg to the mean's own σ
+
+
+def test_the_calibration_check_sees_whole_blocks_however_the_windows_are_pushed() -> None:
+    """The check's inputs wait until they complete one of its blocks: pushed one window at a time
+    (the live loop) or in pieces of any size (a replay), it is fed the same blocks and so tests
+    the same sums at the same windows."""
+    cfg = load_config(ROOT / "config" / "default.yaml")
+    drv0, gyro, accel, _ = short_run(cfg, 1000.0, 60.0, seed=5, real_gyro=True)
+    M = ekf_of(drv0).params.samples_per_window
+    checks = []
+    for pieces in ([gyro.shape[0]], [M] * (gyro.shape[0] // M), [7 * M, 3 * M, 31 * M, M, 50 * M] * 40):
+        drv, _, _, _ = short_run(cfg, 1000.0, 1.0, seed=5, real_gyro=True)  # a fresh driver, same start
+        est = ekf_of(drv)
+        fed = []
+        i = 0
+        for n in pieces:
+            if i >= gyro.shape[0]:
+                break
+            drv.push(gyro[i:i + n], accel[i:i + n])
+            i += n
+            fed.append(est.calibration_check.windows % est.calibration_check.settings.block_windows)
+        assert set(fed) == {0}  # the check is always at a block boundary
+        check = est.calibration_check
+        assert check.last is not None
+        checks.append((check.tests, check.windows, check.last.window, check.last.chi2, check.last.dof))
+    assert len({c[:3] + c[4:] for c in checks}) == 1
+    assert [c[3] for c in checks] == pytest.approx([checks[0][3]] * 3, rel=1e-9)

@@ -882,6 +882,9 @@ class EkfEstimator:
         self._earth_rate_n = earth_rate_n(settings.latitude_deg)
         self._force = SpecificForce(model.positions_b_m, model.axes_b)
         self.calibration_check = LeakCheck(model.rows, leak_check.settings_for(self.params.window_s))
+        # Its inputs per window (filter_windows' `checks`), until they complete a block.
+        self._check_pending: list[tuple[Array, ...]] = []
+        self._check_pending_windows = 0
         g, a = settings.gyro, settings.accel
         self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
                                    gyro_markov_sigma=g.markov_sigma_rad_s, accel_bias_sigma=a.bias_sigma_m_s2,
@@ -1033,6 +1036,25 @@ class EkfEstimator:
         P = self.state.P
         self.state = EkfState(self.state.x * np.diag(Phi), symmetrise(Phi @ P @ Phi.T + Qd), self.state.q_nb)
 
+    def _feed_calibration_check(self) -> None:
+        """The calibration check's inputs, held until they complete one of its blocks, then up to
+        the last block boundary in one update.  It tests only at block ends, so that is when it
+        needs them; and its sums then cover whole blocks however the windows were pushed (the live
+        loop pushes one window at a time, where the update's batched numpy cost ~150 µs a window)."""
+        check = self.calibration_check
+        B = check.settings.block_windows
+        to_boundary = B - check.windows % B
+        n = self._check_pending_windows
+        if n < to_boundary:
+            return
+        take = to_boundary + (n - to_boundary) // B * B
+        cols = [np.concatenate(c) for c in zip(*self._check_pending, strict=True)]
+        r_sum, w_sum, R, dz, Pzz, f_mean, accepted, G_mean = (c[:take] for c in cols)
+        e_mean, e_cov = window_innovations(self.params, r_sum, w_sum, R, dz, Pzz, G_mean)
+        check.update(e_mean, e_cov, f_mean, accepted)
+        self._check_pending = [tuple(c[take:] for c in cols)] if take < n else []
+        self._check_pending_windows = n - take
+
     def export_state(self) -> dict[str, Array]:
         return {"x": self.state.x.copy(), "P": self.state.P.copy()}
 
@@ -1112,11 +1134,9 @@ class EkfEstimator:
                                  out.accel_bias_m_s2, out.nis, out.accepted, out.bias_cov, rate_end, rate_matrix, 0))
             i += c
         if checks:
-            # One update per push, not per chunk (chunks can be a single window).
-            r_sum, w_sum, R, dz, Pzz, f_mean, accepted, G_mean = (np.concatenate(c)
-                                                                  for c in zip(*checks, strict=True))
-            e_mean, e_cov = window_innovations(params, r_sum, w_sum, R, dz, Pzz, G_mean)
-            self.calibration_check.update(e_mean, e_cov, f_mean, accepted)
+            self._check_pending.extend(checks)
+            self._check_pending_windows += sum(int(c[6].shape[0]) for c in checks)
+            self._feed_calibration_check()
         result = concat_windows(parts, self.rows)
         if result.nis.size:
             self._last_nis = float(result.nis[-1])

@@ -124,6 +124,11 @@ class LeakCheck:
         self.tests = 0
 
     @property
+    def windows(self) -> int:
+        """Windows added so far."""
+        return self._windows
+
+    @property
     def suspect(self) -> bool:
         """The newest test found a residual that correlates with the specific force."""
         return self.last is not None and self.last.suspect
