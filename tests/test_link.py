@@ -235,3 +235,24 @@ def test_import_does_not_touch_mavutil_and_env_is_ignored() -> None:
                             env=env, check=False)
     assert result.returncode == 0, result.stderr
     assert result.stdout.split() == ["bogus", "None", "companion.mavlink.dialect.companion", "True", "None"]
+
+
+@pytest.mark.parametrize("udp_pair", [(None, None), (bytes(range(32)), bytes(range(32)))], indirect=True)
+def test_send_fields_is_send_of_the_message(udp_pair: tuple[Link, Link]) -> None:
+    """Packed straight into its frame or through pymavlink, in any order: the peer parses the same
+    messages with consecutive sequence numbers (signed too, where the link signs)."""
+    server, client = udp_pair
+    q, w = (0.9, 0.1, -0.3, 0.3), (0.01, -0.02, 0.5)
+    client.send(cm.encode_heartbeat(client.mav, 0))
+    client.send_fields(cm.attitude_fields(1_234_567, q, w))
+    client.send(cm.encode_attitude(client.mav, 1_234_567, q, w))
+    client.send_fields(cm.odometry_fields(1_234_567, q, (1e-4, 2e-4, 3e-4), 80, 3, "px4"))
+    client.send(cm.encode_odometry(client.mav, 1_234_567, q, (1e-4, 2e-4, 3e-4), 80, 3, "px4"))
+    got = receive(server, 5)
+    assert [m.get_type() for m in got] == ["HEARTBEAT", "ATTITUDE", "ATTITUDE", "ODOMETRY", "ODOMETRY"]
+    assert got[1].to_dict() == got[2].to_dict()
+    assert repr(got[3].to_dict()) == repr(got[4].to_dict())  # repr: NaN fields equal
+    seqs = [m.get_seq() for m in got]
+    assert seqs == [(seqs[0] + i) % 256 for i in range(5)]
+    assert client.packets_sent == 5 and client.mav.total_packets_sent == 5
+    assert all(m.get_signed() == (client.mav.signing.sign_outgoing is True) for m in got)

@@ -357,3 +357,50 @@ def test_decode_ignores_unknown_and_bad_data() -> None:
     assert cm.decode(bad) is None
     tx = dialect.MAVLink(None, 1, 1)
     assert cm.decode(_through_wire(tx.system_time_encode(1, 2))) is None
+
+
+# --------------------------------------------------------------------------------------------
+# The per-tick outputs packed straight into their frames (pack_frame) are pymavlink's bytes.
+
+_F32 = st.floats(width=32, allow_nan=True, allow_infinity=False)
+_UNIT = st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: sum(v * v for v in q) > 0.25)
+_VEC = st.tuples(*[st.floats(-1e3, 1e3, width=32)] * 3)
+
+
+def _fields_cases(t: int, q: tuple[float, ...], v: tuple[float, ...], w: tuple[float, ...], nis: float,
+                  var: tuple[float, ...], quality: int, counter: int) -> list[cm.Fields]:
+    n = math.sqrt(sum(c * c for c in q))
+    qn = tuple(c / n for c in q)
+    return [
+        cm.attitude_fields(t, qn, v),
+        cm.attitude_quaternion_fields(t, qn, v),
+        cm.highres_imu_fields(t, v, w, counter % 256),
+        cm.drift_estimate_fields(t, v, w, v, nis, cm.METHOD_CODES["ekf"], cm.HEALTH_CODES["ok"]),
+        cm.odometry_fields(t, qn, var, quality, counter, "ardupilot"),
+        cm.odometry_fields(t, qn, var, quality, counter, "px4"),
+        # All zeros but the stamp: MAVLink 2 cuts the payload to its first non-zero bytes.
+        cm.attitude_fields(0, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+    ]
+
+
+@given(t=st.integers(0, 2**40), q=_UNIT, v=_VEC, w=_VEC, nis=_F32,
+       var=st.tuples(*[st.floats(0.0, 10.0)] * 3), quality=st.integers(-1, 100), counter=st.integers(0, 1000),
+       seq=st.integers(0, 255), system=st.integers(0, 255), component=st.integers(0, 255))
+def test_pack_frame_makes_pymavlinks_bytes(t: int, q: tuple[float, ...], v: tuple[float, ...],
+                                           w: tuple[float, ...], nis: float, var: tuple[float, ...], quality: int,
+                                           counter: int, seq: int, system: int, component: int) -> None:
+    for fields in _fields_cases(t, q, v, w, nis, var, quality, counter):
+        tx = dialect.MAVLink(None, srcSystem=system, srcComponent=component)
+        tx.seq = seq
+        assert cm.pack_frame(fields, seq, system, component) == bytes(fields.message().pack(tx))
+
+
+def test_fields_are_checked_as_the_encoders_check() -> None:
+    with pytest.raises(cm.MessageError):
+        cm.attitude_fields(0, (0.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    with pytest.raises(cm.MessageError):
+        cm.highres_imu_fields(0, (0.0, 0.0), (0.0, 0.0, 0.0), 0)
+    with pytest.raises(cm.MessageError):
+        cm.odometry_fields(0, (1.0, 0.0, 0.0, 0.0), (0.1, 0.1, 0.1), 101)
+    with pytest.raises(ValueError):
+        cm.pack_frame(cm.Fields(dialect.MAVLink_statustext_message, (6, b"x", 0, 0)), 0, 1, 1)

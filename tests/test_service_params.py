@@ -32,6 +32,9 @@ class FakeLink:
         msg.pack(self.mav)
         self.outbox.append(msg)
 
+    def send_fields(self, fields: mm.Fields) -> None:
+        self.send(fields.message())
+
     def recv_all(self, max_messages: int, *, frames: bool = False) -> list[Any]:  # messages only
         out, self.inbox = self.inbox, []
         return out

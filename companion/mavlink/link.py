@@ -483,6 +483,31 @@ class Link:
         if self._tlog is not None:
             self._tlog.write(_now_tlog_us(), msg.get_msgbuf())
 
+    def send_fields(self, fields: mm.Fields) -> None:
+        """``send(fields.message())``, packed straight into its frame (``messages.pack_frame``:
+        the same bytes, the same sequence numbers) where the link does not sign."""
+        mav = self._mav
+        if mav.signing.sign_outgoing:
+            self.send(fields.message())
+            return
+        if self._udp_server and time.monotonic() - self._peers_checked_s >= 0.5:
+            self._prune_udp_peers()
+        try:
+            buf = mm.pack_frame(fields, mav.seq, mav.srcSystem, mav.srcComponent)
+        except struct.error as exc:
+            raise MessageError(f"cannot pack {fields.cls.__name__}: {exc}") from None
+        try:
+            mav.file.write(buf)
+        except OSError as exc:
+            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+        # What pymavlink's MAVLink.send counts after its write.
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        self.packets_sent += 1
+        if self._tlog is not None:
+            self._tlog.write(_now_tlog_us(), buf)
+
     def forward(self, msg: Any) -> None:
         """Send a received message on, byte for byte (its sender's ids and signature kept)."""
         data = bytes(msg.get_msgbuf())

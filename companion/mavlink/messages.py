@@ -721,15 +721,92 @@ def decode_control(msg: Any) -> Control | None:
 
 
 # --------------------------------------------------------------------------------------------
-# Encoding (each returns the message object; Link.send packs it)
+# Encoding (each returns the message object; Link.send packs it).  The outputs sent on every
+# tick also come as ``Fields`` (``*_fields``), which ``Link.send_fields`` packs straight into a
+# frame (``pack_frame``): pymavlink's message object and its pack cost ~20 µs a message, at ~190
+# messages a second.
+
+
+@dataclass(frozen=True, slots=True)
+class Fields:
+    """A message of our dialect as its generated class and its field values in the class's
+    argument order (arrays as sequences), checked as ``encode_*`` checks them."""
+
+    cls: type
+    values: tuple[Any, ...]
+
+    def message(self) -> Any:
+        """The pymavlink message object (what ``mav.<name>_encode`` returns)."""
+        return self.cls(*self.values)
+
+
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid (24 bit)
+
+
+@dataclass(frozen=True, slots=True)
+class _Layout:
+    payload: struct.Struct
+    msg_id: int
+    crc_extra: bytes
+    plan: tuple[tuple[int, int], ...]  # wire order: (argument index, array length or 0)
+
+
+_LAYOUTS: dict[type, _Layout] = {}
+
+
+def _layout(cls: type) -> _Layout:
+    """How a generated class packs: its struct, and its arguments in wire order (mavgen sorts the
+    fields by type size, extensions last), from the class's own tables."""
+    layout = _LAYOUTS.get(cls)
+    if layout is None:
+        names: list[str] = list(cls.fieldnames)  # type: ignore[attr-defined]
+        ordered: list[str] = list(cls.ordered_fieldnames)  # type: ignore[attr-defined]
+        if any("char" in t for t in cls.fieldtypes):  # type: ignore[attr-defined]
+            raise ValueError(f"{cls.__name__}: text fields are packed by pymavlink only")
+        lengths: list[int] = list(cls.array_lengths)  # type: ignore[attr-defined]
+        plan = tuple((names.index(name), int(n)) for name, n in zip(ordered, lengths, strict=True))
+        layout = _Layout(cls.unpacker, int(cls.id), bytes((cls.crc_extra,)), plan)  # type: ignore[attr-defined]
+        _LAYOUTS[cls] = layout
+    return layout
+
+
+def pack_frame(fields: Fields, seq: int, system_id: int, component_id: int) -> bytes:
+    """The unsigned MAVLink 2 frame pymavlink's ``pack`` makes of ``fields.message()`` (the same
+    bytes: ``tests/test_messages.py``), without the message object."""
+    layout = _layout(fields.cls)
+    values = fields.values
+    flat: list[Any] = []
+    for i, n in layout.plan:
+        if n:
+            flat.extend(values[i][:n])
+        else:
+            flat.append(values[i])
+    payload = layout.payload.pack(*flat)
+    # MAVLink 2 drops the payload's trailing zeros (pymavlink keeps at least one byte).
+    payload = payload.rstrip(b"\0") or payload[:1]
+    msg_id = layout.msg_id
+    header = _HEADER_V2.pack(0xFD, len(payload), 0, 0, seq, system_id, component_id, msg_id & 0xFFFF, msg_id >> 16)
+    body = header[1:] + payload
+    if _MCRF4XX is not None:
+        crc = _MCRF4XX(layout.crc_extra, _MCRF4XX(body))
+    else:
+        c = dialect.x25crc(body)
+        c.accumulate(layout.crc_extra)
+        crc = c.crc
+    return header + payload + struct.pack("<H", crc)
+
+
+def attitude_quaternion_fields(t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Fields:
+    w, x, y, z = _unit_quaternion(q_nb, "q_nb")
+    p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
+    # repr_offset_q all zero = "not supported": there is no display offset to report.
+    return Fields(dialect.MAVLink_attitude_quaternion_message,
+                  (_time_boot_ms(t_us), w, x, y, z, p, q, r, (0.0, 0.0, 0.0, 0.0)))
 
 
 def encode_attitude_quaternion(mav: Any, t_us: int, q_nb: Sequence[float],
                                omega_b_rad_s: Sequence[float]) -> Any:
-    w, x, y, z = _unit_quaternion(q_nb, "q_nb")
-    p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
-    # repr_offset_q all zero = "not supported": there is no display offset to report.
-    return mav.attitude_quaternion_encode(_time_boot_ms(t_us), w, x, y, z, p, q, r, (0.0, 0.0, 0.0, 0.0))
+    return attitude_quaternion_fields(t_us, q_nb, omega_b_rad_s).message()
 
 
 def encode_global_position_int(mav: Any, t_us: int, latitude_deg: float, longitude_deg: float = 0.0) -> Any:
@@ -738,34 +815,49 @@ def encode_global_position_int(mav: Any, t_us: int, latitude_deg: float, longitu
                                           0, 0, 0, 0, 0, 65535)
 
 
-def encode_attitude(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Any:
+def attitude_fields(t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Fields:
     roll, pitch, yaw = q_nb_to_euler(_unit_quaternion(q_nb, "q_nb"))
     p, q, r = _vector3(omega_b_rad_s, "omega_b_rad_s")
-    return mav.attitude_encode(_time_boot_ms(t_us), roll, pitch, yaw, p, q, r)
+    return Fields(dialect.MAVLink_attitude_message, (_time_boot_ms(t_us), roll, pitch, yaw, p, q, r))
 
 
-def encode_highres_imu(mav: Any, t_us: int, omega_b_rad_s: Sequence[float], accel_b_m_s2: Sequence[float],
-                       imu_id: int) -> Any:
+def encode_attitude(mav: Any, t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Any:
+    return attitude_fields(t_us, q_nb, omega_b_rad_s).message()
+
+
+def highres_imu_fields(t_us: int, omega_b_rad_s: Sequence[float], accel_b_m_s2: Sequence[float],
+                       imu_id: int) -> Fields:
     """HIGHRES_IMU with gyro and accel only: the other fields are NaN and flagged not updated."""
     gx, gy, gz = _vector3(omega_b_rad_s, "omega_b_rad_s")
     ax, ay, az = _vector3(accel_b_m_s2, "accel_b_m_s2")
     if not 0 <= imu_id <= 255:
         raise MessageError(f"imu_id must be in 0..255, got {imu_id}")
     nan = math.nan
-    return mav.highres_imu_encode(_time_usec(t_us), ax, ay, az, gx, gy, gz, nan, nan, nan, nan, nan, nan, nan,
-                                  _HIGHRES_GYRO_ACCEL_UPDATED, imu_id)
+    return Fields(dialect.MAVLink_highres_imu_message,
+                  (_time_usec(t_us), ax, ay, az, gx, gy, gz, nan, nan, nan, nan, nan, nan, nan,
+                   _HIGHRES_GYRO_ACCEL_UPDATED, imu_id))
 
 
-def encode_drift_estimate(mav: Any, t_us: int, gyro_bias: Sequence[float], gyro_bias_std: Sequence[float],
-                          accel_bias: Sequence[float], nis: float, method: int, health: int) -> Any:
+def encode_highres_imu(mav: Any, t_us: int, omega_b_rad_s: Sequence[float], accel_b_m_s2: Sequence[float],
+                       imu_id: int) -> Any:
+    return highres_imu_fields(t_us, omega_b_rad_s, accel_b_m_s2, imu_id).message()
+
+
+def drift_estimate_fields(t_us: int, gyro_bias: Sequence[float], gyro_bias_std: Sequence[float],
+                          accel_bias: Sequence[float], nis: float, method: int, health: int) -> Fields:
     """GYRO_DRIFT_ESTIMATE: biases in rad/s (body FRD) and m/s²; method/health as in the enums."""
     if method not in METHOD_CODES.values():
         raise MessageError(f"method must be one of {sorted(METHOD_CODES.values())}, got {method}")
     if health not in HEALTH_CODES.values():
         raise MessageError(f"health must be one of {sorted(HEALTH_CODES.values())}, got {health}")
-    return mav.gyro_drift_estimate_encode(
-        _time_usec(t_us), _vector3(gyro_bias, "gyro_bias"), _vector3(gyro_bias_std, "gyro_bias_std"),
-        _vector3(accel_bias, "accel_bias"), float(nis), method, health)
+    return Fields(dialect.MAVLink_gyro_drift_estimate_message,
+                  (_time_usec(t_us), _vector3(gyro_bias, "gyro_bias"), _vector3(gyro_bias_std, "gyro_bias_std"),
+                   _vector3(accel_bias, "accel_bias"), float(nis), method, health))
+
+
+def encode_drift_estimate(mav: Any, t_us: int, gyro_bias: Sequence[float], gyro_bias_std: Sequence[float],
+                          accel_bias: Sequence[float], nis: float, method: int, health: int) -> Any:
+    return drift_estimate_fields(t_us, gyro_bias, gyro_bias_std, accel_bias, nis, method, health).message()
 
 
 # ODOMETRY as each autopilot accepts it (docs/design.md, "Autopilot integration (ODOMETRY)").
@@ -800,6 +892,12 @@ def pose_covariance_upper(position_var_m2: Sequence[float], attitude_var_rpy_rad
 
 def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], attitude_var_rpy_rad2: Sequence[float],
                     quality: int, reset_counter: int = 0, autopilot: str = "ardupilot") -> Any:
+    """``odometry_fields`` as a message object."""
+    return odometry_fields(t_us, q_nb, attitude_var_rpy_rad2, quality, reset_counter, autopilot).message()
+
+
+def odometry_fields(t_us: int, q_nb: Sequence[float], attitude_var_rpy_rad2: Sequence[float],
+                    quality: int, reset_counter: int = 0, autopilot: str = "ardupilot") -> Fields:
     """ODOMETRY carrying our attitude (body→NED) and its roll/pitch/yaw variances (rad²).
 
     Frames and estimator type follow ``ODOMETRY_PRESETS[autopilot]``; the position is the finite
@@ -816,8 +914,9 @@ def encode_odometry(mav: Any, t_us: int, q_nb: Sequence[float], attitude_var_rpy
     pose_cov = pose_covariance_upper((ODOMETRY_POSITION_VARIANCE_M2,) * 3, attitude_var_rpy_rad2)
     nan = math.nan
     x, y, z = ODOMETRY_PLACEHOLDER_POSITION_M
-    return mav.odometry_encode(_time_usec(t_us), frame, child, x, y, z, q, nan, nan, nan, nan, nan, nan,
-                               pose_cov, [nan] * 21, int(reset_counter) % 256, estimator, int(quality))
+    return Fields(dialect.MAVLink_odometry_message,
+                  (_time_usec(t_us), frame, child, x, y, z, q, nan, nan, nan, nan, nan, nan,
+                   pose_cov, [nan] * 21, int(reset_counter) % 256, estimator, int(quality)))
 
 
 def odometry_time_usec(msg: Any) -> int:

@@ -118,7 +118,10 @@ class Publisher:
         return self.outputs.odometry and self.outputs.autopilot != "none"
 
     def _send(self, name: str, msg: object) -> None:
-        self.link.send(msg)
+        if isinstance(msg, mm.Fields):
+            self.link.send_fields(msg)  # the per-tick outputs: packed straight into their frames
+        else:
+            self.link.send(msg)
         self.sent[name] += 1
 
     def _head(self, engine: Engine) -> tuple[Array | None, Array]:
@@ -150,7 +153,7 @@ class Publisher:
             # A failure is told at once (it may last one tick: the service re-aligns right after).
             wait_us = self._publish_odometry(health, engine, t)
             self._odom_retry_s = now_s + max(_ODOMETRY_RETRY_MIN_S, wait_us * 1e-6)
-        o, mav = self.outputs, self.link.mav
+        o = self.outputs
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
             head, corrected = self._head(engine)
             if head is not None:
@@ -159,12 +162,12 @@ class Publisher:
                 # HIGHRES_IMU first: it carries the µs stamp a listener can pair the attitude
                 # messages (ms stamps) of the same tick with.
                 if o.highres_imu:
-                    self._send("HIGHRES_IMU", mm.encode_highres_imu(mav, t, rate, engine.newest_fc_accel_m_s2.tolist(),
+                    self._send("HIGHRES_IMU", mm.highres_imu_fields(t, rate, engine.newest_fc_accel_m_s2.tolist(),
                                                                     o.highres_imu_id))
                 if o.attitude_quaternion:
-                    self._send("ATTITUDE_QUATERNION", mm.encode_attitude_quaternion(mav, t, q, rate))
+                    self._send("ATTITUDE_QUATERNION", mm.attitude_quaternion_fields(t, q, rate))
                 if o.attitude:
-                    self._send("ATTITUDE", mm.encode_attitude(mav, t, q, rate))
+                    self._send("ATTITUDE", mm.attitude_fields(t, q, rate))
                 self._last_out_t = t
         # A new estimate, or the same one under a new health (inputs gone stale): a listener's
         # last GYRO_DRIFT_ESTIMATE always carries the current health.
@@ -178,8 +181,8 @@ class Publisher:
         if t is None or not self.outputs.drift_estimate:
             return
         est = engine.estimate()
-        self._send("GYRO_DRIFT_ESTIMATE", mm.encode_drift_estimate(
-            self.link.mav, t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
+        self._send("GYRO_DRIFT_ESTIMATE", mm.drift_estimate_fields(
+            t, est.gyro_bias_rad_s.tolist(), est.gyro_bias_std_rad_s.tolist(),
             est.accel_bias.tolist(), est.nis, est.method_code, health.code))
         self._last_drift_t = t
         self._last_drift_health = health
@@ -205,8 +208,8 @@ class Publisher:
                                   engine.counters.alignments, elapsed_s, engine.start_attitude_var())
         self._odom_pending = False
         if content is not None:
-            self._send("ODOMETRY", mm.encode_odometry(
-                self.link.mav, content.t_us, content.q_nb, content.attitude_var_rpy_rad2, content.quality,
+            self._send("ODOMETRY", mm.odometry_fields(
+                content.t_us, content.q_nb, content.attitude_var_rpy_rad2, content.quality,
                 content.reset_counter, self.outputs.autopilot))
         return 0
 
