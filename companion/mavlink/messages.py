@@ -20,7 +20,7 @@ import math
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from companion import STANDARD_GRAVITY_M_S2
 from companion.errors import CompanionError
@@ -531,11 +531,11 @@ def decode_stream(msg: Any) -> Decoded | AccelArrayFlat | None:
 # The two high-rate streams straight from their frames
 
 
-@dataclass(frozen=True, slots=True)
-class Arrived:
+class Arrived(NamedTuple):
     """A HIGHRES_IMU or ACCEL_ARRAY the link decoded from its frame (``decode_frame``), with its
     arrival on the link's clock (µs).  ``decode_stream`` and ``arrival_us`` take it like a
-    message; it is what ``decode_stream`` of the parsed message would give."""
+    message; it is what ``decode_stream`` of the parsed message would give.  (A tuple: one is made
+    per received datagram, and a frozen dataclass costs three times as much to build.)"""
 
     sample: ImuSample | AccelArrayFlat
     rx_us: int

@@ -218,9 +218,14 @@ class Service:
             return
         self.stats.drains += 1
         self.stats.messages_in += len(msgs)
-        route = self.pipe.route
+        route = self.pipe.router.route  # (IngestPipeline.route without its default for the arrival)
         now_us = round(now * 1e6)
+        arrived = mm.Arrived
         for msg in msgs:
+            if type(msg) is arrived:
+                # Nearly all the traffic: a sample the link decoded from its frame, with its arrival.
+                route(msg.sample, now, msg.rx_us)
+                continue
             try:
                 item = mm.decode_stream(msg)
                 if item is not None:
