@@ -59,7 +59,10 @@ def _same(frame: bytes) -> None:
             assert not isinstance(slow, mm.ImuSample | mm.AccelArrayFlat)
     results = [decode(frame) for decode in DECODERS]
     assert len({repr(r) for r in results}) == 1
-    assert all(r == results[0] for r in results)  # equal as objects too (NaN: the same math.nan)
+    if "nan" not in repr(results[0]).replace("(nan, nan, nan)", ""):
+        # Equal as objects too (the unmeasured accelerometer is the same math.nan in both; a NaN
+        # read from the wire is a new float in each, as in two runs of either decoder).
+        assert all(r == results[0] for r in results)
 
 
 @settings(max_examples=300, deadline=None)

@@ -256,3 +256,32 @@ def test_send_fields_is_send_of_the_message(udp_pair: tuple[Link, Link]) -> None
     assert seqs == [(seqs[0] + i) % 256 for i in range(5)]
     assert client.packets_sent == 5 and client.mav.total_packets_sent == 5
     assert all(m.get_signed() == (client.mav.signing.sign_outgoing is True) for m in got)
+
+
+@pytest.mark.parametrize("compiled_receive", [False, True])
+def test_empty_datagrams_do_not_end_a_drain(compiled_receive: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A neighbour sending empty datagrams (UDP allows them) must not cut every drain short: an
+    empty datagram read as "nothing waiting" left the rest for the next tick, one datagram a
+    drain under a flood."""
+    from companion.mavlink import link as link_module
+
+    if compiled_receive and link_module._recv_batch is None:
+        pytest.skip("the _fastrx extension was not built here")
+    if not compiled_receive:
+        monkeypatch.setattr(link_module, "_recv_batch", None)
+    port = free_port()
+    server = _open(f"udpin:127.0.0.1:{port}")
+    client = _open(f"udpout:127.0.0.1:{port}", component_id=42)
+    stranger = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        for _ in range(5):
+            client.send(cm.encode_heartbeat(client.mav, 0))
+            stranger.sendto(b"", ("127.0.0.1", port))
+        time.sleep(0.2)
+        got = server.recv_all(100, frames=True)
+    finally:
+        stranger.close()
+        client.close()
+        server.close()
+    assert [m.get_type() for m in got] == ["HEARTBEAT"] * 5
+    assert server.bad_packets == 5  # each empty datagram counted as a bad packet

@@ -408,19 +408,22 @@ class Link:
         conn = self._conn
         if _recv_batch is not None:
             queue = self._rx_queue
-            if not queue:
-                try:
+            while True:
+                if not queue:
                     batch = _recv_batch(conn.port.fileno(), _RX_BATCH)
-                except InterruptedError:
-                    return b""
-                if not batch:
-                    return b""
-                queue.extend(reversed(batch))
-                self._rx_wall_s = time.time()  # mavutil stamps its peers with the wall clock
-            data, addr, stamp_ns = queue.pop()
+                    if not batch:
+                        return b""
+                    queue.extend(reversed(batch))
+                    self._rx_wall_s = time.time()
+                data, addr, stamp_ns = queue.pop()
+                if data:
+                    break
+                self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
             if conn.udp_server:
                 conn.clients.add(addr)
-                conn.clients_last_alive[addr] = self._rx_wall_s
+                # mavutil stamps its peers with the wall clock: the kernel's stamp is that clock
+                # at the datagram's arrival (peers heard in one batch keep their order).
+                conn.clients_last_alive[addr] = stamp_ns * 1e-9 if stamp_ns >= 0 else self._rx_wall_s
             elif conn.broadcast:
                 conn.last_address = addr
             rx: int | None = None
@@ -430,10 +433,14 @@ class Link:
                     rx = t & ~_TLOG_LINK_BITS
             self._datagram_rx_us = rx
             return data
-        try:
-            data, ancillary, _flags, addr = conn.port.recvmsg(_UDP_MAX_DATAGRAM, _ANCILLARY_SIZE)
-        except (BlockingIOError, InterruptedError, ConnectionRefusedError):
-            return b""
+        while True:
+            try:
+                data, ancillary, _flags, addr = conn.port.recvmsg(_UDP_MAX_DATAGRAM, _ANCILLARY_SIZE)
+            except (BlockingIOError, InterruptedError, ConnectionRefusedError):
+                return b""
+            if data:
+                break
+            self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
         if conn.udp_server:
             conn.clients.add(addr)
             conn.clients_last_alive[addr] = time.time()
