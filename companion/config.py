@@ -600,6 +600,11 @@ def parse_config(raw: Any) -> Config:
     return cfg
 
 
+# libyaml's parser where PyYAML was built with it (the same safe constructors; the pure-Python
+# parser took ~15 ms of every start on the default config).
+_YAML_LOADER: type = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+
 def read_yaml(path: str | Path) -> Any:
     p = Path(path)
     try:
@@ -609,7 +614,7 @@ def read_yaml(path: str | Path) -> Any:
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read ({exc.strerror})") from None
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""
