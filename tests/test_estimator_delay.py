@@ -139,3 +139,44 @@ def test_forgetting_follows_a_changed_delay() -> None:
     tracker.push(g[half + 15:], a[half:-15])
     second = tracker.estimate()
     assert second is not None and second.delay_s == pytest.approx(3e-3, abs=0.6e-3)
+
+
+@pytest.mark.parametrize("layout", ["seed", "misaligned"])
+def test_tracker_sums_are_the_weighted_normal_equations_of_each_shift(layout: str) -> None:
+    """The batched sums against their definition, box by box and shift by shift in plain loops:
+    per shift s, with G_n = −2 S ω̄_n and r_n = ȳ_n − ω̄_nᵀ S ω̄_n (− c·ω̇̄_n) for the box's gyro
+    mean ω̄_n taken s samples earlier, A_bb = Σ λ^age G_nᵀG_n, A_bc = Σ λ^age G_nᵀ,
+    rhs_b = Σ λ^age G_nᵀ r_n, rhs_c = Σ λ^age r_n, rr = Σ λ^age |r_n|²."""
+    _, model = _layout(layout)
+    rng = np.random.default_rng(3)
+    n = 900
+    g = 0.5 * rng.standard_normal((n, 3))
+    a = rng.standard_normal((n, model.P.shape[1]))
+    tr = DelayTracker(model, 1e-3, max_delay_s=3e-3, average_s=10e-3, memory_s=0.2)
+    for lo in range(0, n, 137):  # pieces that do not align with the boxes
+        tr.push(g[lo:lo + 137], a[lo:lo + 137])
+    M, L, k = tr.M, tr.L, model.rows
+    y = a @ model.P.T
+    first = L + M
+    boxes = [first + M * i for i in range(tr.boxes)]
+    assert tr.boxes > 20
+    for si, s in enumerate(range(-L, L + 1)):
+        A_bb, A_bc, rhs_b, rhs_c, rr = np.zeros((3, 3)), np.zeros((3, k)), np.zeros(3), np.zeros(k), 0.0
+        for i, b in enumerate(boxes):
+            weight = tr.lam ** (len(boxes) - 1 - i)
+            w = g[b - s:b - s + M].mean(axis=0)
+            r = y[b:b + M].mean(axis=0) - np.array([w @ model.S[j] @ w for j in range(k)])
+            if tr.leaks:
+                wdot = (g[b - s + M:b - s + 2 * M].mean(axis=0) - g[b - s - M:b - s].mean(axis=0)) / (2 * M * 1e-3)
+                r = r - model.c @ wdot
+            G = -2.0 * np.array([model.S[j] @ w for j in range(k)])  # (k, 3)
+            A_bb += weight * G.T @ G
+            A_bc += weight * G.T
+            rhs_b += weight * G.T @ r
+            rhs_c += weight * r
+            rr += weight * float(r @ r)
+        assert tr._A_bb[si] == pytest.approx(A_bb, rel=1e-9, abs=1e-12)
+        assert tr._A_bc[si] == pytest.approx(A_bc, rel=1e-9, abs=1e-12)
+        assert tr._rhs_b[si] == pytest.approx(rhs_b, rel=1e-9, abs=1e-12)
+        assert tr._rhs_c[si] == pytest.approx(rhs_c, rel=1e-9, abs=1e-12)
+        assert tr._rr[si] == pytest.approx(rr, rel=1e-9)

@@ -23,8 +23,8 @@ box-averaged gyro, which has no lag.
 The least-squares problems only need sums over the boxes (a (3+k)² normal matrix, its
 right-hand side and Σr² per shift), so ``DelayTracker`` accumulates them as grid samples come in
 (exponentially forgotten over ``memory_s``) and ``estimate()`` solves the small systems at any
-time: about 0.4 ms per push of 20 ms of 5 kHz samples (2 % of a core) and 0.1 ms per estimate,
-fit for the live loop.
+time: about 0.4 ms per push of 0.25 s of 5 kHz samples (the live loop pushes fixed pieces of
+1,250; it was 0.7 ms with three-operand einsums) and 0.1 ms per estimate.
 ``estimate_delay`` is the same on a whole recording.
 
 Accuracy (``paper`` profile, 30 s at 5 kHz, seed and misaligned layouts, 3 ms and −2 ms
@@ -136,13 +136,20 @@ class DelayTracker:
             r = r - wdot @ model.c.T
         G = -2.0 * Sw
         nb = starts.shape[0]
+        k = model.rows
+        S = G.shape[0]
         wts = self.lam ** np.arange(nb - 1, -1, -1, dtype=float)  # newest weighs 1
         decay = self.lam**nb
-        self._A_bb = decay * self._A_bb + np.einsum("n,snja,snjb->sab", wts, G, G)
-        self._A_bc = decay * self._A_bc + np.einsum("n,snja->saj", wts, G)
-        self._rhs_b = decay * self._rhs_b + np.einsum("n,snja,snj->sa", wts, G, r)
-        self._rhs_c = decay * self._rhs_c + np.einsum("n,snj->sj", wts, r)
-        self._rr = decay * self._rr + np.einsum("n,snj,snj->s", wts, r, r)
+        # The weighted sums over boxes n (and rows j) as batched matrix products over the shifts s
+        # (three-operand einsums cost several times as much): with Gw = wts_n G_snja,
+        # A_bb = Σ_nj Gw_snja G_snjb, A_bc = Σ_n Gw_snja, rhs_b = Σ_nj Gw_snja r_snj.
+        Gw = G * wts[None, :, None, None]
+        Gw_rows = Gw.reshape(S, nb * k, 3)
+        self._A_bb = decay * self._A_bb + Gw_rows.transpose(0, 2, 1) @ G.reshape(S, nb * k, 3)
+        self._A_bc = decay * self._A_bc + Gw.sum(axis=1).transpose(0, 2, 1)
+        self._rhs_b = decay * self._rhs_b + (Gw_rows.transpose(0, 2, 1) @ r.reshape(S, nb * k, 1))[:, :, 0]
+        self._rhs_c = decay * self._rhs_c + wts @ r
+        self._rr = decay * self._rr + (r * r).sum(axis=2) @ wts
         self._wsum = decay * self._wsum + float(np.sum(wts))
         self.boxes += nb
 
