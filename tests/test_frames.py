@@ -4,6 +4,7 @@ parser and ``decode_stream`` give, for any content, and decline every frame they
 from __future__ import annotations
 
 import math
+import socket
 import time
 from pathlib import Path
 from typing import Any
@@ -226,3 +227,52 @@ def test_link_leaves_frames_to_the_parser_when_signing(tmp_path: Path) -> None:
         client.close()
         server.close()
     assert got == [] and server.bad_packets == 1
+
+
+@pytest.mark.parametrize("compiled_receive", [False, True])
+@pytest.mark.parametrize("max_messages", [1, 3, 100])
+def test_hot_frames_and_parsed_packets_keep_their_order_in_any_drain(max_messages: int, compiled_receive: bool,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Hot frames (taken straight from the batch receive), other packets (the parser's, one
+    datagram holding two) and garbage, interleaved: drained `max_messages` at a time, every
+    message comes once, in the order sent, and no drain returns more than asked."""
+    from companion.mavlink import link as link_module
+
+    if compiled_receive and link_module._recv_batch is None:
+        pytest.skip("the _fastrx extension was not built here")
+    if not compiled_receive:
+        monkeypatch.setattr(link_module, "_recv_batch", None)
+    port = free_port()
+    server = _open(f"udpin:127.0.0.1:{port}")
+    client = _open(f"udpout:127.0.0.1:{port}", component_id=42)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender = _sender(1, 42)
+    sent: list[str] = []
+    try:
+        for i in range(12):
+            client.send(mm.encode_highres_imu(client.mav, 1_000_000 + i, (0.01, 0.02, 0.03), (0.1, 0.2, -9.8), 0))
+            sent.append(f"imu{i}")
+            if i % 3 == 0:
+                client.send(mm.encode_heartbeat(client.mav, 0))
+                sent.append("HEARTBEAT")
+            if i % 4 == 1:
+                two = (bytes(mm.encode_heartbeat(sender, 0).pack(sender))
+                       + bytes(mm.encode_heartbeat(sender, 0).pack(sender)))
+                raw.sendto(two, ("127.0.0.1", port))
+                sent += ["HEARTBEAT", "HEARTBEAT"]
+            if i % 5 == 2:
+                raw.sendto(b"\x00garbage", ("127.0.0.1", port))
+        time.sleep(0.2)
+        got: list[Any] = []
+        for _ in range(200):
+            batch = server.recv_all(max_messages, frames=True)
+            assert len(batch) <= max_messages
+            got += batch
+            if len(got) >= len(sent) and not batch:
+                break
+    finally:
+        raw.close()
+        client.close()
+        server.close()
+    names = [f"imu{mm.decode_stream(m).t_us - 1_000_000}" if type(m) is mm.Arrived else m.get_type() for m in got]
+    assert names == sent

@@ -338,12 +338,15 @@ class Link:
         frames = frames and self._datagrams and mav.signing.secret_key is None
         now_us = link_time_us()
         wall_minus_link_us = time.time_ns() // 1000 - now_us
+        fast = frames and stamped and _recv_batch is not None and tlog is None
         try:
             while len(out) < max_messages:
                 # A packet may be left in the buffer by the last read (stream transports, or a
                 # datagram carrying several packets).  Skip the empty parse when there is
                 # none: it cost a fifth of the drain time for one-packet datagrams.
                 msg = mav.parse_char(b"") if mav.buf_len() else None
+                if msg is None and fast and not self._take_frames(out, max_messages, now_us, wall_minus_link_us):
+                    break  # nothing waiting, or `out` full; else a datagram for the parser, below
                 if msg is None:
                     if self._datagrams and mav.buf_len():
                         self._drop_partial()
@@ -386,6 +389,58 @@ class Link:
             tlog.flush_due()  # records of a link gone quiet reach the file too
         return out
 
+    def _take_frames(self, out: list[Any], max_messages: int, now_us: int, wall_minus_link_us: int) -> bool:
+        """The compiled receive's datagrams that are hot frames, straight into `out` as
+        ``Arrived`` (what the loop of ``recv_all`` makes of them, without its per-datagram
+        steps); True when it stopped at one that is not (put back for the parser), False when
+        none is waiting or `out` is full."""
+        conn, queue, decode = self._conn, self._rx_queue, mm.decode_frame
+        arrived = mm.Arrived
+        mask = ~_TLOG_LINK_BITS
+        peer: Any = None
+        peer_stamp_ns = -1
+        stopped = False
+        while len(out) < max_messages:
+            if not queue:
+                batch = _recv_batch(conn.port.fileno(), _RX_BATCH)  # type: ignore[misc]
+                if not batch:
+                    break
+                queue.extend(reversed(batch))
+                self._rx_wall_s = time.time()
+            data, addr, stamp_ns = item = queue.pop()
+            if not data:
+                self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
+                continue
+            sample = decode(data)
+            if sample is None:
+                queue.append(item)
+                stopped = True
+                break
+            if addr is not peer:
+                if peer is not None:
+                    self._heard(peer, peer_stamp_ns)
+                peer = addr
+            peer_stamp_ns = stamp_ns
+            t = stamp_ns // 1000 - wall_minus_link_us if stamp_ns >= 0 else None
+            if t is not None and abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US:
+                out.append(arrived(sample, t & mask))
+            else:
+                out.append(arrived(sample, link_time_us()))
+        if peer is not None:
+            self._heard(peer, peer_stamp_ns)
+        return stopped
+
+    def _heard(self, addr: Any, stamp_ns: int) -> None:
+        """mavutil's peer bookkeeping for a datagram from `addr` (kernel stamp `stamp_ns`)."""
+        conn = self._conn
+        if conn.udp_server:
+            conn.clients.add(addr)
+            # mavutil stamps its peers with the wall clock: the kernel's stamp is that clock
+            # at the datagram's arrival (peers heard in one batch keep their order).
+            conn.clients_last_alive[addr] = stamp_ns * 1e-9 if stamp_ns >= 0 else self._rx_wall_s
+        elif conn.broadcast:
+            conn.last_address = addr
+
     def _drop_partial(self) -> None:
         """Forget the incomplete packet at the end of a datagram (counted as a bad packet).
 
@@ -419,13 +474,7 @@ class Link:
                 if data:
                     break
                 self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
-            if conn.udp_server:
-                conn.clients.add(addr)
-                # mavutil stamps its peers with the wall clock: the kernel's stamp is that clock
-                # at the datagram's arrival (peers heard in one batch keep their order).
-                conn.clients_last_alive[addr] = stamp_ns * 1e-9 if stamp_ns >= 0 else self._rx_wall_s
-            elif conn.broadcast:
-                conn.last_address = addr
+            self._heard(addr, stamp_ns)
             rx: int | None = None
             if stamp_ns >= 0:
                 t = stamp_ns // 1000 - wall_minus_link_us
