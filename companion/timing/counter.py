@@ -125,6 +125,8 @@ class SampleCounter:
         self._ckk = 0.0
         self._cks = 0.0
         self._last_k = 0
+        self._lam_step = -1  # the index step whose forgetting factor _lam is
+        self._lam = 0.0
 
     # -----------------------------------------------------------------------------------------
 
@@ -136,10 +138,6 @@ class SampleCounter:
     def interval_us(self) -> float:
         """Current estimate of the true sample interval in the source's µs."""
         return self._interval
-
-    def _update_interval(self) -> None:
-        slope = (self._cks + self._prior_us * _PRIOR_COMOMENT) / (self._ckk + _PRIOR_COMOMENT)
-        self._interval = min(max(slope, self._lo_us), self._hi_us)
 
     @property
     def rate_ppm(self) -> float:
@@ -240,8 +238,16 @@ class SampleCounter:
 
     def _accept(self, index: int, stamp: int, count: int) -> None:
         k, s = float(index), float(stamp - self._origin_us)
-        # Forget by elapsed source time (≈ index distance × interval), not per batch.
-        lam = math.exp(-max(0, index - self._last_k) * self.nominal_us / self.memory_us) if self._w else 0.0
+        # Forget by elapsed source time (≈ index distance × interval), not per batch.  The step is
+        # nearly always the batch size: its factor is kept (the same exp of the same argument).
+        if self._w:
+            step = max(0, index - self._last_k)
+            if step != self._lam_step:
+                self._lam_step = step
+                self._lam = math.exp(-step * self.nominal_us / self.memory_us)
+            lam = self._lam
+        else:
+            lam = 0.0
         w = lam * self._w + 1.0
         dk_old, ds_old = k - self._mk, s - self._ms
         self._mk += dk_old / w
@@ -251,7 +257,9 @@ class SampleCounter:
         self._cks = lam * self._cks + dk_old * (s - self._ms)
         self._w = w
         self._last_k = index
-        self._update_interval()
+        # The interval: the fit's slope with the prior's weight, kept within max_ppm of nominal.
+        slope = (self._cks + self._prior_us * _PRIOR_COMOMENT) / (self._ckk + _PRIOR_COMOMENT)
+        self._interval = min(max(slope, self._lo_us), self._hi_us)
         self._next = index + count
         self._recent.append(index)
         self.stats.samples += count
