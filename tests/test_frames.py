@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.tlog import read_tlog
-from tests.test_link import _open, free_port, receive
+from tests.test_link import _open, free_port, receive, use_receive
 
 FLOATS = st.floats(width=32, allow_nan=True, allow_infinity=True)
 TIMES = st.one_of(st.integers(0, 2**64 - 1), st.integers(mm.TIME_LIMIT_US - 3, mm.TIME_LIMIT_US + 3),
@@ -182,12 +182,7 @@ def test_compat_flags_payload_length_and_message_id_as_the_parser() -> None:
 def test_link_gives_the_same_samples_and_the_same_tlog_either_way(tmp_path: Path, frames: bool,
                                                                   compiled_receive: bool,
                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    from companion.mavlink import link as link_module
-
-    if compiled_receive and link_module._recv_batch is None:
-        pytest.skip("the _fastrx extension was not built here")
-    if not compiled_receive:
-        monkeypatch.setattr(link_module, "_recv_batch", None)
+    use_receive(compiled_receive, monkeypatch)
     port = free_port()
     tlog = tmp_path / "in.tlog"
     server = _open(f"udpin:127.0.0.1:{port}", tlog_path=str(tlog))
@@ -236,12 +231,7 @@ def test_hot_frames_and_parsed_packets_keep_their_order_in_any_drain(max_message
     """Hot frames (taken straight from the batch receive), other packets (the parser's, one
     datagram holding two) and garbage, interleaved: drained `max_messages` at a time, every
     message comes once, in the order sent, and no drain returns more than asked."""
-    from companion.mavlink import link as link_module
-
-    if compiled_receive and link_module._recv_batch is None:
-        pytest.skip("the _fastrx extension was not built here")
-    if not compiled_receive:
-        monkeypatch.setattr(link_module, "_recv_batch", None)
+    use_receive(compiled_receive, monkeypatch)
     port = free_port()
     server = _open(f"udpin:127.0.0.1:{port}")
     client = _open(f"udpout:127.0.0.1:{port}", component_id=42)

@@ -44,6 +44,17 @@ def _open(url: str, **kw: Any) -> Link:
     return open_link(url, baud=57600, system_id=1, component_id=kw.pop("component_id", 191), **kw)
 
 
+def use_receive(compiled: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Links opened after this receive with the compiled batch receive (skipped where it was not
+    built) or with the Python one, a socket.recvmsg per datagram."""
+    from companion.mavlink import link as link_module
+
+    if compiled and link_module._recv_batch is None:
+        pytest.skip("the _fastrx extension was not built here")
+    if not compiled:
+        monkeypatch.setattr(link_module, "_recv_batch", None)
+
+
 @pytest.fixture
 def udp_pair(request: pytest.FixtureRequest) -> Iterator[tuple[Link, Link]]:
     keys = getattr(request, "param", (None, None))
@@ -263,12 +274,7 @@ def test_empty_datagrams_do_not_end_a_drain(compiled_receive: bool, monkeypatch:
     """A neighbour sending empty datagrams (UDP allows them) must not cut every drain short: an
     empty datagram read as "nothing waiting" left the rest for the next tick, one datagram a
     drain under a flood."""
-    from companion.mavlink import link as link_module
-
-    if compiled_receive and link_module._recv_batch is None:
-        pytest.skip("the _fastrx extension was not built here")
-    if not compiled_receive:
-        monkeypatch.setattr(link_module, "_recv_batch", None)
+    use_receive(compiled_receive, monkeypatch)
     port = free_port()
     server = _open(f"udpin:127.0.0.1:{port}")
     client = _open(f"udpout:127.0.0.1:{port}", component_id=42)
