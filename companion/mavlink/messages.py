@@ -632,7 +632,8 @@ def _compiled_frame_decoder() -> Callable[[bytes], ImuSample | AccelArrayFlat | 
     return decoder
 
 
-# The link's decoder: the compiled one (about 8x faster) where there is one.
+# The link's decoder: the compiled one where there is one (in process ~7x the Python one on
+# HIGHRES_IMU, ~3x on ACCEL_ARRAY, whose 60 floats it still has to make).
 decode_frame: Callable[[bytes], ImuSample | AccelArrayFlat | None] = _compiled_frame_decoder() or decode_frame_py
 
 
