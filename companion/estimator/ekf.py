@@ -869,6 +869,19 @@ def params_from_settings(model: ArrayModel, settings: FilterSettings) -> EkfPara
         self_calibration=settings.self_calibration)
 
 
+class _CheckInputs(NamedTuple):
+    """The calibration check's inputs for a run of windows (window_innovations, LeakCheck.update)."""
+
+    r_sum: Array
+    w_sum: Array
+    R: Array
+    dz: Array  # prior state minus z0
+    Pzz: Array  # prior covariance of z
+    f_mean: Array  # the windows' mean specific force
+    accepted: Array
+    G_mean: Array
+
+
 class EkfEstimator:
     """The `ekf` method over complete windows (see the module docstring for the model)."""
 
@@ -883,7 +896,7 @@ class EkfEstimator:
         self._force = SpecificForce(model.positions_b_m, model.axes_b)
         self.calibration_check = LeakCheck(model.rows, leak_check.settings_for(self.params.window_s))
         # Its inputs per window (filter_windows' `checks`), until they complete a block.
-        self._check_pending: list[tuple[Array, ...]] = []
+        self._check_pending: list[_CheckInputs] = []
         self._check_pending_windows = 0
         g, a = settings.gyro, settings.accel
         self.state = initial_state(self.params, q0_nb, gyro_bias_sigma=g.bias_sigma_rad_s,
@@ -1048,11 +1061,11 @@ class EkfEstimator:
         if n < to_boundary:
             return
         take = to_boundary + (n - to_boundary) // B * B
-        cols = [np.concatenate(c) for c in zip(*self._check_pending, strict=True)]
-        r_sum, w_sum, R, dz, Pzz, f_mean, accepted, G_mean = (c[:take] for c in cols)
-        e_mean, e_cov = window_innovations(self.params, r_sum, w_sum, R, dz, Pzz, G_mean)
-        check.update(e_mean, e_cov, f_mean, accepted)
-        self._check_pending = [tuple(c[take:] for c in cols)] if take < n else []
+        cols = _CheckInputs(*(np.concatenate(c) for c in zip(*self._check_pending, strict=True)))
+        now = _CheckInputs(*(c[:take] for c in cols))
+        e_mean, e_cov = window_innovations(self.params, now.r_sum, now.w_sum, now.R, now.dz, now.Pzz, now.G_mean)
+        check.update(e_mean, e_cov, now.f_mean, now.accepted)
+        self._check_pending = [_CheckInputs(*(c[take:] for c in cols))] if take < n else []
         self._check_pending_windows = n - take
 
     def export_state(self) -> dict[str, Array]:
@@ -1088,7 +1101,7 @@ class EkfEstimator:
         y = accel_m_s2 @ self.model.P.T
         nw = gyro_rad_s.shape[0] // M
         parts: list[Windows] = []
-        checks: list[tuple[Array, ...]] = []  # the calibration check's inputs, per chunk
+        checks: list[_CheckInputs] = []  # the calibration check's inputs, per chunk
         i = 0
         while i < nw:
             if self._chunk_left == 0:
@@ -1107,8 +1120,8 @@ class EkfEstimator:
             self.state, out = run_windows(params, self.state, info, inc, self._earth_rate_n)
             f_mean = self._force.window_means(accel_m_s2[sl], info.ww_sum,
                                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
-            checks.append((info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean, out.accepted,
-                           info.G_mean))
+            checks.append(_CheckInputs(info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean,
+                                       out.accepted, info.G_mean))
             self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.bias_state - z0[Z_GYRO]))))
             if params.gyro_errors:
                 # A move δE changes ω̂ by δE ω_g: counted at the chunk's largest window-mean rate.
@@ -1135,7 +1148,7 @@ class EkfEstimator:
             i += c
         if checks:
             self._check_pending.extend(checks)
-            self._check_pending_windows += sum(int(c[6].shape[0]) for c in checks)
+            self._check_pending_windows += sum(int(c.accepted.shape[0]) for c in checks)
             self._feed_calibration_check()
         result = concat_windows(parts, self.rows)
         if result.nis.size:
