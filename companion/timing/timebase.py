@@ -25,7 +25,6 @@ IMPLAUSIBLE (refused by the clock model: the batch is to be dropped).)
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -133,13 +132,6 @@ class SourceClock:
         """Batches held as a candidate jump right now (refused unless later ones confirm them)."""
         return 0 if self._candidate is None else len(self._candidate.held)
 
-    def _ahead_us(self, newest_stamp_us: float, local_arrival_us: float) -> float:
-        """How far after its arrival the map puts a stamp (µs; ≤ 0 for any genuine sample).  The map
-        as last fitted: checking a stamp must not move the map (a refit in the fast start would
-        change which arrival wins its window)."""
-        f = self.clock.fitted()
-        return -math.inf if f is None else f.to_local_us(newest_stamp_us) - local_arrival_us
-
     def _refused(self, stamp_us: int) -> Verdict:
         c = self.counter
         return Verdict(Kind.IMPLAUSIBLE, c.epoch, c.next_index, 0, c.deviation_us(stamp_us))
@@ -208,8 +200,10 @@ class SourceClock:
 
     def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
         """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
-        # Called for every received message: the checks of _ahead_us and Verdict.accepted are
-        # written out here (the same arithmetic), a fifth of this path's time as calls.
+        # Called for every received message, so the checks are written out here rather than
+        # called.  First: how far after its arrival the map puts the newest stamp (µs; ≤ 0 for any
+        # genuine sample), by the map as last fitted: checking a stamp must not move the map (a
+        # refit in the fast start would change which arrival wins its window).
         c = self.counter
         newest_raw = stamp_us + (count - 1) * c.interval_us
         if c.synced:
