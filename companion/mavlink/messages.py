@@ -563,15 +563,18 @@ _ARRAY_AFTER = _ARRAY_ACCEL_AT + ACCEL_ARRAY_CAPACITY  # sample_interval_us, cha
 _MCRF4XX = dialect.mcrf4xx  # fastcrc's CRC-16/MCRF4XX (the X.25 CRC of MAVLink), or None
 
 
-def _crc_ok(frame: bytes, extra: bytes) -> bool:
+def _crc(body: bytes, extra: bytes) -> int:
+    """MAVLink's CRC of a frame's bytes after the magic, with the message's CRC_EXTRA."""
     if _MCRF4XX is not None:
         # Two calls into fastcrc, no CRC object: a third of the decode's time otherwise.
-        crc = _MCRF4XX(extra, _MCRF4XX(frame[1:-2]))
-    else:  # the dialect's pure-Python CRC
-        c = dialect.x25crc(frame[1:-2])
-        c.accumulate(extra)
-        crc = c.crc
-    return bool(crc == frame[-2] | (frame[-1] << 8))
+        return int(_MCRF4XX(extra, _MCRF4XX(body)))
+    c = dialect.x25crc(body)  # the dialect's pure-Python CRC
+    c.accumulate(extra)
+    return int(c.crc)
+
+
+def _crc_ok(frame: bytes, extra: bytes) -> bool:
+    return _crc(frame[1:-2], extra) == frame[-2] | (frame[-1] << 8)
 
 
 def _payload(frame: bytes, size: int) -> bytes:
@@ -787,14 +790,7 @@ def pack_frame(fields: Fields, seq: int, system_id: int, component_id: int) -> b
     payload = payload.rstrip(b"\0") or payload[:1]
     msg_id = layout.msg_id
     header = _HEADER_V2.pack(0xFD, len(payload), 0, 0, seq, system_id, component_id, msg_id & 0xFFFF, msg_id >> 16)
-    body = header[1:] + payload
-    if _MCRF4XX is not None:
-        crc = _MCRF4XX(layout.crc_extra, _MCRF4XX(body))
-    else:
-        c = dialect.x25crc(body)
-        c.accumulate(layout.crc_extra)
-        crc = c.crc
-    return header + payload + struct.pack("<H", crc)
+    return header + payload + struct.pack("<H", _crc(header[1:] + payload, layout.crc_extra))
 
 
 def attitude_quaternion_fields(t_us: int, q_nb: Sequence[float], omega_b_rad_s: Sequence[float]) -> Fields:
