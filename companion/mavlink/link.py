@@ -258,10 +258,9 @@ class Link:
         self._datagrams = type(conn).__name__ in ("mavudp", "mavmcast") or getattr(conn, "datagrams", False) is True
         self._kernel_stamps = _enable_kernel_stamps(conn)
         self._datagram_rx_us: int | None = None  # kernel arrival of the datagram being parsed
-        # Datagrams received by the last recv_batch and not parsed yet, newest first (popped from
-        # the end), and the wall time of that call.
+        # Datagrams received by the compiled receive and not parsed yet, newest first (popped
+        # from the end).
         self._rx_queue: list[tuple[bytes, Any, int]] = []
-        self._rx_wall_s = 0.0
         self.url = url
         self.packets_received = 0
         self.packets_sent = 0
@@ -394,50 +393,50 @@ class Link:
         ``Arrived`` (what the loop of ``recv_all`` makes of them, without its per-datagram
         steps); True when it stopped at one that is not (put back for the parser), False when
         none is waiting or `out` is full."""
-        conn, queue, decode = self._conn, self._rx_queue, mm.decode_frame
-        arrived = mm.Arrived
-        mask = ~_TLOG_LINK_BITS
-        peer: Any = None
-        peer_stamp_ns = -1
-        stopped = False
+        queue, decode, arrived = self._rx_queue, mm.decode_frame, mm.Arrived
         while len(out) < max_messages:
-            if not queue:
-                batch = _recv_batch(conn.port.fileno(), _RX_BATCH)  # type: ignore[misc]
-                if not batch:
-                    break
-                queue.extend(reversed(batch))
-                self._rx_wall_s = time.time()
-            data, addr, stamp_ns = item = queue.pop()
-            if not data:
-                self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
-                continue
-            sample = decode(data)
+            if not queue and not self._receive_batch():
+                return False
+            item = queue.pop()
+            sample = decode(item[0])
             if sample is None:
                 queue.append(item)
-                stopped = True
-                break
-            if addr is not peer:
-                if peer is not None:
-                    self._heard(peer, peer_stamp_ns)
-                peer = addr
-            peer_stamp_ns = stamp_ns
-            t = stamp_ns // 1000 - wall_minus_link_us if stamp_ns >= 0 else None
-            if t is not None and abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US:
-                out.append(arrived(sample, t & mask))
-            else:
-                out.append(arrived(sample, link_time_us()))
-        if peer is not None:
-            self._heard(peer, peer_stamp_ns)
-        return stopped
+                return True
+            rx = _link_stamp(item[2], now_us, wall_minus_link_us)
+            out.append(arrived(sample, link_time_us() if rx is None else rx))
+        return False
 
-    def _heard(self, addr: Any, stamp_ns: int) -> None:
-        """mavutil's peer bookkeeping for a datagram from `addr` (kernel stamp `stamp_ns`)."""
+    def _receive_batch(self) -> bool:
+        """Every datagram waiting (up to ``_RX_BATCH``, one ``recvmmsg``) onto ``_rx_queue``, its
+        senders heard as peers; False when none was waiting.  An empty datagram is not kept: it
+        holds no MAVLink (counted as a bad packet), and its sender is not made a peer."""
+        kept: list[tuple[bytes, Any, int]] = []
+        while not kept:
+            batch = _recv_batch(self._conn.port.fileno(), _RX_BATCH)  # type: ignore[misc]
+            if not batch:
+                return False
+            kept = [d for d in batch if d[0]]
+            self.bad_packets += len(batch) - len(kept)
+        wall_s = time.time()
+        # Each sender once, at its newest datagram, in the order of those (the last is the newest).
+        newest: dict[Any, int] = {}
+        for _data, addr, stamp_ns in kept:
+            newest.pop(addr, None)
+            newest[addr] = stamp_ns
+        for addr, stamp_ns in newest.items():
+            # mavutil stamps its peers with the wall clock: the kernel's stamp is that clock at
+            # the datagram's arrival (peers heard in one batch keep their order).
+            self._heard(addr, stamp_ns * 1e-9 if stamp_ns >= 0 else wall_s)
+        self._rx_queue.extend(reversed(kept))
+        return True
+
+    def _heard(self, addr: Any, wall_s: float) -> None:
+        """mavutil's peer bookkeeping (its ``mavudp.recv``) for a datagram from `addr`, heard at
+        wall-clock time `wall_s`."""
         conn = self._conn
         if conn.udp_server:
             conn.clients.add(addr)
-            # mavutil stamps its peers with the wall clock: the kernel's stamp is that clock
-            # at the datagram's arrival (peers heard in one batch keep their order).
-            conn.clients_last_alive[addr] = stamp_ns * 1e-9 if stamp_ns >= 0 else self._rx_wall_s
+            conn.clients_last_alive[addr] = wall_s
         elif conn.broadcast:
             conn.last_address = addr
 
@@ -460,28 +459,13 @@ class Link:
 
         With the compiled receive (``_fastrx.recv_batch``) one system call takes every datagram
         waiting (up to ``_RX_BATCH``) and they are handed out one by one."""
-        conn = self._conn
         if _recv_batch is not None:
-            queue = self._rx_queue
-            while True:
-                if not queue:
-                    batch = _recv_batch(conn.port.fileno(), _RX_BATCH)
-                    if not batch:
-                        return b""
-                    queue.extend(reversed(batch))
-                    self._rx_wall_s = time.time()
-                data, addr, stamp_ns = queue.pop()
-                if data:
-                    break
-                self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
-            self._heard(addr, stamp_ns)
-            rx: int | None = None
-            if stamp_ns >= 0:
-                t = stamp_ns // 1000 - wall_minus_link_us
-                if abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US:
-                    rx = t & ~_TLOG_LINK_BITS
-            self._datagram_rx_us = rx
+            if not self._rx_queue and not self._receive_batch():
+                return b""
+            data, _addr, stamp_ns = self._rx_queue.pop()
+            self._datagram_rx_us = _link_stamp(stamp_ns, now_us, wall_minus_link_us)
             return data
+        conn = self._conn
         while True:
             try:
                 data, ancillary, _flags, addr = conn.port.recvmsg(_UDP_MAX_DATAGRAM, _ANCILLARY_SIZE)
@@ -490,20 +474,13 @@ class Link:
             if data:
                 break
             self.bad_packets += 1  # an empty datagram: no MAVLink, and not a peer
-        if conn.udp_server:
-            conn.clients.add(addr)
-            conn.clients_last_alive[addr] = time.time()
-        elif conn.broadcast:
-            conn.last_address = addr
-        rx = None
+        self._heard(addr, time.time())
+        stamp_ns = -1
         for level, kind, payload in ancillary:
             if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= _TIMESPEC.size:
                 sec, nsec = _TIMESPEC.unpack_from(payload)
-                t = sec * 1_000_000 + nsec // 1000 - wall_minus_link_us
-                # (A datagram may arrive during this drain: up to the age bound after its start.)
-                if abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US:
-                    rx = t & ~_TLOG_LINK_BITS
-        self._datagram_rx_us = rx
+                stamp_ns = sec * 1_000_000_000 + nsec
+        self._datagram_rx_us = _link_stamp(stamp_ns, now_us, wall_minus_link_us)
         return bytes(data)
 
     def _drop_tcp_client(self) -> None:
@@ -527,17 +504,11 @@ class Link:
             # or after a while a peer seeing our stream anew rejects it as > 1 min old.
             signing.timestamp = max(signing.timestamp, signing_timestamp_now())
             self._timestamp_due()
-        if self._udp_server and time.monotonic() - self._peers_checked_s >= 0.5:
-            self._prune_udp_peers()
         try:
-            self._mav.send(msg)
+            buf = bytes(msg.pack(self._mav))
         except struct.error as exc:
             raise MessageError(f"cannot pack {msg.get_type()}: {exc}") from None
-        except OSError as exc:
-            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
-        self.packets_sent += 1
-        if self._tlog is not None:
-            self._tlog.write(_now_tlog_us(), msg.get_msgbuf())
+        self._write_packed(buf)
 
     def send_fields(self, fields: mm.Fields) -> None:
         """``send(fields.message())``, packed straight into its frame (``messages.pack_frame``:
@@ -546,17 +517,22 @@ class Link:
         if mav.signing.sign_outgoing:
             self.send(fields.message())
             return
-        if self._udp_server and time.monotonic() - self._peers_checked_s >= 0.5:
-            self._prune_udp_peers()
         try:
             buf = mm.pack_frame(fields, mav.seq, mav.srcSystem, mav.srcComponent)
         except struct.error as exc:
             raise MessageError(f"cannot pack {fields.cls.__name__}: {exc}") from None
+        self._write_packed(buf)
+
+    def _write_packed(self, buf: bytes) -> None:
+        """Send a frame packed with our mav's sequence number, as pymavlink's ``MAVLink.send``
+        does after its pack (the write, then the counts), and log it."""
+        if self._udp_server and time.monotonic() - self._peers_checked_s >= 0.5:
+            self._prune_udp_peers()
+        mav = self._mav
         try:
             mav.file.write(buf)
         except OSError as exc:
             raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
-        # What pymavlink's MAVLink.send counts after its write.
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(buf)
@@ -640,6 +616,17 @@ def make_parser(conn: Any, *, system_id: int, component_id: int, signing_key: by
 # (~0.25 MB/s) the default ~208 KiB overflows after a scheduling stall of under a second, and the
 # samples in the lost datagrams would be counted as dropped.  Linux caps it at net.core.rmem_max.
 _RECEIVE_BUFFER_BYTES = 4 << 20
+
+
+def _link_stamp(stamp_ns: int, now_us: int, wall_minus_link_us: int) -> int | None:
+    """A datagram's kernel receive stamp (CLOCK_REALTIME ns; −1: none) on the link's clock (µs,
+    its low tlog bits clear), or None when there is none or it is not believed: further than
+    ``_KERNEL_STAMP_MAX_AGE_US`` from this drain (the wall clock was stepped between the
+    datagram's arrival and now; a datagram may also arrive during the drain)."""
+    if stamp_ns < 0:
+        return None
+    t = stamp_ns // 1000 - wall_minus_link_us
+    return t & ~_TLOG_LINK_BITS if abs(t - now_us) <= _KERNEL_STAMP_MAX_AGE_US else None
 
 
 def _enable_kernel_stamps(conn: object) -> bool:
