@@ -1,15 +1,17 @@
-/* The receive path's two per-datagram steps, compiled (companion/mavlink/fastrx.py wraps them).
+/* The receive path's two per-datagram steps, compiled (used by companion/mavlink/link.py and
+ * companion/mavlink/messages.py, each with its Python form beside it).
  *
  * recv_batch: every datagram waiting on a UDP socket, up to a bound, in one recvmmsg(2) call,
  * each with its sender's address and its kernel receive stamp (SO_TIMESTAMPNS, CLOCK_REALTIME
  * ns).  It replaces one socket.recvmsg per datagram: at 1,500 datagrams a second that call and
- * its ancillary-data parsing were a sixth of the service's CPU.
+ * its ancillary-data parsing were about a tenth of the service's CPU (1.03 of 9.65 s, thread
+ * time measured around them in a 40 s live run).
  *
- * decode_frame: messages.decode_frame (the two high-rate streams, HIGHRES_IMU and ACCEL_ARRAY,
- * straight from an unsigned MAVLink 2 frame) in C: the same checks, the same values, the same
- * objects (the frozen dataclasses of companion.mavlink.messages, given to configure()).  The
- * wire layouts are those of our dialect; fastrx.py checks them against the generated code before
- * it uses this, and tests/test_fastrx.py compares both decoders frame by frame.
+ * decode_frame: messages.decode_frame_py (the two high-rate streams, HIGHRES_IMU and
+ * ACCEL_ARRAY, straight from an unsigned MAVLink 2 frame) in C: the same checks, the same values,
+ * the same objects (the frozen dataclasses of companion.mavlink.messages, given to configure()).
+ * The wire layouts are those of our dialect; messages.py checks them against the generated code
+ * before it uses this, and tests/test_frames.py compares both decoders frame by frame.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
