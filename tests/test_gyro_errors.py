@@ -7,6 +7,7 @@ the STATUSTEXT reporter; a seeded Monte Carlo of the extended state's NEES on a 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from companion.estimator.base import GyroErrors
 from companion.estimator.ekf import EkfEstimator
 from companion.estimator.geometry import array_model
 from companion.ingest.build import start_driver
-from companion.ingest.gyro_report import LEARNED_SIGMA, REPEAT_WINDOWS, GyroErrorReporter, texts
+from companion.ingest.gyro_report import CHECK_WINDOWS, LEARNED_SIGMA, REPEAT_WINDOWS, GyroErrorReporter, texts
 from companion.replay.scenario import scenario_alignment
 from companion.replay.summary import array_chunks
 from companion.sim.run import scenario_config, simulate_scenario
@@ -76,15 +77,30 @@ def test_reporter_says_the_errors_once_learned_then_every_minute_of_windows() ->
     K = np.diag([0.012, -0.0098, 0.0101])
     K[0, 1] = -0.0031
     rep = GyroErrorReporter()
-    assert rep.update(None, 10) == []
-    assert rep.update(GyroErrors(K, np.full((3, 3), 2 * LEARNED_SIGMA)), 10) == []
+    looked: list[int] = []
+
+    def errors(e: GyroErrors | None, at: int) -> Callable[[], GyroErrors | None]:
+        def read() -> GyroErrors | None:
+            looked.append(at)
+            return e
+        return read
+
+    assert rep.update(errors(None, 10), 10) == []
+    unlearned = GyroErrors(K, np.full((3, 3), 2 * LEARNED_SIGMA))
+    assert rep.update(errors(unlearned, 11), 11) == []  # not looked at: checked at 10
+    assert rep.update(errors(unlearned, 10 + CHECK_WINDOWS), 10 + CHECK_WINDOWS) == []
     learned = GyroErrors(K, np.full((3, 3), 0.5 * LEARNED_SIGMA))
-    first = rep.update(learned, 20)
+    at = 10 + 2 * CHECK_WINDOWS - 1
+    assert rep.update(errors(learned, at), at) == []  # learned, but not yet looked at again
+    at += 1
+    first = rep.update(errors(learned, at), at)
+    assert looked == [10, 10 + CHECK_WINDOWS, at]  # the errors are read only when looked at
     assert first == texts(learned) and first[0] == "gyro scale +1.20 -0.98 +1.01 % ±0.03"
     assert "3.1 mrad" in first[1]
     assert all(len("CMP: " + line) <= 50 for line in first)
-    assert rep.update(learned, 20 + REPEAT_WINDOWS - 1) == []
-    assert rep.update(learned, 20 + REPEAT_WINDOWS) == first
+    assert rep.update(errors(learned, 0), at + REPEAT_WINDOWS - 1) == []
+    assert rep.update(errors(learned, 0), at + REPEAT_WINDOWS) == first
+    assert looked == [10, 10 + CHECK_WINDOWS, at, 0]
 
 
 RUNS = 10

@@ -440,7 +440,8 @@ class Engine:
                 self._fail()
             else:
                 self._watch_calibration(drv)
-                self.info.extend(self._gyro_report.update(drv.estimator.gyro_errors, self.counters.windows))
+                est = drv.estimator
+                self.info.extend(self._gyro_report.update(lambda: est.gyro_errors, self.counters.windows))
         # Later windows end after the samples filtered so far: forget the older times.
         drop = drv.samples_filtered - self._times_start
         if drop > 0:

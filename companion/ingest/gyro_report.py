@@ -8,6 +8,8 @@ says the same at the same place as the live run did).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from companion.estimator.base import GyroErrors
@@ -16,6 +18,10 @@ from companion.estimator.base import GyroErrors
 # temperature drift over a flight, well inside the 1 % turn-on spread).
 LEARNED_SIGMA = 5e-4
 REPEAT_WINDOWS = 1200  # 60 s at 20 windows/s
+# Until learned, the errors are looked at once every this many windows (1 s at 20 windows/s):
+# reading them (an inverse and the covariance's diagonal, after the state's bias view) cost ~200 µs,
+# as much as a tenth of the live loop's filter step when paid on every window.
+CHECK_WINDOWS = 20
 
 
 def texts(errors: GyroErrors) -> list[str]:
@@ -30,18 +36,27 @@ def texts(errors: GyroErrors) -> list[str]:
 
 
 class GyroErrorReporter:
-    """Says the gyro errors when first learned, then every REPEAT_WINDOWS windows."""
+    """Says the gyro errors when first learned (looked at every CHECK_WINDOWS windows), then every
+    REPEAT_WINDOWS windows."""
 
     def __init__(self) -> None:
         self._next_window: int | None = None  # None: not yet learned
+        self._next_check = 0  # until learned: the window count at which to look next
 
-    def update(self, errors: GyroErrors | None, windows_total: int) -> list[str]:
-        if errors is None:
-            return []
+    def update(self, errors: Callable[[], GyroErrors | None], windows_total: int) -> list[str]:
+        """`errors` is called only when the errors are to be looked at (None: not estimated)."""
         if self._next_window is None:
-            if float(np.max(np.diag(errors.std))) >= LEARNED_SIGMA:
+            if windows_total < self._next_check:
+                return []
+            self._next_check = windows_total + CHECK_WINDOWS
+            found = errors()
+            if found is None or float(np.max(np.diag(found.std))) >= LEARNED_SIGMA:
                 return []
         elif windows_total < self._next_window:
             return []
+        else:
+            found = errors()
+            if found is None:
+                return []
         self._next_window = windows_total + REPEAT_WINDOWS
-        return texts(errors)
+        return texts(found)
