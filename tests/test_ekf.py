@@ -328,3 +328,28 @@ def test_the_calibration_check_sees_whole_blocks_however_the_windows_are_pushed(
         checks.append((check.tests, check.windows, check.last.window, check.last.chi2, check.last.dof))
     assert len({c[:3] + c[4:] for c in checks}) == 1
     assert [c[3] for c in checks] == pytest.approx([checks[0][3]] * 3, rel=1e-9)
+
+
+@pytest.mark.parametrize("nw", [0, 1, 7])
+def test_compiled_offset_and_cov_equals_the_numpy_form_and_the_jacobian_definition(nw: int) -> None:
+    """_kernels.offset_and_cov against the numpy form, and both against A (T P Tᵀ) Aᵀ with the
+    full Jacobian [I, B] of o = (I − E)⁻¹ ε built from error_jacobian, on random states."""
+    if not kernels.built():
+        pytest.skip("the compiled kernels were not built here")
+    rng = np.random.default_rng(7 + nw)
+    b = 1e-3 * rng.standard_normal((nw, 3))
+    E = 2e-2 * rng.standard_normal((nw, 9))
+    root = rng.standard_normal((nw, 12, 12)) * 1e-3
+    P = root @ root.transpose(0, 2, 1) + 1e-8 * np.eye(12)
+    args = (b, E, P[:, :3, :3], P[:, :3, 3:], P[:, 3:, 3:])
+    o_c, cov_c = ekf.offset_and_cov(*args, compiled=True)
+    o_n, cov_n = ekf.offset_and_cov(*args, compiled=False)
+    assert o_c.shape == (nw, 3) and cov_c.shape == (nw, 3, 3)
+    np.testing.assert_allclose(o_c, o_n, rtol=1e-12, atol=1e-18)
+    np.testing.assert_allclose(cov_c, cov_n, rtol=1e-10, atol=1e-20)
+    for w in range(nw):
+        A = np.linalg.inv(np.eye(3) - E[w].reshape(3, 3))
+        o = A @ b[w]
+        J = A @ np.hstack((np.eye(3), ekf.error_jacobian(o)))  # ∂o/∂(ε, E)
+        np.testing.assert_allclose(o_c[w], o, rtol=1e-12)
+        np.testing.assert_allclose(cov_c[w], J @ P[w] @ J.T, rtol=1e-9, atol=1e-20)

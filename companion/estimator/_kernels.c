@@ -813,6 +813,73 @@ static PyObject *compressed_information(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* offset_and_cov(nw, b, E, Pbb, Pbe, Pee, out_o, out_cov): ekf.offset_and_cov window by window.
+ * b (W, 3), E (W, 9), Pbb (W, 3, 3), Pbe (W, 3, 9), Pee (W, 9, 9); out_o (W, 3), out_cov (W, 3, 3).
+ * A = (I − E)⁻¹ by Gaussian elimination with partial pivoting (solve3 on I), o = A b,
+ * cov = A (Pbb + Pbe·o + (Pbe·o)ᵀ + (Pee·o)·o) Aᵀ with E's index e = 3c + d contracted with o_d.
+ * The service reads it once per new state, at its output rates, and run_windows once per chunk:
+ * its six numpy einsums and an inverse cost ~90 µs a call at one window. */
+static PyObject *offset_and_cov(PyObject *self, PyObject *args) {
+    (void)self;
+    int nw;
+    PyObject *obj[7];
+    if (!PyArg_ParseTuple(args, "iOOOOOOO", &nw, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4], &obj[5], &obj[6]))
+        return NULL;
+    if (nw < 0) {
+        PyErr_SetString(PyExc_ValueError, "offset_and_cov: nw ≥ 0");
+        return NULL;
+    }
+    static const char *names[7] = {"b", "E", "Pbb", "Pbe", "Pee", "out_o", "out_cov"};
+    const Py_ssize_t per[7] = {3, 9, 9, 27, 81, 3, 9};
+    Buf bf[7];
+    int ok = 1;
+    for (int i = 0; i < 7; i++) bf[i].held = 0;
+    for (int i = 0; i < 7 && ok; i++)
+        if (take(obj[i], &bf[i], (Py_ssize_t)nw * per[i], (Py_ssize_t)sizeof(double), i >= 5, names[i]) < 0) ok = 0;
+    if (ok) {
+        const double *bA = (const double *)bf[0].view.buf, *EA = (const double *)bf[1].view.buf;
+        const double *PbbA = (const double *)bf[2].view.buf, *PbeA = (const double *)bf[3].view.buf;
+        const double *PeeA = (const double *)bf[4].view.buf;
+        double *oA = (double *)bf[5].view.buf, *covA = (double *)bf[6].view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (int w = 0; w < nw; w++) {
+            const double *b = bA + 3 * (size_t)w, *E = EA + 9 * (size_t)w, *Pbb = PbbA + 9 * (size_t)w;
+            const double *Pbe = PbeA + 27 * (size_t)w, *Pee = PeeA + 81 * (size_t)w;
+            double *o = oA + 3 * (size_t)w, *cov = covA + 9 * (size_t)w;
+            double IE[9], A[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+            for (int i = 0; i < 9; i++) IE[i] = (i % 4 == 0 ? 1.0 : 0.0) - E[i];
+            solve3(IE, A, 3);
+            for (int a = 0; a < 3; a++) o[a] = A[3 * a] * b[0] + A[3 * a + 1] * b[1] + A[3 * a + 2] * b[2];
+            double pbe[9], inner[9], AI[9];
+            for (int a = 0; a < 3; a++)
+                for (int c = 0; c < 3; c++) {
+                    const double *row = Pbe + 9 * a + 3 * c;
+                    pbe[3 * a + c] = row[0] * o[0] + row[1] * o[1] + row[2] * o[2];
+                }
+            for (int a = 0; a < 3; a++)
+                for (int c = 0; c < 3; c++) {
+                    double v = 0.0;
+                    for (int bb = 0; bb < 3; bb++) {
+                        const double *row = Pee + 9 * (3 * a + bb) + 3 * c;
+                        v += (row[0] * o[0] + row[1] * o[1] + row[2] * o[2]) * o[bb];
+                    }
+                    inner[3 * a + c] = Pbb[3 * a + c] + pbe[3 * a + c] + pbe[3 * c + a] + v;
+                }
+            for (int a = 0; a < 3; a++)
+                for (int c = 0; c < 3; c++)
+                    AI[3 * a + c] = A[3 * a] * inner[c] + A[3 * a + 1] * inner[3 + c] + A[3 * a + 2] * inner[6 + c];
+            for (int a = 0; a < 3; a++)
+                for (int c = 0; c < 3; c++)
+                    cov[3 * a + c] = AI[3 * a] * A[3 * c] + AI[3 * a + 1] * A[3 * c + 1] + AI[3 * a + 2] * A[3 * c + 2];
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 7; i++)
+        if (bf[i].held) PyBuffer_Release(&bf[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef METHODS[] = {
     {"run_windows", run_windows, METH_VARARGS,
      "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
@@ -828,6 +895,9 @@ static PyMethodDef METHODS[] = {
     {"compressed_information", compressed_information, METH_VARARGS,
      "compressed_information(nw, D, k, a0, M, Lam, eta, R, out_s, out_rank): ekf.compressed_information, "
      "into out_s (W,) and out_rank (W,) int64."},
+    {"offset_and_cov", offset_and_cov, METH_VARARGS,
+     "offset_and_cov(nw, b, E, Pbb, Pbe, Pee, out_o, out_cov): ekf.offset_and_cov, into out_o (W, 3) and "
+     "out_cov (W, 3, 3)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_kernels",

@@ -797,14 +797,27 @@ def compressed_innovation_ok(Lam: Array, eta: Array, prior_term: float, gate: Ar
     return nis_c <= float(gate[dof])
 
 
-def offset_and_cov(bias_rad_s: Array, E_flat: Array, P_bb: Array, P_be: Array, P_ee: Array
-                   ) -> tuple[Array, Array]:
+def offset_and_cov(bias_rad_s: Array, E_flat: Array, P_bb: Array, P_be: Array, P_ee: Array, *,
+                   compiled: bool | None = None) -> tuple[Array, Array]:
     """The offset o = (I − E)⁻¹ ε of each window (W, 3) and its covariance (W, 3, 3).
 
     δo = A (δε + δE o) with A = (I − E)⁻¹, so Cov o = A (P_εε + P_εE Bᵀ + B P_Eε + B P_EE Bᵀ) Aᵀ,
     B = ∂(E o)/∂E (error_jacobian), written out per window without building B.
+
+    Compiled (``_kernels.offset_and_cov``, window by window) where the kernels are built: the
+    live loop calls it at one window, twice per window (the chunk's outputs and the state's bias
+    view), where these numpy calls cost ~90 µs (a test holds the two equal).
     """
     nw = bias_rad_s.shape[0]
+    k_mod = kernels.choose(compiled)
+    if k_mod is not None:
+        out_o = np.empty((nw, 3))
+        out_cov = np.empty((nw, 3, 3))
+        k_mod.offset_and_cov(nw, np.ascontiguousarray(bias_rad_s, dtype=float),
+                             np.ascontiguousarray(E_flat, dtype=float), np.ascontiguousarray(P_bb, dtype=float),
+                             np.ascontiguousarray(P_be, dtype=float), np.ascontiguousarray(P_ee, dtype=float),
+                             out_o, out_cov)
+        return out_o, out_cov
     A = np.linalg.inv(np.eye(3) - E_flat.reshape(nw, 3, 3))
     o = np.einsum("wab,wb->wa", A, bias_rad_s)
     pbe = np.einsum("wacd,wd->wac", P_be.reshape(nw, 3, 3, 3), o)  # P_εE Bᵀ

@@ -114,7 +114,7 @@ def run_per_sample(model: ArrayModel, state: EkfState, gyro_rad_s: Array, accel_
         if layout.gyro_errors:
             # the reported bias is the offset (I − E)⁻¹ ε and its covariance (ekf.offset_and_cov)
             o, cov = offset_and_cov((Tb @ x)[None], x[ge][None], (Tb @ P @ Tb.T)[None], (Tb @ P[:, ge])[None],
-                                    P[ge, ge][None])
+                                    P[ge, ge][None], compiled=False)  # the numpy form: the reference
             out_b[i], out_s[i] = o[0], np.sqrt(np.diag(cov[0]))
         else:
             out_b[i] = Tb @ x
