@@ -3,6 +3,11 @@
 Both run as real processes.  The service's CPU time is sampled from /proc while the simulator
 plays, and the CPU fraction is taken over the steady middle of the run (after the first 10 s,
 before the last 5 s), so start-up and the simulator's data generation do not count.
+
+The service records the run (``link.tlog``); its traffic is then played through the same loop in
+this process (``companion.loop_cost``), once back to back and once sleeping between ticks as the
+live loop does, with no simulator, no sockets and nothing else running: what the loop's own work
+costs, and what the same work costs when every tick starts from a sleep.
 """
 
 from __future__ import annotations
@@ -16,9 +21,14 @@ import time
 from pathlib import Path
 from typing import Any
 
-from companion.config import default_config_path
+import yaml
+
+from companion.config import default_config_path, merged, read_yaml
+from companion.loop_cost import measure as loop_cost
 
 CLOCK_TICKS = 100.0  # USER_HZ on Linux: /proc/<pid>/stat times are in 1/100 s
+# Seconds of the recording played through the loop in process (after its first 10 s: start-up).
+_IN_PROCESS_S = 30.0
 
 
 def free_udp_port() -> int:
@@ -49,8 +59,12 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
     with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp:
         stats_path = Path(tmp) / "stats.json"
         score_path = Path(tmp) / "score.json"
+        tlog_path = Path(tmp) / "run.tlog"
+        recording = Path(tmp) / "recording.yaml"  # the config, recording the run
+        recording.write_text(yaml.safe_dump(merged(read_yaml(config), {"link": {"tlog": str(tlog_path)}})),
+                             encoding="utf-8")
         service = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--link",
+            [sys.executable, "-m", "companion.cli", "run", "--config", str(recording), "--link",
              f"udpin:127.0.0.1:{port}", "--stats", str(stats_path)],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         samples: list[tuple[float, float]] = []
@@ -70,6 +84,10 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
             service.wait(timeout=10)
         stats = json.loads(stats_path.read_text())
         score = json.loads(score_path.read_text())
+        seconds = min(_IN_PROCESS_S, max(1.0, duration_s - 10.0))
+        in_process = {mode: loop_cost(str(tlog_path), str(config), real_sleep=mode == "sleeping", seconds=seconds,
+                                      skip_s=min(10.0, duration_s / 3))
+                      for mode in ("back_to_back", "sleeping")}
     # Steady state: the window of the run where the simulator was playing, minus its edges.
     t_end = samples[-1][0]
     play_start = t_end - duration_s
@@ -86,6 +104,11 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
         {"figure": "of the service's CPU (its own per-thread count, whole life): receiving (reads, decoding, "
                    "routing, clock models) / estimator (grid, filter) / outputs (health, publishing) / rest",
          "target": "", "measured": _split(stats)},
+        {"figure": f"the same loop on {in_process['back_to_back']['recorded_s']:.0f} s of the recorded traffic, "
+                   "in one process with nothing else running (`companion.loop_cost`): back to back / "
+                   "sleeping between ticks as live (the same ticks, windows and outputs)",
+         "target": "", "measured": (f"{100 * in_process['back_to_back']['cpu_fraction']:.1f} % / "
+                                    f"{100 * in_process['sleeping']['cpu_fraction']:.1f} %")},
         {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample)",
          "target": "p99 ≤ 5 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
         {"figure": "tick overruns", "target": "≤ 0.1 %",
@@ -99,6 +122,6 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
         "description": (f"`companion run --config {shown}` and `companion sim --scenario paper "
                         f"--duration {duration_s:g}` (gyro 1 kHz HIGHRES_IMU, array 5 kHz in ACCEL_ARRAY "
                         "batches of 10) on loopback UDP, both on this machine's 2 cores."),
-        "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats,
+        "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats, "in_process": in_process,
         "latency_ms": score["latency_ms"], "output_rate_hz": rates,
     }

@@ -8,10 +8,18 @@ clock replaced by a simulated clock that follows the recording.  Nothing waits i
 the CPU seconds spent per recorded second are the loop's own cost, repeatable to a few percent
 on a busy machine, and a profile of it shows the live loop without the simulator beside it.
 
-    python tools/loop_cost.py --tlog live.tlog [--config config/default.yaml] [--profile out.prof]
+    python -m companion.loop_cost --tlog live.tlog [--config config/default.yaml] [--profile out.prof]
+        [--real-sleep] [--seconds S]
 
 Only packets from other components are fed in (the service's own outputs in the recording are
 dropped); packets the service sends go nowhere.
+
+With ``real_sleep`` (``--real-sleep``) the loop also really sleeps whenever it sleeps on the
+simulated clock, so it runs in the recording's real time, idle between ticks as the live service
+is, but with nothing else running: the same work (the same ticks, windows and outputs), and the
+CPU it costs when each tick starts after a sleep.  On a virtual machine that costs more than the
+same work back to back (caches, TLB and branch predictors are others' while a vCPU sleeps); the
+live benchmark reports both.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
+import math
 import sys
 import time
 import types
@@ -28,27 +37,41 @@ from pathlib import Path
 from typing import Any
 
 from companion.config import default_config_path, load_config
+from companion.errors import CompanionError, InputDataError
 from companion.mavlink import link as link_mod
 from companion.mavlink.link import Link, make_parser
 from companion.mavlink.tlog import read_tlog
 from companion.service import loop as loop_mod
 
+_MIN_SLEEP_S = 1e-6
+
 
 class _SimClock:
     """Seconds of recording time; sleeping moves it on."""
 
-    def __init__(self, start_s: float) -> None:
+    def __init__(self, start_s: float, real_sleep: bool = False, mark_s: float = -math.inf) -> None:
         self.now_s = start_s
+        self.real_sleep = real_sleep
+        self.mark_s = mark_s  # the process CPU time is taken when the clock first passes this
+        self.mark_cpu_s: float | None = None if mark_s > -math.inf else time.process_time()
 
     def monotonic(self) -> float:
         return self.now_s
 
     def sleep(self, dt_s: float) -> None:
-        self.now_s += max(dt_s, 0.0)
+        if self.real_sleep and dt_s > 0.0 and self.mark_cpu_s is not None:
+            time.sleep(dt_s)  # only where the CPU is counted: the start-up is played at full speed
+        # At least the µs a real sleep takes: a clock of UNIX seconds absorbs a sub-ulp step, and
+        # the loop's "sleep the rest until the early drain" can be one (it would never get there).
+        self.now_s += max(dt_s, _MIN_SLEEP_S)
+        if self.mark_cpu_s is None and self.now_s >= self.mark_s:
+            self.mark_cpu_s = time.process_time()
 
 
 class _RecordedConn:
     """A mavutil-like connection that hands out the recorded datagrams once their time has come."""
+
+    datagrams = True  # one packet per recv, as a UDP link (the link then decodes the hot frames itself)
 
     def __init__(self, packets: deque[tuple[float, bytes]], clock: _SimClock) -> None:
         self._packets = packets
@@ -67,24 +90,35 @@ class _RecordedConn:
         pass
 
 
-def load_packets(path: str, ours: tuple[int, int]) -> list[tuple[float, bytes]]:
-    """(record time s, packet bytes) of every packet in the tlog not sent by `ours`."""
-    out = []
+def load_packets(path: str, ours: tuple[int, int], seconds: float | None = None
+                 ) -> list[tuple[float, bytes]]:
+    """(record time s, packet bytes) of every packet in the tlog not sent by `ours` (of its first
+    `seconds` only, if given)."""
+    out: list[tuple[float, bytes]] = []
     for t_us, msg in read_tlog(path):
         if (msg.get_srcSystem(), msg.get_srcComponent()) == ours:
             continue
-        out.append((t_us * 1e-6, bytes(msg.get_msgbuf())))
+        t_s = t_us * 1e-6
+        if seconds is not None and out and t_s - out[0][0] > seconds:
+            break
+        out.append((t_s, bytes(msg.get_msgbuf())))
     return out
 
 
-def measure(tlog: str, config: str, profile: str | None = None) -> dict[str, Any]:
+def measure(tlog: str, config: str, profile: str | None = None, *, real_sleep: bool = False,
+            seconds: float | None = None, skip_s: float = 0.0) -> dict[str, Any]:
+    """The loop's CPU over the recording (its first `seconds`), as a JSON-ready dict.  With
+    `skip_s` the CPU is counted from that many seconds of the recording on (the alignment and
+    start-up are still played: the loop needs them), so the figure is the steady state's."""
     cfg = load_config(config)
     cfg = replace(cfg, link=replace(cfg.link, tlog=None), service=replace(cfg.service, state_file=None))
-    packets = load_packets(tlog, (cfg.link.system_id, cfg.link.component_id))
+    packets = load_packets(tlog, (cfg.link.system_id, cfg.link.component_id),
+                           None if seconds is None else seconds + skip_s)
     if not packets:
-        raise SystemExit(f"{tlog}: no input packets")
+        raise InputDataError(f"{tlog}: no input packets")
     t0_s = packets[0][0] - 0.5
-    clock = _SimClock(t0_s)
+    counted_from_s = packets[0][0] + max(skip_s, 0.0)
+    clock = _SimClock(t0_s, real_sleep, counted_from_s if skip_s > 0.0 else -math.inf)
     conn = _RecordedConn(deque(packets), clock)
     mav = make_parser(conn, system_id=cfg.link.system_id, component_id=cfg.link.component_id)
     link = Link(conn, mav, "recorded")
@@ -111,15 +145,19 @@ def measure(tlog: str, config: str, profile: str | None = None) -> dict[str, Any
         if prof is not None and profile is not None:
             prof.disable()
             prof.dump_stats(profile)
-        cpu_s = time.process_time() - cpu0
+        cpu_s = time.process_time() - (cpu0 if skip_s <= 0.0 or clock.mark_cpu_s is None else clock.mark_cpu_s)
     finally:
         for mod, name, value in saved:
             setattr(mod, name, value)
-    recorded_s = packets[-1][0] - packets[0][0]
+    recorded_s = packets[-1][0] - (packets[0][0] if skip_s <= 0.0 else counted_from_s)
+    if recorded_s <= 0.0:
+        raise InputDataError(f"{tlog}: {packets[-1][0] - packets[0][0]:.1f} s of input, nothing after the "
+                             f"first {skip_s:g} s")
     return {
-        "tlog": tlog, "packets_in": len(packets), "recorded_s": round(recorded_s, 3),
+        "tlog": tlog, "real_sleep": real_sleep, "skipped_s": skip_s, "packets_in": len(packets),
+        "recorded_s": round(recorded_s, 3),
         "cpu_s": round(cpu_s, 3), "cpu_fraction": round(cpu_s / recorded_s, 4),
-        "cpu_us_per_packet": round(cpu_s / len(packets) * 1e6, 2),
+        "cpu_us_per_packet": round(cpu_s / max(1, sum(1 for t, _ in packets if t >= counted_from_s)) * 1e6, 2),
         "ticks": stats["ticks"], "windows": stats["windows"], "samples_dropped": stats["samples_dropped"],
         "health": stats["health"], "packets_out": link.packets_sent,
     }
@@ -131,12 +169,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=str(default_config_path()))
     ap.add_argument("--profile", help="write a cProfile of the loop here")
     ap.add_argument("--repeat", type=int, default=1, help="measure this many times, report each")
+    ap.add_argument("--real-sleep", action="store_true",
+                    help="also sleep for real between ticks (the recording's real time, idle like the live loop)")
+    ap.add_argument("--seconds", type=float, help="only this many seconds of the recording (after --skip)")
+    ap.add_argument("--skip", type=float, default=0.0,
+                    help="count the CPU from this many seconds into the recording on (start-up played, not counted)")
     args = ap.parse_args(argv)
     if not Path(args.tlog).is_file():
         print(f"loop_cost: {args.tlog}: no such file", file=sys.stderr)
         return 2
-    for _ in range(max(1, args.repeat)):
-        print(json.dumps(measure(args.tlog, args.config, args.profile)))
+    try:
+        for _ in range(max(1, args.repeat)):
+            print(json.dumps(measure(args.tlog, args.config, args.profile, real_sleep=args.real_sleep,
+                                     seconds=args.seconds, skip_s=args.skip)))
+    except CompanionError as exc:
+        print(f"loop_cost: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 

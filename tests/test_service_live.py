@@ -23,6 +23,9 @@ import numpy as np
 import pytest
 import yaml
 
+from companion import loop_cost
+from companion.errors import InputDataError
+
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = ROOT / "config" / "default.yaml"
 E2E_DURATION_S = 20.0
@@ -250,6 +253,21 @@ def test_replay_of_the_recording_matches_the_live_estimate(e2e: E2E, tmp_path: P
         assert {"t_s", "q_nb", "rate_rad_s", "bias_rad_s"} <= set(npz.files)
         assert npz["q_nb"].shape == (summary["windows"], 4)
         assert npz["t_s"][-1] == pytest.approx(summary["last_window_t_s"])
+
+
+def test_loop_cost_plays_the_recording_through_the_same_loop(e2e: E2E) -> None:
+    """companion.loop_cost: the recorded traffic through the service loop in process, back to back
+    and sleeping between ticks for real: the same work either way (the live benchmark's rows)."""
+    runs = [loop_cost.measure(str(e2e.tlog), str(e2e.config), real_sleep=sleeping, seconds=2.0, skip_s=8.0)
+            for sleeping in (False, True)]
+    for run in runs:
+        assert run["health"] == "running" and run["samples_dropped"] == 0
+        assert run["recorded_s"] == pytest.approx(2.0, abs=0.05) and run["cpu_s"] > 0
+    work = [(r["ticks"], r["windows"], r["packets_out"], r["packets_in"]) for r in runs]
+    assert work[0] == work[1]
+    assert runs[0]["windows"] > 8.0 * 20  # every window of the start-up and the counted span
+    with pytest.raises(InputDataError, match="nothing after"):
+        loop_cost.measure(str(e2e.tlog), str(e2e.config), skip_s=10 * E2E_DURATION_S)
 
 
 def test_restart_resumes_the_saved_bias(e2e: E2E) -> None:
