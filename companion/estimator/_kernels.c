@@ -818,7 +818,7 @@ static PyObject *compressed_information(PyObject *self, PyObject *args) {
  * A = (I − E)⁻¹ by Gaussian elimination with partial pivoting (solve3 on I), o = A b,
  * cov = A (Pbb + Pbe·o + (Pbe·o)ᵀ + (Pee·o)·o) Aᵀ with E's index e = 3c + d contracted with o_d.
  * The service reads it once per new state, at its output rates, and run_windows once per chunk:
- * its six numpy einsums and an inverse cost ~90 µs a call at one window. */
+ * its numpy einsums and inverse cost ~37 µs a call at one window, this ~3 µs. */
 static PyObject *offset_and_cov(PyObject *self, PyObject *args) {
     (void)self;
     int nw;

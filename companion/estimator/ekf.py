@@ -806,7 +806,7 @@ def offset_and_cov(bias_rad_s: Array, E_flat: Array, P_bb: Array, P_be: Array, P
 
     Compiled (``_kernels.offset_and_cov``, window by window) where the kernels are built: the
     live loop calls it at one window, twice per window (the chunk's outputs and the state's bias
-    view), where these numpy calls cost ~90 µs (a test holds the two equal).
+    view), where these numpy calls cost ~37 µs, compiled ~3 µs (a test holds the two equal).
     """
     nw = bias_rad_s.shape[0]
     k_mod = kernels.choose(compiled)

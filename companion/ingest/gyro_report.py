@@ -19,8 +19,8 @@ from companion.estimator.base import GyroErrors
 LEARNED_SIGMA = 5e-4
 REPEAT_WINDOWS = 1200  # 60 s at 20 windows/s
 # Until learned, the errors are looked at once every this many windows (1 s at 20 windows/s):
-# reading them (an inverse and the covariance's diagonal, after the state's bias view) cost ~200 µs,
-# as much as a tenth of the live loop's filter step when paid on every window.
+# reading them costs ~40 µs (an inverse and the covariance's diagonal, ~25 µs, after the state's
+# bias view, which the filter step would otherwise compute on every window instead of the outputs).
 CHECK_WINDOWS = 20
 
 
