@@ -4,8 +4,8 @@ Both run as real processes.  The service's CPU time is sampled from /proc while 
 plays, and the CPU fraction is taken over the steady middle of the run (after the first 10 s,
 before the last 5 s), so start-up and the simulator's data generation do not count.
 
-The service records the run (``link.tlog``); its traffic is then played through the same loop in
-this process (``companion.loop_cost``), once back to back and once sleeping between ticks as the
+A second run of the service records its traffic (``link.tlog``), which is then played through the
+same loop in this process (``companion.loop_cost``), once back to back and once sleeping between ticks as the
 live loop does, with no simulator, no sockets and nothing else running: what the loop's own work
 costs, and what the same work costs when every tick starts from a sleep.
 """
@@ -52,41 +52,53 @@ def _split(stats: dict[str, Any]) -> str:
     return " / ".join(f"{100 * by[k] / total:.0f} %" for k in ("receive", "estimator", "outputs", "rest"))
 
 
-def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict[str, Any]:
-    """The service (`config`, default config/default.yaml) fed by the simulator for `duration_s`."""
-    config = config or default_config_path()
+def _play(config: Path, duration_s: float, tmp: Path, name: str
+          ) -> tuple[list[tuple[float, float]], dict[str, Any], dict[str, Any]]:
+    """`companion run --config config` fed by `companion sim` for `duration_s`: the service's
+    (monotonic time, CPU s) samples, its final statistics and the simulator's score."""
     port = free_udp_port()
-    with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp:
-        stats_path = Path(tmp) / "stats.json"
-        score_path = Path(tmp) / "score.json"
-        tlog_path = Path(tmp) / "run.tlog"
-        recording = Path(tmp) / "recording.yaml"  # the config, recording the run
+    stats_path = tmp / f"{name}-stats.json"
+    score_path = tmp / f"{name}-score.json"
+    service = subprocess.Popen(
+        [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--link",
+         f"udpin:127.0.0.1:{port}", "--stats", str(stats_path)],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    samples: list[tuple[float, float]] = []
+    try:
+        sim = subprocess.Popen(
+            [sys.executable, "-m", "companion.cli", "sim", "--scenario", "paper", "--link",
+             f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--score", str(score_path)],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        while sim.poll() is None:
+            samples.append((time.monotonic(), _cpu_s(service.pid)))
+            time.sleep(0.5)
+        if sim.returncode != 0:
+            assert sim.stderr is not None
+            raise RuntimeError(f"companion sim failed: {sim.stderr.read().strip()}")
+    finally:
+        service.terminate()
+        service.wait(timeout=10)
+    return samples, json.loads(stats_path.read_text()), json.loads(score_path.read_text())
+
+
+def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict[str, Any]:
+    """The service (`config`, default config/default.yaml) fed by the simulator for `duration_s`;
+    then a second, recorded run, played through the loop in process both ways."""
+    config = config or default_config_path()
+    with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp_dir:
+        tmp = Path(tmp_dir)
+        samples, stats, score = _play(config, duration_s, tmp, "live")
+        # The recording is a run of its own: a service writing a tlog takes the per-datagram
+        # receive path (the tlog gets every datagram), so the measured run above writes none.
+        skip_s = min(10.0, duration_s / 3)
+        seconds = min(_IN_PROCESS_S, max(1.0, duration_s - skip_s))
+        tlog_path = tmp / "run.tlog"
+        recording = tmp / "recording.yaml"  # the config, recording the run
         recording.write_text(yaml.safe_dump(merged(read_yaml(config), {"link": {"tlog": str(tlog_path)}})),
                              encoding="utf-8")
-        service = subprocess.Popen(
-            [sys.executable, "-m", "companion.cli", "run", "--config", str(recording), "--link",
-             f"udpin:127.0.0.1:{port}", "--stats", str(stats_path)],
-            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-        samples: list[tuple[float, float]] = []
-        try:
-            sim = subprocess.Popen(
-                [sys.executable, "-m", "companion.cli", "sim", "--scenario", "paper", "--link",
-                 f"udpout:127.0.0.1:{port}", "--duration", str(duration_s), "--score", str(score_path)],
-                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-            while sim.poll() is None:
-                samples.append((time.monotonic(), _cpu_s(service.pid)))
-                time.sleep(0.5)
-            if sim.returncode != 0:
-                assert sim.stderr is not None
-                raise RuntimeError(f"companion sim failed: {sim.stderr.read().strip()}")
-        finally:
-            service.terminate()
-            service.wait(timeout=10)
-        stats = json.loads(stats_path.read_text())
-        score = json.loads(score_path.read_text())
-        seconds = min(_IN_PROCESS_S, max(1.0, duration_s - 10.0))
+        _play(recording, skip_s + seconds + 2.0, tmp, "recorded")
         in_process = {mode: loop_cost(str(tlog_path), str(config), real_sleep=mode == "sleeping", seconds=seconds,
-                                      skip_s=min(10.0, duration_s / 3))
+                                      skip_s=skip_s)
                       for mode in ("back_to_back", "sleeping")}
     # Steady state: the window of the run where the simulator was playing, minus its edges.
     t_end = samples[-1][0]
@@ -104,8 +116,8 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
         {"figure": "of the service's CPU (its own per-thread count, whole life): receiving (reads, decoding, "
                    "routing, clock models) / estimator (grid, filter) / outputs (health, publishing) / rest",
          "target": "", "measured": _split(stats)},
-        {"figure": f"the same loop on {in_process['back_to_back']['recorded_s']:.0f} s of the recorded traffic, "
-                   "in one process with nothing else running (`companion.loop_cost`): back to back / "
+        {"figure": f"the same loop on {in_process['back_to_back']['recorded_s']:.0f} s of a second run's recorded "
+                   "traffic, in one process with nothing else running (`companion.loop_cost`): back to back / "
                    "sleeping between ticks as live (the same ticks, windows and outputs)",
          "target": "", "measured": (f"{100 * in_process['back_to_back']['cpu_fraction']:.1f} % / "
                                     f"{100 * in_process['sleeping']['cpu_fraction']:.1f} %")},
