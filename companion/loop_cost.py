@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import cProfile
 import json
-import math
 import sys
 import time
 import types
@@ -47,25 +46,27 @@ _MIN_SLEEP_S = 1e-6
 
 
 class _SimClock:
-    """Seconds of recording time; sleeping moves it on."""
+    """Seconds of recording time; sleeping moves it on.  The CPU is counted from the moment it
+    first passes `count_from_s`; from there on, with `real_sleep`, it also sleeps for real."""
 
-    def __init__(self, start_s: float, real_sleep: bool = False, mark_s: float = -math.inf) -> None:
+    def __init__(self, start_s: float, real_sleep: bool, count_from_s: float) -> None:
         self.now_s = start_s
         self.real_sleep = real_sleep
-        self.mark_s = mark_s  # the process CPU time is taken when the clock first passes this
-        self.mark_cpu_s: float | None = None if mark_s > -math.inf else time.process_time()
+        self.count_from_s = count_from_s
+        self.counted_from_cpu_s: float | None = None  # the process CPU time at count_from_s
 
     def monotonic(self) -> float:
         return self.now_s
 
     def sleep(self, dt_s: float) -> None:
-        if self.real_sleep and dt_s > 0.0 and self.mark_cpu_s is not None:
+        counting = self.counted_from_cpu_s is not None
+        if self.real_sleep and dt_s > 0.0 and counting:
             time.sleep(dt_s)  # only where the CPU is counted: the start-up is played at full speed
         # At least the µs a real sleep takes: a clock of UNIX seconds absorbs a sub-ulp step, and
         # the loop's "sleep the rest until the early drain" can be one (it would never get there).
         self.now_s += max(dt_s, _MIN_SLEEP_S)
-        if self.mark_cpu_s is None and self.now_s >= self.mark_s:
-            self.mark_cpu_s = time.process_time()
+        if not counting and self.now_s >= self.count_from_s:
+            self.counted_from_cpu_s = time.process_time()
 
 
 class _RecordedConn:
@@ -116,9 +117,15 @@ def measure(tlog: str, config: str, profile: str | None = None, *, real_sleep: b
                            None if seconds is None else seconds + skip_s)
     if not packets:
         raise InputDataError(f"{tlog}: no input packets")
-    t0_s = packets[0][0] - 0.5
     counted_from_s = packets[0][0] + max(skip_s, 0.0)
-    clock = _SimClock(t0_s, real_sleep, counted_from_s if skip_s > 0.0 else -math.inf)
+    recorded_s = packets[-1][0] - counted_from_s
+    if recorded_s <= 0.0:
+        raise InputDataError(f"{tlog}: {packets[-1][0] - packets[0][0]:.1f} s of input, nothing after the "
+                             f"first {skip_s:g} s")
+    # Half a second before the first packet: the loop sleeps into the recording, so the clock
+    # passes counted_from_s on a sleep however small skip_s is.
+    t0_s = packets[0][0] - 0.5
+    clock = _SimClock(t0_s, real_sleep, counted_from_s)
     conn = _RecordedConn(deque(packets), clock)
     mav = make_parser(conn, system_id=cfg.link.system_id, component_id=cfg.link.component_id)
     link = Link(conn, mav, "recorded")
@@ -138,21 +145,17 @@ def measure(tlog: str, config: str, profile: str | None = None, *, real_sleep: b
         service = loop_mod.Service(cfg, link, clock=clock.monotonic, log=lambda text: None)
         duration_s = packets[-1][0] - t0_s + 0.2
         prof = cProfile.Profile() if profile else None
-        cpu0 = time.process_time()
         if prof is not None:
             prof.enable()
         stats = service.run(duration_s)
         if prof is not None and profile is not None:
             prof.disable()
             prof.dump_stats(profile)
-        cpu_s = time.process_time() - (cpu0 if skip_s <= 0.0 or clock.mark_cpu_s is None else clock.mark_cpu_s)
+        assert clock.counted_from_cpu_s is not None  # passed: the run ends after the last packet
+        cpu_s = time.process_time() - clock.counted_from_cpu_s
     finally:
         for mod, name, value in saved:
             setattr(mod, name, value)
-    recorded_s = packets[-1][0] - (packets[0][0] if skip_s <= 0.0 else counted_from_s)
-    if recorded_s <= 0.0:
-        raise InputDataError(f"{tlog}: {packets[-1][0] - packets[0][0]:.1f} s of input, nothing after the "
-                             f"first {skip_s:g} s")
     return {
         "tlog": tlog, "real_sleep": real_sleep, "skipped_s": skip_s, "packets_in": len(packets),
         "recorded_s": round(recorded_s, 3),
