@@ -29,7 +29,7 @@ from companion.estimator.delay import DelayEstimate, DelayTracker
 from companion.estimator.geometry import ArrayModel
 from companion.ingest.grid import GridBlock
 from companion.timing.clockmap import ClockMap
-from companion.timing.counter import Kind, Verdict
+from companion.timing.counter import Kind, SampleCounter, Verdict
 from companion.timing.median import median
 from companion.timing.timebase import SourceClock, TimeBase, status_text
 from companion.timing.timesync import RoundTrip
@@ -44,8 +44,14 @@ _PIECES = 4096
 # first (a view, where a ring would be copied into order on every conversion); when the buffers
 # are full the newest are moved to their start.
 _PIECE_BUFFER = 2 * _PIECES
-# Gyro stamps observed before the flight controller's sample grid is set from their median step.
-_LEARN_GYRO_SAMPLES = 16
+# Gyro stamps observed before the flight controller's sample grid is set (learnt_interval_us).
+_LEARN_GYRO_SAMPLES = 64
+# The lag (in stamps) of the differences whose median is the learnt interval.
+_LEARN_LAG = 8
+# How far the FC's counter may move its interval from the learnt one (ppm): the learning's own
+# uncertainty (within 1 % under ±30 % jitter, tests/test_gyro_interval_learning.py) on top of any
+# oscillator's; the counter's fit then finds the interval itself.
+_LEARNT_MAX_PPM = 20_000.0
 
 
 @dataclass(slots=True)
@@ -62,12 +68,39 @@ class ClockCounters:
     array_implausible: int = 0
 
 
-def _forward_steps(stamps: list[int]) -> IntArray:
-    """The steps between successive stamps that go forward: a duplicated packet (two links to one
-    vehicle, a router forwarding twice) or a reordered one says nothing of the sample interval."""
-    t = np.asarray(stamps, dtype=np.int64)
-    steps = np.asarray(t[1:] - t[:-1], dtype=np.int64)
-    return np.asarray(steps[steps > 0], dtype=np.int64)
+def learnt_interval_us(stamps: list[int]) -> float:
+    """A stream's sample interval (µs) from its first stamps: the median of the differences
+    _LEARN_LAG stamps apart, over the stamps that go forward, divided by the lag.
+
+    Only forward stamps count: a duplicated packet (two links to one vehicle, a router forwarding
+    twice) or a reordered one says nothing of the interval.  One step carries the jitter of two
+    stamps; a difference over L steps carries the same jitter over L intervals, so its median is
+    L times as precise (the median of single steps of 16 stamps was up to 8 % off under ±30 %
+    jitter, and the counter's grid could not follow).  A lost packet lengthens the L differences
+    across it by one interval: the median ignores them while they are a minority."""
+    kept: list[int] = []
+    for stamp in stamps:
+        if not kept or stamp > kept[-1]:
+            kept.append(int(stamp))
+    if len(kept) < 2:
+        return 1000.0
+    t = np.asarray(kept, dtype=np.float64)
+    lag = min(_LEARN_LAG, max(1, (t.shape[0] - 1) // 4))
+    d = t[lag:] - t[:-lag]
+    interval = median(d) / lag
+    # Without the differences that span a lost packet (lag + 1 intervals, where jitter leaves the
+    # others within ±0.6 of one interval of lag): the median of the rest is unbiased again.
+    clean = d[d < (lag + 0.5) * interval]
+    if clean.shape[0] >= max(2, d.shape[0] // 2):
+        interval = median(clean) / lag
+    return max(float(interval), 1.0)
+
+
+def _learnt_clock(stamps: list[int], clock: ClockMap) -> SourceClock:
+    """The SourceClock of a stream whose interval is learnt from `stamps`: its counter may move
+    the interval by the learning's uncertainty (_LEARNT_MAX_PPM)."""
+    interval = learnt_interval_us(stamps)
+    return SourceClock(interval, counter=SampleCounter(interval, max_ppm=_LEARNT_MAX_PPM), clock=clock)
 
 
 class StampGate:
@@ -92,9 +125,7 @@ class StampGate:
             self._clock.add_arrival(float(t_us), local_us)
             if len(self._learning) < _LEARN_GYRO_SAMPLES:
                 return True
-            steps = _forward_steps([t for t, _ in self._learning])
-            interval = max(median(steps), 1.0) if steps.size else 1000.0
-            self.source = SourceClock(interval, clock=self._clock)
+            self.source = _learnt_clock([t for t, _ in self._learning], self._clock)
             learnt, self._learning = self._learning, None
             v: Verdict | None = None
             for t, local in learnt:
@@ -140,9 +171,7 @@ class ClockModel:
             self.fc.clock.add_arrival(float(t_fc_us), local_us)  # mapped from the first stamp
             if len(self._fc_learning) < _LEARN_GYRO_SAMPLES:
                 return None
-            steps = _forward_steps([t for t, _ in self._fc_learning])
-            interval = median(steps) if steps.size else 1000.0
-            self.fc = SourceClock(max(interval, 1.0), clock=self.fc.clock)
+            self.fc = _learnt_clock([t for t, _ in self._fc_learning], self.fc.clock)
             self.timebase.fc = self.fc
             learnt, self._fc_learning = self._fc_learning, None
             v: Verdict | None = None
