@@ -11,9 +11,10 @@ STAMP := $(VENV)/.installed
 install: $(STAMP)
 	@$(BIN)/python -m compileall -q companion
 
-# setup.py builds the compiled window loop (companion/estimator/_kernels.c) and the compiled
-# receive (companion/mavlink/_fastrx.c) in place.
-$(STAMP): pyproject.toml setup.py companion/estimator/_kernels.c companion/mavlink/_fastrx.c
+# setup.py builds the compiled window loop (companion/estimator/_kernels.c), the counter's
+# compiled core (companion/timing/_clockfast.c) and the compiled receive
+# (companion/mavlink/_fastrx.c) in place.
+$(STAMP): pyproject.toml setup.py companion/estimator/_kernels.c companion/timing/_clockfast.c companion/mavlink/_fastrx.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'

@@ -31,10 +31,12 @@ def test_a_wheel_built_without_a_compiler_runs_on_the_numpy_forms(tmp_path: Path
     subprocess.run([sys.executable, "-m", "pip", "install", "--quiet", "--no-deps", "--target", str(site),
                     str(wheels[0])], check=True, timeout=300, capture_output=True)
     assert not list((site / "companion" / "estimator").glob("_kernels*.so")), "the kernels were built after all"
+    assert not list((site / "companion" / "timing").glob("_clockfast*.so")), "the clock cores were built after all"
     run_env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
-    probe = subprocess.run([sys.executable, "-c", "from companion.estimator import kernels; print(kernels.built())"],
+    probe = subprocess.run([sys.executable, "-c", "from companion.estimator import kernels; "
+                            "from companion.timing import counter; print(kernels.built(), counter.compiled())"],
                            capture_output=True, text=True, cwd=tmp_path, env=run_env, timeout=60)
-    assert probe.stdout.strip() == "False", probe.stderr
+    assert probe.stdout.strip() == "False False", probe.stderr
     out = subprocess.run([sys.executable, "-m", "companion.cli", "replay", "--scenario",
                           str(ROOT / "config" / "scenarios" / "aggressive_misaligned.yaml"),
                           "--duration", "20", "--json", "--quiet"], capture_output=True, text=True, cwd=tmp_path,

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from companion.timing.counter import Kind, SampleCounter
+from companion.timing.counter import Kind, PySampleCounter, SampleCounter
+from companion.timing.counter import compiled as counter_compiled
 
 FS = 5000.0
 BATCH = 10
@@ -126,3 +127,60 @@ def test_bad_arguments() -> None:
         SampleCounter(0.0)
     with pytest.raises(ValueError):
         SampleCounter(200.0).observe(0, 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The compiled core (_clockfast.CounterCore) against the Python one (counter._PyCore).
+
+_STATE = ("_interval", "_w", "_mk", "_ms", "_ckk", "_cks", "_lam", "_lam_step", "_last_k", "_next",
+          "_origin_us", "_consecutive_late", "_prior_us", "epoch")
+
+
+def _hostile_stream(rng: np.random.Generator, n: int) -> list[tuple[int, int]]:
+    """(stamp, count) batches with everything a link does to them: jitter, drift, losses, reorders,
+    duplicates, jumps ahead and back (reboots), stray stamps, other batch sizes."""
+    out: list[tuple[int, int]] = []
+    t = float(rng.integers(0, 10**12))
+    ppm = rng.uniform(-300, 300)
+    for _ in range(n):
+        count = int(rng.choice([1, 10, 10, 10, 7]))
+        t += count * 200.0 * (1 + ppm * 1e-6)
+        r = rng.random()
+        if r < 0.03:
+            t += count * 200.0 * int(rng.integers(1, 40))  # a loss
+        elif r < 0.035:
+            t += float(rng.choice([-3e6, -2e5, 3e6, 1e9]))  # a jump
+        stamp = int(t + rng.uniform(-60, 60))
+        if r > 0.98 and out:
+            out.append(out[int(rng.integers(max(0, len(out) - 80), len(out)))])  # a duplicate / reorder
+        elif 0.97 < r <= 0.98:
+            out.append((int(rng.integers(0, 2**53)), count))  # a stray stamp
+        out.append((max(0, stamp), count))
+    return out
+
+
+@pytest.mark.skipif(not counter_compiled(), reason="the compiled core was not built")
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_core_matches_the_python_core_to_the_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    stream = _hostile_stream(rng, 6000)
+    kw = {"max_consecutive_late": 3} if seed % 2 else {}
+    fast, ref = SampleCounter(200.0, **kw), PySampleCounter(200.0, **kw)
+    assert type(fast).__mro__[-2] is not type(ref).__mro__[-2]  # two cores
+    for stamp, count in stream:
+        assert fast.observe(stamp, count) == ref.observe(stamp, count)
+        for name in _STATE:
+            assert getattr(fast, name) == getattr(ref, name), name
+        assert fast.stamp_us(fast.next_index + 0.5) == ref.stamp_us(ref.next_index + 0.5)
+    assert fast.stats == ref.stats
+    assert fast.stats.resets > 0 and fast.stats.gaps > 0 and fast.stats.late + fast.stats.duplicates > 0
+
+
+def test_compiled_core_refuses_what_the_python_core_refuses() -> None:
+    for cls in (SampleCounter, PySampleCounter):
+        c = cls(200.0)
+        c.observe(1000, 10)
+        with pytest.raises(ValueError):
+            c.observe_deviation(3000, 0, 0.0)
+        with pytest.raises(TypeError):
+            c.observe_deviation(None, 10, 0.0)  # type: ignore[arg-type]

@@ -186,7 +186,7 @@ class ClockModel:
     @property
     def gyro_missing(self) -> int:
         """Gyro samples the flight controller's counter found missing."""
-        return 0 if self._fc_learning is not None else int(self.fc.counter.stats.missing)
+        return 0 if self._fc_learning is not None else int(self.fc.counter.missing)
 
     def on_round_trip(self, rt: RoundTrip) -> None:
         self.fc.on_round_trip(rt)
@@ -195,7 +195,7 @@ class ClockModel:
         """Grid time of the batch's first sample, or None when the batch is to be dropped."""
         v = self.array.on_batch(stamp_us, count, local_us)
         c = self.counters
-        c.array_missing = self.array.counter.stats.missing
+        c.array_missing = self.array.counter.missing
         c.array_reboots = self.array.reboots
         c.array_implausible = self.array.implausible
         if v.kind is Kind.DUPLICATE:

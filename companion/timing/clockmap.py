@@ -31,11 +31,19 @@ from __future__ import annotations
 import enum
 from collections import deque
 from dataclasses import dataclass
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.timing.median import median
+
+_clockfast: ModuleType | None
+try:
+    from companion.timing import _clockfast
+except ImportError:  # built without a C compiler (setup.py: optional)
+    _clockfast = None
 
 DEFAULT_WINDOW_US = 500_000
 DEFAULT_WINDOWS = 120  # a minute of windows in the fit
@@ -85,37 +93,41 @@ class ClockFit:
         return float(np.sqrt(self.var_c_us2 + d * d * self.var_rate))
 
 
-class _WindowedLine:
-    """Best observation per source-time window, and a line through the windows' best."""
+class _PyLine:
+    """The windowed line's per-observation step: what ``_clockfast.LineCore`` does compiled, here
+    operation for operation in the same order (the tests run both)."""
 
-    def __init__(self, window_us: int, windows: int, min_rate_windows: int, envelope: bool) -> None:
-        # envelope: the key is the local − source difference, detrended by the current rate (a
-        # 150 ppm drift moves it 75 µs over a 0.5 s window, which would bias every minimum
-        # towards the window's end); otherwise the key is given (the round-trip time).
-        self.envelope = envelope
-        self.detrend_rate = 1.0
-        self.prior_rate = 1.0
-        self.window_us = window_us
-        self.min_rate_windows = min_rate_windows
-        self._points: deque[tuple[float, float]] = deque(maxlen=windows)  # (source, local) rel.
-        self.origin_source: float | None = None
-        self.origin_local = 0.0
-        self._win = -1
-        self._best_key = np.inf
-        self._best: tuple[float, float] | None = None
-        self._fit: ClockFit | None = None
-        self._dirty = False
-        self.kind = Source.NONE
+    __slots__ = (
+        "_best",
+        "_best_key",
+        "_dirty",
+        "_fit",
+        "_points",
+        "_win",
+        "detrend_rate",
+        "envelope",
+        "kind",
+        "min_rate_windows",
+        "origin_local",
+        "origin_source",
+        "prior_rate",
+        "window_us",
+    )
 
-    def reset(self) -> None:
-        self._points.clear()
-        self.origin_source = None
-        self._win = -1
-        self._best_key = np.inf
-        self._best = None
-        self._fit = None
-        self._dirty = False
-        self.detrend_rate = self.prior_rate
+    envelope: bool
+    detrend_rate: float
+    window_us: float
+    min_rate_windows: int
+    _points: deque[tuple[float, float]]
+    origin_source: float | None
+    origin_local: float
+    _win: int
+    _best_key: float
+    _best: tuple[float, float] | None
+    _dirty: bool
+
+    def fit(self) -> ClockFit | None:
+        raise NotImplementedError  # _WindowedLine's
 
     def add(self, source_us: float, local_us: float, key: float = 0.0) -> None:
         if self.origin_source is None:
@@ -144,6 +156,64 @@ class _WindowedLine:
             # moment it is read (the live loop and a replay read it at different moments).
             if len(self._points) < self.min_rate_windows:
                 self._dirty = True
+
+
+if TYPE_CHECKING or _clockfast is None:  # noqa: SIM108  (an alias mypy can take as a base class)
+    _LineCore = _PyLine
+else:
+    _LineCore = _clockfast.LineCore
+
+
+class _Line:
+    """Best observation per source-time window, and a line through the windows' best; ``add`` is
+    its core's (``_PyLine`` or the compiled one)."""
+
+    envelope: bool
+    detrend_rate: float
+    prior_rate: float
+    window_us: float
+    min_rate_windows: int
+    _points: deque[tuple[float, float]]
+    origin_source: float | None
+    origin_local: float
+    _win: int
+    _best_key: float
+    _best: tuple[float, float] | None
+    _fit: ClockFit | None
+    _dirty: bool
+    kind: Source
+
+    def __init__(self, window_us: int, windows: int, min_rate_windows: int, envelope: bool) -> None:
+        # envelope: the key is the local − source difference, detrended by the current rate (a
+        # 150 ppm drift moves it 75 µs over a 0.5 s window, which would bias every minimum
+        # towards the window's end); otherwise the key is given (the round-trip time).
+        self.envelope = envelope
+        self.detrend_rate = 1.0
+        self.prior_rate = 1.0
+        self.window_us = window_us
+        self.min_rate_windows = min_rate_windows
+        self._points = deque(maxlen=windows)  # (source, local) rel.
+        self.origin_source = None
+        self.origin_local = 0.0
+        self._win = -1
+        self._best_key = np.inf
+        self._best = None
+        self._fit = None
+        self._dirty = False
+        self.kind = Source.NONE
+
+    def reset(self) -> None:
+        self._points.clear()
+        self.origin_source = None
+        self._win = -1
+        self._best_key = np.inf
+        self._best = None
+        self._fit = None
+        self._dirty = False
+        self.detrend_rate = self.prior_rate
+
+    if TYPE_CHECKING:
+        def add(self, source_us: float, local_us: float, key: float = 0.0) -> None: ...
 
     def fit(self) -> ClockFit | None:
         if not self._dirty:
@@ -177,6 +247,14 @@ class _WindowedLine:
         return self._fit
 
 
+class _PyWindowedLine(_Line, _PyLine):
+    """The windowed line on the Python core (the reference the compiled one is tested against)."""
+
+
+class _WindowedLine(_Line, _LineCore):
+    """The windowed line on the compiled core where it was built."""
+
+
 def _line(x: np.ndarray, y: np.ndarray, prior_rate: float, with_rate: bool
           ) -> tuple[float, float, float, float, float]:
     """Least-squares line (rate, x̄, ȳ, var ȳ, var rate); offset only when not `with_rate`."""
@@ -200,10 +278,13 @@ class ClockMap:
     """A source clock → local monotonic clock (see the module docstring)."""
 
     def __init__(self, *, window_us: int = DEFAULT_WINDOW_US, windows: int = DEFAULT_WINDOWS,
-                 min_rate_windows: int = DEFAULT_MIN_RATE_WINDOWS, jump_us: int = DEFAULT_JUMP_US) -> None:
-        self._arrival = _WindowedLine(window_us, windows, min_rate_windows, envelope=True)
+                 min_rate_windows: int = DEFAULT_MIN_RATE_WINDOWS, jump_us: int = DEFAULT_JUMP_US,
+                 compiled: bool = True) -> None:
+        # compiled=False: the lines on the Python core (what runs where _clockfast was not built).
+        line = _WindowedLine if compiled else _PyWindowedLine
+        self._arrival: _Line = line(window_us, windows, min_rate_windows, envelope=True)
         self._arrival.kind = Source.ARRIVAL
-        self._timesync = _WindowedLine(window_us, windows, min_rate_windows, envelope=False)
+        self._timesync: _Line = line(window_us, windows, min_rate_windows, envelope=False)
         self._timesync.kind = Source.TIMESYNC
         self.jump_us = jump_us
         self.prior_rate = 1.0

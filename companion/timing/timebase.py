@@ -26,7 +26,8 @@ IMPLAUSIBLE (refused by the clock model: the batch is to be dropped).)
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,6 +35,12 @@ from numpy.typing import NDArray
 from companion.timing.clockmap import ClockFit, ClockMap
 from companion.timing.counter import Kind, SampleCounter, Verdict
 from companion.timing.timesync import RoundTrip
+
+_clockfast: ModuleType | None
+try:
+    from companion.timing import _clockfast
+except ImportError:  # built without a C compiler (setup.py: optional)
+    _clockfast = None
 
 Array = NDArray[np.float64]
 
@@ -86,7 +93,28 @@ class _Candidate:
         return -0.5 * interval_us <= ahead <= elapsed + _CONFIRM_SLACK_US
 
 
-class SourceClock:
+class _PySource:
+    """The per-batch entry of a source clock: what ``_clockfast.SourceCore`` does compiled for
+    the usual batch (synchronised, plausible, within the counter's bounds, nothing held), here
+    the Python form for every batch."""
+
+    __slots__ = ("_ahead_run", "_candidate", "clock", "counter", "max_ahead_us")
+
+    def _on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
+        raise NotImplementedError  # SourceClock's
+
+    def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
+        """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
+        return self._on_batch(stamp_us, count, local_arrival_us)
+
+
+if TYPE_CHECKING or _clockfast is None:  # noqa: SIM108  (an alias mypy can take as a base class)
+    _SourceCore = _PySource
+else:
+    _SourceCore = _clockfast.SourceCore
+
+
+class _Source:
     """A source's sample counter and clock map, fed one batch at a time.
 
     Every batch is first checked against the source's clock model.  Refused (``IMPLAUSIBLE``;
@@ -198,8 +226,18 @@ class SourceClock:
             self.clock.add_arrival(stamp + (n - 1) * c.interval_us, local)
         return True
 
-    def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
-        """A received batch of `count` samples, first stamped `stamp_us`, arrived now."""
+    counter: SampleCounter
+    clock: ClockMap
+    _candidate: _Candidate | None
+    _ahead_run: _Candidate | None
+    max_ahead_us: float
+
+    if TYPE_CHECKING:
+        def on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict: ...
+
+    def _on_batch(self, stamp_us: int, count: int, local_arrival_us: float) -> Verdict:
+        """``on_batch`` in Python (every batch where the compiled core was not built, the unusual
+        ones where it was)."""
         # Called for every received message, so the checks are written out here rather than
         # called.  First: how far after its arrival the map puts the newest stamp (µs; ≤ 0 for any
         # genuine sample), by the map as last fitted: checking a stamp must not move the map (a
@@ -270,6 +308,15 @@ class SourceClock:
             "late": st.late, "duplicates": st.duplicates, "resets": st.resets,
             "max_abs_deviation_us": round(st.max_abs_deviation_us, 3),
         }
+
+
+class PySourceClock(_Source, _PySource):
+    """``SourceClock`` on the Python core (the reference the compiled one is tested against)."""
+
+
+class SourceClock(_Source, _SourceCore):
+    """A source's sample counter and clock map (see ``_Source``), on the compiled core where it was
+    built."""
 
 
 def _round(x: float | None) -> float | None:

@@ -1,0 +1,618 @@
+/* The per-batch arithmetic of the sample counter (companion/timing/counter.py), compiled.
+ *
+ * CounterCore is the base of SampleCounter: it holds the counter's state as C members (read
+ * and written by name from Python, like __slots__) and does what every received batch costs:
+ * the fitted stamp (stamp_us), the classification of a synchronised batch (observe_deviation)
+ * and the forgetting least-squares update of an accepted one (_accept).  The rare paths (the
+ * first batch, a re-synchronisation) stay in Python (SampleCounter._sync), called from here.
+ *
+ * counter._PyCore is the same in Python, operation for operation in the same order (so the same
+ * doubles to the bit: tests/test_timing_counter.py runs both on the same streams); it runs where
+ * this was not built.  Stamps are integer µs below 2**53 (messages.TIME_LIMIT_US), so they fit a
+ * long long and convert to double exactly, as Python's int → float does.
+ */
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+#include <structmember.h>
+#include <math.h>
+
+#define RECENT 64 /* counter._RECENT: first indices of recently accepted batches */
+/* counter._PRIOR_COMOMENT: 4.0 * 100.0**2 / 12.0, the same operations. */
+#define PRIOR_COMOMENT (4.0 * (100.0 * 100.0) / 12.0)
+
+static PyObject *Verdict = NULL; /* counter.Verdict (a NamedTuple: a tuple subclass) */
+static PyObject *K_NEXT = NULL, *K_GAP = NULL, *K_LATE = NULL, *K_DUPLICATE = NULL, *K_RESET = NULL;
+static PyObject *s_sync = NULL;
+
+typedef struct {
+    PyObject_HEAD
+    double nominal_us, max_rel, memory_us, lo_us, hi_us, interval, prior_us;
+    double w, mk, ms, ckk, cks, lam;
+    long long max_gap_us, max_back_us, max_consecutive_late;
+    long long epoch, origin_us, next, consecutive_late, last_k, lam_step;
+    /* CounterStats, as members (SampleCounter.stats makes the dataclass of them). */
+    long long st_batches, st_samples, st_gaps, st_missing, st_late, st_duplicates, st_resets;
+    double st_max_abs_deviation_us;
+    long long recent[RECENT];
+    int recent_n, recent_head; /* a ring: the oldest is dropped, as deque(maxlen=RECENT) does */
+} Core;
+
+static int as_ll(PyObject *o, long long *out) {
+    PyObject *i = PyNumber_Long(o); /* int(o), as the Python form does */
+    if (i == NULL) return -1;
+    *out = PyLong_AsLongLong(i);
+    Py_DECREF(i);
+    return (*out == -1 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static PyObject *verdict(PyObject *kind, long long epoch, long long index, long long missing, double deviation) {
+    PyObject *items = Py_BuildValue("(OLLLd)", kind, epoch, index, missing, deviation);
+    if (items == NULL) return NULL;
+    PyObject *args = PyTuple_Pack(1, items);
+    Py_DECREF(items);
+    if (args == NULL) return NULL;
+    /* tuple.__new__(Verdict, items): what the NamedTuple's own __new__ ends in, without its Python frame. */
+    PyObject *out = PyTuple_Type.tp_new((PyTypeObject *)Verdict, args, NULL);
+    Py_DECREF(args);
+    return out;
+}
+
+static double stamp_at(const Core *c, double index) {
+    if (c->w == 0.0) return (double)c->origin_us + index * c->interval;
+    return (double)c->origin_us + c->ms + c->interval * (index - c->mk);
+}
+
+static void recent_append(Core *c, long long index) {
+    if (c->recent_n < RECENT) {
+        c->recent[(c->recent_head + c->recent_n) % RECENT] = index;
+        c->recent_n++;
+    } else {
+        c->recent[c->recent_head] = index;
+        c->recent_head = (c->recent_head + 1) % RECENT;
+    }
+}
+
+static int recent_has(const Core *c, long long index) {
+    for (int i = 0; i < c->recent_n; i++)
+        if (c->recent[(c->recent_head + i) % RECENT] == index) return 1;
+    return 0;
+}
+
+static void accept(Core *c, long long index, long long stamp, long long count) {
+    double k = (double)index, s = (double)(stamp - c->origin_us);
+    double lam;
+    if (c->w != 0.0) {
+        long long step = index - c->last_k;
+        if (step < 0) step = 0;
+        if (step != c->lam_step) {
+            c->lam_step = step;
+            c->lam = exp((double)(-step) * c->nominal_us / c->memory_us);
+        }
+        lam = c->lam;
+    } else {
+        lam = 0.0;
+    }
+    double w = lam * c->w + 1.0;
+    double dk_old = k - c->mk, ds_old = s - c->ms;
+    c->mk += dk_old / w;
+    c->ms += ds_old / w;
+    c->ckk = lam * c->ckk + dk_old * (k - c->mk);
+    c->cks = lam * c->cks + dk_old * (s - c->ms);
+    c->w = w;
+    c->last_k = index;
+    double slope = (c->cks + c->prior_us * PRIOR_COMOMENT) / (c->ckk + PRIOR_COMOMENT);
+    double lo = c->lo_us > slope ? c->lo_us : slope; /* min(max(slope, lo), hi) */
+    c->interval = c->hi_us < lo ? c->hi_us : lo;
+    c->next = index + count;
+    recent_append(c, index);
+    c->st_samples += count;
+}
+
+static PyObject *Core_stamp_us(Core *c, PyObject *arg) {
+    double index = PyFloat_AsDouble(arg);
+    if (index == -1.0 && PyErr_Occurred()) return NULL;
+    return PyFloat_FromDouble(stamp_at(c, index));
+}
+
+static PyObject *Core_accept(Core *c, PyObject *args) {
+    PyObject *oi, *os, *on;
+    long long index, stamp, count;
+    if (!PyArg_ParseTuple(args, "OOO", &oi, &os, &on) || as_ll(oi, &index) || as_ll(os, &stamp) || as_ll(on, &count))
+        return NULL;
+    accept(c, index, stamp, count);
+    Py_RETURN_NONE;
+}
+
+/* self._sync(stamp, count, Kind.RESET, deviation): the Python form's re-synchronisation. */
+static PyObject *resync(Core *c, long long stamp, long long count, double deviation) {
+    PyObject *s = PyLong_FromLongLong(stamp), *n = PyLong_FromLongLong(count), *d = PyFloat_FromDouble(deviation);
+    PyObject *out = (s && n && d) ? PyObject_CallMethodObjArgs((PyObject *)c, s_sync, s, n, K_RESET, d, NULL) : NULL;
+    Py_XDECREF(s);
+    Py_XDECREF(n);
+    Py_XDECREF(d);
+    return out;
+}
+
+/* _PyCore.observe_deviation (count >= 1 checked by the caller). */
+static PyObject *observe(Core *c, long long stamp, long long count, double deviation) {
+    c->st_batches += 1;
+    double T = c->interval;
+    if (deviation > (double)c->max_gap_us || deviation < (double)(-c->max_back_us))
+        return resync(c, stamp, count, deviation);
+    long long steps = (long long)floor(deviation / T + 0.5);
+    if (steps < 0) {
+        long long index = c->next + steps;
+        c->consecutive_late += 1;
+        if (c->consecutive_late > c->max_consecutive_late) return resync(c, stamp, count, deviation);
+        if (recent_has(c, index)) {
+            c->st_duplicates += 1;
+            return verdict(K_DUPLICATE, c->epoch, index, 0, deviation);
+        }
+        c->st_late += 1;
+        c->st_missing = c->st_missing - count > 0 ? c->st_missing - count : 0;
+        return verdict(K_LATE, c->epoch, index, 0, deviation);
+    }
+    c->consecutive_late = 0;
+    long long index = c->next + steps;
+    PyObject *kind;
+    if (steps == 0) {
+        kind = K_NEXT;
+        double a = fabs(deviation);
+        if (a > c->st_max_abs_deviation_us) c->st_max_abs_deviation_us = a;
+    } else {
+        kind = K_GAP;
+        c->st_gaps += 1;
+        c->st_missing += steps;
+    }
+    accept(c, index, stamp, count);
+    return verdict(kind, c->epoch, index, steps, deviation);
+}
+
+static PyObject *Core_observe_deviation(Core *c, PyObject *args) {
+    PyObject *os, *on;
+    double deviation;
+    long long stamp, count;
+    if (!PyArg_ParseTuple(args, "OOd", &os, &on, &deviation) || as_ll(os, &stamp) || as_ll(on, &count))
+        return NULL;
+    if (count < 1) return PyErr_Format(PyExc_ValueError, "count must be >= 1, got %lld", count);
+    return observe(c, stamp, count, deviation);
+}
+
+static PyObject *Core_recent_clear(Core *c, PyObject *unused) {
+    (void)unused;
+    c->recent_n = 0;
+    c->recent_head = 0;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Core_recent_has(Core *c, PyObject *arg) {
+    long long index;
+    if (as_ll(arg, &index)) return NULL;
+    return PyBool_FromLong(recent_has(c, index));
+}
+
+static void Core_dealloc(Core *c) { Py_TYPE(c)->tp_free((PyObject *)c); }
+
+#define D(name, field) {name, T_DOUBLE, offsetof(Core, field), 0, NULL}
+#define L(name, field) {name, T_LONGLONG, offsetof(Core, field), 0, NULL}
+static PyMemberDef Core_members[] = {
+    D("nominal_us", nominal_us), D("max_rel", max_rel), D("memory_us", memory_us),
+    D("_lo_us", lo_us), D("_hi_us", hi_us), D("_interval", interval), D("_prior_us", prior_us),
+    D("_w", w), D("_mk", mk), D("_ms", ms), D("_ckk", ckk), D("_cks", cks), D("_lam", lam),
+    L("max_gap_us", max_gap_us), L("max_back_us", max_back_us), L("max_consecutive_late", max_consecutive_late),
+    L("epoch", epoch), L("_origin_us", origin_us), L("_next", next), L("_consecutive_late", consecutive_late),
+    L("_last_k", last_k), L("_lam_step", lam_step),
+    L("_st_batches", st_batches), L("_st_samples", st_samples), L("_st_gaps", st_gaps),
+    L("_st_missing", st_missing), L("_st_late", st_late), L("_st_duplicates", st_duplicates),
+    L("_st_resets", st_resets), D("_st_max_abs_deviation_us", st_max_abs_deviation_us),
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyMethodDef Core_methods[] = {
+    {"stamp_us", (PyCFunction)Core_stamp_us, METH_O, "Fitted stamp of sample `index` of the current epoch (µs)."},
+    {"observe_deviation", (PyCFunction)Core_observe_deviation, METH_VARARGS,
+     "observe_deviation(stamp_us, count, deviation_us) -> Verdict: a synchronised counter's batch."},
+    {"_accept", (PyCFunction)Core_accept, METH_VARARGS, "_accept(index, stamp, count): the fit's update."},
+    {"_recent_clear", (PyCFunction)Core_recent_clear, METH_NOARGS, "Forget the recent first indices."},
+    {"_recent_has", (PyCFunction)Core_recent_has, METH_O, "Was a batch first indexed so accepted recently?"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject CoreType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "companion.timing._clockfast.CounterCore",
+    .tp_basicsize = sizeof(Core),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE,
+    .tp_doc = "The sample counter's per-batch arithmetic (the base of counter.SampleCounter).",
+    .tp_new = PyType_GenericNew,
+    .tp_dealloc = (destructor)Core_dealloc,
+    .tp_methods = Core_methods,
+    .tp_members = Core_members,
+};
+
+/* ---------------------------------------------------------------------------------------------
+ * LineCore: the base of clockmap._WindowedLine, its per-observation `add` compiled (the window's
+ * best observation; a window's close appends it and calls the Python `fit`).  clockmap._PyLine is
+ * the same in Python.
+ */
+
+static PyObject *s_fit = NULL, *s_append = NULL;
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *points; /* deque of (source, local), the closed windows' best */
+    PyObject *fit;    /* ClockFit | None */
+    PyObject *kind;   /* clockmap.Source */
+    double detrend_rate, prior_rate, window_us, origin_source, origin_local, best_key, best_s, best_loc;
+    long long min_rate_windows, win;
+    char envelope, dirty, has_origin, has_best;
+} Line;
+
+/* CPython's float floor division (floatobject.c float_divmod), so a window index is the same as
+ * the Python form's int(s // window_us) for every s. */
+static double py_floordiv(double vx, double wx) {
+    double mod = fmod(vx, wx);
+    double div = (vx - mod) / wx;
+    if (mod) {
+        if ((wx < 0) != (mod < 0)) div -= 1.0;
+    }
+    double floordiv;
+    if (div) {
+        floordiv = floor(div);
+        if (div - floordiv > 0.5) floordiv += 1.0;
+    } else {
+        floordiv = copysign(0.0, vx / wx);
+    }
+    return floordiv;
+}
+
+/* _PyLine.add; 0, or -1 with an exception set. */
+static int line_add(Line *l, double source_us, double local_us, double key) {
+    if (!l->has_origin) {
+        l->origin_source = source_us;
+        l->origin_local = local_us;
+        l->has_origin = 1;
+    }
+    double s = source_us - l->origin_source;
+    double loc = local_us - l->origin_local;
+    if (l->envelope) key = loc - l->detrend_rate * s;
+    long long win = (long long)py_floordiv(s, l->window_us);
+    if (win != l->win) {
+        if (l->has_best && win > l->win) {
+            PyObject *best = Py_BuildValue("(dd)", l->best_s, l->best_loc);
+            if (best == NULL) return -1;
+            PyObject *r = PyObject_CallMethodObjArgs(l->points, s_append, best, NULL);
+            Py_DECREF(best);
+            if (r == NULL) return -1;
+            Py_DECREF(r);
+            l->dirty = 1;
+            r = PyObject_CallMethodObjArgs((PyObject *)l, s_fit, NULL); /* once per window */
+            if (r == NULL) return -1;
+            Py_DECREF(r);
+        } else if (l->has_best && win < l->win) {
+            return 0; /* an observation for a window already closed: too old to matter */
+        }
+        l->win = win;
+        l->best_key = INFINITY;
+        l->has_best = 0;
+    }
+    if (key < l->best_key) {
+        l->best_key = key;
+        l->best_s = s;
+        l->best_loc = loc;
+        l->has_best = 1;
+        Py_ssize_t n = PyObject_Length(l->points);
+        if (n < 0) return -1;
+        if (n < l->min_rate_windows) l->dirty = 1;
+    }
+    return 0;
+}
+
+static PyObject *Line_add(Line *l, PyObject *args) {
+    double source_us, local_us, key = 0.0;
+    if (!PyArg_ParseTuple(args, "dd|d", &source_us, &local_us, &key)) return NULL;
+    if (line_add(l, source_us, local_us, key) < 0) return NULL;
+    Py_RETURN_NONE;
+}
+
+static PyObject *Line_get_origin_source(Line *l, void *unused) {
+    (void)unused;
+    if (!l->has_origin) Py_RETURN_NONE;
+    return PyFloat_FromDouble(l->origin_source);
+}
+
+static int Line_set_origin_source(Line *l, PyObject *v, void *unused) {
+    (void)unused;
+    if (v == NULL || v == Py_None) {
+        l->has_origin = 0;
+        return 0;
+    }
+    double x = PyFloat_AsDouble(v);
+    if (x == -1.0 && PyErr_Occurred()) return -1;
+    l->origin_source = x;
+    l->has_origin = 1;
+    return 0;
+}
+
+static PyObject *Line_get_best(Line *l, void *unused) {
+    (void)unused;
+    if (!l->has_best) Py_RETURN_NONE;
+    return Py_BuildValue("(dd)", l->best_s, l->best_loc);
+}
+
+static int Line_set_best(Line *l, PyObject *v, void *unused) {
+    (void)unused;
+    if (v == NULL || v == Py_None) {
+        l->has_best = 0;
+        return 0;
+    }
+    if (!PyArg_ParseTuple(v, "dd", &l->best_s, &l->best_loc)) return -1;
+    l->has_best = 1;
+    return 0;
+}
+
+static int Line_traverse(Line *l, visitproc visit, void *arg) {
+    Py_VISIT(l->points);
+    Py_VISIT(l->fit);
+    Py_VISIT(l->kind);
+    return 0;
+}
+
+static int Line_clear(Line *l) {
+    Py_CLEAR(l->points);
+    Py_CLEAR(l->fit);
+    Py_CLEAR(l->kind);
+    return 0;
+}
+
+static void Line_dealloc(Line *l) {
+    PyObject_GC_UnTrack(l);
+    Line_clear(l);
+    Py_TYPE(l)->tp_free((PyObject *)l);
+}
+
+#define LD(name, field) {name, T_DOUBLE, offsetof(Line, field), 0, NULL}
+static PyMemberDef Line_members[] = {
+    {"_points", T_OBJECT, offsetof(Line, points), 0, NULL},
+    {"_fit", T_OBJECT, offsetof(Line, fit), 0, NULL},
+    {"kind", T_OBJECT, offsetof(Line, kind), 0, NULL},
+    LD("detrend_rate", detrend_rate), LD("prior_rate", prior_rate), LD("window_us", window_us),
+    LD("origin_local", origin_local), LD("_best_key", best_key),
+    {"min_rate_windows", T_LONGLONG, offsetof(Line, min_rate_windows), 0, NULL},
+    {"_win", T_LONGLONG, offsetof(Line, win), 0, NULL},
+    {"envelope", T_BOOL, offsetof(Line, envelope), 0, NULL},
+    {"_dirty", T_BOOL, offsetof(Line, dirty), 0, NULL},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyGetSetDef Line_getset[] = {
+    {"origin_source", (getter)Line_get_origin_source, (setter)Line_set_origin_source, "source µs of the origin, or None", NULL},
+    {"_best", (getter)Line_get_best, (setter)Line_set_best, "the open window's best (source, local), or None", NULL},
+    {NULL, NULL, NULL, NULL, NULL},
+};
+
+static PyMethodDef Line_methods[] = {
+    {"add", (PyCFunction)Line_add, METH_VARARGS, "add(source_us, local_us, key=0.0): one observation."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject LineType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "companion.timing._clockfast.LineCore",
+    .tp_basicsize = sizeof(Line),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "The windowed line's per-observation step (the base of clockmap._WindowedLine).",
+    .tp_new = PyType_GenericNew,
+    .tp_dealloc = (destructor)Line_dealloc,
+    .tp_traverse = (traverseproc)Line_traverse,
+    .tp_clear = (inquiry)Line_clear,
+    .tp_methods = Line_methods,
+    .tp_members = Line_members,
+    .tp_getset = Line_getset,
+};
+
+/* ---------------------------------------------------------------------------------------------
+ * SourceCore: the base of timebase.SourceClock, its `on_batch` for the batches nearly all traffic
+ * is (synchronised, not ahead of its arrival, within the counter's bounds, nothing held, the
+ * arrival map's line compiled); anything else goes to the Python form (SourceClock._on_batch)
+ * before any state has changed.  The same operations in the same order as the Python form.
+ */
+
+static PyObject *s_on_batch = NULL, *s_timesync = NULL, *s_arrival = NULL, *s_arrivals = NULL;
+static PyObject *s_local_c_us = NULL, *s_rate = NULL, *s_source_c_us = NULL;
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *counter, *clock, *candidate, *ahead_run;
+    double max_ahead_us;
+} Source;
+
+static int fit_ahead(PyObject *f, double newest_raw, double local, double max_ahead, int *ahead) {
+    PyObject *a = PyObject_GetAttr(f, s_local_c_us), *r = PyObject_GetAttr(f, s_rate), *c = PyObject_GetAttr(f, s_source_c_us);
+    int ok = a && r && c;
+    if (ok) {
+        double lc = PyFloat_AsDouble(a), rate = PyFloat_AsDouble(r), sc = PyFloat_AsDouble(c);
+        ok = !PyErr_Occurred();
+        *ahead = lc + rate * (newest_raw - sc) - local > max_ahead;
+    }
+    Py_XDECREF(a);
+    Py_XDECREF(r);
+    Py_XDECREF(c);
+    return ok ? 0 : -1;
+}
+
+static PyObject *slow(Source *src, PyObject *args) {
+    return PyObject_CallMethodObjArgs((PyObject *)src, s_on_batch, PyTuple_GET_ITEM(args, 0),
+                                      PyTuple_GET_ITEM(args, 1), PyTuple_GET_ITEM(args, 2), NULL);
+}
+
+static PyObject *Source_on_batch(Source *src, PyObject *args) {
+    PyObject *os, *on;
+    double local;
+    long long stamp, count;
+    if (!PyArg_ParseTuple(args, "OOd", &os, &on, &local)) return NULL;
+    if (src->counter == NULL || !PyObject_TypeCheck(src->counter, &CoreType) || src->clock == NULL
+        || (src->candidate != NULL && src->candidate != Py_None)
+        || (src->ahead_run != NULL && src->ahead_run != Py_None)
+        || !PyLong_CheckExact(os) || !PyLong_CheckExact(on))
+        return slow(src, args);
+    Core *c = (Core *)src->counter;
+    if (as_ll(os, &stamp) || as_ll(on, &count)) return NULL;
+    if (c->epoch < 0 || count < 1) return slow(src, args);
+    PyObject *ts = PyObject_GetAttr(src->clock, s_timesync);
+    if (ts == NULL) return NULL;
+    PyObject *arr = PyObject_GetAttr(src->clock, s_arrival);
+    if (arr == NULL) {
+        Py_DECREF(ts);
+        return NULL;
+    }
+    PyObject *out = NULL;
+    if (!PyObject_TypeCheck(ts, &LineType) || !PyObject_TypeCheck(arr, &LineType)) {
+        out = slow(src, args);
+        goto done;
+    }
+    double newest_raw = (double)stamp + (double)(count - 1) * c->interval;
+    /* clock.fitted(): the TIMESYNC line's fit, else the arrival line's, as last computed. */
+    PyObject *f = ((Line *)ts)->fit;
+    if (f == NULL || f == Py_None) f = ((Line *)arr)->fit;
+    if (f != NULL && f != Py_None) {
+        int ahead;
+        if (fit_ahead(f, newest_raw, local, src->max_ahead_us, &ahead) < 0) goto done;
+        if (ahead) {
+            out = slow(src, args);
+            goto done;
+        }
+    }
+    double deviation = (double)stamp - stamp_at(c, (double)c->next);
+    if (deviation > (double)c->max_gap_us || deviation < (double)(-c->max_back_us)) {
+        out = slow(src, args);
+        goto done;
+    }
+    if (floor(deviation / c->interval + 0.5) < 0 && c->consecutive_late + 1 > c->max_consecutive_late) {
+        out = slow(src, args); /* behind once too often: a reset */
+        goto done;
+    }
+    PyObject *v = observe(c, stamp, count, deviation);
+    if (v == NULL) goto done;
+    /* clock.add_arrival(counter.stamp_us(v.index + count - 1), local) */
+    long long index = PyLong_AsLongLong(PyTuple_GET_ITEM(v, 2));
+    if (index == -1 && PyErr_Occurred()) {
+        Py_DECREF(v);
+        goto done;
+    }
+    PyObject *n = PyObject_GetAttr(src->clock, s_arrivals);
+    long long arrivals = n ? PyLong_AsLongLong(n) : -1;
+    Py_XDECREF(n);
+    PyObject *n1 = (arrivals == -1 && PyErr_Occurred()) || n == NULL ? NULL : PyLong_FromLongLong(arrivals + 1);
+    if (n1 == NULL || PyObject_SetAttr(src->clock, s_arrivals, n1) < 0
+        || line_add((Line *)arr, stamp_at(c, (double)(index + count - 1)), local, 0.0) < 0) {
+        Py_XDECREF(n1);
+        Py_DECREF(v);
+        goto done;
+    }
+    Py_DECREF(n1);
+    out = v;
+done:
+    Py_DECREF(ts);
+    Py_DECREF(arr);
+    return out;
+}
+
+static int Source_traverse(Source *s, visitproc visit, void *arg) {
+    Py_VISIT(s->counter);
+    Py_VISIT(s->clock);
+    Py_VISIT(s->candidate);
+    Py_VISIT(s->ahead_run);
+    return 0;
+}
+
+static int Source_clear(Source *s) {
+    Py_CLEAR(s->counter);
+    Py_CLEAR(s->clock);
+    Py_CLEAR(s->candidate);
+    Py_CLEAR(s->ahead_run);
+    return 0;
+}
+
+static void Source_dealloc(Source *s) {
+    PyObject_GC_UnTrack(s);
+    Source_clear(s);
+    Py_TYPE(s)->tp_free((PyObject *)s);
+}
+
+static PyMemberDef Source_members[] = {
+    {"counter", T_OBJECT, offsetof(Source, counter), 0, NULL},
+    {"clock", T_OBJECT, offsetof(Source, clock), 0, NULL},
+    {"_candidate", T_OBJECT, offsetof(Source, candidate), 0, NULL},
+    {"_ahead_run", T_OBJECT, offsetof(Source, ahead_run), 0, NULL},
+    {"max_ahead_us", T_DOUBLE, offsetof(Source, max_ahead_us), 0, NULL},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyMethodDef Source_methods[] = {
+    {"on_batch", (PyCFunction)Source_on_batch, METH_VARARGS,
+     "on_batch(stamp_us, count, local_arrival_us) -> Verdict (SourceClock._on_batch where not the usual batch)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject SourceType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "companion.timing._clockfast.SourceCore",
+    .tp_basicsize = sizeof(Source),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "A source clock's per-batch step (the base of timebase.SourceClock).",
+    .tp_new = PyType_GenericNew,
+    .tp_dealloc = (destructor)Source_dealloc,
+    .tp_traverse = (traverseproc)Source_traverse,
+    .tp_clear = (inquiry)Source_clear,
+    .tp_methods = Source_methods,
+    .tp_members = Source_members,
+};
+
+static PyObject *bind(PyObject *self, PyObject *args) {
+    PyObject *kind, *verdict_cls;
+    if (!PyArg_ParseTuple(args, "OO", &kind, &verdict_cls)) return NULL;
+    if (!PyType_Check(verdict_cls) || !PyType_IsSubtype((PyTypeObject *)verdict_cls, &PyTuple_Type))
+        return PyErr_Format(PyExc_TypeError, "Verdict must be a tuple type");
+    PyObject **slots[] = {&K_NEXT, &K_GAP, &K_LATE, &K_DUPLICATE, &K_RESET};
+    const char *names[] = {"NEXT", "GAP", "LATE", "DUPLICATE", "RESET"};
+    for (int i = 0; i < 5; i++) {
+        PyObject *member = PyObject_GetAttrString(kind, names[i]);
+        if (member == NULL) return NULL;
+        Py_XSETREF(*slots[i], member);
+    }
+    Py_INCREF(verdict_cls);
+    Py_XSETREF(Verdict, verdict_cls);
+    Py_RETURN_NONE;
+}
+
+static PyMethodDef methods[] = {
+    {"bind", bind, METH_VARARGS, "bind(Kind, Verdict): the counter's verdict types."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_clockfast", NULL, -1, methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__clockfast(void) {
+    PyObject **names[] = {&s_sync, &s_fit, &s_append, &s_on_batch, &s_timesync, &s_arrival, &s_arrivals,
+                          &s_local_c_us, &s_rate, &s_source_c_us};
+    const char *text[] = {"_sync", "fit", "append", "_on_batch", "_timesync", "_arrival", "arrivals",
+                          "local_c_us", "rate", "source_c_us"};
+    for (size_t i = 0; i < sizeof names / sizeof names[0]; i++)
+        if ((*names[i] = PyUnicode_InternFromString(text[i])) == NULL) return NULL;
+    PyTypeObject *types[] = {&CoreType, &LineType, &SourceType};
+    const char *type_names[] = {"CounterCore", "LineCore", "SourceCore"};
+    for (int i = 0; i < 3; i++)
+        if (PyType_Ready(types[i]) < 0) return NULL;
+    PyObject *m = PyModule_Create(&module);
+    if (m == NULL) return NULL;
+    for (int i = 0; i < 3; i++) {
+        Py_INCREF(types[i]);
+        if (PyModule_AddObject(m, type_names[i], (PyObject *)types[i]) < 0) {
+            Py_DECREF(types[i]);
+            Py_DECREF(m);
+            return NULL;
+        }
+    }
+    return m;
+}

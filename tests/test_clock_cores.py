@@ -1,0 +1,112 @@
+"""The compiled clock cores (``_clockfast``: the counter's arithmetic, the windowed line's step, a
+source clock's usual batch) against their Python forms, on streams with everything a link and a
+board do to stamps: the same verdicts, counts and clock maps, to the bit.
+
+Skipped where ``_clockfast`` was not built (then only the Python forms run:
+tests/test_install_without_compiler.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from companion.timing.clockmap import ClockMap
+from companion.timing.counter import PySampleCounter, SampleCounter
+from companion.timing.counter import compiled as counter_compiled
+from companion.timing.timebase import PySourceClock, SourceClock
+
+pytestmark = pytest.mark.skipif(not counter_compiled(), reason="the compiled clock cores were not built")
+
+INTERVAL_US = 200.0
+
+
+def _stream(rng: np.random.Generator, n: int) -> list[tuple[int, int, float]]:
+    """(first stamp, count, arrival µs) of `n` batches of a 5 kHz board, 150 ppm fast, stamps
+    jittered ±40 µs, arriving 0.4 ms + an exponential tail later; with losses, reorders,
+    duplicates, stamps from the future, a reboot, a stray jump, and a spell where the link's delay
+    drops after a larger one (the map re-learned)."""
+    out: list[tuple[int, int, float]] = []
+    t_board = 3_000_000.0
+    local = 10_000_000.0
+    base_delay = 400.0
+    for i in range(n):
+        count = 10
+        step = count * INTERVAL_US
+        t_board += step * (1 + 150e-6)
+        local += step
+        if i == n // 3:
+            t_board = 500_000.0  # a reboot: the board's clock restarts
+        if i == n // 2:
+            base_delay = 80_000.0  # a congested spell (longer than the map's 8 windows) ...
+        elif i == n // 2 + 3000:
+            base_delay = 400.0  # ... then clear: the stamps look ahead of the stale map
+        stamp = int(t_board + rng.uniform(-40, 40))
+        arrival = local + base_delay + float(rng.exponential(150.0))
+        r = rng.random()
+        if r < 0.02:
+            continue  # lost
+        if r < 0.03 and out:
+            stamp_again, count_again, _ = out[int(rng.integers(max(0, len(out) - 30), len(out)))]
+            out.append((stamp_again, count_again, arrival))  # again, later
+        elif r < 0.035:
+            out.append((stamp + 5_000_000, count, arrival))  # from the future
+        elif r < 0.037:
+            out.append((stamp - 3_000_000, count, arrival))  # a stray jump back
+        elif r < 0.04 and len(out) > 2:
+            out[-1], out[-2] = out[-2], out[-1]  # reordered
+        out.append((stamp, count, arrival))
+    return out
+
+
+def _fit_tuple(clock: ClockMap) -> tuple[float, ...] | None:
+    f = clock.fit()
+    return None if f is None else (f.source_c_us, f.local_c_us, f.rate, f.var_c_us2, f.var_rate, f.windows)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_source_clock_cores_agree_to_the_bit(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    stream = _stream(rng, 12_000)
+    fast = SourceClock(INTERVAL_US, clock=ClockMap(windows=8))
+    ref = PySourceClock(INTERVAL_US, counter=PySampleCounter(INTERVAL_US), clock=ClockMap(windows=8, compiled=False))
+    assert type(fast.counter) is SampleCounter and type(ref.counter) is PySampleCounter
+    kinds = set()
+    for stamp, count, arrival in stream:
+        v = fast.on_batch(stamp, count, arrival)
+        assert v == ref.on_batch(stamp, count, arrival)
+        kinds.add(v.kind)
+        assert fast.holding == ref.holding
+    assert _fit_tuple(fast.clock) == _fit_tuple(ref.clock)
+    assert fast.summary() == ref.summary()
+    assert fast.clock.arrivals == ref.clock.arrivals
+    s = fast.summary()
+    # The stream did exercise the unusual paths (so the compiled one handed them over correctly).
+    assert s["reboots"] >= 1 and s["relearned"] >= 1 and s["implausible"] > 0
+    assert s["late"] + s["duplicates"] > 0 and s["gaps"] > 0
+    assert len(kinds) >= 5
+
+
+def test_windowed_line_cores_agree_on_round_trips() -> None:
+    rng = np.random.default_rng(7)
+    fast, ref = ClockMap(), ClockMap(compiled=False)
+    t = 1_000_000.0
+    for _ in range(20_000):
+        t += 1000.0
+        rtt = float(rng.exponential(300.0)) + 100.0
+        send = t * (1 - 80e-6) + 5e5
+        for m in (fast, ref):
+            m.add_round_trip(send, t, send + rtt)
+            m.add_arrival(t, send + 0.5 * rtt)
+        assert _fit_tuple(fast) == _fit_tuple(ref)
+    assert fast.one_way_delay_us() == ref.one_way_delay_us()
+
+
+def test_the_compiled_source_clock_takes_what_the_python_one_takes() -> None:
+    # numpy integers and floats as stamps go the Python way (int() of them), with the same verdicts.
+    fast = SourceClock(INTERVAL_US)
+    ref = PySourceClock(INTERVAL_US, counter=PySampleCounter(INTERVAL_US), clock=ClockMap(compiled=False))
+    for k in range(500):
+        stamp = [np.int64(k * 2000), k * 2000, float(k * 2000)][k % 3]
+        assert fast.on_batch(stamp, 10, k * 2000 + 700.0) == ref.on_batch(stamp, 10, k * 2000 + 700.0)  # type: ignore[arg-type]
+    with pytest.raises(TypeError):
+        fast.on_batch(None, 10, 0.0)  # type: ignore[arg-type]
