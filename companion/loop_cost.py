@@ -163,6 +163,8 @@ def measure(tlog: str, config: str, profile: str | None = None, *, real_sleep: b
         "cpu_us_per_packet": round(cpu_s / max(1, sum(1 for t, _ in packets if t >= counted_from_s)) * 1e6, 2),
         "ticks": stats["ticks"], "windows": stats["windows"], "samples_dropped": stats["samples_dropped"],
         "health": stats["health"], "packets_out": link.packets_sent,
+        # The service's own split of its CPU (the whole run: --skip is not taken out of it).
+        "cpu_s_by_stage": stats["cpu_s_by_stage"],
     }
 
 
