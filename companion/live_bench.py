@@ -25,6 +25,7 @@ import yaml
 
 from companion.config import default_config_path, merged, read_yaml
 from companion.loop_cost import measure as loop_cost
+from companion.wake_cost import measure as wake_cost
 
 CLOCK_TICKS = 100.0  # USER_HZ on Linux: /proc/<pid>/stat times are in 1/100 s
 # Seconds of the recording played through the loop in process (after its first 10 s: start-up).
@@ -81,6 +82,15 @@ def _play(config: Path, duration_s: float, tmp: Path, name: str
     return samples, json.loads(stats_path.read_text()), json.loads(score_path.read_text())
 
 
+def _wake(w: dict[str, Any]) -> str:
+    text = f"×{w['compute']['ratio']:.2f} / ×{w['memory']['ratio']:.2f}"
+    huge = w.get("memory_huge_pages")
+    if huge is None:
+        return text + " (no huge pages here)"
+    return (text + f" ({w['memory']['after_sleep_us'] * 1e-3:.2f} → {huge['after_sleep_us'] * 1e-3:.2f} ms "
+            "a call)")
+
+
 def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict[str, Any]:
     """The service (`config`, default config/default.yaml) fed by the simulator for `duration_s`;
     then a second, recorded run, played through the loop in process both ways."""
@@ -100,6 +110,8 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
         in_process = {mode: loop_cost(str(tlog_path), str(config), real_sleep=mode == "sleeping", seconds=seconds,
                                       skip_s=skip_s)
                       for mode in ("back_to_back", "sleeping")}
+    # What a sleep between ticks costs the work after it on this machine, by kind of work.
+    wake = wake_cost(sleep_s=0.019, calls=150)
     # Steady state: the window of the run where the simulator was playing, minus its edges.
     t_end = samples[-1][0]
     play_start = t_end - duration_s
@@ -121,6 +133,10 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
                    "sleeping between ticks as live (the same ticks, windows and outputs)",
          "target": "", "measured": (f"{100 * in_process['back_to_back']['cpu_fraction']:.1f} % / "
                                     f"{100 * in_process['sleeping']['cpu_fraction']:.1f} %")},
+        {"figure": "this machine: CPU of the same Python work after a 19 ms sleep against back to back "
+                   "(`python -m companion.wake_cost`): arithmetic in the caches / reads across 32 MiB "
+                   "(and that after-sleep CPU in 4 KiB pages → 2 MiB pages)",
+         "target": "", "measured": _wake(wake)},
         {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample)",
          "target": "p99 ≤ 5 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
         {"figure": "tick overruns", "target": "≤ 0.1 %",
@@ -134,6 +150,6 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
         "description": (f"`companion run --config {shown}` and `companion sim --scenario paper "
                         f"--duration {duration_s:g}` (gyro 1 kHz HIGHRES_IMU, array 5 kHz in ACCEL_ARRAY "
                         "batches of 10) on loopback UDP, both on this machine's 2 cores."),
-        "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats, "in_process": in_process,
+        "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats, "in_process": in_process, "wake": wake,
         "latency_ms": score["latency_ms"], "output_rate_hz": rates,
     }
