@@ -353,3 +353,31 @@ def test_compiled_offset_and_cov_equals_the_numpy_form_and_the_jacobian_definiti
         J = A @ np.hstack((np.eye(3), ekf.error_jacobian(o)))  # ∂o/∂(ε, E)
         np.testing.assert_allclose(o_c[w], o, rtol=1e-12)
         np.testing.assert_allclose(cov_c[w], J @ P[w] @ J.T, rtol=1e-9, atol=1e-20)
+
+
+@pytest.mark.skipif(not kernels.built(), reason="the compiled kernels were not built")
+@pytest.mark.parametrize(("layout", "gyro_errors"), [("default.yaml", False), ("layouts/misaligned.yaml", False),
+                                                   ("default.yaml", True), ("layouts/misaligned.yaml", True)])
+def test_compiled_window_information_equals_the_numpy_form(layout: str, gyro_errors: bool) -> None:
+    """_kernels.window_information against accumulate's numpy form: every output to ~1e-12 (the same
+    sums in another order), ω̇ where the layout leaks it, the gyro error states on and off."""
+    cfg = load_config(ROOT / "config" / layout)
+    cfg = dataclasses.replace(cfg, filter=dataclasses.replace(cfg.filter, gyro_error_states=gyro_errors))
+    flt, gyro, accel, _ = short_run(cfg, 1000.0, 1.0, seed=9)
+    p = ekf_of(flt).params
+    M, k = p.samples_per_window, p.model.rows
+    E = np.array([[0.01, 0.002, -0.001], [-0.003, -0.008, 0.0015], [0.002, 0.001, 0.005]])
+    z0 = np.r_[0.01, -0.02, 0.005, 0.03 * np.ones(k), E.ravel() if gyro_errors else []]
+    nw = gyro.shape[0] // M
+    g, y = gyro[:nw * M], (accel @ p.model.P.T)[:nw * M]
+    leaks = p.model.omega_dot_leak > 1e-9  # ω̇ enters (any rate history does for this comparison)
+    wdot = 0.5 * np.random.default_rng(1).standard_normal(g.shape) if leaks else None
+    assert (wdot is not None) == (layout != "default.yaml")
+    fast = ekf.accumulate(p, z0, g, y, wdot, compiled=True)
+    with kernels.numpy_forms():
+        ref = ekf.accumulate(p, z0, g, y, wdot)
+    for name in ("Lam", "eta", "rho", "R", "G_mean", "ww_sum", "r_sum", "w_sum", "wt_sum", "rt_sum"):
+        a, b = getattr(fast, name), getattr(ref, name)
+        assert a.shape == b.shape, name
+        scale = float(np.max(np.abs(b))) if b.size else 0.0
+        np.testing.assert_allclose(a, b, rtol=1e-11, atol=1e-13 * scale, err_msg=name)

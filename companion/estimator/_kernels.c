@@ -880,6 +880,198 @@ static PyObject *offset_and_cov(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* window_information(nw, k, M, p, has_wdot, gyro_var, m1, ts, rs, tr, rr, wdot_sum, S_flat, SS_flat,
+ *                    R_const, corr, bias0, c, out_m2, out_R, out_Lam, out_eta, out_rho, out_G) -> bool:
+ * ekf.accumulate after the sample moments, window by window (without the self-calibration
+ * states): the window's line moments m2 = Σ ω̃ ω̃ᵀ and cr = Σ ω̃ rᵀ, R = σ² mean(J Jᵀ) + R_const
+ * and its inverse W (Cholesky), then Λ, η, ρ and Ḡ of H = [−J, I, Ḡ] as the numpy form forms them
+ * (the same sums; BLAS orders them otherwise: equal to ~1e-15 of each, tests/test_ekf.py).
+ * m1, ts (W, 3); rs, tr (W, k); rr (W, k, k); wdot_sum (W, 3) or empty; S_flat (k, 9);
+ * SS_flat (9, k·k); R_const (k, k); corr = I − E (3, 3); bias0 = z0[:3]; c (k, 3);
+ * out: m2 (W, 3, 3), R (W, k, k), Lam (W, D, D), eta (W, D), rho (W,), G (W, k, p), D = 3 + k + p,
+ * p 0 or 9 (the gyro error states).  False: an R that is not positive definite (the caller then
+ * takes the numpy form, whose inverse says what is wrong). */
+static PyObject *window_information(PyObject *self, PyObject *args) {
+    (void)self;
+    int nw, k, M, p, has_wdot;
+    double gyro_var;
+    PyObject *obj[18];
+    if (!PyArg_ParseTuple(args, "iiiiidOOOOOOOOOOOOOOOOOO", &nw, &k, &M, &p, &has_wdot, &gyro_var, &obj[0], &obj[1],
+                          &obj[2], &obj[3], &obj[4], &obj[5], &obj[6], &obj[7], &obj[8], &obj[9], &obj[10], &obj[11],
+                          &obj[12], &obj[13], &obj[14], &obj[15], &obj[16], &obj[17]))
+        return NULL;
+    if (nw < 0 || k < 1 || k > 32 || M < 1 || (p != 0 && p != 9)) {
+        PyErr_SetString(PyExc_ValueError, "window_information: nw ≥ 0, 1 ≤ k ≤ 32, M ≥ 1, p 0 or 9");
+        return NULL;
+    }
+    const int D = 3 + k + p;
+    static const char *names[18] = {"m1", "ts", "rs", "tr", "rr", "wdot_sum", "S_flat", "SS_flat", "R_const", "corr",
+                                    "bias0", "c", "out_m2", "out_R", "out_Lam", "out_eta", "out_rho", "out_G"};
+    const Py_ssize_t W = nw;
+    const Py_ssize_t count[18] = {W * 3, W * 3, W * k, W * k, W * k * k, has_wdot ? W * 3 : 0, (Py_ssize_t)k * 9,
+                                  (Py_ssize_t)9 * k * k, (Py_ssize_t)k * k, 9, 3, (Py_ssize_t)k * 3, W * 9,
+                                  W * k * k, W * D * D, W * D, W, W * k * p};
+    Buf bf[18];
+    int ok = 1, pd = 1;
+    for (int i = 0; i < 18; i++) bf[i].held = 0;
+    for (int i = 0; i < 18 && ok; i++)
+        if (take(obj[i], &bf[i], count[i], (Py_ssize_t)sizeof(double), i >= 12, names[i]) < 0) ok = 0;
+    if (ok) {
+        const double *m1A = bf[0].view.buf, *tsA = bf[1].view.buf, *rsA = bf[2].view.buf, *trA = bf[3].view.buf;
+        const double *rrA = bf[4].view.buf, *wdA = bf[5].view.buf, *S = bf[6].view.buf, *SS = bf[7].view.buf;
+        const double *Rc = bf[8].view.buf, *corr = bf[9].view.buf, *b0 = bf[10].view.buf, *cc = bf[11].view.buf;
+        double *m2A = bf[12].view.buf, *RA = bf[13].view.buf, *LamA = bf[14].view.buf, *etaA = bf[15].view.buf;
+        double *rhoA = bf[16].view.buf, *GA = bf[17].view.buf;
+        /* A = (I − E)⁻¹ and A b0: ω_g = A ω̂ + A b0 on the window's line (the same for every window). */
+        double A[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1}, Ab[3];
+        if (p) solve3(corr, A, 3);
+        for (int a = 0; a < 3; a++) Ab[a] = A[3 * a] * b0[0] + A[3 * a + 1] * b0[1] + A[3 * a + 2] * b0[2];
+        const double tt = M > 1 ? (double)((long long)M * ((long long)M * M - 1)) / 12.0 : 0.0;
+        double *scratch = malloc(sizeof(double) * (size_t)(3 * k + 3 * k * k + 9 * k + 81 + 3 * k + k + 2 * 9 * k));
+        if (scratch == NULL) {
+            ok = 0;
+            PyErr_NoMemory();
+        }
+        if (ok) {
+            Py_BEGIN_ALLOW_THREADS
+            double *cr = scratch, *L = cr + 3 * k, *Wm = L + k * k, *SW = Wm + k * k, *Y = SW + 9 * k;
+            double *JtW = Y + 81, *Wr = JtW + 3 * k, *Gs = Wr + k, *WG = Gs + 9 * k, *Li = WG + 9 * k;
+            for (int w = 0; w < nw && pd; w++) {
+                const double *m1 = m1A + 3 * (size_t)w, *ts = tsA + 3 * (size_t)w, *rs = rsA + (size_t)k * w;
+                const double *tr = trA + (size_t)k * w, *rr = rrA + (size_t)k * k * w;
+                double *m2 = m2A + 9 * (size_t)w, *R = RA + (size_t)k * k * w, *Lam = LamA + (size_t)D * D * w;
+                double *eta = etaA + (size_t)D * w, *G = GA + (size_t)k * p * w;
+                for (int a = 0; a < 3; a++) {
+                    for (int b = 0; b < 3; b++) m2[3 * a + b] = m1[a] * (m1[b] / M);
+                    for (int l = 0; l < k; l++) cr[k * a + l] = m1[a] * (rs[l] / M);
+                }
+                if (M > 1)
+                    for (int a = 0; a < 3; a++) {
+                        for (int b = 0; b < 3; b++) m2[3 * a + b] += ts[a] * (ts[b] / tt);
+                        for (int l = 0; l < k; l++) cr[k * a + l] += ts[a] * (tr[l] / tt);
+                    }
+                const double f = 4.0 * gyro_var / M;
+                for (int jl = 0; jl < k * k; jl++) {
+                    double v = 0.0;
+                    for (int bc = 0; bc < 9; bc++) v += m2[bc] * SS[(size_t)k * k * bc + jl];
+                    R[jl] = f * v + Rc[jl];
+                }
+                /* W = R⁻¹ = L⁻ᵀ L⁻¹: columns of L⁻¹ by forward substitution, then the product. */
+                if (!cholesky_lower(R, L, k)) {
+                    pd = 0;
+                    break;
+                }
+                /* Li = L⁻¹ (k × k, lower) */
+                for (int c = 0; c < k; c++)
+                    for (int r = 0; r < k; r++) {
+                        double v = r == c ? 1.0 : 0.0;
+                        for (int e = 0; e < r; e++) v -= L[k * r + e] * Li[k * e + c];
+                        Li[k * r + c] = r < c ? 0.0 : v / L[k * r + r];
+                    }
+                for (int j = 0; j < k; j++)
+                    for (int l = 0; l <= j; l++) {
+                        double v = 0.0;
+                        for (int e = j; e < k; e++) v += Li[k * e + j] * Li[k * e + l];
+                        Wm[k * j + l] = Wm[k * l + j] = v;
+                    }
+                /* SW[ab, l] = Σ_j S[j, ab] W[j, l];  Y[ab, dc] = Σ_l SW[ab, l] S[l, dc] */
+                for (int ab = 0; ab < 9; ab++)
+                    for (int l = 0; l < k; l++) {
+                        double v = 0.0;
+                        for (int j = 0; j < k; j++) v += S[9 * j + ab] * Wm[k * j + l];
+                        SW[k * ab + l] = v;
+                    }
+                for (int ab = 0; ab < 9; ab++)
+                    for (int dc = 0; dc < 9; dc++) {
+                        double v = 0.0;
+                        for (int l = 0; l < k; l++) v += SW[k * ab + l] * S[9 * l + dc];
+                        Y[9 * ab + dc] = v;
+                    }
+                for (int i = 0; i < D * D; i++) Lam[i] = 0.0;
+                for (int a = 0; a < 3; a++)
+                    for (int d = 0; d < 3; d++) {
+                        double v = 0.0;
+                        for (int b = 0; b < 3; b++)
+                            for (int c = 0; c < 3; c++) v += m2[3 * b + c] * Y[9 * (3 * a + b) + 3 * d + c];
+                        Lam[D * a + d] = 4.0 * v;
+                    }
+                for (int a = 0; a < 3; a++)
+                    for (int l = 0; l < k; l++) {
+                        double v = 0.0;
+                        for (int b = 0; b < 3; b++) v += m1[b] * SW[k * (3 * a + b) + l];
+                        JtW[k * a + l] = 2.0 * v;
+                        Lam[D * a + 3 + l] = Lam[D * (3 + l) + a] = -JtW[k * a + l];
+                    }
+                for (int j = 0; j < k; j++)
+                    for (int l = 0; l < k; l++) Lam[D * (3 + j) + 3 + l] = M * Wm[k * j + l];
+                for (int a = 0; a < 3; a++) {
+                    double v = 0.0;
+                    for (int b = 0; b < 3; b++)
+                        for (int l = 0; l < k; l++) v += SW[k * (3 * a + b) + l] * cr[k * b + l];
+                    eta[a] = -2.0 * v;
+                }
+                double rho = 0.0;
+                for (int j = 0; j < k; j++) {
+                    double v = 0.0;
+                    for (int l = 0; l < k; l++) {
+                        v += Wm[k * j + l] * rs[l];
+                        rho += Wm[k * j + l] * rr[k * j + l];
+                    }
+                    Wr[j] = eta[3 + j] = v;
+                }
+                rhoA[w] = rho;
+                if (p) {
+                    /* Q = m2 Aᵀ + m1 (A b0)ᵀ;  Gs[j, ab] = −2 Σ_c S[j, ac] Q[c, b] (− c[j, a] ω̇_sum,b) */
+                    double Q[9];
+                    for (int c = 0; c < 3; c++)
+                        for (int b = 0; b < 3; b++)
+                            Q[3 * c + b] = m2[3 * c] * A[3 * b] + m2[3 * c + 1] * A[3 * b + 1] + m2[3 * c + 2] * A[3 * b + 2]
+                                           + m1[c] * Ab[b];
+                    for (int j = 0; j < k; j++)
+                        for (int a = 0; a < 3; a++)
+                            for (int b = 0; b < 3; b++) {
+                                const double *Sj = S + 9 * j + 3 * a;
+                                double v = -2.0 * (Sj[0] * Q[b] + Sj[1] * Q[3 + b] + Sj[2] * Q[6 + b]);
+                                if (has_wdot) v -= cc[3 * j + a] * wdA[3 * (size_t)w + b];
+                                Gs[9 * j + 3 * a + b] = v;
+                            }
+                    const int zp = 3 + k;
+                    for (int j = 0; j < k; j++)
+                        for (int q = 0; q < 9; q++) {
+                            double v = 0.0;
+                            for (int l = 0; l < k; l++) v += Wm[k * j + l] * Gs[9 * l + q];
+                            WG[9 * j + q] = v;
+                            Lam[D * (3 + j) + zp + q] = Lam[D * (zp + q) + 3 + j] = v;
+                        }
+                    for (int a = 0; a < 3; a++)
+                        for (int q = 0; q < 9; q++) {
+                            double v = 0.0;
+                            for (int l = 0; l < k; l++) v += -JtW[k * a + l] * Gs[9 * l + q];
+                            Lam[D * a + zp + q] = Lam[D * (zp + q) + a] = v / M;
+                        }
+                    for (int q = 0; q < 9; q++) {
+                        for (int r = 0; r < 9; r++) {
+                            double v = 0.0;
+                            for (int j = 0; j < k; j++) v += Gs[9 * j + q] * WG[9 * j + r];
+                            Lam[D * (zp + q) + zp + r] = v / M;
+                        }
+                        double v = 0.0;
+                        for (int j = 0; j < k; j++) v += Gs[9 * j + q] * Wr[j];
+                        eta[zp + q] = v / M;
+                    }
+                    for (int i = 0; i < 9 * k; i++) G[i] = Gs[i] / M;
+                }
+            }
+            Py_END_ALLOW_THREADS
+            free(scratch);
+        }
+    }
+    for (int i = 0; i < 18; i++)
+        if (bf[i].held) PyBuffer_Release(&bf[i].view);
+    if (!ok) return NULL;
+    return PyBool_FromLong(pd);
+}
+
 static PyMethodDef METHODS[] = {
     {"run_windows", run_windows, METH_VARARGS,
      "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
@@ -895,6 +1087,9 @@ static PyMethodDef METHODS[] = {
     {"compressed_information", compressed_information, METH_VARARGS,
      "compressed_information(nw, D, k, a0, M, Lam, eta, R, out_s, out_rank): ekf.compressed_information, "
      "into out_s (W,) and out_rank (W,) int64."},
+    {"window_information", window_information, METH_VARARGS,
+     "window_information(nw, k, M, p, has_wdot, gyro_var, m1, ts, rs, tr, rr, wdot_sum, S_flat, SS_flat, R_const, "
+     "corr, bias0, c, out_m2, out_R, out_Lam, out_eta, out_rho, out_G) -> bool: ekf.accumulate's information."},
     {"offset_and_cov", offset_and_cov, METH_VARARGS,
      "offset_and_cov(nw, b, E, Pbb, Pbe, Pee, out_o, out_cov): ekf.offset_and_cov, into out_o (W, 3) and "
      "out_cov (W, 3, 3)."},

@@ -30,6 +30,7 @@ r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop appl
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import ModuleType
 from typing import ClassVar, NamedTuple
 
 import numpy as np
@@ -330,8 +331,13 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
     n = g.shape[0]
     nw = n // M
     corr = np.eye(3) - z0[params.z_gyro_error].reshape(3, 3) if params.gyro_errors else np.eye(3)
-    moments = _sample_moments_numpy if kernels.choose(compiled) is None else _sample_moments_compiled
+    k_mod = kernels.choose(compiled)
+    moments = _sample_moments_numpy if k_mod is None else _sample_moments_compiled
     rr, m1, ts, rs, tr, wdot_sum = moments(params, z0, corr, g, accel_rows_m_s2, omega_dot_rad_s2)
+    if k_mod is not None and not params.layout.self_calibration:
+        info = _information_compiled(k_mod, params, z0, corr, rr, m1, ts, rs, tr, wdot_sum)
+        if info is not None:
+            return info
     # ω̃_i = ω̄ + s t_i with s = Σ t ω̂ / Σ t²:
     # Σ ω̃ ω̃ᵀ = M ω̄ ω̄ᵀ + Σt² s sᵀ and Σ ω̃ rᵀ = ω̄ Σ rᵀ + s Σ t rᵀ (Σ t = 0).
     m2 = m1[:, :, None] * (m1[:, None, :] / M)  # Σ ω̃ ω̃ᵀ (W, 3, 3)
@@ -404,6 +410,31 @@ def accumulate(params: EkfParams, z0: Array, gyro_rad_s: Array, accel_rows_m_s2:
         G_mean = np.empty((nw, k, 0))
     return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), r_sum=rs, w_sum=m1, ww_sum=m2,
                              R=R, G_mean=G_mean, wt_sum=ts, rt_sum=tr)
+
+
+def _information_compiled(k_mod: ModuleType, params: EkfParams, z0: Array, corr: Array, rr: Array, m1: Array, ts: Array,
+                          rs: Array, tr: Array, wdot_sum: Array | None) -> WindowInformation | None:
+    """accumulate's information from the moments in one compiled pass (``_kernels.window_information``:
+    the same sums window by window, without the ~40 numpy calls per chunk); None when a window's R
+    is not positive definite (the numpy form then says so)."""
+    M, k = params.samples_per_window, params.model.rows
+    nw = m1.shape[0]
+    p = params.layout.params
+    D = 3 + k + p
+    m2, R = np.empty((nw, 3, 3)), np.empty((nw, k, k))
+    Lam, eta, rho, G = np.empty((nw, D, D)), np.empty((nw, D)), np.empty(nw), np.empty((nw, k, p))
+    c = np.ascontiguousarray(params.model.c, dtype=float)
+    ok = k_mod.window_information(
+        nw, k, M, p, int(wdot_sum is not None and p > 0), float(params.gyro_var),
+        *(np.ascontiguousarray(a, dtype=float) for a in (m1, ts, rs, tr, rr)),
+        np.empty(0) if wdot_sum is None or p == 0 else np.ascontiguousarray(wdot_sum, dtype=float),
+        np.ascontiguousarray(params.S_flat, dtype=float), np.ascontiguousarray(params.SS_flat, dtype=float),
+        np.ascontiguousarray(params.R_const, dtype=float), np.ascontiguousarray(corr, dtype=float),
+        np.ascontiguousarray(z0[Z_GYRO], dtype=float), c, m2, R, Lam, eta, rho, G)
+    if not ok:
+        return None
+    return WindowInformation(Lam, eta, rho, np.asarray(z0, dtype=float).copy(), r_sum=rs, w_sum=m1, ww_sum=m2,
+                             R=R, G_mean=G, wt_sum=ts, rt_sum=tr)
 
 
 def information_factor(params: EkfParams, info: WindowInformation) -> tuple[Array, Array]:
