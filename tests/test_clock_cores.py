@@ -110,3 +110,66 @@ def test_the_compiled_source_clock_takes_what_the_python_one_takes() -> None:
         assert fast.on_batch(stamp, 10, k * 2000 + 700.0) == ref.on_batch(stamp, 10, k * 2000 + 700.0)  # type: ignore[arg-type]
     with pytest.raises(TypeError):
         fast.on_batch(None, 10, 0.0)  # type: ignore[arg-type]
+
+
+def _two_streams(rng: np.random.Generator, seconds: float) -> list[tuple[str, int, int, float]]:
+    """(kind, stamp µs, count, arrival µs) of a flight controller's 1 kHz gyro and a board's 5 kHz
+    array in batches of 10, each on its own clock (the board 2 s ahead, 150 ppm fast; the FC 40
+    ppm slow), arriving 0.3-0.5 ms + a tail later, in arrival order; with losses, a duplicated
+    and a reordered batch, a gyro stamp from the future and a board reboot."""
+    out: list[tuple[str, int, int, float]] = []
+    n_gyro = int(seconds * 1000)
+    for i in range(n_gyro):
+        t = 1e6 + i * 1000.0
+        stamp = int(t * (1 - 40e-6) + rng.uniform(-30, 30))
+        if i == n_gyro // 2:
+            stamp += 3_000_000  # from the future
+        if rng.random() > 0.01:
+            out.append(("gyro", stamp, 1, t + 300.0 + float(rng.exponential(80.0))))
+    board_zero = 0.0
+    for j in range(int(seconds * 500)):
+        t = 1e6 + j * 2000.0
+        if j == int(seconds * 500 * 0.6):
+            board_zero = t - 400_000.0  # the board reboots: its clock restarts near 0.4 s
+        stamp = int((t - board_zero + 2e6 * (board_zero == 0.0)) * (1 + 150e-6) + rng.uniform(-40, 40))
+        arrival = t + 1800.0 + 400.0 + float(rng.exponential(100.0))
+        r = rng.random()
+        if r < 0.01:
+            continue
+        out.append(("array", stamp, 10, arrival))
+        if r > 0.995:
+            out.append(("array", stamp, 10, arrival + 50.0))  # duplicated
+    out.sort(key=lambda m: m[3])
+    k = len(out) // 3
+    out[k], out[k + 1] = out[k + 1], out[k]  # reordered
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_clock_model_cores_agree_to_the_bit(seed: int) -> None:
+    from companion.ingest.clocks import ClockModel, PyClockModel
+
+    rng = np.random.default_rng(seed)
+    stream = _two_streams(rng, 20.0)
+    fast, ref = ClockModel(200, 0.0), PyClockModel(200, 0.0)
+    assert type(fast.array.counter) is SampleCounter and type(ref.array.counter) is PySampleCounter
+    grids: list[int] = []
+    for i, (kind, stamp, count, arrival) in enumerate(stream):
+        if i == len(stream) // 2:
+            for m in (fast, ref):
+                m.schedule_delay(float(stamp) + 2e5, 0.0003)  # a residual delay moved in
+        if kind == "gyro":
+            assert fast.on_gyro(stamp, arrival) == ref.on_gyro(stamp, arrival)
+            g = fast.gyro_grid_us(stamp)
+            assert g == ref.gyro_grid_us(stamp)
+        else:
+            g = fast.on_array_batch(stamp, count, arrival)
+            assert g == ref.on_array_batch(stamp, count, arrival)
+        if g is not None:
+            grids.append(g)
+    t = np.asarray(sorted(set(grids))[-5000:], dtype=np.int64)
+    np.testing.assert_array_equal(fast.grid_to_fc_us(t), ref.grid_to_fc_us(t))
+    assert fast.summary() == ref.summary()
+    s = fast.summary()
+    assert s["array_reboots"] >= 1 and s["fc_implausible"] >= 1 and s["array_batches_duplicate"] >= 1
+    assert s["fc"]["missing"] > 0 and s["array"]["missing"] > 0

@@ -20,7 +20,8 @@ IMU messages) both streams share one clock and grid time is flight-controller ti
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -29,10 +30,16 @@ from companion.estimator.delay import DelayEstimate, DelayTracker
 from companion.estimator.geometry import ArrayModel
 from companion.ingest.grid import GridBlock
 from companion.timing.clockmap import ClockMap
-from companion.timing.counter import Kind, SampleCounter, Verdict
+from companion.timing.counter import Kind, PySampleCounter, SampleCounter, Verdict
 from companion.timing.median import median
-from companion.timing.timebase import SourceClock, TimeBase, status_text
+from companion.timing.timebase import AnySourceClock, PySourceClock, SourceClock, TimeBase, status_text
 from companion.timing.timesync import RoundTrip
+
+_clockfast: ModuleType | None
+try:
+    from companion.timing import _clockfast
+except ImportError:  # built without a C compiler (setup.py: optional)
+    _clockfast = None
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -96,10 +103,13 @@ def learnt_interval_us(stamps: list[int]) -> float:
     return max(float(interval), 1.0)
 
 
-def _learnt_clock(stamps: list[int], clock: ClockMap) -> SourceClock:
+def _learnt_clock(stamps: list[int], clock: ClockMap, *, compiled: bool = True) -> AnySourceClock:
     """The SourceClock of a stream whose interval is learnt from `stamps`: its counter may move
-    the interval by the learning's uncertainty (_LEARNT_MAX_PPM)."""
+    the interval by the learning's uncertainty (_LEARNT_MAX_PPM).  compiled=False: on the Python
+    cores (PyClockModel's)."""
     interval = learnt_interval_us(stamps)
+    if not compiled:
+        return PySourceClock(interval, counter=PySampleCounter(interval, max_ppm=_LEARNT_MAX_PPM), clock=clock)
     return SourceClock(interval, counter=SampleCounter(interval, max_ppm=_LEARNT_MAX_PPM), clock=clock)
 
 
@@ -112,7 +122,7 @@ class StampGate:
     def __init__(self) -> None:
         self._learning: list[tuple[int, float]] | None = []
         self._clock = ClockMap()
-        self.source: SourceClock | None = None
+        self.source: AnySourceClock | None = None
 
     @property
     def implausible(self) -> int:
@@ -135,18 +145,80 @@ class StampGate:
         return self.source.on_batch(t_us, 1, local_us).kind is not Kind.IMPLAUSIBLE
 
 
-class ClockModel:
-    """Per-source counters and clock maps, and the conversions between grid and FC time."""
+class _PyModel:
+    """The clock model's per-message entries: what ``_clockfast.ModelCore`` does compiled for the
+    usual message, here the Python forms for every one."""
+
+    __slots__ = ("_base_us", "_delay_switch", "_epoch", "_fc_learning", "_last_gyro_fc", "_last_gyro_grid",
+                 "_newest", "_piece_fc", "_piece_g0", "_piece_hi", "_piece_lo", "_piece_slope", "array",
+                 "array_interval_us", "fc", "timebase")
+
+    def _on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None:
+        raise NotImplementedError  # ClockModel's
+
+    def _gyro_grid_us(self, t_fc_us: int) -> int | None:
+        raise NotImplementedError  # ClockModel's
+
+    def _on_array_batch(self, stamp_us: int, count: int, local_us: float) -> int | None:
+        raise NotImplementedError  # ClockModel's
+
+    def on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None:
+        """The FC's verdict on one gyro sample (None while its interval is being learnt)."""
+        return self._on_gyro(t_fc_us, local_us)
+
+    def gyro_grid_us(self, t_fc_us: int) -> int | None:
+        """Grid time of one gyro sample, with the maps as they are on its arrival (so a replay of
+        the same messages puts it at the same grid time); None before both clocks are mapped."""
+        return self._gyro_grid_us(t_fc_us)
+
+    def on_array_batch(self, stamp_us: int, count: int, local_us: float) -> int | None:
+        """Grid time of the batch's first sample, or None when the batch is to be dropped."""
+        return self._on_array_batch(stamp_us, count, local_us)
+
+
+if TYPE_CHECKING or _clockfast is None:  # noqa: SIM108  (an alias mypy can take as a base class)
+    _ModelCore = _PyModel
+else:
+    _ModelCore = _clockfast.ModelCore
+
+
+class _Model:
+    """Per-source counters and clock maps, and the conversions between grid and FC time; the
+    per-message entries are its core's (``_PyModel`` or the compiled one)."""
+
+    fc: AnySourceClock
+    array: AnySourceClock
+    timebase: TimeBase
+    array_interval_us: int
+    _fc_learning: list[tuple[int, float]] | None
+    _epoch: int | None
+    _base_us: int | None
+    _piece_g0: IntArray
+    _piece_fc: Array
+    _piece_slope: Array
+    _piece_lo: int
+    _piece_hi: int
+    _newest: tuple[int, float] | None
+    _delay_switch: tuple[float, float] | None
+    _last_gyro_grid: int | None
+    _last_gyro_fc: int
+
+    if TYPE_CHECKING:
+        def on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None: ...
+        def gyro_grid_us(self, t_fc_us: int) -> int | None: ...
+        def on_array_batch(self, stamp_us: int, count: int, local_us: float) -> int | None: ...
+
+    _compiled = True  # the sources on the compiled cores (PyClockModel: on the Python ones)
 
     def __init__(self, array_interval_us: int, array_delay_s: float) -> None:
         self.array_interval_us = int(array_interval_us)
         # The flight controller's clock; its sample grid is the gyro's own rate, learnt from the
         # first stamps (autopilots stream HIGHRES_IMU at whatever rate they were asked).
-        self.fc = SourceClock(1000.0)
+        self.fc = self._source(1000.0)
         self._fc_learning: list[tuple[int, float]] | None = []
-        self.array = SourceClock(float(array_interval_us))
+        self.array = self._source(float(array_interval_us))
         self.timebase = TimeBase(self.fc, self.array, array_delay_us=array_delay_s * 1e6)
-        self.counters = ClockCounters()
+        self._counters = ClockCounters()
         self._epoch: int | None = None
         self._base_us: int | None = None  # grid time of sample 0 of the current epoch
         # Grid → FC map per received batch (grid time of its first sample, its FC time, FC µs per
@@ -165,23 +237,38 @@ class ClockModel:
     # -----------------------------------------------------------------------------------------
     # Per message
 
-    def on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None:
+    def _source(self, interval_us: float) -> AnySourceClock:
+        if self._compiled:
+            return SourceClock(interval_us)
+        return PySourceClock(interval_us, counter=PySampleCounter(interval_us), clock=ClockMap(compiled=False))
+
+    @property
+    def counters(self) -> ClockCounters:
+        """The counts, those the sources keep (reboots, refusals, missing) read at this moment."""
+        c = self._counters
+        c.array_missing = self.array.counter.missing
+        c.array_reboots = self.array.reboots
+        c.array_implausible = self.array.implausible
+        c.fc_reboots = self.fc.reboots
+        c.fc_implausible = self.fc.implausible
+        return c
+
+    def _on_gyro(self, t_fc_us: int, local_us: float) -> Verdict | None:
+        """``on_gyro`` in Python (every sample where the compiled core was not built, the unusual
+        ones where it was)."""
         if self._fc_learning is not None:
             self._fc_learning.append((t_fc_us, local_us))
             self.fc.clock.add_arrival(float(t_fc_us), local_us)  # mapped from the first stamp
             if len(self._fc_learning) < _LEARN_GYRO_SAMPLES:
                 return None
-            self.fc = _learnt_clock([t for t, _ in self._fc_learning], self.fc.clock)
+            self.fc = _learnt_clock([t for t, _ in self._fc_learning], self.fc.clock, compiled=self._compiled)
             self.timebase.fc = self.fc
             learnt, self._fc_learning = self._fc_learning, None
             v: Verdict | None = None
             for t, local in learnt:
                 v = self.fc.on_batch(t, 1, local)
             return v
-        v = self.fc.on_batch(t_fc_us, 1, local_us)
-        self.counters.fc_reboots = self.fc.reboots
-        self.counters.fc_implausible = self.fc.implausible
-        return v
+        return self.fc.on_batch(t_fc_us, 1, local_us)
 
     @property
     def gyro_missing(self) -> int:
@@ -191,13 +278,13 @@ class ClockModel:
     def on_round_trip(self, rt: RoundTrip) -> None:
         self.fc.on_round_trip(rt)
 
-    def on_array_batch(self, stamp_us: int, count: int, local_us: float) -> int | None:
-        """Grid time of the batch's first sample, or None when the batch is to be dropped."""
-        v = self.array.on_batch(stamp_us, count, local_us)
-        c = self.counters
-        c.array_missing = self.array.counter.missing
-        c.array_reboots = self.array.reboots
-        c.array_implausible = self.array.implausible
+    def _on_array_batch(self, stamp_us: int, count: int, local_us: float) -> int | None:
+        """``on_array_batch`` in Python."""
+        return self._array_verdict(self.array.on_batch(stamp_us, count, local_us), count)
+
+    def _array_verdict(self, v: Verdict, count: int) -> int | None:
+        """What the array's verdict on a batch makes of it: its grid time, or None (dropped)."""
+        c = self._counters
         if v.kind is Kind.DUPLICATE:
             c.array_batches_duplicate += 1
             return None
@@ -254,9 +341,8 @@ class ClockModel:
     # -----------------------------------------------------------------------------------------
     # Per advance (vectorised, one fit of each map)
 
-    def gyro_grid_us(self, t_fc_us: int) -> int | None:
-        """Grid time of one gyro sample, with the maps as they are on its arrival (so a replay of
-        the same messages puts it at the same grid time); None before both clocks are mapped."""
+    def _gyro_grid_us(self, t_fc_us: int) -> int | None:
+        """``gyro_grid_us`` in Python."""
         if self._base_us is None:
             return None
         switch = self._delay_switch
@@ -310,12 +396,24 @@ class ClockModel:
             "array_map_std_us": None if rel is None else round(rel.std_us, 2),
             "fc": self.fc.summary(), "array": self.array.summary(),
         }
-        out.update({k: getattr(self.counters, k) for k in self.counters.__dataclass_fields__})
+        counters = self.counters
+        out.update({k: getattr(counters, k) for k in counters.__dataclass_fields__})
         return out
 
     def status_line(self) -> str:
         f = self.fc.fit()
         return status_text("array", self.timebase.relation(), None if f is None else f.source.value)
+
+
+class PyClockModel(_Model, _PyModel):
+    """``ClockModel`` on the Python cores, its sources' too (the reference the compiled one is
+    tested against)."""
+
+    _compiled = False
+
+
+class ClockModel(_Model, _ModelCore):
+    """Per-source counters and clock maps (see ``_Model``), on the compiled core where it was built."""
 
 
 # The residual delay is compensated once it is known this well (s), if it is at least this large.

@@ -15,6 +15,7 @@
 #include <Python.h>
 #include <structmember.h>
 #include <math.h>
+#include <string.h>
 
 #define RECENT 64 /* counter._RECENT: first indices of recently accepted batches */
 /* counter._PRIOR_COMOMENT: 4.0 * 100.0**2 / 12.0, the same operations. */
@@ -441,24 +442,23 @@ static int fit_ahead(PyObject *f, double newest_raw, double local, double max_ah
     return ok ? 0 : -1;
 }
 
-static PyObject *slow(Source *src, PyObject *args) {
-    return PyObject_CallMethodObjArgs((PyObject *)src, s_on_batch, PyTuple_GET_ITEM(args, 0),
-                                      PyTuple_GET_ITEM(args, 1), PyTuple_GET_ITEM(args, 2), NULL);
+static PyObject *slow(Source *src, PyObject *os, PyObject *on, PyObject *olocal) {
+    return PyObject_CallMethodObjArgs((PyObject *)src, s_on_batch, os, on, olocal, NULL);
 }
 
-static PyObject *Source_on_batch(Source *src, PyObject *args) {
-    PyObject *os, *on;
-    double local;
+/* Source.on_batch(stamp, count, local) with its arguments as objects. */
+static PyObject *source_batch(Source *src, PyObject *os, PyObject *on, PyObject *olocal) {
     long long stamp, count;
-    if (!PyArg_ParseTuple(args, "OOd", &os, &on, &local)) return NULL;
+    double local = PyFloat_AsDouble(olocal);
+    if (local == -1.0 && PyErr_Occurred()) return NULL;
     if (src->counter == NULL || !PyObject_TypeCheck(src->counter, &CoreType) || src->clock == NULL
         || (src->candidate != NULL && src->candidate != Py_None)
         || (src->ahead_run != NULL && src->ahead_run != Py_None)
         || !PyLong_CheckExact(os) || !PyLong_CheckExact(on))
-        return slow(src, args);
+        return slow(src, os, on, olocal);
     Core *c = (Core *)src->counter;
     if (as_ll(os, &stamp) || as_ll(on, &count)) return NULL;
-    if (c->epoch < 0 || count < 1) return slow(src, args);
+    if (c->epoch < 0 || count < 1) return slow(src, os, on, olocal);
     PyObject *ts = PyObject_GetAttr(src->clock, s_timesync);
     if (ts == NULL) return NULL;
     PyObject *arr = PyObject_GetAttr(src->clock, s_arrival);
@@ -468,7 +468,7 @@ static PyObject *Source_on_batch(Source *src, PyObject *args) {
     }
     PyObject *out = NULL;
     if (!PyObject_TypeCheck(ts, &LineType) || !PyObject_TypeCheck(arr, &LineType)) {
-        out = slow(src, args);
+        out = slow(src, os, on, olocal);
         goto done;
     }
     double newest_raw = (double)stamp + (double)(count - 1) * c->interval;
@@ -479,17 +479,17 @@ static PyObject *Source_on_batch(Source *src, PyObject *args) {
         int ahead;
         if (fit_ahead(f, newest_raw, local, src->max_ahead_us, &ahead) < 0) goto done;
         if (ahead) {
-            out = slow(src, args);
+            out = slow(src, os, on, olocal);
             goto done;
         }
     }
     double deviation = (double)stamp - stamp_at(c, (double)c->next);
     if (deviation > (double)c->max_gap_us || deviation < (double)(-c->max_back_us)) {
-        out = slow(src, args);
+        out = slow(src, os, on, olocal);
         goto done;
     }
     if (floor(deviation / c->interval + 0.5) < 0 && c->consecutive_late + 1 > c->max_consecutive_late) {
-        out = slow(src, args); /* behind once too often: a reset */
+        out = slow(src, os, on, olocal); /* behind once too often: a reset */
         goto done;
     }
     PyObject *v = observe(c, stamp, count, deviation);
@@ -516,6 +516,12 @@ done:
     Py_DECREF(ts);
     Py_DECREF(arr);
     return out;
+}
+
+static PyObject *Source_on_batch(Source *src, PyObject *args) {
+    PyObject *os, *on, *olocal;
+    if (!PyArg_ParseTuple(args, "OOO", &os, &on, &olocal)) return NULL;
+    return source_batch(src, os, on, olocal);
 }
 
 static int Source_traverse(Source *s, visitproc visit, void *arg) {
@@ -569,6 +575,303 @@ static PyTypeObject SourceType = {
     .tp_members = Source_members,
 };
 
+/* ---------------------------------------------------------------------------------------------
+ * ModelCore: the base of ingest.clocks.ClockModel, its per-message entries compiled for the usual
+ * message (a gyro sample once the FC's interval is learnt, its grid time with no delay switch
+ * pending, an array batch that continues the current epoch); anything else goes to the Python
+ * forms (ClockModel._on_gyro, _gyro_grid_us, _array_verdict).  The same operations in the same
+ * order as those (TimeBase.fc_us_to_array_index, array_span_to_fc_us, ClockModel._add_piece).
+ */
+
+static PyObject *s_on_gyro = NULL, *s_gyro_grid_us = NULL, *s_array_verdict = NULL, *s_array_delay_us = NULL;
+static PyObject *s_clock = NULL, *s_fit_method = NULL, *ONE = NULL;
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *fc, *array, *timebase, *fc_learning, *epoch, *base_us, *delay_switch, *last_gyro_grid, *newest;
+    PyObject *piece_g0, *piece_fc, *piece_slope;
+    long long array_interval_us, last_gyro_fc, piece_lo, piece_hi;
+} Model;
+
+typedef struct {
+    double source_c_us, local_c_us, rate;
+} Fit;
+
+static int is_none(PyObject *o) { return o == NULL || o == Py_None; }
+
+/* A line's fit as ClockMap.fit reads it: refit when dirty.  New reference (None: no fit). */
+static PyObject *line_fit(PyObject *line) {
+    Line *l = (Line *)line;
+    if (l->dirty) return PyObject_CallMethodObjArgs(line, s_fit_method, NULL);
+    PyObject *f = l->fit ? l->fit : Py_None;
+    Py_INCREF(f);
+    return f;
+}
+
+/* source.clock.fit() into `out`: 1, 0 (no fit yet), -1 (error). */
+static int map_fit(PyObject *source, Fit *out) {
+    PyObject *clock = PyObject_GetAttr(source, s_clock);
+    if (clock == NULL) return -1;
+    PyObject *ts = PyObject_GetAttr(clock, s_timesync), *arr = ts ? PyObject_GetAttr(clock, s_arrival) : NULL;
+    PyObject *f = NULL;
+    if (arr != NULL) {
+        if (PyObject_TypeCheck(ts, &LineType) && PyObject_TypeCheck(arr, &LineType)) {
+            f = line_fit(ts);
+            if (f == Py_None) {
+                Py_DECREF(f);
+                f = line_fit(arr);
+            }
+        } else {
+            f = PyObject_CallMethodObjArgs(clock, s_fit_method, NULL);
+        }
+    }
+    Py_XDECREF(ts);
+    Py_XDECREF(arr);
+    Py_DECREF(clock);
+    if (f == NULL) return -1;
+    if (f == Py_None) {
+        Py_DECREF(f);
+        return 0;
+    }
+    PyObject *a = PyObject_GetAttr(f, s_source_c_us), *b = PyObject_GetAttr(f, s_local_c_us), *r = PyObject_GetAttr(f, s_rate);
+    int ok = a && b && r;
+    if (ok) {
+        out->source_c_us = PyFloat_AsDouble(a);
+        out->local_c_us = PyFloat_AsDouble(b);
+        out->rate = PyFloat_AsDouble(r);
+        ok = !PyErr_Occurred();
+    }
+    Py_XDECREF(a);
+    Py_XDECREF(b);
+    Py_XDECREF(r);
+    Py_DECREF(f);
+    return ok ? 1 : -1;
+}
+
+/* The array's counter (its compiled core), or NULL (then the Python forms). */
+static Core *array_core(Model *m) {
+    if (m->array == NULL || !PyObject_TypeCheck(m->array, &SourceType)) return NULL;
+    PyObject *c = ((Source *)m->array)->counter;
+    return (c != NULL && PyObject_TypeCheck(c, &CoreType)) ? (Core *)c : NULL;
+}
+
+static int delay_us(Model *m, double *out) {
+    PyObject *d = PyObject_GetAttr(m->timebase, s_array_delay_us);
+    if (d == NULL) return -1;
+    *out = PyFloat_AsDouble(d);
+    Py_DECREF(d);
+    return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
+}
+
+static PyObject *Model_on_gyro(Model *m, PyObject *args) {
+    PyObject *ot, *olocal;
+    if (!PyArg_ParseTuple(args, "OO", &ot, &olocal)) return NULL;
+    if (!is_none(m->fc_learning) || m->fc == NULL || !PyObject_TypeCheck(m->fc, &SourceType))
+        return PyObject_CallMethodObjArgs((PyObject *)m, s_on_gyro, ot, olocal, NULL);
+    return source_batch((Source *)m->fc, ot, ONE, olocal);
+}
+
+static PyObject *Model_gyro_grid_us(Model *m, PyObject *ot) {
+    if (is_none(m->base_us)) Py_RETURN_NONE;
+    Core *c = array_core(m);
+    if (!is_none(m->delay_switch) || c == NULL || !PyLong_CheckExact(ot) || m->timebase == NULL)
+        return PyObject_CallMethodObjArgs((PyObject *)m, s_gyro_grid_us, ot, NULL);
+    long long t;
+    if (as_ll(ot, &t)) return NULL;
+    Fit fa, ff;
+    int ha = map_fit(m->array, &fa);
+    if (ha < 0) return NULL;
+    int hf = map_fit(m->fc, &ff);
+    if (hf < 0) return NULL;
+    if (!ha || !hf) Py_RETURN_NONE;
+    double delay;
+    if (delay_us(m, &delay) < 0) return NULL;
+    double local = ff.local_c_us + ff.rate * (((double)t + delay) - ff.source_c_us);
+    double stamp = fa.source_c_us + (local - fa.local_c_us) / fa.rate;
+    double k = (stamp - stamp_at(c, 0.0)) / c->interval;
+    long long base;
+    if (as_ll(m->base_us, &base)) return NULL;
+    double x = (double)base + k * (double)m->array_interval_us;
+    if (!isfinite(x) || fabs(x) > 9.0e15) return PyObject_CallMethodObjArgs((PyObject *)m, s_gyro_grid_us, ot, NULL);
+    long long g = (long long)rint(x); /* round(): half to even, as the FPU's default mode */
+    if (!is_none(m->last_gyro_grid)) {
+        long long last;
+        if (as_ll(m->last_gyro_grid, &last)) return NULL;
+        if (g <= last && t > m->last_gyro_fc) g = last + 1;
+    }
+    PyObject *out = PyLong_FromLongLong(g);
+    if (out == NULL) return NULL;
+    Py_INCREF(out);
+    Py_XSETREF(m->last_gyro_grid, out);
+    m->last_gyro_fc = t;
+    return out;
+}
+
+/* ClockModel._add_piece: the grid → FC map over the batch, into the piece buffers. */
+static int add_piece(Model *m, Core *c, long long g0, long long index, long long count) {
+    Fit fa, ff;
+    int ha = map_fit(m->array, &fa);
+    if (ha < 0) return -1;
+    int hf = map_fit(m->fc, &ff);
+    if (hf < 0) return -1;
+    if (!ha || !hf) return 0;
+    double delay;
+    if (delay_us(m, &delay) < 0) return -1;
+    double origin = stamp_at(c, 0.0), interval = c->interval;
+    double stamp = origin + (double)index * interval;
+    double local = fa.local_c_us + fa.rate * (stamp - fa.source_c_us);
+    double first = ff.source_c_us + (local - ff.local_c_us) / ff.rate - delay;
+    stamp = origin + (double)(index + count) * interval;
+    local = fa.local_c_us + fa.rate * (stamp - fa.source_c_us);
+    double end = ff.source_c_us + (local - ff.local_c_us) / ff.rate - delay;
+    double slope = (end - first) / (double)(count * m->array_interval_us);
+    Py_buffer bg, bf, bs;
+    if (PyObject_GetBuffer(m->piece_g0, &bg, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) return -1;
+    if (PyObject_GetBuffer(m->piece_fc, &bf, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&bg);
+        return -1;
+    }
+    if (PyObject_GetBuffer(m->piece_slope, &bs, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        PyBuffer_Release(&bg);
+        PyBuffer_Release(&bf);
+        return -1;
+    }
+    const long long size = (long long)(bg.len / 8), pieces = size / 2;
+    int ok = bf.len == bg.len && bs.len == bg.len && size >= 2;
+    if (!ok) PyErr_SetString(PyExc_ValueError, "the piece buffers differ in size");
+    if (ok) {
+        long long *g = bg.buf;
+        double *fcv = bf.buf, *sl = bs.buf;
+        long long hi = m->piece_hi;
+        if (hi == size) {
+            const long long keep = pieces - 1;
+            memmove(g, g + hi - keep, (size_t)keep * sizeof *g);
+            memmove(fcv, fcv + hi - keep, (size_t)keep * sizeof *fcv);
+            memmove(sl, sl + hi - keep, (size_t)keep * sizeof *sl);
+            m->piece_lo = 0;
+            hi = keep;
+        }
+        g[hi] = g0;
+        fcv[hi] = first;
+        sl[hi] = slope;
+        m->piece_hi = hi = hi + 1;
+        if (hi - m->piece_lo > pieces) m->piece_lo = hi - pieces;
+        PyObject *newest = Py_BuildValue("(Ld)", g0 + (count - 1) * m->array_interval_us,
+                                         first + (double)((count - 1) * m->array_interval_us) * slope);
+        if (newest == NULL) ok = 0;
+        else Py_XSETREF(m->newest, newest);
+    }
+    PyBuffer_Release(&bg);
+    PyBuffer_Release(&bf);
+    PyBuffer_Release(&bs);
+    return ok ? 0 : -1;
+}
+
+static PyObject *Model_on_array_batch(Model *m, PyObject *args) {
+    PyObject *os, *on, *olocal;
+    if (!PyArg_ParseTuple(args, "OOO", &os, &on, &olocal)) return NULL;
+    if (m->array == NULL || !PyObject_TypeCheck(m->array, &SourceType)) {
+        PyErr_SetString(PyExc_TypeError, "ClockModel.array is not a SourceClock");
+        return NULL;
+    }
+    PyObject *v = source_batch((Source *)m->array, os, on, olocal);
+    if (v == NULL) return NULL;
+    PyObject *kind = PyTuple_GET_ITEM(v, 0);
+    Core *c = array_core(m);
+    long long epoch = PyLong_AsLongLong(PyTuple_GET_ITEM(v, 1)), my_epoch = -1, count;
+    if (epoch == -1 && PyErr_Occurred()) {
+        Py_DECREF(v);
+        return NULL;
+    }
+    if (!is_none(m->epoch) && as_ll(m->epoch, &my_epoch)) {
+        Py_DECREF(v);
+        return NULL;
+    }
+    if ((kind != K_NEXT && kind != K_GAP) || is_none(m->epoch) || epoch != my_epoch || is_none(m->base_us)
+        || c == NULL || m->timebase == NULL || !PyLong_CheckExact(on)) {
+        PyObject *out = PyObject_CallMethodObjArgs((PyObject *)m, s_array_verdict, v, on, NULL);
+        Py_DECREF(v);
+        return out;
+    }
+    long long index = PyLong_AsLongLong(PyTuple_GET_ITEM(v, 2)), base;
+    Py_DECREF(v);
+    if ((index == -1 && PyErr_Occurred()) || as_ll(m->base_us, &base) || as_ll(on, &count)) return NULL;
+    long long g0 = base + index * m->array_interval_us;
+    if (add_piece(m, c, g0, index, count) < 0) return NULL;
+    return PyLong_FromLongLong(g0);
+}
+
+static int Model_traverse(Model *m, visitproc visit, void *arg) {
+    Py_VISIT(m->fc);
+    Py_VISIT(m->array);
+    Py_VISIT(m->timebase);
+    Py_VISIT(m->fc_learning);
+    Py_VISIT(m->epoch);
+    Py_VISIT(m->base_us);
+    Py_VISIT(m->delay_switch);
+    Py_VISIT(m->last_gyro_grid);
+    Py_VISIT(m->newest);
+    Py_VISIT(m->piece_g0);
+    Py_VISIT(m->piece_fc);
+    Py_VISIT(m->piece_slope);
+    return 0;
+}
+
+static int Model_clear(Model *m) {
+    Py_CLEAR(m->fc);
+    Py_CLEAR(m->array);
+    Py_CLEAR(m->timebase);
+    Py_CLEAR(m->fc_learning);
+    Py_CLEAR(m->epoch);
+    Py_CLEAR(m->base_us);
+    Py_CLEAR(m->delay_switch);
+    Py_CLEAR(m->last_gyro_grid);
+    Py_CLEAR(m->newest);
+    Py_CLEAR(m->piece_g0);
+    Py_CLEAR(m->piece_fc);
+    Py_CLEAR(m->piece_slope);
+    return 0;
+}
+
+static void Model_dealloc(Model *m) {
+    PyObject_GC_UnTrack(m);
+    Model_clear(m);
+    Py_TYPE(m)->tp_free((PyObject *)m);
+}
+
+#define MO(name, field) {name, T_OBJECT, offsetof(Model, field), 0, NULL}
+#define ML(name, field) {name, T_LONGLONG, offsetof(Model, field), 0, NULL}
+static PyMemberDef Model_members[] = {
+    MO("fc", fc), MO("array", array), MO("timebase", timebase), MO("_fc_learning", fc_learning),
+    MO("_epoch", epoch), MO("_base_us", base_us), MO("_delay_switch", delay_switch),
+    MO("_last_gyro_grid", last_gyro_grid), MO("_newest", newest), MO("_piece_g0", piece_g0),
+    MO("_piece_fc", piece_fc), MO("_piece_slope", piece_slope), ML("array_interval_us", array_interval_us),
+    ML("_last_gyro_fc", last_gyro_fc), ML("_piece_lo", piece_lo), ML("_piece_hi", piece_hi),
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyMethodDef Model_methods[] = {
+    {"on_gyro", (PyCFunction)Model_on_gyro, METH_VARARGS, "on_gyro(t_fc_us, local_us) -> Verdict | None"},
+    {"gyro_grid_us", (PyCFunction)Model_gyro_grid_us, METH_O, "gyro_grid_us(t_fc_us) -> int | None"},
+    {"on_array_batch", (PyCFunction)Model_on_array_batch, METH_VARARGS,
+     "on_array_batch(stamp_us, count, local_us) -> int | None (grid µs of the batch's first sample)"},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject ModelType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "companion.timing._clockfast.ModelCore",
+    .tp_basicsize = sizeof(Model),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "The clock model's per-message steps (the base of ingest.clocks.ClockModel).",
+    .tp_new = PyType_GenericNew,
+    .tp_dealloc = (destructor)Model_dealloc,
+    .tp_traverse = (traverseproc)Model_traverse,
+    .tp_clear = (inquiry)Model_clear,
+    .tp_methods = Model_methods,
+    .tp_members = Model_members,
+};
+
 static PyObject *bind(PyObject *self, PyObject *args) {
     PyObject *kind, *verdict_cls;
     if (!PyArg_ParseTuple(args, "OO", &kind, &verdict_cls)) return NULL;
@@ -595,18 +898,21 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_clockfast", NULL, -
 
 PyMODINIT_FUNC PyInit__clockfast(void) {
     PyObject **names[] = {&s_sync, &s_fit, &s_append, &s_on_batch, &s_timesync, &s_arrival, &s_arrivals,
-                          &s_local_c_us, &s_rate, &s_source_c_us};
+                          &s_local_c_us, &s_rate, &s_source_c_us, &s_on_gyro, &s_gyro_grid_us, &s_array_verdict,
+                          &s_array_delay_us, &s_clock, &s_fit_method};
     const char *text[] = {"_sync", "fit", "append", "_on_batch", "_timesync", "_arrival", "arrivals",
-                          "local_c_us", "rate", "source_c_us"};
+                          "local_c_us", "rate", "source_c_us", "_on_gyro", "_gyro_grid_us", "_array_verdict",
+                          "array_delay_us", "clock", "fit"};
     for (size_t i = 0; i < sizeof names / sizeof names[0]; i++)
         if ((*names[i] = PyUnicode_InternFromString(text[i])) == NULL) return NULL;
-    PyTypeObject *types[] = {&CoreType, &LineType, &SourceType};
-    const char *type_names[] = {"CounterCore", "LineCore", "SourceCore"};
-    for (int i = 0; i < 3; i++)
+    if ((ONE = PyLong_FromLong(1)) == NULL) return NULL;
+    PyTypeObject *types[] = {&CoreType, &LineType, &SourceType, &ModelType};
+    const char *type_names[] = {"CounterCore", "LineCore", "SourceCore", "ModelCore"};
+    for (int i = 0; i < 4; i++)
         if (PyType_Ready(types[i]) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    for (int i = 0; i < 3; i++) {
+    for (int i = 0; i < 4; i++) {
         Py_INCREF(types[i]);
         if (PyModule_AddObject(m, type_names[i], (PyObject *)types[i]) < 0) {
             Py_DECREF(types[i]);

@@ -421,6 +421,10 @@ class _Counter:
         return Verdict(kind, self.epoch, 0, 0, deviation)
 
 
+# A counter on either core (what a caller may pass where one is taken).
+AnySampleCounter = _Counter
+
+
 class PySampleCounter(_Counter, _PyCore):
     """``SampleCounter`` on the Python core (the reference the compiled core is tested against)."""
 

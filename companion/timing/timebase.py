@@ -33,7 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.timing.clockmap import ClockFit, ClockMap
-from companion.timing.counter import Kind, SampleCounter, Verdict
+from companion.timing.counter import AnySampleCounter, Kind, SampleCounter, Verdict
 from companion.timing.timesync import RoundTrip
 
 _clockfast: ModuleType | None
@@ -139,7 +139,7 @@ class _Source:
     loss); a stray or forged stamp loses nothing of the real stream.
     """
 
-    def __init__(self, interval_us: float, *, counter: SampleCounter | None = None,
+    def __init__(self, interval_us: float, *, counter: AnySampleCounter | None = None,
                  clock: ClockMap | None = None, max_ahead_us: float = DEFAULT_MAX_AHEAD_US,
                  confirm_batches: int = DEFAULT_CONFIRM_BATCHES,
                  relearn_span_us: float = DEFAULT_RELEARN_SPAN_US) -> None:
@@ -226,7 +226,7 @@ class _Source:
             self.clock.add_arrival(stamp + (n - 1) * c.interval_us, local)
         return True
 
-    counter: SampleCounter
+    counter: AnySampleCounter
     clock: ClockMap
     _candidate: _Candidate | None
     _ahead_run: _Candidate | None
@@ -310,6 +310,10 @@ class _Source:
         }
 
 
+# A source clock on either core.
+AnySourceClock = _Source
+
+
 class PySourceClock(_Source, _PySource):
     """``SourceClock`` on the Python core (the reference the compiled one is tested against)."""
 
@@ -351,7 +355,7 @@ class Relation:
 class TimeBase:
     """The array's sample times in the flight controller's time base."""
 
-    def __init__(self, fc: SourceClock, array: SourceClock, *, array_delay_us: float = 0.0) -> None:
+    def __init__(self, fc: AnySourceClock, array: AnySourceClock, *, array_delay_us: float = 0.0) -> None:
         self.fc = fc
         self.array = array
         self.array_delay_us = float(array_delay_us)  # inputs.accel.delay_s: subtracted
