@@ -180,3 +180,26 @@ def test_tracker_sums_are_the_weighted_normal_equations_of_each_shift(layout: st
         assert tr._rhs_b[si] == pytest.approx(rhs_b, rel=1e-9, abs=1e-12)
         assert tr._rhs_c[si] == pytest.approx(rhs_c, rel=1e-9, abs=1e-12)
         assert tr._rr[si] == pytest.approx(rr, rel=1e-9)
+
+
+@pytest.mark.skipif(not __import__("companion.estimator.kernels", fromlist=["built"]).built(),
+                    reason="the compiled kernels were not built")
+@pytest.mark.parametrize("layout", ["seed", "misaligned"])
+def test_compiled_sums_equal_the_numpy_form(layout: str) -> None:
+    """_kernels.delay_accumulate against the numpy form, pushed in uneven pieces with forgetting:
+    the sums to ~1e-12 of themselves, and so the estimate."""
+    cfg, model = _layout(layout)
+    g, a = _delayed(_measure(cfg, 31, 12.0), 15)
+    fast = DelayTracker(model, DT, memory_s=3.0)
+    ref = DelayTracker(model, DT, memory_s=3.0, compiled=False)
+    for lo in range(0, g.shape[0], 1237):
+        for tr in (fast, ref):
+            tr.push(g[lo:lo + 1237], a[lo:lo + 1237])
+    for name in ("_A_bb", "_A_bc", "_rhs_b", "_rhs_c", "_rr"):
+        x, y = getattr(fast, name), getattr(ref, name)
+        np.testing.assert_allclose(x, y, rtol=1e-11, atol=1e-12 * float(np.max(np.abs(y))), err_msg=name)
+    assert fast.boxes == ref.boxes and fast._wsum == pytest.approx(ref._wsum, rel=1e-14)
+    ef, er = fast.estimate(), ref.estimate()
+    assert ef is not None and er is not None
+    assert ef.delay_s == pytest.approx(er.delay_s, rel=1e-9, abs=1e-12)
+    assert ef.delay_s == pytest.approx(3e-3, abs=0.6e-3)

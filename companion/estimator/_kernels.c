@@ -1072,6 +1072,141 @@ static PyObject *window_information(PyObject *self, PyObject *args) {
     return PyBool_FromLong(pd);
 }
 
+/* delay_accumulate(nb, ns, k, M, leaks, dt, decay, w, y, starts, shifts, S_flat, c, wts,
+ *                  A_bb, A_bc, rhs_b, rhs_c, rr): DelayTracker._accumulate's sums over the boxes
+ * starting at `starts` (buffer-relative) for every shift, added to the forgotten ones in place.
+ * w (n, 3) and y (n, k) the buffered gyro and force-free rows; their box means from prefix sums
+ * (the numpy form's cumsum, in the same order: the same box means to the bit); per shift s and
+ * box b: W = gyro box mean at start − shift, r_j = y_j − Wᵀ S_j W (− c_j·ω̇, ω̇ the centred
+ * difference of the neighbouring boxes), G_j = −2 S_j W; then with weights wts_b
+ * A_bb += Σ wts G_jᵀ G_j, A_bc[a, j] += Σ wts G_j,a, rhs_b += Σ wts G_jᵀ r_j, rhs_c += Σ wts r,
+ * rr += Σ wts |r|² (each first times `decay`). */
+static PyObject *delay_accumulate(PyObject *self, PyObject *args) {
+    (void)self;
+    int nb, ns, k, M, leaks;
+    double dt, decay;
+    PyObject *obj[12];
+    if (!PyArg_ParseTuple(args, "iiiiiddOOOOOOOOOOOO", &nb, &ns, &k, &M, &leaks, &dt, &decay, &obj[0], &obj[1],
+                          &obj[2], &obj[3], &obj[4], &obj[5], &obj[6], &obj[7], &obj[8], &obj[9], &obj[10], &obj[11]))
+        return NULL;
+    if (nb < 0 || ns < 1 || k < 1 || k > 32 || M < 1) {
+        PyErr_SetString(PyExc_ValueError, "delay_accumulate: nb ≥ 0, ns ≥ 1, 1 ≤ k ≤ 32, M ≥ 1");
+        return NULL;
+    }
+    static const char *names[12] = {"w", "y", "starts", "shifts", "S_flat", "c", "wts", "A_bb", "A_bc", "rhs_b",
+                                    "rhs_c", "rr"};
+    Buf bf[12];
+    int ok = 1;
+    for (int i = 0; i < 12; i++) bf[i].held = 0;
+    /* w and y: any row count n (the same), taken as given */
+    for (int i = 0; i < 2 && ok; i++) {
+        if (PyObject_GetBuffer(obj[i], &bf[i].view, PyBUF_C_CONTIGUOUS) < 0) ok = 0;
+        else bf[i].held = 1;
+    }
+    Py_ssize_t n = ok ? bf[0].view.len / (Py_ssize_t)(3 * sizeof(double)) : 0;
+    if (ok && (bf[0].view.len != n * 3 * (Py_ssize_t)sizeof(double) || bf[1].view.len != n * k * (Py_ssize_t)sizeof(double))) {
+        PyErr_SetString(PyExc_ValueError, "delay_accumulate: w (n, 3) and y (n, k)");
+        ok = 0;
+    }
+    const Py_ssize_t count[12] = {0, 0, nb, ns, (Py_ssize_t)k * 9, (Py_ssize_t)k * 3, nb, (Py_ssize_t)ns * 9,
+                                  (Py_ssize_t)ns * 3 * k, (Py_ssize_t)ns * 3, (Py_ssize_t)ns * k, ns};
+    for (int i = 2; i < 12 && ok; i++)
+        if (take(obj[i], &bf[i], count[i], 8, i >= 7, names[i]) < 0) ok = 0;
+    double *cs = NULL, *cy = NULL;
+    if (ok) {
+        const long long *starts = bf[2].view.buf, *shifts = bf[3].view.buf;
+        for (int b = 0; b < nb && ok; b++)
+            for (int si = 0; si < ns && ok; si++) {
+                const long long g0 = starts[b] - shifts[si];
+                const long long lo = leaks ? g0 - M : g0, hi = leaks ? g0 + 2 * M : g0 + M;
+                if (starts[b] < 0 || starts[b] + M > n || lo < 0 || hi > n) {
+                    PyErr_SetString(PyExc_ValueError, "delay_accumulate: a box outside the buffers");
+                    ok = 0;
+                }
+            }
+    }
+    if (ok) {
+        cs = malloc(sizeof(double) * 3 * (size_t)(n + 1));
+        cy = malloc(sizeof(double) * (size_t)k * (size_t)(n + 1));
+        if (cs == NULL || cy == NULL) {
+            PyErr_NoMemory();
+            ok = 0;
+        }
+    }
+    if (ok) {
+        const double *w = bf[0].view.buf, *y = bf[1].view.buf, *S = bf[4].view.buf, *cc = bf[5].view.buf;
+        const double *wts = bf[6].view.buf;
+        const long long *starts = bf[2].view.buf, *shifts = bf[3].view.buf;
+        double *Abb = bf[7].view.buf, *Abc = bf[8].view.buf, *rb = bf[9].view.buf, *rc = bf[10].view.buf;
+        double *rr = bf[11].view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        for (int a = 0; a < 3; a++) cs[a] = 0.0;
+        for (int j = 0; j < k; j++) cy[j] = 0.0;
+        for (Py_ssize_t t = 0; t < n; t++) {
+            for (int a = 0; a < 3; a++) cs[3 * (t + 1) + a] = cs[3 * t + a] + w[3 * t + a];
+            for (int j = 0; j < k; j++) cy[(size_t)k * (t + 1) + j] = cy[(size_t)k * t + j] + y[(size_t)k * t + j];
+        }
+        for (int i = 0; i < ns * 9; i++) Abb[i] *= decay;
+        for (int i = 0; i < ns * 3 * k; i++) Abc[i] *= decay;
+        for (int i = 0; i < ns * 3; i++) rb[i] *= decay;
+        for (int i = 0; i < ns * k; i++) rc[i] *= decay;
+        for (int i = 0; i < ns; i++) rr[i] *= decay;
+        double yb[32], r[32], G[32 * 3];
+        for (int si = 0; si < ns; si++) {
+            double *abb = Abb + 9 * si, *abc = Abc + 3 * k * si, *rbs = rb + 3 * si, *rcs = rc + k * si;
+            for (int b = 0; b < nb; b++) {
+                const long long st = starts[b], g0 = st - shifts[si];
+                for (int j = 0; j < k; j++) yb[j] = (cy[(size_t)k * (st + M) + j] - cy[(size_t)k * st + j]) / M;
+                double W[3], wd[3];
+                for (int a = 0; a < 3; a++) W[a] = (cs[3 * (g0 + M) + a] - cs[3 * g0 + a]) / M;
+                if (leaks)
+                    for (int a = 0; a < 3; a++) {
+                        const double hi = (cs[3 * (g0 + 2 * M) + a] - cs[3 * (g0 + M) + a]) / M;
+                        const double lo = (cs[3 * g0 + a] - cs[3 * (g0 - M) + a]) / M;
+                        wd[a] = (hi - lo) / (2.0 * M * dt);
+                    }
+                const double wt = wts[b];
+                double rsq = 0.0;
+                for (int j = 0; j < k; j++) {
+                    const double *Sj = S + 9 * j;
+                    double q = 0.0;
+                    for (int a = 0; a < 3; a++) {
+                        const double swa = Sj[3 * a] * W[0] + Sj[3 * a + 1] * W[1] + Sj[3 * a + 2] * W[2];
+                        G[3 * j + a] = -2.0 * swa;
+                        q += W[a] * swa;
+                    }
+                    double rj = yb[j] - q;
+                    if (leaks) rj -= wd[0] * cc[3 * j] + wd[1] * cc[3 * j + 1] + wd[2] * cc[3 * j + 2];
+                    r[j] = rj;
+                    rsq += rj * rj;
+                }
+                for (int a = 0; a < 3; a++) {
+                    for (int c2 = 0; c2 < 3; c2++) {
+                        double v = 0.0;
+                        for (int j = 0; j < k; j++) v += G[3 * j + a] * G[3 * j + c2];
+                        abb[3 * a + c2] += wt * v;
+                    }
+                    double v = 0.0;
+                    for (int j = 0; j < k; j++) {
+                        abc[k * a + j] += wt * G[3 * j + a];
+                        v += G[3 * j + a] * r[j];
+                    }
+                    rbs[a] += wt * v;
+                }
+                for (int j = 0; j < k; j++) rcs[j] += wt * r[j];
+                rr[si] += wt * rsq;
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    free(cs);
+    free(cy);
+    for (int i = 0; i < 12; i++)
+        if (bf[i].held) PyBuffer_Release(&bf[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef METHODS[] = {
     {"run_windows", run_windows, METH_VARARGS,
      "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
@@ -1090,6 +1225,9 @@ static PyMethodDef METHODS[] = {
     {"window_information", window_information, METH_VARARGS,
      "window_information(nw, k, M, p, has_wdot, gyro_var, m1, ts, rs, tr, rr, wdot_sum, S_flat, SS_flat, R_const, "
      "corr, bias0, c, out_m2, out_R, out_Lam, out_eta, out_rho, out_G) -> bool: ekf.accumulate's information."},
+    {"delay_accumulate", delay_accumulate, METH_VARARGS,
+     "delay_accumulate(nb, ns, k, M, leaks, dt, decay, w, y, starts, shifts, S_flat, c, wts, A_bb, A_bc, rhs_b, "
+     "rhs_c, rr): DelayTracker._accumulate's sums, added in place."},
     {"offset_and_cov", offset_and_cov, METH_VARARGS,
      "offset_and_cov(nw, b, E, Pbb, Pbe, Pee, out_o, out_cov): ekf.offset_and_cov, into out_o (W, 3) and "
      "out_cov (W, 3, 3)."},

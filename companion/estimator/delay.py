@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.estimator import kernels
 from companion.estimator.geometry import ArrayModel
 
 Array = NDArray[np.float64]
@@ -48,6 +49,9 @@ DEFAULT_MAX_DELAY_S = 5e-3
 # frequency; averaging both streams alike (no relative delay) keeps the signal and drops the noise.
 DEFAULT_AVERAGE_S = 10e-3
 _LEAK_NEGLIGIBLE_M = 1e-9  # |c| below this: ω̇ does not enter y (radial pairs)
+# Costs within this fraction of the residuals' square sum of each other are rounding (a few
+# thousand boxes of ~1e-16 relative error each; a genuine motion moves them by 1e-3 and more).
+_ROUNDING = 1e-9
 
 
 @dataclass(frozen=True, slots=True)
@@ -64,7 +68,8 @@ class DelayTracker:
     """Accumulates the per-shift least-squares sums from grid samples pushed in order."""
 
     def __init__(self, model: ArrayModel, dt_s: float, *, max_delay_s: float = DEFAULT_MAX_DELAY_S,
-                 average_s: float = DEFAULT_AVERAGE_S, memory_s: float = math.inf) -> None:
+                 average_s: float = DEFAULT_AVERAGE_S, memory_s: float = math.inf,
+                 compiled: bool | None = None) -> None:
         if not (dt_s > 0 and max_delay_s >= 0 and average_s >= 0 and memory_s > 0):
             raise ValueError("dt_s and memory_s must be > 0, max_delay_s and average_s >= 0")
         self.model = model
@@ -75,6 +80,11 @@ class DelayTracker:
         self.leaks = model.omega_dot_leak > _LEAK_NEGLIGIBLE_M
         # Forgetting per box: the sums decay with time constant memory_s.
         self.lam = math.exp(-self.M * self.dt_s / memory_s) if math.isfinite(memory_s) else 1.0
+        # compiled: the sums in _kernels.delay_accumulate (None: where built; False: the numpy form).
+        self.compiled = compiled
+        self._shifts64 = np.ascontiguousarray(self.shifts, dtype=np.int64)
+        self._S_flat = np.ascontiguousarray(model.S.reshape(model.rows, 9), dtype=float)
+        self._c = np.ascontiguousarray(model.c, dtype=float)
         self.reset()
 
     def reset(self) -> None:
@@ -119,6 +129,24 @@ class DelayTracker:
             self._buf0 += keep_from
 
     def _accumulate(self, starts: NDArray[np.int64]) -> None:
+        nb = starts.shape[0]
+        wts = self.lam ** np.arange(nb - 1, -1, -1, dtype=float)  # newest weighs 1
+        decay = self.lam**nb
+        k_mod = kernels.choose(self.compiled)
+        if k_mod is not None:
+            # The same sums in one compiled pass (no (shifts, boxes, rows, 3) temporaries).
+            model = self.model
+            k_mod.delay_accumulate(nb, self.shifts.size, model.rows, self.M, int(self.leaks), self.dt_s, decay,
+                                   np.ascontiguousarray(self._w), np.ascontiguousarray(self._y),
+                                   np.ascontiguousarray(starts, dtype=np.int64), self._shifts64,
+                                   self._S_flat, self._c, wts, self._A_bb, self._A_bc, self._rhs_b, self._rhs_c,
+                                   self._rr)
+        else:
+            self._accumulate_numpy(starts, wts, decay)
+        self._wsum = decay * self._wsum + float(np.sum(wts))
+        self.boxes += nb
+
+    def _accumulate_numpy(self, starts: NDArray[np.int64], wts: Array, decay: float) -> None:
         M, model = self.M, self.model
         cs = np.concatenate((np.zeros((1, 3)), np.cumsum(self._w, axis=0)))
         cy = np.concatenate((np.zeros((1, model.rows)), np.cumsum(self._y, axis=0)))
@@ -138,8 +166,6 @@ class DelayTracker:
         nb = starts.shape[0]
         k = model.rows
         S = G.shape[0]
-        wts = self.lam ** np.arange(nb - 1, -1, -1, dtype=float)  # newest weighs 1
-        decay = self.lam**nb
         # The weighted sums over boxes n (and rows j) as batched matrix products over the shifts s
         # (three-operand einsums cost several times as much): with Gw = wts_n G_snja,
         # A_bb = Σ_nj Gw_snja G_snjb, A_bc = Σ_n Gw_snja, rhs_b = Σ_nj Gw_snja r_snj.
@@ -150,8 +176,6 @@ class DelayTracker:
         self._rhs_b = decay * self._rhs_b + (Gw_rows.transpose(0, 2, 1) @ r.reshape(S, nb * k, 1))[:, :, 0]
         self._rhs_c = decay * self._rhs_c + wts @ r
         self._rr = decay * self._rr + (r * r).sum(axis=2) @ wts
-        self._wsum = decay * self._wsum + float(np.sum(wts))
-        self.boxes += nb
 
     def costs(self) -> Array:
         """Residual sum of squares per candidate shift (box units; weighted)."""
@@ -187,10 +211,12 @@ class DelayTracker:
             c2, c1, _ = np.polyfit(x, cost[lo_i:hi_i], 2)
         else:
             c2, c1 = 0.0, 0.0
-        # A negative cost (a sum of squares) shows the costs are rounding: a degenerate stream (a
-        # stuck sensor, nothing moving) whose singular normal equations fit every shift alike,
-        # which says nothing of the delay.
-        degenerate = bool(np.min(cost) < 0.0)
+        # Costs that differ by no more than rounding of the residuals' square sum (or a negative
+        # one: a sum of squares) are a degenerate stream (a stuck sensor, nothing moving) whose
+        # singular normal equations fit every shift alike, which says nothing of the delay.  Which
+        # of the two shows depends on the order the sums were taken in (compiled or numpy).
+        spread = float(np.max(cost) - np.min(cost))
+        degenerate = bool(np.min(cost) < 0.0) or spread <= _ROUNDING * float(np.max(np.abs(self._rr)))
         if c2 > 0 and not degenerate:
             vertex = float(np.clip(-c1 / (2.0 * c2), -L, L))
             # max(·, 0): a noise-free stream's best cost is zero up to rounding, either sign.
