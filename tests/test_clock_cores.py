@@ -173,3 +173,51 @@ def test_clock_model_cores_agree_to_the_bit(seed: int) -> None:
     s = fast.summary()
     assert s["array_reboots"] >= 1 and s["fc_implausible"] >= 1 and s["array_batches_duplicate"] >= 1
     assert s["fc"]["missing"] > 0 and s["array"]["missing"] > 0
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_input_router_cores_agree_to_the_bit(seed: int) -> None:
+    """The compiled route against the Python one, with their clock models, on the two streams plus
+    what the route must leave to the Python form or ignore: another IMU instance, another
+    system's array, an array of the wrong channel count and interval, an attitude."""
+    from companion.config import load_config
+    from companion.ingest.clocks import ClockModel, PyClockModel
+    from companion.ingest.inputs import InputRouter, PyInputRouter
+    from companion.mavlink.messages import AccelArrayFlat, AttitudeSample, ImuSample
+    from tests.conftest import ROOT
+
+    cfg = load_config(ROOT / "config" / "default.yaml")
+    fast, ref = InputRouter(cfg, ClockModel(200, 0.0)), PyInputRouter(cfg, PyClockModel(200, 0.0))
+    assert fast._fast and type(fast).route is not type(ref).route
+    rng = np.random.default_rng(seed)
+    stream = _two_streams(rng, 12.0)
+    for i, (kind, stamp, count, arrival) in enumerate(stream):
+        now_s = arrival * 1e-6 + 0.001
+        items: list[object]
+        if kind == "gyro":
+            w = tuple(float(x) for x in rng.normal(size=3))
+            items = [ImuSample(stamp, 1, 1, 0, w, (0.1, -0.2, -9.8))]
+            if i % 97 == 0:
+                items.append(ImuSample(stamp, 1, 1, 1, w, (0.0, 0.0, -9.8)))  # another instance
+        else:
+            vals = [float(x) for x in rng.normal(size=6 * count)]
+            items = [AccelArrayFlat(stamp, 200, 1, 0, 6, count, vals)]
+            if i % 89 == 0:
+                items.append(AccelArrayFlat(stamp, 200, 2, 0, 6, count, vals))  # another system
+            if i % 131 == 0:
+                items.append(AccelArrayFlat(stamp, 250, 1, 0, 6, count, vals))  # wrong interval
+                items.append(AccelArrayFlat(stamp, 200, 1, 0, 4, count, vals[:4 * count]))  # wrong channels
+            if i % 211 == 0:
+                items.append(AttitudeSample(stamp, (1.0, 0.0, 0.0, 0.0), 1, 1))
+        for item in items:
+            fast.route(item, now_s, round(arrival))  # type: ignore[arg-type]
+            ref.route(item, now_s, round(arrival))  # type: ignore[arg-type]
+        if i % 25 == 0:
+            a, b = fast.collect(), ref.collect()
+            for name in ("gyro_t_us", "gyro_rad_s", "fc_accel_m_s2", "accel_t_us", "accel_m_s2", "gyro_grid_t_us"):
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+            assert a.attitudes == b.attitudes
+    assert fast.counters == ref.counters and fast.last_gyro_s == ref.last_gyro_s
+    assert fast.last_accel_s == ref.last_accel_s and fast.take_new_reasons() == ref.take_new_reasons()
+    c = fast.counters
+    assert c.gyro_messages > 10_000 and c.accel_messages > 5_000 and c.rejected_batches > 0

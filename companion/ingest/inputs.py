@@ -18,6 +18,8 @@ Sources (``inputs`` section of the config):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +35,12 @@ from companion.mavlink.messages import (
     PositionFix,
 )
 from companion.timing.counter import Kind
+
+_clockfast: ModuleType | None
+try:
+    from companion.timing import _clockfast
+except ImportError:  # built without a C compiler (setup.py: optional)
+    _clockfast = None
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -126,8 +134,59 @@ class ChannelCombiner:
         return np.asarray(complete, dtype=np.int64), np.vstack(rows)
 
 
-class InputRouter:
-    """Decoded messages in, per-tick arrays of the configured streams out."""
+class _PyRouter:
+    """The router's per-message entry: what ``_clockfast.RouterCore`` does compiled for the two
+    streams of a board of its own, here the Python form for every message."""
+
+    __slots__ = ("_accel_component", "_accel_system", "_b_dt", "_b_n", "_b_t0", "_b_vals", "_fast", "_g_f",
+                 "_g_grid", "_g_t", "_g_w", "_gyro_component", "_gyro_imu", "_gyro_message", "_gyro_system",
+                 "_n_accel", "_n_gyro", "channels", "clock", "interval_us", "last_accel_s", "last_gyro_s")
+
+    def _route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
+        raise NotImplementedError  # InputRouter's
+
+    def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
+        """File one decoded message under its stream (or ignore it); `arrival_us` feeds the clock
+        maps (default: `now_s`)."""
+        self._route(item, now_s, arrival_us)
+
+
+if TYPE_CHECKING or _clockfast is None:
+    _RouterCore = _PyRouter
+else:
+    _clockfast.bind_router(ImuSample, AccelArrayFlat)
+    _RouterCore = _clockfast.RouterCore
+
+
+class _Router:
+    """Decoded messages in, per-tick arrays of the configured streams out; ``route`` is its
+    core's (``_PyRouter`` or the compiled one)."""
+
+    clock: ClockModel | None
+    channels: int
+    interval_us: float
+    last_gyro_s: float | None
+    last_accel_s: float | None
+    _g_t: list[int]
+    _g_grid: list[int]
+    _g_w: list[float]
+    _g_f: list[float]
+    _b_t0: list[int]
+    _b_dt: list[int]
+    _b_n: list[int]
+    _b_vals: list[float]
+    _gyro_message: str
+    _gyro_system: int
+    _gyro_component: int
+    _gyro_imu: int
+    _accel_system: int
+    _accel_component: int | None
+    _n_gyro: int
+    _n_accel: int
+    _fast: bool
+
+    if TYPE_CHECKING:
+        def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None: ...
 
     def __init__(self, cfg: Config, clock: ClockModel | None = None) -> None:
         self.cfg = cfg
@@ -155,7 +214,14 @@ class InputRouter:
             for message, imu_id in self._channel_map:
                 self._gates.setdefault((message, accel.system_id, accel.component_id if accel.component_id
                                         is not None else -1, imu_id), StampGate())
-        self.counters = RouterCounters()
+        self._counters = RouterCounters()
+        self._n_gyro = self._n_accel = 0
+        # The compiled route takes the two streams of a board of its own (and their clock model).
+        self._gyro_message = gyro.message
+        ids = (gyro.system_id, gyro.component_id, gyro.imu_id)
+        self._fast = self._array_mode and clock is not None and not self._gates and None not in ids
+        if None not in ids:
+            self._gyro_system, self._gyro_component, self._gyro_imu = (int(x) for x in ids)
         self._announced: set[str] = set()
         self._unannounced: list[str] = []
         self.last_gyro_s: float | None = None  # monotonic arrival of the newest gyro sample
@@ -168,17 +234,24 @@ class InputRouter:
     def _clear(self) -> None:
         self._g_t: list[int] = []
         self._g_grid: list[int] = []  # the gyro's grid time (two clocks), −1 before it is mapped
-        self._g_w: list[tuple[float, float, float]] = []
-        self._g_f: list[tuple[float, float, float]] = []
+        self._g_w: list[float] = []  # x, y, z of every sample in turn
+        self._g_f: list[float] = []
         self._b_t0: list[int] = []
         self._b_dt: list[int] = []
         self._b_n: list[int] = []
         self._b_vals: list[float] = []  # sample-major values of every batch, in arrival order
         self._att: list[AttitudeSample] = []
 
-    def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
-        """File one decoded message under its stream (or ignore it); `arrival_us` feeds the clock
-        maps (default: `now_s`)."""
+    @property
+    def counters(self) -> RouterCounters:
+        """The counts (those of the routed messages kept by the route as it runs, read now)."""
+        c = self._counters
+        c.gyro_messages, c.accel_messages = self._n_gyro, self._n_accel
+        return c
+
+    def _route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None:
+        """``route`` in Python (every message where the compiled core was not built, the unusual
+        ones where it was)."""
         local_us = float(round(now_s * 1e6) if arrival_us is None else arrival_us)
         if isinstance(item, ImuSample):
             if self._gates and not self._admit(item, local_us):
@@ -191,9 +264,9 @@ class InputRouter:
                     grid_t = self.clock.gyro_grid_us(item.t_us)
                     self._g_grid.append(-1 if grid_t is None else grid_t)
                 self._g_t.append(item.t_us)
-                self._g_w.append(item.omega_b_rad_s)
-                self._g_f.append(item.accel_b_m_s2)
-                self.counters.gyro_messages += 1
+                self._g_w.extend(item.omega_b_rad_s)
+                self._g_f.extend(item.accel_b_m_s2)
+                self._n_gyro += 1
                 self.last_gyro_s = now_s
             if self._combiner is not None and item.system_id == self._accel_system and (
                     self._accel_component is None or item.component_id == self._accel_component):
@@ -201,7 +274,7 @@ class InputRouter:
                 if targets and item.accel_valid:
                     for channel, axis in targets:
                         self._combiner.add(channel, item.t_us, item.accel_b_m_s2[axis])
-                    self.counters.accel_messages += 1
+                    self._n_accel += 1
                     self.last_accel_s = now_s
         elif isinstance(item, AccelArrayFlat | AccelArrayBatch):
             if not self._array_mode or item.system_id != self._accel_system or (
@@ -228,11 +301,11 @@ class InputRouter:
             else:
                 for row in item.samples_m_s2:
                     self._b_vals.extend(row)
-            self.counters.accel_messages += 1
+            self._n_accel += 1
             self.last_accel_s = now_s
         elif isinstance(item, AttitudeSample) and (item.system_id, item.component_id) == self._fc:
             self._att.append(item)
-            self.counters.attitude_messages += 1
+            self._counters.attitude_messages += 1
         elif isinstance(item, PositionFix) and item.valid and (item.system_id, item.component_id) == self._fc:
             self.latitude_deg = item.latitude_deg
 
@@ -243,13 +316,13 @@ class InputRouter:
             gate = self._gates.get((item.message, item.system_id, -1, item.imu_id))
         if gate is None or gate.admit(item.t_us, local_us):
             return True
-        self.counters.implausible += 1
+        self._counters.implausible += 1
         return False
 
     def _reject(self, reason: str) -> None:
-        self.counters.rejected_batches += 1
-        if len(self.counters.rejected_reasons) < 8:
-            self.counters.rejected_reasons.append(reason)
+        self._counters.rejected_batches += 1
+        if len(self._counters.rejected_reasons) < 8:
+            self._counters.rejected_reasons.append(reason)
         if reason not in self._announced and len(self._announced) < _MAX_ANNOUNCED:
             self._announced.add(reason)
             self._unannounced.append(reason)
@@ -300,3 +373,13 @@ class InputRouter:
         index = np.arange(int(counts.sum()), dtype=np.int64) - offsets
         out: IntArray = first + index * step
         return out
+
+
+class PyInputRouter(_Router, _PyRouter):
+    """``InputRouter`` on the Python core (the reference the compiled one is tested against; give
+    it a ``PyClockModel``)."""
+
+
+class InputRouter(_Router, _RouterCore):
+    """Decoded messages in, per-tick arrays of the configured streams out (see ``_Router``), on the
+    compiled core where it was built."""

@@ -663,12 +663,16 @@ static int delay_us(Model *m, double *out) {
     return (*out == -1.0 && PyErr_Occurred()) ? -1 : 0;
 }
 
-static PyObject *Model_on_gyro(Model *m, PyObject *args) {
-    PyObject *ot, *olocal;
-    if (!PyArg_ParseTuple(args, "OO", &ot, &olocal)) return NULL;
+static PyObject *model_on_gyro(Model *m, PyObject *ot, PyObject *olocal) {
     if (!is_none(m->fc_learning) || m->fc == NULL || !PyObject_TypeCheck(m->fc, &SourceType))
         return PyObject_CallMethodObjArgs((PyObject *)m, s_on_gyro, ot, olocal, NULL);
     return source_batch((Source *)m->fc, ot, ONE, olocal);
+}
+
+static PyObject *Model_on_gyro(Model *m, PyObject *args) {
+    PyObject *ot, *olocal;
+    if (!PyArg_ParseTuple(args, "OO", &ot, &olocal)) return NULL;
+    return model_on_gyro(m, ot, olocal);
 }
 
 static PyObject *Model_gyro_grid_us(Model *m, PyObject *ot) {
@@ -767,9 +771,7 @@ static int add_piece(Model *m, Core *c, long long g0, long long index, long long
     return ok ? 0 : -1;
 }
 
-static PyObject *Model_on_array_batch(Model *m, PyObject *args) {
-    PyObject *os, *on, *olocal;
-    if (!PyArg_ParseTuple(args, "OOO", &os, &on, &olocal)) return NULL;
+static PyObject *model_on_array_batch(Model *m, PyObject *os, PyObject *on, PyObject *olocal) {
     if (m->array == NULL || !PyObject_TypeCheck(m->array, &SourceType)) {
         PyErr_SetString(PyExc_TypeError, "ClockModel.array is not a SourceClock");
         return NULL;
@@ -799,6 +801,12 @@ static PyObject *Model_on_array_batch(Model *m, PyObject *args) {
     long long g0 = base + index * m->array_interval_us;
     if (add_piece(m, c, g0, index, count) < 0) return NULL;
     return PyLong_FromLongLong(g0);
+}
+
+static PyObject *Model_on_array_batch(Model *m, PyObject *args) {
+    PyObject *os, *on, *olocal;
+    if (!PyArg_ParseTuple(args, "OOO", &os, &on, &olocal)) return NULL;
+    return model_on_array_batch(m, os, on, olocal);
 }
 
 static int Model_traverse(Model *m, visitproc visit, void *arg) {
@@ -872,14 +880,247 @@ static PyTypeObject ModelType = {
     .tp_members = Model_members,
 };
 
+/* ---------------------------------------------------------------------------------------------
+ * RouterCore: the base of ingest.inputs.InputRouter, its `route` compiled for the two streams of
+ * an accelerometer board of its own (the configured gyro's HIGHRES_IMU and the board's
+ * ACCEL_ARRAY, with the clock model compiled); any other message, or configuration, goes to the
+ * Python form (InputRouter._route), which this does the same as, step for step.
+ */
+
+static PyObject *ImuCls = NULL, *ArrayCls = NULL, *K_IMPLAUSIBLE = NULL;
+static PyObject *s_route = NULL, *s_message = NULL, *s_system_id = NULL, *s_component_id = NULL, *s_imu_id = NULL;
+static PyObject *s_t_us = NULL, *s_omega = NULL, *s_accel = NULL, *s_interval = NULL, *s_channels = NULL;
+static PyObject *s_count = NULL, *s_values = NULL, *MINUS_ONE = NULL;
+
+typedef struct {
+    PyObject_HEAD
+    PyObject *clock, *g_t, *g_grid, *g_w, *g_f, *b_t0, *b_dt, *b_n, *b_vals, *last_gyro_s, *last_accel_s;
+    PyObject *gyro_message, *accel_component;
+    long long gyro_system, gyro_component, gyro_imu, accel_system, channels, n_gyro, n_accel;
+    double interval_us;
+    char fast;
+} Router;
+
+static int attr_ll(PyObject *o, PyObject *name, long long *out) {
+    PyObject *v = PyObject_GetAttr(o, name);
+    if (v == NULL) return -1;
+    int r = as_ll(v, out);
+    Py_DECREF(v);
+    return r;
+}
+
+static int extend(PyObject *list, PyObject *seq) {
+    Py_ssize_t n = PyList_GET_SIZE(list);
+    return PyList_SetSlice(list, n, n, seq);
+}
+
+/* 1: routed (or ignored, as the Python form would), 0: not the usual message (the Python form's),
+ * -1: error. */
+static int route_fast(Router *r, PyObject *item, PyObject *now_s, long long arrival) {
+    Model *m = (Model *)r->clock;
+    PyObject *tp = (PyObject *)Py_TYPE(item);
+    if (tp == ImuCls) {
+        PyObject *msg = PyObject_GetAttr(item, s_message);
+        if (msg == NULL) return -1;
+        int same = PyUnicode_Check(msg) && PyUnicode_Compare(msg, r->gyro_message) == 0;
+        Py_DECREF(msg);
+        if (PyErr_Occurred()) return -1;
+        long long sys, comp, imu;
+        if (attr_ll(item, s_system_id, &sys) || attr_ll(item, s_component_id, &comp) || attr_ll(item, s_imu_id, &imu))
+            return -1;
+        if (!same || sys != r->gyro_system || comp != r->gyro_component || imu != r->gyro_imu)
+            return 1; /* not the gyro; with a board of its own nothing else takes IMU messages */
+        PyObject *t = PyObject_GetAttr(item, s_t_us);
+        if (t == NULL) return -1;
+        PyObject *local = PyFloat_FromDouble((double)arrival);
+        PyObject *v = local ? model_on_gyro(m, t, local) : NULL;
+        Py_XDECREF(local);
+        if (v == NULL) {
+            Py_DECREF(t);
+            return -1;
+        }
+        int refused = v != Py_None && PyTuple_Check(v) && PyTuple_GET_ITEM(v, 0) == K_IMPLAUSIBLE;
+        Py_DECREF(v);
+        if (refused) {
+            Py_DECREF(t);
+            return 1; /* a stamp the FC's clock model refuses (counted there) */
+        }
+        PyObject *g = Model_gyro_grid_us(m, t);
+        if (g == NULL) {
+            Py_DECREF(t);
+            return -1;
+        }
+        PyObject *w = PyObject_GetAttr(item, s_omega), *f = w ? PyObject_GetAttr(item, s_accel) : NULL;
+        int bad = f == NULL || PyList_Append(r->g_grid, g == Py_None ? MINUS_ONE : g) < 0
+                  || PyList_Append(r->g_t, t) < 0 || extend(r->g_w, w) < 0 || extend(r->g_f, f) < 0;
+        Py_DECREF(g);
+        Py_DECREF(t);
+        Py_XDECREF(w);
+        Py_XDECREF(f);
+        if (bad) return -1;
+        r->n_gyro += 1;
+        Py_INCREF(now_s);
+        Py_XSETREF(r->last_gyro_s, now_s);
+        return 1;
+    }
+    if (tp == ArrayCls) {
+        long long sys, comp, channels, count;
+        if (attr_ll(item, s_system_id, &sys) || attr_ll(item, s_component_id, &comp)) return -1;
+        if (sys != r->accel_system) return 1;
+        if (!is_none(r->accel_component)) {
+            long long want;
+            if (as_ll(r->accel_component, &want)) return -1;
+            if (comp != want) return 1;
+        }
+        PyObject *oi = PyObject_GetAttr(item, s_interval);
+        if (oi == NULL) return -1;
+        double interval = PyFloat_AsDouble(oi);
+        Py_DECREF(oi);
+        if (interval == -1.0 && PyErr_Occurred()) return -1;
+        if (attr_ll(item, s_channels, &channels)) return -1;
+        if (channels != r->channels || fabs(interval - r->interval_us) > 0.5) return 0; /* refused: said there */
+        PyObject *t = PyObject_GetAttr(item, s_t_us), *n = t ? PyObject_GetAttr(item, s_count) : NULL;
+        PyObject *local = n ? PyFloat_FromDouble((double)arrival) : NULL;
+        PyObject *g0 = local ? model_on_array_batch(m, t, n, local) : NULL;
+        Py_XDECREF(t);
+        Py_XDECREF(local);
+        if (g0 == NULL) {
+            Py_XDECREF(n);
+            return -1;
+        }
+        if (g0 == Py_None) {
+            Py_DECREF(g0);
+            Py_DECREF(n);
+            return 1; /* a duplicate, an implausible stamp, or before the clocks are mapped */
+        }
+        PyObject *dt = PyLong_FromLongLong(m->array_interval_us), *vals = PyObject_GetAttr(item, s_values);
+        int bad = dt == NULL || vals == NULL || PyList_Append(r->b_t0, g0) < 0 || PyList_Append(r->b_dt, dt) < 0
+                  || PyList_Append(r->b_n, n) < 0 || extend(r->b_vals, vals) < 0;
+        Py_DECREF(g0);
+        Py_DECREF(n);
+        Py_XDECREF(dt);
+        Py_XDECREF(vals);
+        if (bad) return -1;
+        (void)count;
+        r->n_accel += 1;
+        Py_INCREF(now_s);
+        Py_XSETREF(r->last_accel_s, now_s);
+        return 1;
+    }
+    return 0;
+}
+
+static PyObject *Router_route(Router *r, PyObject *args, PyObject *kwargs) {
+    static char *kw[] = {"item", "now_s", "arrival_us", NULL};
+    PyObject *item, *now_s, *arrival = Py_None;
+    if (!PyArg_ParseTupleAndKeywords(args, kwargs, "OO|O", kw, &item, &now_s, &arrival)) return NULL;
+    if (r->fast && r->clock != NULL && PyObject_TypeCheck(r->clock, &ModelType) && PyLong_CheckExact(arrival)
+        && PyFloat_CheckExact(now_s) && r->g_t && r->g_grid && r->g_w && r->g_f && r->b_t0 && r->b_dt && r->b_n
+        && r->b_vals && PyList_CheckExact(r->g_t) && PyList_CheckExact(r->g_grid) && PyList_CheckExact(r->g_w)
+        && PyList_CheckExact(r->g_f) && PyList_CheckExact(r->b_t0) && PyList_CheckExact(r->b_dt)
+        && PyList_CheckExact(r->b_n) && PyList_CheckExact(r->b_vals) && r->gyro_message) {
+        long long a;
+        if (as_ll(arrival, &a)) return NULL;
+        int done = route_fast(r, item, now_s, a);
+        if (done < 0) return NULL;
+        if (done) Py_RETURN_NONE;
+    }
+    return PyObject_CallMethodObjArgs((PyObject *)r, s_route, item, now_s, arrival, NULL);
+}
+
+static int Router_traverse(Router *r, visitproc visit, void *arg) {
+    Py_VISIT(r->clock);
+    Py_VISIT(r->g_t);
+    Py_VISIT(r->g_grid);
+    Py_VISIT(r->g_w);
+    Py_VISIT(r->g_f);
+    Py_VISIT(r->b_t0);
+    Py_VISIT(r->b_dt);
+    Py_VISIT(r->b_n);
+    Py_VISIT(r->b_vals);
+    Py_VISIT(r->last_gyro_s);
+    Py_VISIT(r->last_accel_s);
+    Py_VISIT(r->gyro_message);
+    Py_VISIT(r->accel_component);
+    return 0;
+}
+
+static int Router_clear(Router *r) {
+    Py_CLEAR(r->clock);
+    Py_CLEAR(r->g_t);
+    Py_CLEAR(r->g_grid);
+    Py_CLEAR(r->g_w);
+    Py_CLEAR(r->g_f);
+    Py_CLEAR(r->b_t0);
+    Py_CLEAR(r->b_dt);
+    Py_CLEAR(r->b_n);
+    Py_CLEAR(r->b_vals);
+    Py_CLEAR(r->last_gyro_s);
+    Py_CLEAR(r->last_accel_s);
+    Py_CLEAR(r->gyro_message);
+    Py_CLEAR(r->accel_component);
+    return 0;
+}
+
+static void Router_dealloc(Router *r) {
+    PyObject_GC_UnTrack(r);
+    Router_clear(r);
+    Py_TYPE(r)->tp_free((PyObject *)r);
+}
+
+#define RO(name, field) {name, T_OBJECT, offsetof(Router, field), 0, NULL}
+#define RL(name, field) {name, T_LONGLONG, offsetof(Router, field), 0, NULL}
+static PyMemberDef Router_members[] = {
+    RO("clock", clock), RO("_g_t", g_t), RO("_g_grid", g_grid), RO("_g_w", g_w), RO("_g_f", g_f),
+    RO("_b_t0", b_t0), RO("_b_dt", b_dt), RO("_b_n", b_n), RO("_b_vals", b_vals), RO("last_gyro_s", last_gyro_s),
+    RO("last_accel_s", last_accel_s), RO("_gyro_message", gyro_message), RO("_accel_component", accel_component),
+    RL("_gyro_system", gyro_system), RL("_gyro_component", gyro_component), RL("_gyro_imu", gyro_imu),
+    RL("_accel_system", accel_system), RL("channels", channels), RL("_n_gyro", n_gyro), RL("_n_accel", n_accel),
+    {"interval_us", T_DOUBLE, offsetof(Router, interval_us), 0, NULL},
+    {"_fast", T_BOOL, offsetof(Router, fast), 0, NULL},
+    {NULL, 0, 0, 0, NULL},
+};
+
+static PyMethodDef Router_methods[] = {
+    {"route", (PyCFunction)(void (*)(void))Router_route, METH_VARARGS | METH_KEYWORDS,
+     "route(item, now_s, arrival_us=None): file one decoded message under its stream (or ignore it)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static PyTypeObject RouterType = {
+    PyVarObject_HEAD_INIT(NULL, 0)
+    .tp_name = "companion.timing._clockfast.RouterCore",
+    .tp_basicsize = sizeof(Router),
+    .tp_flags = Py_TPFLAGS_DEFAULT | Py_TPFLAGS_BASETYPE | Py_TPFLAGS_HAVE_GC,
+    .tp_doc = "The input router's per-message step (the base of ingest.inputs.InputRouter).",
+    .tp_new = PyType_GenericNew,
+    .tp_dealloc = (destructor)Router_dealloc,
+    .tp_traverse = (traverseproc)Router_traverse,
+    .tp_clear = (inquiry)Router_clear,
+    .tp_methods = Router_methods,
+    .tp_members = Router_members,
+};
+
+static PyObject *bind_router(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *imu, *array;
+    if (!PyArg_ParseTuple(args, "OO", &imu, &array)) return NULL;
+    if (!PyType_Check(imu) || !PyType_Check(array)) return PyErr_Format(PyExc_TypeError, "two classes");
+    Py_INCREF(imu);
+    Py_XSETREF(ImuCls, imu);
+    Py_INCREF(array);
+    Py_XSETREF(ArrayCls, array);
+    Py_RETURN_NONE;
+}
+
 static PyObject *bind(PyObject *self, PyObject *args) {
     PyObject *kind, *verdict_cls;
     if (!PyArg_ParseTuple(args, "OO", &kind, &verdict_cls)) return NULL;
     if (!PyType_Check(verdict_cls) || !PyType_IsSubtype((PyTypeObject *)verdict_cls, &PyTuple_Type))
         return PyErr_Format(PyExc_TypeError, "Verdict must be a tuple type");
-    PyObject **slots[] = {&K_NEXT, &K_GAP, &K_LATE, &K_DUPLICATE, &K_RESET};
-    const char *names[] = {"NEXT", "GAP", "LATE", "DUPLICATE", "RESET"};
-    for (int i = 0; i < 5; i++) {
+    PyObject **slots[] = {&K_NEXT, &K_GAP, &K_LATE, &K_DUPLICATE, &K_RESET, &K_IMPLAUSIBLE};
+    const char *names[] = {"NEXT", "GAP", "LATE", "DUPLICATE", "RESET", "IMPLAUSIBLE"};
+    for (int i = 0; i < 6; i++) {
         PyObject *member = PyObject_GetAttrString(kind, names[i]);
         if (member == NULL) return NULL;
         Py_XSETREF(*slots[i], member);
@@ -891,6 +1132,7 @@ static PyObject *bind(PyObject *self, PyObject *args) {
 
 static PyMethodDef methods[] = {
     {"bind", bind, METH_VARARGS, "bind(Kind, Verdict): the counter's verdict types."},
+    {"bind_router", bind_router, METH_VARARGS, "bind_router(ImuSample, AccelArrayFlat): the routed message types."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -899,20 +1141,24 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "_clockfast", NULL, -
 PyMODINIT_FUNC PyInit__clockfast(void) {
     PyObject **names[] = {&s_sync, &s_fit, &s_append, &s_on_batch, &s_timesync, &s_arrival, &s_arrivals,
                           &s_local_c_us, &s_rate, &s_source_c_us, &s_on_gyro, &s_gyro_grid_us, &s_array_verdict,
-                          &s_array_delay_us, &s_clock, &s_fit_method};
+                          &s_array_delay_us, &s_clock, &s_fit_method, &s_route, &s_message, &s_system_id,
+                          &s_component_id, &s_imu_id, &s_t_us, &s_omega, &s_accel, &s_interval, &s_channels,
+                          &s_count, &s_values};
     const char *text[] = {"_sync", "fit", "append", "_on_batch", "_timesync", "_arrival", "arrivals",
                           "local_c_us", "rate", "source_c_us", "_on_gyro", "_gyro_grid_us", "_array_verdict",
-                          "array_delay_us", "clock", "fit"};
+                          "array_delay_us", "clock", "fit", "_route", "message", "system_id", "component_id",
+                          "imu_id", "t_us", "omega_b_rad_s", "accel_b_m_s2", "sample_interval_us", "channels",
+                          "count", "values_m_s2"};
     for (size_t i = 0; i < sizeof names / sizeof names[0]; i++)
         if ((*names[i] = PyUnicode_InternFromString(text[i])) == NULL) return NULL;
-    if ((ONE = PyLong_FromLong(1)) == NULL) return NULL;
-    PyTypeObject *types[] = {&CoreType, &LineType, &SourceType, &ModelType};
-    const char *type_names[] = {"CounterCore", "LineCore", "SourceCore", "ModelCore"};
-    for (int i = 0; i < 4; i++)
+    if ((ONE = PyLong_FromLong(1)) == NULL || (MINUS_ONE = PyLong_FromLong(-1)) == NULL) return NULL;
+    PyTypeObject *types[] = {&CoreType, &LineType, &SourceType, &ModelType, &RouterType};
+    const char *type_names[] = {"CounterCore", "LineCore", "SourceCore", "ModelCore", "RouterCore"};
+    for (int i = 0; i < 5; i++)
         if (PyType_Ready(types[i]) < 0) return NULL;
     PyObject *m = PyModule_Create(&module);
     if (m == NULL) return NULL;
-    for (int i = 0; i < 4; i++) {
+    for (int i = 0; i < 5; i++) {
         Py_INCREF(types[i]);
         if (PyModule_AddObject(m, type_names[i], (PyObject *)types[i]) < 0) {
             Py_DECREF(types[i]);
