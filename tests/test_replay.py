@@ -362,3 +362,18 @@ def test_blas_runs_one_thread_unless_the_environment_chooses(tmp_path: Path) -> 
     assert os.waitstatus_to_exitcode(status) == 0
     # One thread cannot use more CPU than wall time; spinning BLAS threads took ~1.9× on 2 cores.
     assert usage.ru_utime + usage.ru_stime < 1.15 * wall_s
+
+
+@pytest.mark.parametrize("path", ["/dev/zero", "DIR", "FIFO"])
+def test_an_input_that_is_not_a_regular_file_is_refused_before_it_is_read(path: str, tmp_path: Path) -> None:
+    """A device, a directory or a pipe given as the .npz: zipfile seeks to the end of what it is
+    given and reads back from there, and /dev/zero has no end (it read until memory ran out)."""
+    if path == "DIR":
+        path = str(tmp_path)
+    elif path == "FIFO":
+        path = str(tmp_path / "fifo")
+        os.mkfifo(path)  # opening it would block until a writer came
+    with pytest.raises(InputDataError, match="not a regular file"):
+        NpzStream(path)
+    out = companion("replay", "--input", path, "--config", "config/default.yaml", "--json", "--quiet")
+    assert out.returncode == 2 and out.stderr.count("\n") == 1 and "not a regular file" in out.stderr, out.stderr

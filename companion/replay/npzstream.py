@@ -9,6 +9,8 @@ which copies every chunk three times (its buffer, the concatenation, the convers
 from __future__ import annotations
 
 import io
+import os
+import stat
 import struct
 import zipfile
 import zlib
@@ -79,6 +81,16 @@ class NpzStream:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
+        # Only a regular file has an end to find the zip directory from: zipfile reads a device
+        # such as /dev/zero until memory runs out, and opening a pipe blocks for a writer.
+        try:
+            mode = os.stat(self.path).st_mode
+        except FileNotFoundError:
+            raise InputDataError(f"{self.path}: file not found") from None
+        except OSError as exc:
+            raise InputDataError(f"{self.path}: cannot read ({exc.strerror})") from None
+        if not stat.S_ISREG(mode):
+            raise InputDataError(f"{self.path}: not a regular file (an .npz is needed)")
         try:
             self._zip = zipfile.ZipFile(self.path)
         except FileNotFoundError:
