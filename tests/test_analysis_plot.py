@@ -91,3 +91,18 @@ def test_plot_refuses_what_it_cannot_read(tmp_path: Path, capsys: pytest.Capture
     empty.write_bytes(b"")
     assert main(["plot", str(empty)]) == 2
     assert "is this a recording of the service" in capsys.readouterr().err
+
+
+def test_a_long_recording_keeps_a_bounded_stride_of_its_rates(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The rates (the gyro's 1 kHz, the outputs' 50 Hz) are kept as every k-th sample, k doubling
+    whenever more than the cap have been kept, so memory stays bounded however long the flight (an
+    hour of raw gyro as tuples was half a gigabyte); the picture draws at most _MAX_POINTS anyway.
+    Here the cap is 8: of 30 samples every 4th stays, exactly those."""
+    monkeypatch.setattr(plot, "_KEEP_RATES", 8)
+    tlog = tmp_path / "long.tlog"
+    truth = _service_tlog(tlog, 30)
+    s = plot.series_from_tlog(str(tlog))
+    assert s.raw_rate_rad_s.size == s.corrected_rate_rad_s.size == 8
+    np.testing.assert_allclose(s.raw_rate_rad_s.values[:, 2], truth["raw_z"][::4], rtol=1e-6)
+    np.testing.assert_allclose(s.raw_rate_rad_s.t_s, np.arange(0, 30, 4) * 0.1, atol=1e-9)
+    assert s.bias_rad_s.size == s.euler_rad.size == 30  # the slow series whole (yaw unwraps on them)

@@ -85,6 +85,12 @@ def series_from_npz(path: str) -> RunSeries:
                      Track.empty(3), Track(t, nis), Track.empty(1))
 
 
+# The rate series of a recording (the gyro's 1 kHz, the corrected rate's 50 Hz) are kept as every
+# k-th sample, at most this many (memory bounded for any flight; drawn thinned to _MAX_POINTS).
+_KEEP_RATES = 20_000
+_STRIDED = ("raw", "corr")
+
+
 def series_from_tlog(path: str, config_path: str | None = None, progress: Progress | None = None) -> RunSeries:
     """A recording of the live service (link.tlog): its outputs and the autopilot's inputs.
 
@@ -102,7 +108,23 @@ def series_from_tlog(path: str, config_path: str | None = None, progress: Progre
     cols: dict[str, tuple[list[float], list[Any]]] = {k: ([], []) for k in
                                                       ("bias", "std", "nis", "health", "raw", "corr", "att", "ref")}
 
+    seen = dict.fromkeys(_STRIDED, 0)  # samples of each strided series so far
+    stride = dict.fromkeys(_STRIDED, 1)
+
     def add(key: str, t: float, value: Any) -> None:
+        if key in seen:
+            # Every stride-th sample; past _KEEP_RATES kept, every other one of them goes and the
+            # stride doubles (the same samples as a stride that large from the start).
+            n, k = seen[key], stride[key]
+            seen[key] = n + 1
+            if n % k:
+                return
+            ts, vs = cols[key]
+            if len(ts) >= _KEEP_RATES:
+                del ts[1::2], vs[1::2]
+                stride[key] = k = 2 * k
+                if n % k:
+                    return
         cols[key][0].append(t)
         cols[key][1].append(value)
 
