@@ -84,6 +84,28 @@ def test_in_flight_without_an_attitude_message_warns_and_uses_gravity() -> None:
     assert any("no FC attitude" in n for n in eng.notices)
 
 
+@pytest.mark.parametrize("scenario", ["paper", "paper_rest"])
+def test_attitudes_on_another_clock_than_the_gyro_are_said_not_silently_unused(scenario: str) -> None:
+    """A flight controller whose HIGHRES_IMU carries UNIX µs while ATTITUDE carries its boot ms:
+    no attitude ever falls in the alignment's span, so the heading cannot come from it; the
+    service says why (a STATUSTEXT), at rest as in flight."""
+    cfg, run = _run(scenario, 3.0, rest_s=3.0 if scenario == "paper_rest" else None)
+    fs = cfg.filter.sample_rate_hz
+    unix_us = 1_760_000_000_000_000  # the gyro's stamps: UNIX time
+    eng = Engine(cfg)
+    m = run.meas
+    for k in range(0, int(2.5 * fs), 250):
+        sl = slice(k, k + 250)
+        t = unix_us + (np.arange(sl.start, sl.stop) * DT_US).astype(np.int64)
+        att = [AttitudeSample(int(k * DT_US) // 1000 * 1000, tuple(run.truth.q_nb[k]), 1, 1)]  # boot ms
+        eng.feed([GridBlock(t, m.gyro_rad_s[sl], m.accel_m_s2[sl], np.zeros(t.size, dtype=bool), False)],
+                 t[::5], m.fc_accel_m_s2[sl][::5], att)
+    assert eng.phase is Phase.RUNNING
+    assert eng.last_start is not None and eng.last_start.attitude_from == "gravity"
+    said = [n for n in eng.notices if "ATTITUDE" in n]
+    assert len(said) == 1 and len(f"CMP: {said[0]}") <= 50, said
+
+
 def _running(cfg: Config, run: SimulatedRun, seconds: float) -> Engine:
     fs = cfg.filter.sample_rate_hz
     att = {0: AttitudeSample(0, tuple(run.truth.q_nb[0]), 1, 1)}

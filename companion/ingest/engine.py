@@ -73,6 +73,9 @@ BoolArray = NDArray[np.bool_]
 _ATTITUDE_REACH_US = 1_000_000
 # Attitudes stamped this close (µs) to the end of the alignment are not used (see _attitude_near).
 _ATTITUDE_SETTLE_US = 250_000
+# Attitudes this far from the gyro's time (µs) are on another clock: a flight controller stamping
+# HIGHRES_IMU in UNIX µs and ATTITUDE in its boot ms; their heading cannot be carried to the gyro.
+_ATTITUDE_OTHER_CLOCK_US = 60_000_000
 # Floor of a transferred bias variance ((rad/s)²) so a seeded covariance is never singular.
 _MIN_BIAS_VAR = 1e-12
 # A GPS latitude is taken when it moves by more than this (deg): the Earth rate moves by Ω_E·Δφ,
@@ -163,6 +166,7 @@ class Engine:
         self._attitudes: deque[AttitudeSample] = deque(maxlen=32)
         self._fix_latitude_deg: float | None = None  # from the flight controller's GPS fix
         self._latitude_said = False
+        self._attitude_clock_said = False
         self.calibration_suspect = False  # the running filter's calibration check fails now
         self.calibration_suspect_count = 0  # times it started to fail
         self._clear_alignment()
@@ -316,6 +320,11 @@ class Engine:
         resume = self._resume
         still = startup.is_still(gyro_noise(cfg), cfg.filter.sample_rate_hz, g, f_b, force_measured=measured)
         attitude = self._attitude_near(int(t[0]), int(t[-1]))
+        if attitude is None and self._attitudes and not self._attitude_clock_said:
+            newest = max(a.t_us for a in self._attitudes)
+            if abs(newest - int(t[-1])) > _ATTITUDE_OTHER_CLOCK_US:
+                self._attitude_clock_said = True
+                self.notices.append("FC ATTITUDE time is not the gyro's: unused")
         dt = self.dt_s
         if still:
             mean = np.mean(g, axis=0)
