@@ -93,7 +93,29 @@ class ClockFit:
         return float(np.sqrt(self.var_c_us2 + d * d * self.var_rate))
 
 
-class _PyLine:
+class _LineState:
+    """The windowed line's state, as its core holds it (members of the compiled core, slots of
+    ``_PyLine``): named here once for the type checker."""
+
+    __slots__ = ()
+
+    envelope: bool
+    detrend_rate: float
+    prior_rate: float
+    window_us: float
+    min_rate_windows: int
+    _points: deque[tuple[float, float]]
+    origin_source: float | None
+    origin_local: float
+    _win: int
+    _best_key: float
+    _best: tuple[float, float] | None
+    _fit: ClockFit | None
+    _dirty: bool
+    kind: Source
+
+
+class _PyLine(_LineState):
     """The windowed line's per-observation step: what ``_clockfast.LineCore`` does compiled, here
     operation for operation in the same order (the tests run both)."""
 
@@ -113,18 +135,6 @@ class _PyLine:
         "prior_rate",
         "window_us",
     )
-
-    envelope: bool
-    detrend_rate: float
-    window_us: float
-    min_rate_windows: int
-    _points: deque[tuple[float, float]]
-    origin_source: float | None
-    origin_local: float
-    _win: int
-    _best_key: float
-    _best: tuple[float, float] | None
-    _dirty: bool
 
     def fit(self) -> ClockFit | None:
         raise NotImplementedError  # _WindowedLine's
@@ -164,24 +174,9 @@ else:
     _LineCore = _clockfast.LineCore
 
 
-class _Line:
+class _Line(_LineState):
     """Best observation per source-time window, and a line through the windows' best; ``add`` is
     its core's (``_PyLine`` or the compiled one)."""
-
-    envelope: bool
-    detrend_rate: float
-    prior_rate: float
-    window_us: float
-    min_rate_windows: int
-    _points: deque[tuple[float, float]]
-    origin_source: float | None
-    origin_local: float
-    _win: int
-    _best_key: float
-    _best: tuple[float, float] | None
-    _fit: ClockFit | None
-    _dirty: bool
-    kind: Source
 
     def __init__(self, window_us: int, windows: int, min_rate_windows: int, envelope: bool) -> None:
         # envelope: the key is the local − source difference, detrended by the current rate (a

@@ -95,7 +95,45 @@ class CounterStats:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-class _PyCore:
+class _CounterState:
+    """The counter's state, as its core holds it (members of the compiled core, slots of
+    ``_PyCore``): named here once for the type checker."""
+
+    __slots__ = ()
+
+    nominal_us: float
+    max_rel: float
+    memory_us: float
+    _lo_us: float
+    _hi_us: float
+    _interval: float
+    _prior_us: float
+    _w: float
+    _mk: float
+    _ms: float
+    _ckk: float
+    _cks: float
+    _lam: float
+    max_gap_us: int
+    max_back_us: int
+    max_consecutive_late: int
+    epoch: int
+    _origin_us: int
+    _next: int
+    _consecutive_late: int
+    _last_k: int
+    _lam_step: int
+    _st_batches: int
+    _st_samples: int
+    _st_gaps: int
+    _st_missing: int
+    _st_late: int
+    _st_duplicates: int
+    _st_resets: int
+    _st_max_abs_deviation_us: float
+
+
+class _PyCore(_CounterState):
     """The counter's per-batch arithmetic: what ``_clockfast.CounterCore`` does compiled, here
     operation for operation in the same order (the same doubles to the bit; the tests run both).
     Its state is the members named below; ``SampleCounter`` sets them."""
@@ -134,36 +172,6 @@ class _PyCore:
         "nominal_us",
     )
 
-    nominal_us: float
-    max_rel: float
-    memory_us: float
-    _lo_us: float
-    _hi_us: float
-    _interval: float
-    _prior_us: float
-    _w: float
-    _mk: float
-    _ms: float
-    _ckk: float
-    _cks: float
-    _lam: float
-    max_gap_us: int
-    max_back_us: int
-    max_consecutive_late: int
-    epoch: int
-    _origin_us: int
-    _next: int
-    _consecutive_late: int
-    _last_k: int
-    _lam_step: int
-    _st_batches: int
-    _st_samples: int
-    _st_gaps: int
-    _st_missing: int
-    _st_late: int
-    _st_duplicates: int
-    _st_resets: int
-    _st_max_abs_deviation_us: float
 
     def __init__(self) -> None:
         self._recent: deque[int] = deque(maxlen=_RECENT)
@@ -260,41 +268,11 @@ def compiled() -> bool:
     return _Core is not _PyCore
 
 
-class _Counter:
+class _Counter(_CounterState):
     """One source's sample index from its batch stamps (see the module docstring); the per-batch
     arithmetic is its core's (``_PyCore`` or the compiled one)."""
 
-    # The core's members and methods (mypy's view: the class is built on a core below).
-    nominal_us: float
-    max_rel: float
-    memory_us: float
-    _lo_us: float
-    _hi_us: float
-    _interval: float
-    _prior_us: float
-    _w: float
-    _mk: float
-    _ms: float
-    _ckk: float
-    _cks: float
-    _lam: float
-    max_gap_us: int
-    max_back_us: int
-    max_consecutive_late: int
-    epoch: int
-    _origin_us: int
-    _next: int
-    _consecutive_late: int
-    _last_k: int
-    _lam_step: int
-    _st_batches: int
-    _st_samples: int
-    _st_gaps: int
-    _st_missing: int
-    _st_late: int
-    _st_duplicates: int
-    _st_resets: int
-    _st_max_abs_deviation_us: float
+    # The core's methods (mypy's view: the class is built on a core below).
 
     if TYPE_CHECKING:
         def stamp_us(self, index: float) -> float: ...
