@@ -22,6 +22,9 @@ from companion.timing.timesync import RoundTrip
 
 # A step back of the FC time base larger than this (µs) is a reboot of the flight controller.
 _TIME_BASE_JUMP_US = 100_000
+# FC gyro stamps remembered to tell a duplicate from a reordered sample (more than the counter
+# keeps, _RECENT batches: a reorder farther back is a reset).
+_TAKEN_FC_KEPT = 1024
 
 
 def _increasing(t: NDArray[np.int64], floor: int | None) -> NDArray[np.int64]:
@@ -55,6 +58,10 @@ class IngestPipeline:
         self._last_fc_us: int | None = None  # FC time of the newest sample handed to the engine
         self._restart_pending = False  # a restart whose samples were all before FC time 0 (_after_fc_zero)
         self._implausible_said: set[str] = set()  # sources whose refused stamps were announced
+        # Two clocks: gyro samples behind the grid's newest (reordered across ticks: the grid has
+        # moved past them), not duplicates of a stamp already taken, and the FC stamps taken lately.
+        self.gyro_behind = 0
+        self._taken_fc_us = np.empty(0, dtype=np.int64)
 
     @property
     def implausible_stamps(self) -> int:
@@ -79,6 +86,17 @@ class IngestPipeline:
         """One decoded input message: `now_s` the service's clock (staleness), `arrival_us` when
         the link received it (its clock maps; default `now_s`)."""
         self.router.route(item, now_s, round(now_s * 1e6) if arrival_us is None else arrival_us)
+
+    def _count_behind(self, grid_t: NDArray[np.int64], fc_t: NDArray[np.int64]) -> None:
+        """Count the gyro samples the grid will drop as behind its newest (their grid times are
+        in FC stamp order: a later stamp never gets an earlier grid time), less duplicates of a
+        stamp already taken (no loss: the counter did not count them missing)."""
+        newest = self.grid.newest_gyro_t_us
+        if grid_t.size and newest is not None and int(grid_t.min()) <= newest:
+            behind = fc_t[grid_t <= newest]
+            self.gyro_behind += int(np.count_nonzero(~np.isin(behind, self._taken_fc_us)))
+        if fc_t.size:
+            self._taken_fc_us = np.concatenate((self._taken_fc_us, fc_t))[-_TAKEN_FC_KEPT:]
 
     def _in_fc_time(self, blocks: list[GridBlock]) -> list[GridBlock]:
         """The blocks as the engine needs them: FC time increasing within a block, and across blocks
@@ -180,10 +198,14 @@ class IngestPipeline:
                 self.grid.counters.accel_samples_in += unmapped - self._unmapped_seen
                 self.grid.counters.skipped += unmapped - self._unmapped_seen
                 self._unmapped_seen = unmapped
+        if self.clock is not None:
+            self._count_behind(gyro_t, inp.gyro_t_us[inp.gyro_grid_t_us >= 0])
         self.grid.add_gyro(gyro_t, gyro_w)
         self.grid.add_accel(inp.accel_t_us, inp.accel_m_s2)
         if self.clock is not None:
-            self.grid.counters.gyro_dropped = self.clock.gyro_missing
+            # The FC counter's missing samples are net of late ones (a late sample fills the gap its
+            # successor opened); one that came after the grid had moved past it is lost after all.
+            self.grid.counters.gyro_dropped = self.clock.gyro_missing + self.gyro_behind
         blocks = self.grid.take()
         if self.clock is not None:
             blocks = self._after_fc_zero(self._in_fc_time(
