@@ -30,7 +30,7 @@ from companion.estimator.delay import DelayEstimate, DelayTracker
 from companion.estimator.geometry import ArrayModel
 from companion.ingest.grid import GridBlock
 from companion.timing.clockmap import ClockMap
-from companion.timing.counter import Kind, PySampleCounter, SampleCounter, Verdict
+from companion.timing.counter import DEFAULT_MAX_PPM, Kind, PySampleCounter, SampleCounter, Verdict
 from companion.timing.median import median
 from companion.timing.timebase import AnySourceClock, PySourceClock, SourceClock, TimeBase, status_text
 from companion.timing.timesync import RoundTrip
@@ -103,14 +103,19 @@ def learnt_interval_us(stamps: list[int]) -> float:
     return max(float(interval), 1.0)
 
 
-def _learnt_clock(stamps: list[int], clock: ClockMap, *, compiled: bool = True) -> AnySourceClock:
-    """The SourceClock of a stream whose interval is learnt from `stamps`: its counter may move
-    the interval by the learning's uncertainty (_LEARNT_MAX_PPM).  compiled=False: on the Python
-    cores (PyClockModel's)."""
-    interval = learnt_interval_us(stamps)
+def _source_clock(interval_us: float, *, compiled: bool = True, clock: ClockMap | None = None,
+                  max_ppm: float = DEFAULT_MAX_PPM) -> AnySourceClock:
+    """A source clock on the compiled cores, or (compiled=False: PyClockModel's) on the Python ones."""
     if not compiled:
-        return PySourceClock(interval, counter=PySampleCounter(interval, max_ppm=_LEARNT_MAX_PPM), clock=clock)
-    return SourceClock(interval, counter=SampleCounter(interval, max_ppm=_LEARNT_MAX_PPM), clock=clock)
+        return PySourceClock(interval_us, counter=PySampleCounter(interval_us, max_ppm=max_ppm),
+                             clock=clock if clock is not None else ClockMap(compiled=False))
+    return SourceClock(interval_us, counter=SampleCounter(interval_us, max_ppm=max_ppm), clock=clock)
+
+
+def _learnt_clock(stamps: list[int], clock: ClockMap, *, compiled: bool = True) -> AnySourceClock:
+    """The source clock of a stream whose interval is learnt from `stamps`: its counter may move
+    the interval by the learning's uncertainty (_LEARNT_MAX_PPM)."""
+    return _source_clock(learnt_interval_us(stamps), compiled=compiled, clock=clock, max_ppm=_LEARNT_MAX_PPM)
 
 
 class StampGate:
@@ -214,9 +219,9 @@ class _Model:
         self.array_interval_us = int(array_interval_us)
         # The flight controller's clock; its sample grid is the gyro's own rate, learnt from the
         # first stamps (autopilots stream HIGHRES_IMU at whatever rate they were asked).
-        self.fc = self._source(1000.0)
+        self.fc = _source_clock(1000.0, compiled=self._compiled)
         self._fc_learning: list[tuple[int, float]] | None = []
-        self.array = self._source(float(array_interval_us))
+        self.array = _source_clock(float(array_interval_us), compiled=self._compiled)
         self.timebase = TimeBase(self.fc, self.array, array_delay_us=array_delay_s * 1e6)
         self._counters = ClockCounters()
         self._epoch: int | None = None
@@ -236,11 +241,6 @@ class _Model:
 
     # -----------------------------------------------------------------------------------------
     # Per message
-
-    def _source(self, interval_us: float) -> AnySourceClock:
-        if self._compiled:
-            return SourceClock(interval_us)
-        return PySourceClock(interval_us, counter=PySampleCounter(interval_us), clock=ClockMap(compiled=False))
 
     @property
     def counters(self) -> ClockCounters:

@@ -187,19 +187,19 @@ class IngestPipeline:
         self._announce_implausible()
         if self.clock is not None:
             mapped = gyro_t >= 0
+            fc_t = inp.gyro_t_us
             if not mapped.all():
                 lost = int(np.count_nonzero(~mapped))
                 self.unmapped_gyro += lost  # received before the clocks had a map: skipped
                 self.grid.counters.gyro_samples_in += lost
                 self.grid.counters.skipped += lost
-                gyro_t, gyro_w = gyro_t[mapped], gyro_w[mapped]
+                gyro_t, gyro_w, fc_t = gyro_t[mapped], gyro_w[mapped], fc_t[mapped]
             unmapped = self.clock.counters.unmapped_samples
             if unmapped > self._unmapped_seen:  # received, before the clocks had a map: skipped
                 self.grid.counters.accel_samples_in += unmapped - self._unmapped_seen
                 self.grid.counters.skipped += unmapped - self._unmapped_seen
                 self._unmapped_seen = unmapped
-        if self.clock is not None:
-            self._count_behind(gyro_t, inp.gyro_t_us[inp.gyro_grid_t_us >= 0])
+            self._count_behind(gyro_t, fc_t)
         self.grid.add_gyro(gyro_t, gyro_w)
         self.grid.add_accel(inp.accel_t_us, inp.accel_m_s2)
         if self.clock is not None:

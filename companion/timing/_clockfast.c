@@ -186,12 +186,6 @@ static PyObject *Core_recent_clear(Core *c, PyObject *unused) {
     Py_RETURN_NONE;
 }
 
-static PyObject *Core_recent_has(Core *c, PyObject *arg) {
-    long long index;
-    if (as_ll(arg, &index)) return NULL;
-    return PyBool_FromLong(recent_has(c, index));
-}
-
 static void Core_dealloc(Core *c) { Py_TYPE(c)->tp_free((PyObject *)c); }
 
 #define D(name, field) {name, T_DOUBLE, offsetof(Core, field), 0, NULL}
@@ -215,7 +209,6 @@ static PyMethodDef Core_methods[] = {
      "observe_deviation(stamp_us, count, deviation_us) -> Verdict: a synchronised counter's batch."},
     {"_accept", (PyCFunction)Core_accept, METH_VARARGS, "_accept(index, stamp, count): the fit's update."},
     {"_recent_clear", (PyCFunction)Core_recent_clear, METH_NOARGS, "Forget the recent first indices."},
-    {"_recent_has", (PyCFunction)Core_recent_has, METH_O, "Was a batch first indexed so accepted recently?"},
     {NULL, NULL, 0, NULL},
 };
 
@@ -964,7 +957,7 @@ static int route_fast(Router *r, PyObject *item, PyObject *now_s, long long arri
         return 1;
     }
     if (tp == ArrayCls) {
-        long long sys, comp, channels, count;
+        long long sys, comp, channels;
         if (attr_ll(item, s_system_id, &sys) || attr_ll(item, s_component_id, &comp)) return -1;
         if (sys != r->accel_system) return 1;
         if (!is_none(r->accel_component)) {
@@ -1001,7 +994,6 @@ static int route_fast(Router *r, PyObject *item, PyObject *now_s, long long arri
         Py_XDECREF(dt);
         Py_XDECREF(vals);
         if (bad) return -1;
-        (void)count;
         r->n_accel += 1;
         Py_INCREF(now_s);
         Py_XSETREF(r->last_accel_s, now_s);

@@ -203,7 +203,7 @@ class _PyCore(_CounterState):
             if self._consecutive_late > self.max_consecutive_late:
                 # Behind, batch after batch: the clock went back by less than max_back_us.
                 return self._sync(stamp, count, Kind.RESET, deviation)
-            if self._recent_has(index):
+            if index in self._recent:
                 self._st_duplicates += 1
                 return Verdict(Kind.DUPLICATE, self.epoch, index, 0, deviation)
             self._st_late += 1
@@ -252,8 +252,6 @@ class _PyCore(_CounterState):
     def _recent_clear(self) -> None:
         self._recent.clear()
 
-    def _recent_has(self, index: int) -> bool:
-        return index in self._recent
 
 
 if TYPE_CHECKING or _clockfast is None:
@@ -279,7 +277,6 @@ class _Counter(_CounterState):
         def observe_deviation(self, stamp_us: int, count: int, deviation_us: float) -> Verdict: ...
         def _accept(self, index: int, stamp: int, count: int) -> None: ...
         def _recent_clear(self) -> None: ...
-        def _recent_has(self, index: int) -> bool: ...
 
     def __init__(self, interval_us: float, *, max_gap_us: int = DEFAULT_MAX_GAP_US,
                  max_back_us: int = DEFAULT_MAX_BACK_US, max_ppm: float = DEFAULT_MAX_PPM,
