@@ -31,15 +31,12 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from companion.timing.median import median
+
 _MADV_HUGEPAGE = 14
 _MADV_COLLAPSE = 25  # Linux ≥ 6.1
 _HUGE_PAGE = 2 << 20
 _TABLE = 4_000_000  # entries of the memory workload's list
-
-
-def _median(values: list[float]) -> float:
-    s = sorted(values)
-    return s[len(s) // 2]
 
 
 def _timed(work: Callable[[], object], calls: int, sleep_s: float) -> float:
@@ -51,7 +48,7 @@ def _timed(work: Callable[[], object], calls: int, sleep_s: float) -> float:
         c0 = time.thread_time()
         work()
         out.append(time.thread_time() - c0)
-    return _median(out)
+    return median(out)
 
 
 def collapse_to_huge_pages() -> int:
