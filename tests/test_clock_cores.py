@@ -215,9 +215,54 @@ def test_input_router_cores_agree_to_the_bit(seed: int) -> None:
         if i % 25 == 0:
             a, b = fast.collect(), ref.collect()
             for name in ("gyro_t_us", "gyro_rad_s", "fc_accel_m_s2", "accel_t_us", "accel_m_s2", "gyro_grid_t_us"):
-                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+                x, y = getattr(a, name), getattr(b, name)
+                np.testing.assert_array_equal(x, y, err_msg=name)
+                assert x.dtype == y.dtype and x.shape == y.shape, name
             assert a.attitudes == b.attitudes
     assert fast.counters == ref.counters and fast.last_gyro_s == ref.last_gyro_s
     assert fast.last_accel_s == ref.last_accel_s and fast.take_new_reasons() == ref.take_new_reasons()
     c = fast.counters
     assert c.gyro_messages > 10_000 and c.accel_messages > 5_000 and c.rejected_batches > 0
+
+
+def test_compiled_collect_takes_the_usual_lists_and_leaves_the_rest_to_python() -> None:
+    """``collect`` on the compiled core's arrays (``RouterCore._arrays``) gives what the Python
+    form gives: for consecutive batches, for batches that are not (their times then computed
+    per batch), for nothing routed; and a list it does not take (an int among the values) goes to
+    the Python form, with the same result."""
+    from companion.config import load_config
+    from companion.ingest.clocks import ClockModel, PyClockModel
+    from companion.ingest.inputs import InputRouter, PyInputRouter
+    from tests.conftest import ROOT
+
+    cfg = load_config(ROOT / "config" / "default.yaml")
+    fast, ref = InputRouter(cfg, ClockModel(200, 0.0)), PyInputRouter(cfg, PyClockModel(200, 0.0))
+    if type(fast).route is type(ref).route:
+        pytest.skip("the _clockfast extension was not built here")
+    cases = {
+        "consecutive": ([1000, 3000], [200, 200], [10, 10]),
+        "a gap between batches": ([1000, 5000], [200, 200], [10, 10]),
+        "the last of another interval": ([1000, 3000], [200, 250], [10, 10]),
+        "nothing": ([], [], []),
+    }
+    for name, (t0s, dts, ns) in cases.items():
+        for r in (fast, ref):
+            r._clear()
+            r._g_t.extend([5, 6])
+            r._g_grid.extend([50, -1])
+            r._g_w.extend([0.1 * k for k in range(6)])
+            r._g_f.extend([0.2 * k for k in range(6)])
+            r._b_t0.extend(t0s)
+            r._b_dt.extend(dts)
+            r._b_n.extend(ns)
+            r._b_vals.extend([0.01 * k for k in range(6 * sum(ns))])
+        assert fast._arrays(np.empty, np.int64) is not None and ref._arrays(np.empty, np.int64) is None
+        a, b = fast.collect(), ref.collect()
+        for field in ("gyro_t_us", "gyro_rad_s", "fc_accel_m_s2", "accel_t_us", "accel_m_s2", "gyro_grid_t_us"):
+            x, y = getattr(a, field), getattr(b, field)
+            np.testing.assert_array_equal(x, y, err_msg=f"{name}: {field}")
+            assert x.dtype == y.dtype and x.shape == y.shape, f"{name}: {field}"
+        assert fast._g_t == [] and fast._b_vals == []  # cleared, as the Python form
+    fast._g_w.extend([1, 0.0, 0.0])  # an int: not the compiled core's
+    assert fast._arrays(np.empty, np.int64) is None
+    np.testing.assert_array_equal(fast.collect().gyro_rad_s, [[1.0, 0.0, 0.0]])

@@ -266,3 +266,65 @@ def test_hot_frames_and_parsed_packets_keep_their_order_in_any_drain(max_message
         server.close()
     names = [f"imu{mm.decode_stream(m).t_us - 1_000_000}" if type(m) is mm.Arrived else m.get_type() for m in got]
     assert names == sent
+
+
+@pytest.mark.parametrize("compiled_loop", [False, True])
+@pytest.mark.parametrize("max_messages", [1, 4, 100])
+def test_dispatch_hands_out_every_message_in_order_to_its_sink(max_messages: int, compiled_loop: bool,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """``Link.dispatch`` (the service's drain): hot frames go to the sample sink with the
+    drain's `now_s` and their arrival, everything else to the message sink, in the order sent;
+    the same with the compiled loop over the batch (``_fastrx.route_frames``) and the Python one,
+    and no drain hands out more than asked."""
+    from companion.mavlink import link as link_module
+
+    use_receive(True, monkeypatch)
+    if compiled_loop and link_module._route_frames is None:
+        pytest.skip("the _fastrx extension was not built here")
+    if not compiled_loop:
+        monkeypatch.setattr(link_module, "_route_frames", None)
+    port = free_port()
+    server = _open(f"udpin:127.0.0.1:{port}")
+    client = _open(f"udpout:127.0.0.1:{port}", component_id=42)
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sent: list[str] = []
+    values = [[0.5 * k + c for c in range(6)] for k in range(10)]
+    try:
+        for i in range(15):
+            client.send(mm.encode_highres_imu(client.mav, 1_000_000 + i, (0.01, 0.02, 0.03), (0.1, 0.2, -9.8), 0))
+            sent.append(f"imu{i}")
+            if i % 2 == 0:
+                client.send(mm.encode_accel_array(client.mav, 2_000_000 + i, 200, values))
+                sent.append(f"array{i}")
+            if i % 4 == 1:
+                client.send(mm.encode_heartbeat(client.mav, 0))
+                sent.append("HEARTBEAT")
+            if i % 5 == 2:
+                raw.sendto(b"\x00garbage", ("127.0.0.1", port))
+        time.sleep(0.2)
+        got: list[str] = []
+        arrivals: list[int] = []
+        t0_us = link_module.link_time_us()
+
+        def on_sample(sample: mm.ImuSample | mm.AccelArrayFlat, now_s: float, rx_us: int) -> None:
+            assert now_s == 12.5
+            arrivals.append(rx_us)
+            if isinstance(sample, mm.ImuSample):
+                got.append(f"imu{sample.t_us - 1_000_000}")
+            else:
+                assert sample.values_m_s2 == pytest.approx([v for row in values for v in row], abs=1e-6)
+                got.append(f"array{sample.t_us - 2_000_000}")
+
+        for _ in range(200):
+            n = server.dispatch(max_messages, lambda msg: got.append(msg.get_type()), on_sample, 12.5)
+            assert n <= max_messages
+            if len(got) >= len(sent) and not n:
+                break
+    finally:
+        raw.close()
+        client.close()
+        server.close()
+    assert got == sent
+    assert server.packets_received == len(sent) and server.bad_packets == 3
+    # The arrivals are the kernel's stamps on the link's clock: before the drain, in order.
+    assert arrivals == sorted(arrivals) and t0_us - 1_000_000 < arrivals[0] and arrivals[-1] <= t0_us

@@ -35,9 +35,11 @@ class FakeLink:
     def send_fields(self, fields: mm.Fields) -> None:
         self.send(fields.message())
 
-    def recv_all(self, max_messages: int, *, frames: bool = False) -> list[Any]:  # messages only
-        out, self.inbox = self.inbox, []
-        return out
+    def dispatch(self, max_messages: int, on_message: Any, on_sample: Any = None, now_s: float = 0.0) -> int:
+        out, self.inbox = self.inbox, []  # messages only
+        for msg in out:
+            on_message(msg)
+        return len(out)
 
     def wait_readable(self, timeout_s: float) -> bool:
         return False

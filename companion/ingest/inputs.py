@@ -150,6 +150,11 @@ class _PyRouter:
         maps (default: `now_s`)."""
         self._route(item, now_s, arrival_us)
 
+    def _arrays(self, empty: object, int64: object
+                ) -> tuple[IntArray, Array, Array, IntArray | None, Array, IntArray] | None:
+        """The compiled core makes collect's arrays of the routed lists; here ``collect`` does."""
+        return None
+
 
 if TYPE_CHECKING or _clockfast is None:
     _RouterCore = _PyRouter
@@ -187,6 +192,9 @@ class _Router:
 
     if TYPE_CHECKING:
         def route(self, item: Decoded | AccelArrayFlat, now_s: float, arrival_us: int | None = None) -> None: ...
+
+        def _arrays(self, empty: object, int64: object
+                    ) -> tuple[IntArray, Array, Array, IntArray | None, Array, IntArray] | None: ...
 
     def __init__(self, cfg: Config, clock: ClockModel | None = None) -> None:
         self.cfg = cfg
@@ -342,6 +350,14 @@ class _Router:
 
     def collect(self) -> TickInputs:
         """Everything routed since the last call, as arrays (empty arrays when nothing came)."""
+        made = None if self._combiner is not None else self._arrays(np.empty, np.int64)
+        if made is not None:
+            # The compiled core's arrays of the lists (the same values as below, tested so).
+            g_t, g_w, g_f, a_t, a, grid = made
+            out = TickInputs(g_t, g_w, g_f, self._batch_times() if a_t is None else a_t, a, self._att,
+                             grid if self.clock is not None else g_t)
+            self._clear()
+            return out
         m = self.channels
         g_t = np.asarray(self._g_t, dtype=np.int64)
         g_w = np.asarray(self._g_w, dtype=float).reshape(-1, 3)

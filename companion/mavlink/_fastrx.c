@@ -10,6 +10,9 @@
  * decode_frame: messages.decode_frame_py (the two high-rate streams, HIGHRES_IMU and
  * ACCEL_ARRAY, straight from an unsigned MAVLink 2 frame) in C: the same checks, the same values,
  * the same objects (the frozen dataclasses of companion.mavlink.messages, given to configure()).
+ * route_frames: the link's loop over the datagrams a batch queued, decoding each hot frame and
+ * handing its sample straight to the router (no Arrived tuple, no list, no Python step between).
+ *
  * The wire layouts are those of our dialect; messages.py checks them against the generated code
  * before it uses this, and tests/test_frames.py compares both decoders frame by frame.
  */
@@ -297,6 +300,61 @@ done:
     return result;
 }
 
+/* ------------------------------------------------------------------------------------------ */
+/* route_frames: Link._take_frames's loop (link.py, its Python form beside it) */
+
+static PyObject *route_frames(PyObject *self, PyObject *args) {
+    PyObject *queue, *route, *now_s, *link_time_us;
+    Py_ssize_t limit;
+    long long now_us, wall_minus_link_us, link_bits, max_age_us;
+    if (!PyArg_ParseTuple(args, "O!OOnLLLLO", &PyList_Type, &queue, &route, &now_s, &limit, &now_us,
+                          &wall_minus_link_us, &link_bits, &max_age_us, &link_time_us))
+        return NULL;
+    Py_ssize_t routed = 0;
+    int stopped = 0;
+    while (routed < limit) {
+        Py_ssize_t n = PyList_GET_SIZE(queue);
+        if (n == 0) break;
+        PyObject *item = PyList_GET_ITEM(queue, n - 1);
+        if (!PyTuple_Check(item) || PyTuple_GET_SIZE(item) != 3) {
+            PyErr_SetString(PyExc_TypeError, "route_frames: queue items must be (data, address, stamp_ns)");
+            return NULL;
+        }
+        Py_INCREF(item);
+        PyObject *sample = decode_frame(NULL, PyTuple_GET_ITEM(item, 0));
+        if (sample == NULL || sample == Py_None) {
+            Py_XDECREF(sample);
+            Py_DECREF(item);
+            if (sample == NULL) return NULL;
+            stopped = 1; /* a datagram for the parser: left on the queue */
+            break;
+        }
+        long long stamp_ns = PyLong_AsLongLong(PyTuple_GET_ITEM(item, 2));
+        Py_DECREF(item);
+        if ((stamp_ns == -1 && PyErr_Occurred()) || PyList_SetSlice(queue, n - 1, n, NULL) < 0) {
+            Py_DECREF(sample);
+            return NULL;
+        }
+        /* link._link_stamp: the kernel's stamp on the link's clock, when there is one to believe. */
+        PyObject *rx = NULL;
+        if (stamp_ns >= 0) {
+            long long t = stamp_ns / 1000 - wall_minus_link_us;
+            long long age = t - now_us;
+            if (age <= max_age_us && -age <= max_age_us) rx = PyLong_FromLongLong(t & ~link_bits);
+        } else {
+            rx = NULL;
+        }
+        if (rx == NULL && !PyErr_Occurred()) rx = PyObject_CallNoArgs(link_time_us);
+        PyObject *r = rx ? PyObject_CallFunctionObjArgs(route, sample, now_s, rx, NULL) : NULL;
+        Py_DECREF(sample);
+        Py_XDECREF(rx);
+        if (r == NULL) return NULL;
+        Py_DECREF(r);
+        routed++;
+    }
+    return Py_BuildValue("(nO)", routed, stopped ? Py_True : Py_False);
+}
+
 static PyObject *configure(PyObject *self, PyObject *args) {
     PyObject *imu_cls, *array_cls, *highres_name, *nan_vector;
     unsigned long imu_id, array_id;
@@ -337,6 +395,11 @@ static PyMethodDef methods[] = {
      "(at most max_count, never blocks), stamp_ns the kernel's SO_TIMESTAMPNS stamp or -1."},
     {"decode_frame", decode_frame, METH_O,
      "decode_frame(frame) -> ImuSample | AccelArrayFlat | None: messages.decode_frame, compiled."},
+    {"route_frames", route_frames, METH_VARARGS,
+     "route_frames(queue, route, now_s, limit, now_us, wall_minus_link_us, link_bits, max_age_us, link_time_us) "
+     "-> (routed, stopped): Link._take_frames's loop: the hot frames at the queue's end, each decoded and "
+     "given to route(sample, now_s, rx_us), until `limit`, an empty queue or a datagram for the parser "
+     "(stopped, left on the queue)."},
     {"configure", configure, METH_VARARGS,
      "configure(imu_cls, array_cls, 'HIGHRES_IMU', nan_vector, imu_msg_id, array_msg_id, imu_crc_extra, "
      "array_crc_extra, time_limit_us, max_channels, accel_updated_mask)"},

@@ -1,9 +1,13 @@
 # The compiled receive steps (_fastrx.c): recv_batch replaces socket.recvmsg per datagram,
-# decode_frame is messages.decode_frame_py.
+# decode_frame is messages.decode_frame_py, route_frames is link.Link._take_frames's loop.
+from collections.abc import Callable
 from typing import Any
 
 def recv_batch(fd: int, max_count: int) -> list[tuple[bytes, Any, int]]: ...
 def decode_frame(frame: bytes) -> Any: ...
+def route_frames(queue: list[tuple[bytes, Any, int]], route: Callable[[Any, float, int], object], now_s: float,
+                 limit: int, now_us: int, wall_minus_link_us: int, link_bits: int, max_age_us: int,
+                 link_time_us: Callable[[], int]) -> tuple[int, bool]: ...
 def configure(imu_cls: type, array_cls: type, highres_name: str, nan_vector: tuple[float, float, float],
               imu_msg_id: int, array_msg_id: int, imu_crc_extra: int, array_crc_extra: int,
               time_limit_us: int, max_channels: int, accel_updated_mask: int) -> None: ...

@@ -69,10 +69,14 @@ from companion.mavlink.reconnect import Reconnecting, TcpClient, tcp_reopener
 from companion.mavlink.tlog import TlogWriter
 
 _recv_batch: Callable[[int, int], list[tuple[bytes, Any, int]]] | None
+_route_frames: Callable[..., tuple[int, bool]] | None
+_compiled_decode: Callable[[bytes], Any] | None
 try:  # the compiled receive (Linux recvmmsg); without it one socket.recvmsg per datagram
+    from companion.mavlink._fastrx import decode_frame as _compiled_decode
     from companion.mavlink._fastrx import recv_batch as _recv_batch
+    from companion.mavlink._fastrx import route_frames as _route_frames
 except ImportError:
-    _recv_batch = None
+    _recv_batch = _route_frames = _compiled_decode = None
 
 # A udpin: peer silent this long stops receiving our packets (s); a GCS heartbeats at 1 Hz.
 UDP_PEER_TIMEOUT_S = 10.0
@@ -327,25 +331,51 @@ class Link:
         With `frames`, a datagram that is one whole unsigned HIGHRES_IMU or ACCEL_ARRAY packet
         comes as ``messages.Arrived``, decoded from its bytes (``messages.decode_frame``) without
         the parser's message object: those two streams are nearly all the traffic, and the parser
-        cost ~3× the decode (the tlog gets the same bytes, so a replay parses what was decoded)."""
+        cost ~3× the decode (the tlog gets the same bytes, so a replay parses what was decoded).
+        (``dispatch`` with a list as its two sinks.)"""
+        out: list[Any] = []
+        if frames:
+            def sample(item: mm.ImuSample | mm.AccelArrayFlat, _now_s: float, rx_us: int) -> None:
+                out.append(mm.Arrived(item, rx_us))
+            self.dispatch(max_messages, out.append, sample)
+        else:
+            self.dispatch(max_messages, out.append)
+        return out
+
+    def dispatch(self, max_messages: int, on_message: Callable[[Any], object],
+                 on_sample: Callable[[mm.ImuSample | mm.AccelArrayFlat, float, int], object] | None = None,
+                 now_s: float = 0.0) -> int:
+        """Every message received so far, up to ``max_messages``, handed out in arrival order as
+        it is taken; returns how many.  Never blocks.
+
+        With `on_sample`, a datagram that is one whole unsigned HIGHRES_IMU or ACCEL_ARRAY packet
+        goes to ``on_sample(sample, now_s, rx_us)``, decoded from its bytes
+        (``messages.decode_frame``) without the parser's message object (see ``recv_all``); every
+        other message goes to ``on_message`` (with its arrival as ``messages.arrival_us`` reads
+        it).  The service routes the samples so: per datagram nothing is built but the sample."""
         if max_messages < 1:
             raise ValueError(f"max_messages must be >= 1, got {max_messages}")
         mav, conn, tlog = self._mav, self._conn, self._tlog
-        out: list[Any] = []
+        count = 0
         stamped = self._kernel_stamps
         # Only datagrams hold whole packets; with signing every packet goes through the check.
-        frames = frames and self._datagrams and mav.signing.secret_key is None
+        frames = on_sample is not None and self._datagrams and mav.signing.secret_key is None
         now_us = link_time_us()
         wall_minus_link_us = time.time_ns() // 1000 - now_us
         fast = frames and stamped and _recv_batch is not None and tlog is None
         try:
-            while len(out) < max_messages:
+            while count < max_messages:
                 # A packet may be left in the buffer by the last read (stream transports, or a
                 # datagram carrying several packets).  Skip the empty parse when there is
                 # none: it cost a fifth of the drain time for one-packet datagrams.
                 msg = mav.parse_char(b"") if mav.buf_len() else None
-                if msg is None and fast and not self._take_frames(out, max_messages, now_us, wall_minus_link_us):
-                    break  # nothing waiting, or `out` full; else a datagram for the parser, below
+                if msg is None and fast:
+                    assert on_sample is not None
+                    taken, stopped = self._take_frames(on_sample, now_s, max_messages - count, now_us,
+                                                       wall_minus_link_us)
+                    count += taken
+                    if not stopped:
+                        break  # nothing waiting, or the bound reached; else a datagram for the parser, below
                 if msg is None:
                     if self._datagrams and mav.buf_len():
                         self._drop_partial()
@@ -357,11 +387,13 @@ class Link:
                     if frames:
                         sample = mm.decode_frame(data)
                         if sample is not None:
+                            assert on_sample is not None
                             rx = self._datagram_rx_us
                             t_rx = rx if stamped and rx is not None else link_time_us()
-                            out.append(mm.Arrived(sample, t_rx))
+                            count += 1
                             if tlog is not None:
                                 tlog.write(t_rx, data)
+                            on_sample(sample, now_s, t_rx)
                             continue
                     msg = mav.parse_char(data)
                     if msg is None:
@@ -369,7 +401,7 @@ class Link:
                 if msg.get_type() == "BAD_DATA":
                     self.bad_packets += 1
                     continue
-                out.append(msg)
+                count += 1
                 # Arrival: the kernel's receive stamp of the datagram where there is one (the
                 # clock maps' minimum-delay envelope needs the arrival, not this drain, which
                 # comes up to a tick later); else now.
@@ -377,34 +409,46 @@ class Link:
                 msg._link_rx_us = t_rx  # arrival on the link's clock (messages.arrival_us)
                 if tlog is not None:
                     tlog.write(t_rx, msg.get_msgbuf())
+                on_message(msg)
         except OSError as exc:
             raise LinkError(f"{self.url}: receive failed ({_one_line(exc)})") from None
-        self.packets_received += len(out)
-        self._pending = len(out) >= max_messages
+        finally:
+            self.packets_received += count
+            self._pending = count >= max_messages
         if self._udp_server and len(self._conn.clients) > self._max_peers:
             self._prune_udp_peers()
         self._timestamp_due()
         if tlog is not None:
             tlog.flush_due()  # records of a link gone quiet reach the file too
-        return out
+        return count
 
-    def _take_frames(self, out: list[Any], max_messages: int, now_us: int, wall_minus_link_us: int) -> bool:
-        """The compiled receive's datagrams that are hot frames, straight into `out` as
-        ``Arrived`` (what the loop of ``recv_all`` makes of them, without its per-datagram
-        steps); True when it stopped at one that is not (put back for the parser), False when
-        none is waiting or `out` is full."""
-        queue, decode, arrived = self._rx_queue, mm.decode_frame, mm.Arrived
-        while len(out) < max_messages:
+    def _take_frames(self, on_sample: Callable[[mm.ImuSample | mm.AccelArrayFlat, float, int], object],
+                     now_s: float, limit: int, now_us: int, wall_minus_link_us: int) -> tuple[int, bool]:
+        """The compiled receive's datagrams that are hot frames, each straight to `on_sample` (what
+        the loop of ``dispatch`` does with them, without its per-datagram steps), at most `limit`:
+        how many, and True when it stopped at one that is not (put back for the parser).  The
+        loop itself compiled where ``decode_frame`` is (``_fastrx.route_frames``)."""
+        queue = self._rx_queue
+        taken = 0
+        while taken < limit:
             if not queue and not self._receive_batch():
-                return False
+                return taken, False
+            if _route_frames is not None and mm.decode_frame is _compiled_decode:
+                n, stopped = _route_frames(queue, on_sample, now_s, limit - taken, now_us, wall_minus_link_us,
+                                           _TLOG_LINK_BITS, _KERNEL_STAMP_MAX_AGE_US, link_time_us)
+                taken += n
+                if stopped:
+                    return taken, True
+                continue
             item = queue.pop()
-            sample = decode(item[0])
+            sample = mm.decode_frame(item[0])
             if sample is None:
                 queue.append(item)
-                return True
+                return taken, True
             rx = _link_stamp(item[2], now_us, wall_minus_link_us)
-            out.append(arrived(sample, link_time_us() if rx is None else rx))
-        return False
+            taken += 1
+            on_sample(sample, now_s, link_time_us() if rx is None else rx)
+        return taken, False
 
     def _receive_batch(self) -> bool:
         """Every datagram waiting (up to ``_RX_BATCH``, one ``recvmmsg``) onto ``_rx_queue``, its

@@ -5,7 +5,7 @@ ends after the next deadline is an overrun, and missed deadlines are skipped, ne
 through; with ``service.skip_idle_ticks`` the deadlines at which nothing is due are slept
 through) the service
 
-1. drains the link (``Link.recv_all``), decodes every message and routes the configured inputs
+1. drains the link (``Link.dispatch``), decodes every message and routes the configured inputs
    (``companion.ingest.pipeline``);
 2. when an output is due (or a filter window of input has piled up), puts the batches on the
    filter's grid and advances the estimator over every complete sample as one batch;
@@ -113,6 +113,7 @@ class Service:
         age = process_age_s()
         # Start-up: from the process's start (imports, config, link) to ready for the first sample.
         self.startup_s = age if age is not None else time.perf_counter() - t0
+        self._drain_now, self._drain_now_us = now, round(now * 1e6)  # the drain under way (_on_message)
         self._pending_text: list[tuple[int, str]] = (
             [(dialect.MAV_SEVERITY_INFO, "CMP: resumed saved bias")] if resume is not None else [])
 
@@ -213,33 +214,32 @@ class Service:
             self.stats.cpu_receive_s += time.thread_time() - cpu0
 
     def _drain_link(self, now: float) -> None:
-        msgs = self.link.recv_all(_MAX_MESSAGES, frames=True)
-        if not msgs:
+        # The samples of the two high-rate streams go straight to the router as the link takes
+        # them (nearly all the traffic); every other message, in its place, to _on_message.
+        self._drain_now, self._drain_now_us = now, round(now * 1e6)
+        n = self.link.dispatch(_MAX_MESSAGES, self._on_message, self.pipe.router.route, now)
+        if n:
+            self.stats.drains += 1
+            self.stats.messages_in += n
+
+    def _on_message(self, msg: Any) -> None:
+        """A received message other than a sample the link decoded from its frame."""
+        now, now_us = self._drain_now, self._drain_now_us
+        try:
+            item = mm.decode_stream(msg)
+            if item is not None:
+                # (IngestPipeline.route without its default for the arrival)
+                self.pipe.router.route(item, now, mm.arrival_us(msg, now_us))
+                return
+            ctl = mm.decode_control(msg)
+        except mm.MessageError as exc:
+            self.stats.malformed += 1
+            self.malformed.add(exc)
             return
-        self.stats.drains += 1
-        self.stats.messages_in += len(msgs)
-        route = self.pipe.router.route  # (IngestPipeline.route without its default for the arrival)
-        now_us = round(now * 1e6)
-        arrived = mm.Arrived
-        for msg in msgs:
-            if type(msg) is arrived:
-                # Nearly all the traffic: a sample the link decoded from its frame, with its arrival.
-                route(msg.sample, now, msg.rx_us)
-                continue
-            try:
-                item = mm.decode_stream(msg)
-                if item is not None:
-                    route(item, now, mm.arrival_us(msg, now_us))
-                    continue
-                ctl = mm.decode_control(msg)
-            except mm.MessageError as exc:
-                self.stats.malformed += 1
-                self.malformed.add(exc)
-                continue
-            if isinstance(ctl, mm.ParamRequestList | mm.ParamRequestRead | mm.ParamSet):
-                self._requests.append(ctl)
-            elif isinstance(ctl, mm.Timesync):
-                self._timesync(ctl, mm.arrival_us(msg, now_us) * 1000)
+        if isinstance(ctl, mm.ParamRequestList | mm.ParamRequestRead | mm.ParamSet):
+            self._requests.append(ctl)
+        elif isinstance(ctl, mm.Timesync):
+            self._timesync(ctl, mm.arrival_us(msg, now_us) * 1000)
 
     def _timesync(self, ts: mm.Timesync, arrival_ns: int) -> None:
         """Answer TIMESYNC requests as a component does; take the FC's answers into its clock map.

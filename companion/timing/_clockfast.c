@@ -1020,6 +1020,135 @@ static PyObject *Router_route(Router *r, PyObject *args, PyObject *kwargs) {
     return PyObject_CallMethodObjArgs((PyObject *)r, s_route, item, now_s, arrival, NULL);
 }
 
+/* Router_arrays: _PyRouter._arrays (ingest/inputs.py), the lists routed since the last collect as
+ * arrays.  Anything but the usual content (an item not an exact int or float, a list not a whole
+ * number of rows) gives None: the Python form then takes it (and raises what numpy raises). */
+
+static PyObject *new_array(PyObject *empty, PyObject *dtype, Py_ssize_t rows, Py_ssize_t cols, Py_buffer *view) {
+    PyObject *shape = cols ? Py_BuildValue("(nn)", rows, cols) : Py_BuildValue("(n)", rows);
+    if (shape == NULL) return NULL;
+    PyObject *arr = dtype ? PyObject_CallFunctionObjArgs(empty, shape, dtype, NULL) : PyObject_CallOneArg(empty, shape);
+    Py_DECREF(shape);
+    if (arr == NULL) return NULL;
+    if (PyObject_GetBuffer(arr, view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE) < 0) {
+        Py_DECREF(arr);
+        return NULL;
+    }
+    if ((size_t)view->len != (size_t)rows * (size_t)(cols ? cols : 1) * 8) {
+        PyBuffer_Release(view);
+        Py_DECREF(arr);
+        PyErr_SetString(PyExc_TypeError, "empty() must give 8-byte items");
+        return NULL;
+    }
+    return arr;
+}
+
+static int all_exact(PyObject *list, int floats) {
+    Py_ssize_t n = PyList_GET_SIZE(list);
+    for (Py_ssize_t i = 0; i < n; i++) {
+        PyObject *v = PyList_GET_ITEM(list, i);
+        if (floats ? !PyFloat_CheckExact(v) : !PyLong_CheckExact(v)) return 0;
+    }
+    return 1;
+}
+
+/* A list of exact floats (all_exact) as rows of `cols`; NULL on error. */
+static PyObject *float_rows(PyObject *empty, PyObject *list, Py_ssize_t cols) {
+    Py_buffer view;
+    Py_ssize_t n = PyList_GET_SIZE(list);
+    PyObject *arr = new_array(empty, NULL, n / cols, cols, &view);
+    if (arr == NULL) return NULL;
+    double *out = view.buf;
+    for (Py_ssize_t i = 0; i < n; i++) out[i] = PyFloat_AS_DOUBLE(PyList_GET_ITEM(list, i));
+    PyBuffer_Release(&view);
+    return arr;
+}
+
+/* A list of exact ints (all_exact) as int64; NULL on error (OverflowError beyond int64, as numpy's). */
+static PyObject *int_vector(PyObject *empty, PyObject *int64, PyObject *list) {
+    Py_buffer view;
+    Py_ssize_t n = PyList_GET_SIZE(list);
+    PyObject *arr = new_array(empty, int64, n, 0, &view);
+    if (arr == NULL) return NULL;
+    long long *out = view.buf;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        out[i] = PyLong_AsLongLong(PyList_GET_ITEM(list, i));
+        if (out[i] == -1 && PyErr_Occurred()) {
+            PyBuffer_Release(&view);
+            Py_DECREF(arr);
+            return NULL;
+        }
+    }
+    PyBuffer_Release(&view);
+    return arr;
+}
+
+static PyObject *Router_arrays(Router *r, PyObject *args) {
+    PyObject *empty, *int64;
+    if (!PyArg_ParseTuple(args, "OO", &empty, &int64)) return NULL;
+    PyObject *lists[] = {r->g_t, r->g_grid, r->g_w, r->g_f, r->b_t0, r->b_dt, r->b_n, r->b_vals};
+    for (size_t i = 0; i < sizeof lists / sizeof lists[0]; i++)
+        if (lists[i] == NULL || !PyList_CheckExact(lists[i])) Py_RETURN_NONE;
+    Py_ssize_t m = (Py_ssize_t)r->channels, nb = PyList_GET_SIZE(r->b_n);
+    if (m < 1 || PyList_GET_SIZE(r->g_w) % 3 || PyList_GET_SIZE(r->g_f) % 3 || PyList_GET_SIZE(r->b_vals) % m
+        || !all_exact(r->g_t, 0) || !all_exact(r->g_grid, 0) || !all_exact(r->b_t0, 0) || !all_exact(r->b_dt, 0)
+        || !all_exact(r->b_n, 0) || !all_exact(r->g_w, 1) || !all_exact(r->g_f, 1) || !all_exact(r->b_vals, 1))
+        Py_RETURN_NONE;
+    /* The usual case: consecutive batches of one interval (else None for the times: the Python
+     * form's _batch_times). */
+    long long total = 0, t0 = 0, dt = 0, prev_t = 0, prev_n = 0, prev_d = 0;
+    int consecutive = 1;
+    for (Py_ssize_t i = 0; i < nb; i++) {
+        long long n = PyLong_AsLongLong(PyList_GET_ITEM(r->b_n, i));
+        long long ti = PyLong_AsLongLong(PyList_GET_ITEM(r->b_t0, i));
+        long long di = PyLong_AsLongLong(PyList_GET_ITEM(r->b_dt, i));
+        if (PyErr_Occurred()) {
+            PyErr_Clear();
+            Py_RETURN_NONE; /* beyond int64: the Python form's */
+        }
+        if (i == 0) {
+            t0 = ti;
+            dt = di;
+        } else if (prev_d != dt || ti != prev_t + prev_n * prev_d) {
+            consecutive = 0; /* the Python form's test, batch i-1 against batch i */
+        }
+        prev_t = ti;
+        prev_n = n;
+        prev_d = di;
+        total += n;
+    }
+    PyObject *g_t = int_vector(empty, int64, r->g_t);
+    PyObject *grid = g_t ? int_vector(empty, int64, r->g_grid) : NULL;
+    PyObject *g_w = grid ? float_rows(empty, r->g_w, 3) : NULL;
+    PyObject *g_f = g_w ? float_rows(empty, r->g_f, 3) : NULL;
+    PyObject *a = g_f ? float_rows(empty, r->b_vals, m) : NULL;
+    PyObject *a_t = NULL;
+    if (a != NULL && consecutive && nb > 0) {
+        Py_buffer view;
+        a_t = new_array(empty, int64, (Py_ssize_t)total, 0, &view);
+        if (a_t != NULL) {
+            long long *out = view.buf;
+            for (long long j = 0; j < total; j++) out[j] = t0 + dt * j;
+            PyBuffer_Release(&view);
+        }
+    } else if (a != NULL && nb == 0) {
+        Py_buffer view;
+        a_t = new_array(empty, int64, 0, 0, &view);
+        if (a_t != NULL) PyBuffer_Release(&view);
+    } else if (a != NULL) {
+        Py_INCREF(Py_None);
+        a_t = Py_None;
+    }
+    PyObject *out = a_t ? PyTuple_Pack(6, g_t, g_w, g_f, a_t, a, grid) : NULL;
+    Py_XDECREF(g_t);
+    Py_XDECREF(grid);
+    Py_XDECREF(g_w);
+    Py_XDECREF(g_f);
+    Py_XDECREF(a);
+    Py_XDECREF(a_t);
+    return out;
+}
+
 static int Router_traverse(Router *r, visitproc visit, void *arg) {
     Py_VISIT(r->clock);
     Py_VISIT(r->g_t);
@@ -1076,6 +1205,9 @@ static PyMemberDef Router_members[] = {
 static PyMethodDef Router_methods[] = {
     {"route", (PyCFunction)(void (*)(void))Router_route, METH_VARARGS | METH_KEYWORDS,
      "route(item, now_s, arrival_us=None): file one decoded message under its stream (or ignore it)."},
+    {"_arrays", (PyCFunction)(void (*)(void))Router_arrays, METH_VARARGS,
+     "_arrays(empty, int64) -> (gyro_t, gyro, fc_accel, accel_t | None, accel, grid_t) | None: what was routed "
+     "since the last collect, as arrays made by empty(); None: the Python form's (ingest.inputs._PyRouter)."},
     {NULL, NULL, 0, NULL},
 };
 
