@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -267,6 +268,57 @@ def test_send_fields_is_send_of_the_message(udp_pair: tuple[Link, Link]) -> None
     assert seqs == [(seqs[0] + i) % 256 for i in range(5)]
     assert client.packets_sent == 5 and client.mav.total_packets_sent == 5
     assert all(m.get_signed() == (client.mav.signing.sign_outgoing is True) for m in got)
+
+
+@pytest.mark.parametrize("udp_pair", [(None, None), (bytes(range(32)), bytes(range(32)))], indirect=True)
+def test_packets_sent_together_leave_in_one_datagram_in_order(udp_pair: tuple[Link, Link]) -> None:
+    """``Link.together`` (the tick's outputs): the packets leave in one datagram at its end, in
+    the order sent, with consecutive sequence numbers, counted and logged as they were sent; a
+    datagram stays under the MTU (more packets: more datagrams); the peer's parser takes them
+    all, signed too."""
+    from companion.mavlink import link as link_module
+
+    server, client = udp_pair
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.bind(("127.0.0.1", 0))
+    raw.settimeout(2.0)
+    peer = _open(f"udpout:127.0.0.1:{raw.getsockname()[1]}")
+    q, w = (0.9, 0.1, -0.3, 0.3), (0.01, -0.02, 0.5)
+    try:
+        with client.together():
+            client.send_fields(cm.highres_imu_fields(1_234_567, w, (0.1, 0.2, -9.8), 9))
+            client.send_fields(cm.attitude_fields(1_234_567, q, w))
+            client.send(cm.encode_heartbeat(client.mav, 0))
+            client.send_fields(cm.odometry_fields(1_234_567, q, (1e-4, 2e-4, 3e-4), 80, 3, "px4"))
+            assert receive(server, 1, timeout_s=0.2) == []  # held until the end
+        got = receive(server, 4)
+        assert [m.get_type() for m in got] == ["HIGHRES_IMU", "ATTITUDE", "HEARTBEAT", "ODOMETRY"]
+        seqs = [m.get_seq() for m in got]
+        assert seqs == [(seqs[0] + i) % 256 for i in range(4)]
+        assert client.packets_sent == 4 and client.mav.total_packets_sent == 4
+        assert all(m.get_signed() == (client.mav.signing.sign_outgoing is True) for m in got)
+        # The datagrams themselves: one for a tick's few packets, more for many, each under the bound.
+        att = cm.attitude_fields(1_234_567, q, w)
+        odo = cm.odometry_fields(1_234_567, q, (1e-4, 2e-4, 3e-4), 80, 3, "px4")
+        with peer.together():
+            for _ in range(3):
+                peer.send_fields(att)
+        assert len(raw.recv(65535)) == 3 * len(cm.pack_frame(att, 0, 1, 191))
+        with peer.together():
+            for _ in range(60):
+                peer.send_fields(odo)
+        sizes: list[int] = []
+        raw.settimeout(0.3)
+        with contextlib.suppress(TimeoutError):
+            while True:
+                sizes.append(len(raw.recv(65535)))
+        one = len(cm.pack_frame(odo, 0, 1, 191))
+        assert sum(sizes) == 60 * one and peer.packets_sent == 63
+        assert len(sizes) == -(-60 // (link_module._TOGETHER_MAX_BYTES // one))
+        assert all(n <= link_module._TOGETHER_MAX_BYTES for n in sizes)
+    finally:
+        raw.close()
+        peer.close()
 
 
 @pytest.mark.parametrize("compiled_receive", [False, True])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 from typing import Any
 
@@ -34,6 +35,9 @@ class FakeLink:
 
     def send_fields(self, fields: mm.Fields) -> None:
         self.send(fields.message())
+
+    def together(self) -> contextlib.AbstractContextManager[None]:
+        return contextlib.nullcontext()
 
     def dispatch(self, max_messages: int, on_message: Any, on_sample: Any = None, now_s: float = 0.0) -> int:
         out, self.inbox = self.inbox, []  # messages only

@@ -56,7 +56,7 @@ import socket
 import struct
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from types import ModuleType, TracebackType
 from typing import Any
 
@@ -99,6 +99,9 @@ _UDP_MAX_DATAGRAM = 65535
 # A kernel stamp further than this from the drain is not believed (the wall clock was stepped
 # between the datagram's arrival and now): the drain time is used instead (µs).
 _KERNEL_STAMP_MAX_AGE_US = 1_000_000
+# A datagram of packets sent together (``Link.together``) stays within this (bytes): under the
+# 1,472 of an Ethernet MTU's UDP payload, and a serial write the size of a few packets.
+_TOGETHER_MAX_BYTES = 1200
 # Datagrams taken per recvmmsg (the compiled receive): a 20 ms tick at 1.5k datagrams a second
 # brings ~30.
 _RX_BATCH = 64
@@ -265,6 +268,8 @@ class Link:
         # Datagrams received by the compiled receive and not parsed yet, newest first (popped
         # from the end).
         self._rx_queue: list[tuple[bytes, Any, int]] = []
+        self._held: list[bytes] | None = None  # packets held to leave together (``together``)
+        self._held_bytes = 0
         self.url = url
         self.packets_received = 0
         self.packets_sent = 0
@@ -567,16 +572,55 @@ class Link:
             raise MessageError(f"cannot pack {fields.cls.__name__}: {exc}") from None
         self._write_packed(buf)
 
+    @contextlib.contextmanager
+    def together(self) -> Iterator[None]:
+        """The packets sent inside leave together at its end: on UDP in one datagram (up to
+        ``_TOGETHER_MAX_BYTES``, then the next), as PX4 and ArduPilot send theirs, every MAVLink
+        receiver parsing a datagram as a byte stream.  The tick's outputs go so: each datagram
+        costs the sender ~10 µs of kernel time on loopback, the packets in it ~1 each.  In the
+        same order, counted and logged as they are sent; a failed write raises at the end."""
+        if self._held is not None:
+            yield  # already inside one
+            return
+        self._held, self._held_bytes = [], 0
+        try:
+            yield
+        finally:
+            try:
+                self._release()
+            finally:
+                self._held = None
+
+    def _release(self) -> None:
+        """Write the packets held by ``together`` (one write)."""
+        held = self._held
+        if not held:
+            return
+        data = held[0] if len(held) == 1 else b"".join(held)
+        held.clear()
+        self._held_bytes = 0
+        try:
+            self._mav.file.write(data)
+        except OSError as exc:
+            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+
     def _write_packed(self, buf: bytes) -> None:
         """Send a frame packed with our mav's sequence number, as pymavlink's ``MAVLink.send``
         does after its pack (the write, then the counts), and log it."""
         if self._udp_server and time.monotonic() - self._peers_checked_s >= 0.5:
             self._prune_udp_peers()
         mav = self._mav
-        try:
-            mav.file.write(buf)
-        except OSError as exc:
-            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+        held = self._held
+        if held is not None:
+            if self._held_bytes + len(buf) > _TOGETHER_MAX_BYTES:
+                self._release()
+            held.append(buf)
+            self._held_bytes += len(buf)
+        else:
+            try:
+                mav.file.write(buf)
+            except OSError as exc:
+                raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(buf)
@@ -587,6 +631,7 @@ class Link:
     def forward(self, msg: Any) -> None:
         """Send a received message on, byte for byte (its sender's ids and signature kept)."""
         data = bytes(msg.get_msgbuf())
+        self._release()  # after what was sent before it
         try:
             self._conn.write(data)
         except OSError as exc:

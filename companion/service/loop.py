@@ -277,7 +277,8 @@ class Service:
             self._process(now)
         cpu0 = time.thread_time()
         try:
-            self._tick_outputs(now)
+            with self.link.together():  # the tick's outputs in one datagram
+                self._tick_outputs(now)
         finally:
             self.stats.cpu_outputs_s += time.thread_time() - cpu0
 
