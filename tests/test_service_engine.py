@@ -55,6 +55,8 @@ def test_alignment_at_rest_seeds_the_bias_from_the_mean_gyro() -> None:
     assert eng.last_start.attitude_from == "gravity"
     true_bias = run.meas.sensor_truth.gyro_bias_rad_s[n - 1]
     np.testing.assert_allclose(eng.estimate().gyro_bias_rad_s, true_bias, atol=5e-4)
+    # What the health monitor watches each tick: the largest σ of the estimate, to the bit.
+    assert eng.gyro_bias_std_max_rad_s() == float(np.max(eng.estimate().gyro_bias_std_rad_s)) > 0.0
     # Roll and pitch from gravity; the scenario's yaw is not observable and not compared.
     q = eng.head_attitude()
     assert q is not None

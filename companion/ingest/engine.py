@@ -534,7 +534,12 @@ class Engine:
         drv = self._drv
         key = None if drv is None else (drv, drv.windows_total)
         if key is None or self._std_key is None or key[0] is not self._std_key[0] or key[1] != self._std_key[1]:
-            self._std_max = float(np.max(self.estimate().gyro_bias_std_rad_s))
+            if drv is None:
+                self._std_max = float(np.max(self.estimate().gyro_bias_std_rad_s))
+            else:
+                # estimate()'s σ = √max(diag, 0), the largest of them taken first (√ is monotonic;
+                # a NaN stays NaN): without building the whole estimate.
+                self._std_max = float(np.sqrt(np.clip(np.max(np.diag(drv.estimator.gyro_bias_cov)), 0.0, None)))
             self._std_key = key
         return self._std_max
 

@@ -73,10 +73,13 @@ class IngestPipeline:
         return c.counters.fc_implausible + c.counters.array_implausible
 
     def _announce_implausible(self) -> None:
-        """Say once per source that its stamps are being refused (STATUSTEXT via notices)."""
-        c = self.clock.counters if self.clock is not None else None
-        counts = (("FC", self.router.counters.implausible),) if c is None else (
-            ("FC", c.fc_implausible), ("array", c.array_implausible))
+        """Say once per source that its stamps are being refused (STATUSTEXT via notices).  On
+        every take: the sources' own counts, read directly (not the summaries' counters)."""
+        clock = self.clock
+        if clock is None:
+            counts: tuple[tuple[str, int], ...] = (("FC", self.router.counters.implausible),)
+        else:
+            counts = (("FC", clock.fc.implausible), ("array", clock.array.implausible))
         for source, n in counts:
             if n and source not in self._implausible_said:
                 self._implausible_said.add(source)
@@ -208,8 +211,9 @@ class IngestPipeline:
             self.grid.counters.gyro_dropped = self.clock.gyro_missing + self.gyro_behind
         blocks = self.grid.take()
         if self.clock is not None:
+            to_fc = self.clock.grid_to_fc_us
             blocks = self._after_fc_zero(self._in_fc_time(
-                [b._replace(t_us=self.clock.grid_to_fc_us(b.t_us)) for b in blocks]))
+                [GridBlock(to_fc(b.t_us), b.gyro_rad_s, b.accel_m_s2, b.filled, b.restart) for b in blocks]))
             if self.delay is not None:
                 decided = self.delay.update(blocks, self.clock)
                 if decided is not None:
