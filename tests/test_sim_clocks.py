@@ -60,6 +60,19 @@ def test_drift_and_jitter() -> None:
         DeviceClock(jitter_us=1.0).stamps_us(t)
 
 
+@pytest.mark.parametrize("jitter", ["uniform", "gauss"])
+def test_a_jittered_clock_never_stamps_before_its_zero(jitter: str) -> None:
+    """A device's counter starts at 0 (at boot, and again after a reboot): jitter around its first
+    samples must not give a negative stamp, which no MAVLink time field carries (`companion sim
+    --fc-jitter-us 30` stopped with "time must be a uint64 of µs, got -8")."""
+    rng = np.random.default_rng(1)
+    t = np.arange(0.0, 2.0, 0.001)
+    for clock in (DeviceClock(jitter_us=30.0, jitter=jitter), DeviceClock(jitter_us=30.0, jitter=jitter, reboot_s=1.0)):
+        stamps = clock.stamps_us(t, rng)
+        assert int(stamps.min()) >= 0
+        assert int(np.max(np.abs(stamps[10:900] - np.rint(clock.clock_s(t[10:900]) * 1e6)))) > 0  # still jittered
+
+
 def test_reboot_restarts_the_clock_and_silences_the_device() -> None:
     clock = DeviceClock(offset_s=5.0, drift_ppm=-50.0, reboot_s=10.0, reboot_outage_s=0.5)
     t = np.array([9.999, 10.2, 10.5, 12.0])

@@ -6,7 +6,8 @@ device stamps those samples with its own clock, which reads
     clock(t) = offset_s + t · (1 + drift_ppm·1e-6)                 before a reboot
     clock(t) = (t − reboot_s) · (1 + drift_ppm·1e-6)               after it (restarts at 0)
 
-plus stamp jitter (``jitter_us``: uniform ±jitter_us, or Gaussian σ = jitter_us), converted to
+plus stamp jitter (``jitter_us``: uniform ±jitter_us, or Gaussian σ = jitter_us; never below the
+counter's 0), converted to
 integer µs as firmware does: ``int()`` of the float seconds times 1e6 (``rounding: floor``; the
 float arithmetic included, which puts 1 µs below the grid now and then), or rounded to the
 nearest µs (``nearest``, the default: with every other imperfection zero that is exactly the
@@ -97,6 +98,10 @@ class DeviceClock:
             else:
                 c = c + rng.normal(0.0, self.jitter_us, c.shape) * 1e-6
         us = c * 1e6
+        if self.jitter_us > 0:
+            # A counter starts at 0 (boot, a reboot): jitter around its first samples cannot read
+            # before it (nor can a MAVLink time field carry a negative stamp).
+            us = np.maximum(us, 0.0)
         return (np.floor(us) if self.rounding == "floor" else np.rint(us)).astype(np.int64)
 
     def silent(self, t_s: Array) -> BoolArray:
