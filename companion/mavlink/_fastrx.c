@@ -341,8 +341,6 @@ static PyObject *route_frames(PyObject *self, PyObject *args) {
             long long t = stamp_ns / 1000 - wall_minus_link_us;
             long long age = t - now_us;
             if (age <= max_age_us && -age <= max_age_us) rx = PyLong_FromLongLong(t & ~link_bits);
-        } else {
-            rx = NULL;
         }
         if (rx == NULL && !PyErr_Occurred()) rx = PyObject_CallNoArgs(link_time_us);
         PyObject *r = rx ? PyObject_CallFunctionObjArgs(route, sample, now_s, rx, NULL) : NULL;

@@ -575,8 +575,8 @@ class Link:
     @contextlib.contextmanager
     def together(self) -> Iterator[None]:
         """The packets sent inside leave together at its end: on UDP in one datagram (up to
-        ``_TOGETHER_MAX_BYTES``, then the next), as PX4 and ArduPilot send theirs, every MAVLink
-        receiver parsing a datagram as a byte stream.  The tick's outputs go so: each datagram
+        ``_TOGETHER_MAX_BYTES``, then the next), as PX4 and ArduPilot send theirs (a receiver
+        parses a datagram as a stream of packets).  The tick's outputs go so: each datagram
         costs the sender ~10 µs of kernel time on loopback, the packets in it ~1 each.  In the
         same order, counted and logged as they are sent; a failed write raises at the end."""
         if self._held is not None:
@@ -599,6 +599,10 @@ class Link:
         data = held[0] if len(held) == 1 else b"".join(held)
         held.clear()
         self._held_bytes = 0
+        self._write(data)
+
+    def _write(self, data: bytes) -> None:
+        """One write to the transport (a failure is a LinkError)."""
         try:
             self._mav.file.write(data)
         except OSError as exc:
@@ -617,10 +621,7 @@ class Link:
             held.append(buf)
             self._held_bytes += len(buf)
         else:
-            try:
-                mav.file.write(buf)
-            except OSError as exc:
-                raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+            self._write(buf)
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
         mav.total_bytes_sent += len(buf)

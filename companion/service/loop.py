@@ -113,7 +113,6 @@ class Service:
         age = process_age_s()
         # Start-up: from the process's start (imports, config, link) to ready for the first sample.
         self.startup_s = age if age is not None else time.perf_counter() - t0
-        self._drain_now, self._drain_now_us = now, round(now * 1e6)  # the drain under way (_on_message)
         self._pending_text: list[tuple[int, str]] = (
             [(dialect.MAV_SEVERITY_INFO, "CMP: resumed saved bias")] if resume is not None else [])
 
@@ -216,15 +215,16 @@ class Service:
     def _drain_link(self, now: float) -> None:
         # The samples of the two high-rate streams go straight to the router as the link takes
         # them (nearly all the traffic); every other message, in its place, to _on_message.
-        self._drain_now, self._drain_now_us = now, round(now * 1e6)
-        n = self.link.dispatch(_MAX_MESSAGES, self._on_message, self.pipe.router.route, now)
+        now_us = round(now * 1e6)
+        n = self.link.dispatch(_MAX_MESSAGES, lambda msg: self._on_message(msg, now, now_us),
+                               self.pipe.router.route, now)
         if n:
             self.stats.drains += 1
             self.stats.messages_in += n
 
-    def _on_message(self, msg: Any) -> None:
-        """A received message other than a sample the link decoded from its frame."""
-        now, now_us = self._drain_now, self._drain_now_us
+    def _on_message(self, msg: Any, now: float, now_us: int) -> None:
+        """A received message other than a sample the link decoded from its frame (`now`, s, and
+        `now_us`: the drain's time)."""
         try:
             item = mm.decode_stream(msg)
             if item is not None:
