@@ -235,9 +235,17 @@ def test_kill_9_during_recording_leaves_a_readable_tlog(tmp_path: Path) -> None:
         proc.send_signal(signal.SIGKILL)
         proc.wait(10)
     size = path.stat().st_size
-    records = list(read_tlog(path, strict=True))  # whole records only: never torn by the kill
+    whole = whole_records_length(path)
+    # Each flush is one write of whole records, but Linux stops a write to a regular file between
+    # two pages when a fatal signal is pending: the kill can leave a record cut at a page
+    # boundary of the file, nowhere else.  The next writer cuts that tail off.
+    assert whole == size or (size % 4096 == 0 and size - whole < 4096), (size, whole)
+    if whole < size:
+        with TlogWriter(path) as w:
+            assert w.repaired_bytes == size - whole
+    records = list(read_tlog(path, strict=True))  # whole records only
     assert len(records) >= 2000
-    assert whole_records_length(path) == size
+    assert whole_records_length(path) == path.stat().st_size == whole
     assert [cm.decode(m).t_us for _, m in records[:3]] == [1000, 1001, 1002]  # type: ignore[union-attr]
 
 
