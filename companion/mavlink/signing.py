@@ -17,12 +17,9 @@
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import os
 import stat
 import struct
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +45,8 @@ def passphrase_to_key(passphrase: str, key: str = "link.signing_passphrase") -> 
         raise ConfigError(f"{key}: must be ASCII (MAVProxy hashes the ASCII bytes)") from None
     if not data:
         raise ConfigError(f"{key}: must not be empty")
+    import hashlib  # here, not at the top: a replay's config parse needs no OpenSSL (5 ms of its start)
+
     return hashlib.sha256(data).digest()
 
 
@@ -115,6 +114,9 @@ def check_signature(signing: Any, msgbuf: bytes | bytearray, src_system: int, sr
 
     ``msgbuf`` is the whole packet including the 13-byte signature block.
     """
+    import hashlib
+    import hmac
+
     secret = signing.secret_key
     if secret is None or len(msgbuf) < 13:
         return False
@@ -158,6 +160,8 @@ class TimestampStore:
 
     def save(self, timestamp: int) -> None:
         """Raises OSError (the caller warns and keeps running)."""
+        import tempfile
+
         directory = self.path.resolve().parent
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=directory)
         try:

@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import InputDataError
+from companion.timing.median import median
 
 Array = NDArray[np.float64]
 
@@ -44,13 +45,13 @@ def check_grid(t_chunks: Iterable[Array], sample_rate_hz: float | None, source: 
             steps = np.diff(t)
             finite = steps[np.isfinite(steps)]
             if sample_rate_hz is None:
-                typical = float(np.median(finite)) if finite.shape[0] else math.nan
+                typical = median(finite) if finite.shape[0] else math.nan
                 if not typical > 0:
                     raise InputDataError(f"{source}: t_s does not increase (its typical step is {typical:g} s); "
                                          f"{ONE_GRID}")
                 step = typical
             elif finite.shape[0]:  # a wholly different rate is said as such, not as a gap at row 1
-                _check_typical_step(float(np.median(finite)), sample_rate_hz, source)
+                _check_typical_step(median(finite), sample_rate_hz, source)
         dt = np.diff(t, prepend=t[0] if prev is None else prev)
         if prev is None:
             dt[0] = step  # the first sample has no step before it
