@@ -141,3 +141,16 @@ def test_no_module_outside_the_estimator_branches_on_a_method_name() -> None:
                 if f'{op} "{name}"' in text or f"{op} '{name}'" in text:
                     offenders.append(f"{rel}: {op} {name!r}")
     assert not offenders
+
+
+def test_registry_gives_every_method_its_own_estimator() -> None:
+    """The registry names each method's class by module and name (imported on first use): every
+    method has one, and the class says it is that method's."""
+    from companion.estimator import registry
+
+    for method in Method:
+        cls = registry.estimator_class(method)
+        assert cls.method is method
+        assert registry.estimates_bias(method) is cls.estimates_bias
+        assert isinstance(cls.estimates_bias, bool)
+    assert registry.estimates_bias(Method.EKF) and not registry.estimates_bias(Method.OFF)

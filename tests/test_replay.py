@@ -224,10 +224,11 @@ def test_misaligned_layout_needs_and_gets_the_zero_phase_omega_dot(monkeypatch: 
 
 
 # Modules a replay of an .npz has no use for (the MAVLink side, scipy, filterpy: the `paper`
-# method's and the per-sample reference's; numpy.ma, which np.median imports on its first call;
-# hashlib, which loads OpenSSL for the signing a replay does not do) and that cost start-up if
-# imported on its path.
-_NOT_FOR_NPZ_REPLAY = ("companion.mavlink.dialect", "pymavlink", "scipy", "filterpy", "numpy.ma", "hashlib")
+# method's and the per-sample reference's; the other methods' estimators; numpy.ma, which
+# np.median imports on its first call; hashlib, which loads OpenSSL for the signing a replay
+# does not do) and that cost start-up if imported on its path.
+_NOT_FOR_NPZ_REPLAY = ("companion.mavlink.dialect", "pymavlink", "scipy", "filterpy", "numpy.ma", "hashlib",
+                      "companion.estimator.paper", "companion.estimator.gyro_only")
 _SYS_MODULES_AFTER_REPLAY = """
 import json, sys
 from companion.cli import main
