@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import replace
 
 import numpy as np
@@ -9,7 +10,7 @@ import pytest
 
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.geometry import quadratic_form
-from companion.estimator.leak_check import LeakCheck, LeakCheckSettings, SpecificForce, settings_for
+from companion.estimator.leak_check import LeakCheck, LeakCheckSettings, SpecificForce, segment_sums, settings_for
 from companion.replay.scenario import replay_scenario
 from companion.service.health import Health, HealthInputs, HealthMonitor, Phase
 from companion.sim.run import scenario_config
@@ -85,6 +86,61 @@ def test_a_leak_of_one_mrad_is_raised_and_a_sliding_span_clears() -> None:
             parts.update(*(x[lo:lo + 10] for x in d))
     assert one.tests == parts.tests == 222 // 20 - 4 and one.last is not None and parts.last is not None
     assert parts.last.chi2 == pytest.approx(one.last.chi2, rel=1e-9)
+
+
+@pytest.mark.parametrize("bounds", [[0, 1], [0, 57], [0, 20, 40, 57], [0, 1, 2, 3, 57], [0, 56, 57]])
+def test_compiled_segment_sums_equal_the_numpy_form(bounds: list[int]) -> None:
+    """Σ (x xᵀ) ⊗ S⁻¹ and Σ x ⊗ u over each segment: the compiled sums (no per-window terms kept)
+    are the numpy form's to rounding, for k = 3 and 6, one window or many per segment."""
+    pytest.importorskip("companion.estimator._kernels")
+    rng = np.random.default_rng(12)
+    for k in (3, 6):
+        nw = bounds[-1]
+        x = np.column_stack((rng.standard_normal((nw, 3)) * 5.0, np.ones(nw)))
+        S = rng.standard_normal((nw, k, k)) * 1e4
+        if nw > 3:
+            S[3] = 0.0  # a rejected window contributes nothing
+        u = rng.standard_normal((nw, k)) * 10.0
+        b = np.array(bounds[:1] + [min(v, nw) for v in bounds[1:]], dtype=np.int64)
+        fast = segment_sums(x, S, u, b, compiled=True)
+        ref = segment_sums(x, S, u, b, compiled=False)
+        for got, want in zip(fast, ref, strict=True):
+            assert got.shape == want.shape == (len(bounds) - 1, *want.shape[1:])
+            scale = np.max(np.abs(want))
+            np.testing.assert_allclose(got / scale, want / scale, rtol=0, atol=1e-14)
+
+
+def test_segment_sums_refuse_bounds_that_do_not_cover_the_windows() -> None:
+    k_mod = pytest.importorskip("companion.estimator._kernels")
+    x, S, u = np.ones((4, 4)), np.ones((4, 3, 3)), np.ones((4, 3))
+    A, b = np.empty((2, 12, 12)), np.empty((2, 12))
+    for bad in ([0, 3, 2], [1, 2, 4], [0, 2, 5]):
+        with pytest.raises(ValueError, match="bounds"):
+            k_mod.leak_sums(4, 3, 2, x, S, u, np.array(bad, dtype=np.int64), A, b)
+    with pytest.raises(ValueError, match="out_A"):
+        k_mod.leak_sums(4, 3, 2, x, S, u, np.array([0, 2, 4], dtype=np.int64), A[:1], b)
+
+
+def test_the_check_is_the_same_on_the_numpy_form() -> None:
+    """The same chunks through the compiled sums and the numpy form: the same tests, χ² to rounding."""
+    pytest.importorskip("companion.estimator._kernels")
+    from companion.estimator import kernels
+
+    s = LeakCheckSettings(block_windows=20, span_blocks=3, false_alarm_probability=1e-9)
+    leak = np.zeros((K, 3))
+    leak[0, 1] = 5e-4
+    checks = []
+    for numpy_forms in (False, True):
+        rng = np.random.default_rng(21)
+        check = LeakCheck(K, s)
+        with kernels.numpy_forms() if numpy_forms else contextlib.nullcontext():
+            for n in (7, 20, 33, 1, 60, 19):
+                check.update(*_synthetic(rng, n, leak))
+        checks.append(check)
+    fast, ref = checks
+    assert fast.tests == ref.tests == 140 // 20 - 2 and fast.last is not None and ref.last is not None
+    assert (fast.last.window, fast.last.dof) == (ref.last.window, ref.last.dof)
+    assert fast.last.chi2 == pytest.approx(ref.last.chi2, rel=1e-9)
 
 
 def test_rejected_windows_and_unexcited_directions_are_left_out() -> None:

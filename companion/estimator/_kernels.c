@@ -1207,6 +1207,76 @@ static PyObject *delay_accumulate(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* leak_sums(nw, k, nseg, x, S_inv, u, bounds, out_A, out_b): leak_check.LeakCheck.update's sums of
+ * the windows' A_w = (x_w x_wᵀ) ⊗ S_w⁻¹ and b_w = x_w ⊗ u_w over consecutive segments, segment j
+ * the windows bounds[j] ≤ w < bounds[j + 1] (int64, increasing from 0 to nw), added window after
+ * window in order (the numpy form's broadcast products and reduceat order the additions otherwise:
+ * equal to ~1e-15 of each, tests/test_leak_check.py).  Each term is (x_a x_b) S_jl, as the
+ * numpy form rounds it.  x (W, 4), S_inv (W, k, k), u (W, k); out_A (nseg, 4k, 4k) and out_b
+ * (nseg, 4k) are overwritten.  The per-window terms the numpy form builds (W·16k² floats, ~50 MB
+ * for a 10-minute replay) are never stored. */
+static PyObject *leak_sums(PyObject *self, PyObject *args) {
+    (void)self;
+    int nw, k, nseg;
+    PyObject *obj[6];
+    if (!PyArg_ParseTuple(args, "iiiOOOOOO", &nw, &k, &nseg, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4], &obj[5]))
+        return NULL;
+    if (nw < 0 || k < 1 || k > 64 || nseg < 0) {
+        PyErr_SetString(PyExc_ValueError, "leak_sums: nw ≥ 0, 1 ≤ k ≤ 64, nseg ≥ 0");
+        return NULL;
+    }
+    static const char *names[6] = {"x", "S_inv", "u", "bounds", "out_A", "out_b"};
+    const Py_ssize_t n = 4 * (Py_ssize_t)k;
+    const Py_ssize_t counts[6] = {4 * (Py_ssize_t)nw, (Py_ssize_t)nw * k * k, (Py_ssize_t)nw * k, (Py_ssize_t)nseg + 1,
+                                  (Py_ssize_t)nseg * n * n, (Py_ssize_t)nseg * n};
+    const Py_ssize_t items[6] = {sizeof(double), sizeof(double), sizeof(double), sizeof(long long), sizeof(double),
+                                 sizeof(double)};
+    Buf bf[6];
+    int ok = 1;
+    for (int i = 0; i < 6; i++) bf[i].held = 0;
+    for (int i = 0; i < 6 && ok; i++)
+        if (take(obj[i], &bf[i], counts[i], items[i], i >= 4, names[i]) < 0) ok = 0;
+    if (ok) {
+        const long long *bounds = (const long long *)bf[3].view.buf;
+        if (bounds[0] != 0 || bounds[nseg] != nw) ok = 0;
+        for (int j = 0; j < nseg && ok; j++)
+            if (bounds[j + 1] < bounds[j]) ok = 0;
+        if (!ok) PyErr_SetString(PyExc_ValueError, "leak_sums: bounds must increase from 0 to nw");
+    }
+    if (ok) {
+        const double *X = (const double *)bf[0].view.buf, *S = (const double *)bf[1].view.buf;
+        const double *U = (const double *)bf[2].view.buf;
+        const long long *bounds = (const long long *)bf[3].view.buf;
+        double *outA = (double *)bf[4].view.buf, *outb = (double *)bf[5].view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        memset(outA, 0, sizeof(double) * (size_t)nseg * (size_t)(n * n));
+        memset(outb, 0, sizeof(double) * (size_t)nseg * (size_t)n);
+        for (int j = 0; j < nseg; j++) {
+            double *A = outA + (size_t)j * (size_t)(n * n), *b = outb + (size_t)j * (size_t)n;
+            for (long long w = bounds[j]; w < bounds[j + 1]; w++) {
+                const double *x = X + 4 * (size_t)w, *Sw = S + (size_t)w * (size_t)(k * k), *u = U + (size_t)w * (size_t)k;
+                for (int a = 0; a < 4; a++) {
+                    for (int jj = 0; jj < k; jj++) {
+                        double *row = A + (size_t)(a * k + jj) * (size_t)n;
+                        const double *Srow = Sw + (size_t)jj * (size_t)k;
+                        for (int c = 0; c < 4; c++) {
+                            double xx = x[a] * x[c];
+                            double *dst = row + c * k;
+                            for (int l = 0; l < k; l++) dst[l] += xx * Srow[l];
+                        }
+                        b[a * k + jj] += x[a] * u[jj];
+                    }
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    for (int i = 0; i < 6; i++)
+        if (bf[i].held) PyBuffer_Release(&bf[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef METHODS[] = {
     {"run_windows", run_windows, METH_VARARGS,
      "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
@@ -1231,6 +1301,9 @@ static PyMethodDef METHODS[] = {
     {"offset_and_cov", offset_and_cov, METH_VARARGS,
      "offset_and_cov(nw, b, E, Pbb, Pbe, Pee, out_o, out_cov): ekf.offset_and_cov, into out_o (W, 3) and "
      "out_cov (W, 3, 3)."},
+    {"leak_sums", leak_sums, METH_VARARGS,
+     "leak_sums(nw, k, nseg, x, S_inv, u, bounds, out_A, out_b): LeakCheck.update's segment sums of "
+     "(x xᵀ) ⊗ S⁻¹ and x ⊗ u, into out_A (nseg, 4k, 4k) and out_b (nseg, 4k)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_kernels",

@@ -35,11 +35,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.estimator import kernels
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.geometry import angular_acceleration_gain, quadratic_form
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
+IntArray = NDArray[np.int64]
 
 # Directions of the centred specific-force information below this fraction of the largest carry
 # too little excitation to test (they would only add noise to χ²).
@@ -105,6 +107,29 @@ class LeakTest:
         return self.chi2 > self.threshold
 
 
+def segment_sums(x: Array, S_inv: Array, u: Array, bounds: IntArray, *,
+                 compiled: bool | None = None) -> tuple[Array, Array]:
+    """Σ (x_w x_wᵀ) ⊗ S_w⁻¹ (4k × 4k) and Σ x_w ⊗ u_w (4k) over each segment of consecutive windows,
+    segment j the windows ``bounds[j] ≤ w < bounds[j + 1]`` (bounds from 0 to W, increasing, none
+    empty): x (W, 4), S_inv (W, k, k), u (W, k).  Compiled (``_kernels.leak_sums``) where built: it
+    keeps no per-window term, where this numpy form holds W·16k² floats (~50 MB for a 10-minute
+    replay) and reduces them; `compiled` as in ``kernels.choose``."""
+    nw, k = u.shape
+    nseg = bounds.shape[0] - 1
+    k_mod = kernels.choose(compiled)
+    if k_mod is not None:
+        seg_A, seg_b = np.empty((nseg, 4 * k, 4 * k)), np.empty((nseg, 4 * k))
+        k_mod.leak_sums(nw, k, nseg, *(np.ascontiguousarray(a, dtype=float) for a in (x, S_inv, u)),
+                        np.ascontiguousarray(bounds, dtype=np.int64), seg_A, seg_b)
+        return seg_A, seg_b
+    # A_w = (x xᵀ) ⊗ S⁻¹ and b_w = x ⊗ u, as broadcast products (a three-operand einsum is
+    # several times slower).
+    xx = x[:, :, None] * x[:, None, :]
+    A_w = (xx[:, :, None, :, None] * S_inv[:, None, :, None, :]).reshape(nw, 4 * k, 4 * k)
+    b_w = (x[:, :, None] * u[:, None, :]).reshape(nw, 4 * k)
+    return np.add.reduceat(A_w, bounds[:-1], axis=0), np.add.reduceat(b_w, bounds[:-1], axis=0)
+
+
 class LeakCheck:
     """The sliding χ² test of the module docstring, fed with every chunk of filtered windows."""
 
@@ -144,35 +169,28 @@ class LeakCheck:
         nw = innovation_mean.shape[0]
         if nw == 0:
             return
-        k = self.rows
         S_inv = np.linalg.inv(innovation_cov) * np.asarray(accepted, dtype=float)[:, None, None]
         x = np.empty((nw, 4))
         x[:, :3] = f_mean
         x[:, 3] = 1.0
         u = np.einsum("wjl,wl->wj", S_inv, innovation_mean)
-        # A_w = (x xᵀ) ⊗ S⁻¹ and b_w = x ⊗ u, as broadcast products (a three-operand einsum is
-        # several times slower).
-        xx = x[:, :, None] * x[:, None, :]
-        A_w = (xx[:, :, None, :, None] * S_inv[:, None, :, None, :]).reshape(nw, 4 * k, 4 * k)
-        b_w = (x[:, :, None] * u[:, None, :]).reshape(nw, 4 * k)
         B = self.settings.block_windows
         # Windows (0-based within this chunk) that close a block; the sums up to each of them are
-        # the running sums of the segments between them.
+        # the running sums of the segments between them, and the windows after the last one are
+        # the rest (added, not snapshotted).
         ends = np.flatnonzero((self._windows + np.arange(1, nw + 1)) % B == 0)
-        if ends.size:
-            starts = np.concatenate(([0], ends[:-1] + 1))
-            seg_A = np.add.reduceat(A_w[:ends[-1] + 1], starts, axis=0)
-            seg_b = np.add.reduceat(b_w[:ends[-1] + 1], starts, axis=0)
-            for j, i in enumerate(ends):
-                self._cum_A = self._cum_A + seg_A[j]
-                self._cum_b = self._cum_b + seg_b[j]
-                self._snapshots.append((self._cum_A, self._cum_b))
-                if len(self._snapshots) == self._snapshots.maxlen:
-                    self._evaluate(self._windows + int(i) + 1)
         rest = int(ends[-1]) + 1 if ends.size else 0
+        bounds = np.array([0, *(ends + 1).tolist(), *([nw] if rest < nw else [])], dtype=np.int64)
+        seg_A, seg_b = segment_sums(x, S_inv, u, bounds)
+        for j, i in enumerate(ends):
+            self._cum_A = self._cum_A + seg_A[j]
+            self._cum_b = self._cum_b + seg_b[j]
+            self._snapshots.append((self._cum_A, self._cum_b))
+            if len(self._snapshots) == self._snapshots.maxlen:
+                self._evaluate(self._windows + int(i) + 1)
         if rest < nw:
-            self._cum_A = self._cum_A + A_w[rest:].sum(axis=0)
-            self._cum_b = self._cum_b + b_w[rest:].sum(axis=0)
+            self._cum_A = self._cum_A + seg_A[-1]
+            self._cum_b = self._cum_b + seg_b[-1]
         self._windows += nw
 
     def _evaluate(self, window: int) -> None:
