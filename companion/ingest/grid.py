@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass, fields
+from types import ModuleType
 from typing import NamedTuple
 
 import numpy as np
@@ -40,6 +41,16 @@ from numpy.typing import NDArray
 from companion.config import Config
 from companion.ingest.phase import FAIL_FACTOR
 from companion.timing.median import median
+
+_gridfast: ModuleType | None
+try:
+    # The usual case of every advance (checks and the gyro's interpolation) compiled; the same
+    # results as the numpy code below, which handles everything else (and all of it without it).
+    from companion.ingest import _gridfast
+except ImportError:  # built without a C compiler (setup.py: optional)
+    _gridfast = None
+# What the resampler calls: the compiled module, or None for the numpy code alone (tests set it).
+_fast = _gridfast
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -83,6 +94,12 @@ class GridCounters:
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: int(getattr(self, f.name)) for f in fields(self)}
+
+
+def _usual(t: IntArray, values: Array, after: int | None) -> bool:
+    """Finite values, times strictly increasing and after `after` (None: any): nothing for the
+    resampler to drop, sort or count (False also where the compiled check is not built)."""
+    return _fast is not None and bool(_fast.clean_after(t, values, values.shape[1], after))
 
 
 def _strictly_increasing(t: IntArray) -> bool:
@@ -156,6 +173,10 @@ class GridResampler:
         t = np.asarray(t_us, dtype=np.int64).reshape(-1)
         w = np.asarray(omega_rad_s, dtype=float).reshape(n, 3)
         self.counters.gyro_samples_in += n
+        if not self.count_gyro_gaps and self._g_t.size and _usual(t, w, int(self._g_t[-1])):
+            # The usual case: new samples after the newest, nothing to drop or count.
+            self._append_gyro(t, w)
+            return
         t, w = self._finite(t, w)
         if t.size == 0:
             return
@@ -183,6 +204,9 @@ class GridResampler:
                 self._count_gyro_gaps(_steps(t, last), int(t[-1]) - last)
         elif self.count_gyro_gaps:
             self._count_gyro_gaps(np.diff(t), int(t[-1]) - int(t[0]))
+        self._append_gyro(t, w)
+
+    def _append_gyro(self, t: IntArray, w: Array) -> None:
         self._g_t = np.concatenate((self._g_t, t))
         self._g_w = np.concatenate((self._g_w, w))
         if self._last_t is None and self._g_t[-1] - self._g_t[0] > _MAX_GYRO_HISTORY_US:
@@ -219,6 +243,13 @@ class GridResampler:
             return
         a = np.asarray(accel_m_s2, dtype=float).reshape(t.shape[0], self.channels)
         self.counters.accel_samples_in += int(t.shape[0])
+        newest = int(self._p_t[-1]) if self._p_t.size else self._last_t
+        if _usual(t, a, newest):
+            # The usual case: after every sample taken or waiting, nothing to drop or count.
+            if self._p_t.size:
+                t, a = np.concatenate((self._p_t, t)), np.concatenate((self._p_a, a))
+            self._keep_pending(t, a)
+            return
         t, a = self._finite(t, a)
         if t.size == 0:
             return
@@ -247,6 +278,11 @@ class GridResampler:
             a = np.concatenate((self._p_a, a))
         t, a, dup = _sorted_unique(t, a)
         self.counters.duplicates += dup
+        self._keep_pending(t, a)
+
+    def _keep_pending(self, t: IntArray, a: Array) -> None:
+        """The samples waiting for their gyro bracket (in order, unique), at most the newest
+        _MAX_PENDING_US of them while no gyro sample is newer than their first."""
         if t[-1] - t[0] > _MAX_PENDING_US and (self._g_t.size == 0 or t[0] > self._g_t[-1]):
             # No gyro to bracket these: keep the newest only (the stream waits for the gyro).
             keep = t >= t[-1] - _MAX_PENDING_US
@@ -290,6 +326,8 @@ class GridResampler:
         else:
             assert self._last_a is not None
             prev_t, prev_a, restart = self._last_t, self._last_a, False
+        if _fast is not None and _fast.regular(t, prev_t, step):
+            return [(t, a, np.zeros(t.shape[0], dtype=bool), restart)]
         d = _steps(t, prev_t)
         if int(d.min()) == step == int(d.max()):
             return [(t, a, np.zeros(t.shape[0], dtype=bool), restart)]
@@ -340,9 +378,12 @@ class GridResampler:
         return parts
 
     def _interpolate(self, t: IntArray, a: Array, filled: BoolArray, restart: bool) -> GridBlock:
-        tf = t.astype(np.float64)
         gt, gw = self._g_t, self._g_w
         g = np.empty((t.shape[0], 3))
+        if _fast is not None and gt.shape[0] >= 2:
+            _fast.interp3(t, gt, gw, g)  # np.interp per axis, the same doubles
+            return GridBlock(t, g, a, filled, restart)
+        tf = t.astype(np.float64)
         for axis in range(3):
             g[:, axis] = np.interp(tf, gt, gw[:, axis])
         return GridBlock(t, g, a, filled, restart)
