@@ -12,9 +12,10 @@ install: $(STAMP)
 	@$(BIN)/python -m compileall -q companion
 
 # setup.py builds the compiled window loop (companion/estimator/_kernels.c), the counter's
-# compiled core (companion/timing/_clockfast.c) and the compiled receive
-# (companion/mavlink/_fastrx.c) in place.
-$(STAMP): pyproject.toml setup.py companion/estimator/_kernels.c companion/timing/_clockfast.c companion/mavlink/_fastrx.c
+# compiled core (companion/timing/_clockfast.c), the grid's usual case (companion/ingest/_gridfast.c)
+# and the compiled receive (companion/mavlink/_fastrx.c) in place.
+$(STAMP): pyproject.toml setup.py companion/estimator/_kernels.c companion/timing/_clockfast.c \
+		companion/ingest/_gridfast.c companion/mavlink/_fastrx.c
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet -e '.[dev]'

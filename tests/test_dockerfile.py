@@ -133,6 +133,7 @@ def test_install_step_gives_a_working_command(tmp_path: Path) -> None:
     assert (site / "companion" / "mavlink" / "dialect" / "companion.py").exists()
     assert list((site / "companion" / "estimator").glob("_kernels*.so")), "the compiled window loop is missing"
     assert list((site / "companion" / "timing").glob("_clockfast*.so")), "the compiled clock cores are missing"
+    assert list((site / "companion" / "ingest").glob("_gridfast*.so")), "the compiled grid checks are missing"
     env = {"PYTHONPATH": str(site), "PATH": "/usr/bin:/bin"}
     out = subprocess.run([sys.executable, "-m", "companion.cli", "check", "--config",
                           str(ROOT / "config" / "default.yaml"), "--json"], capture_output=True, text=True,
