@@ -10,7 +10,14 @@ import pytest
 
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.geometry import quadratic_form
-from companion.estimator.leak_check import LeakCheck, LeakCheckSettings, SpecificForce, segment_sums, settings_for
+from companion.estimator.leak_check import (
+    LeakCheck,
+    LeakCheckSettings,
+    SpecificForce,
+    segment_sums,
+    settings_for,
+    span_statistic,
+)
 from companion.replay.scenario import replay_scenario
 from companion.service.health import Health, HealthInputs, HealthMonitor, Phase
 from companion.sim.run import scenario_config
@@ -141,6 +148,69 @@ def test_the_check_is_the_same_on_the_numpy_form() -> None:
     assert fast.tests == ref.tests == 140 // 20 - 2 and fast.last is not None and ref.last is not None
     assert (fast.last.window, fast.last.dof) == (ref.last.window, ref.last.dof)
     assert fast.last.chi2 == pytest.approx(ref.last.chi2, rel=1e-9)
+
+
+def _span(rng: np.random.Generator, nw: int, excited: int = 3) -> tuple[np.ndarray, ...]:
+    """The cumulative sums (A, b) at the two ends of a span of nw synthetic windows, with f̄
+    varying in its first `excited` directions only."""
+    e, cov, f, _ = _synthetic(rng, nw, 3e-4 * rng.standard_normal((K, 3)))
+    f[:, excited:] = -9.8
+    S_inv = np.linalg.inv(cov)
+    x = np.column_stack((f, np.ones(nw)))
+    u = np.einsum("wjl,wl->wj", S_inv, e)
+    A, b = segment_sums(x, S_inv, u, np.array([0, nw], dtype=np.int64), compiled=False)
+    A0 = rng.standard_normal((4 * K, 4 * K))
+    A0 = A0 @ A0.T
+    b0 = rng.standard_normal(4 * K)
+    return A0, A0 + A[0], b0, b0 + b[0]
+
+
+def test_compiled_span_statistic_equals_the_numpy_form() -> None:
+    """χ² and dof of a span: the compiled test (Cholesky, Jacobi) against numpy's solve and eigh,
+    all directions excited or some not; nothing to test gives None on both."""
+    pytest.importorskip("companion.estimator._kernels")
+    rng = np.random.default_rng(31)
+    for trial in range(60):
+        A0, A1, b0, b1 = _span(rng, int(rng.integers(8, 200)), excited=3 - trial % 3)
+        fast = span_statistic(A0, A1, b0, b1, 3 * K, compiled=True)
+        ref = span_statistic(A0, A1, b0, b1, 3 * K, compiled=False)
+        assert fast is not None and ref is not None
+        assert fast[1] == ref[1] == 3 * K - K * (trial % 3)
+        assert fast[0] == pytest.approx(ref[0], rel=1e-9)
+    for trial in range(300):  # any number of rows, badly conditioned, a direction barely excited
+        k = 1 + trial % 7
+        n = 4 * k
+        M = rng.standard_normal((n, n + trial % 3)) * 10.0 ** rng.uniform(-3, 3)
+        A = M @ M.T
+        if trial % 4 == 0:
+            j = int(rng.integers(0, 3 * k))
+            A[j, :] *= 1e-6
+            A[:, j] *= 1e-6
+        args = (np.zeros((n, n)), A, np.zeros(n), rng.standard_normal(n))
+        fast = span_statistic(*args, 3 * k, compiled=True)
+        ref = span_statistic(*args, 3 * k, compiled=False)
+        assert fast is not None and ref is not None and fast[1] == ref[1]
+        assert fast[0] == pytest.approx(ref[0], rel=1e-7)
+    A0, A1, b0, b1 = _span(rng, 50)
+    for bad in (A0, A1):  # the span's sums not finite / no accepted window in it
+        broken = bad.copy()
+        broken[0, 0] = np.nan
+        args = (broken, A1, b0, b1) if bad is A0 else (A0, A0.copy(), b0, b0.copy())
+        assert span_statistic(*args, 3 * K, compiled=True) is None
+        assert span_statistic(*args, 3 * K, compiled=False) is None
+
+
+def test_span_statistic_leaves_what_it_cannot_factor_to_numpy() -> None:
+    """A c block that is not positive definite (no sums of S⁻¹ give one, but the check must not
+    trust that): the compiled test declines and the numpy form's answer is returned."""
+    k_mod = pytest.importorskip("companion.estimator._kernels")
+    n, kk = 4 * K, 3 * K
+    A1 = np.eye(n)
+    A1[kk, kk] = -0.5  # A_cc = diag(-0.5, 1, 1): trace > 0, not positive definite
+    args = (np.zeros((n, n)), A1, np.zeros(n), np.ones(n))
+    assert k_mod.leak_statistic(n, kk, 1e-8, *args) is False
+    got = span_statistic(*args, kk, compiled=True)
+    assert got == span_statistic(*args, kk, compiled=False) and got is not None and got[1] == kk
 
 
 def test_rejected_windows_and_unexcited_directions_are_left_out() -> None:

@@ -35,6 +35,7 @@
 #include <Python.h>
 #include <math.h>
 #include <string.h>
+#include <stdlib.h>
 
 #define SMALL_ANGLE_RAD 1e-6 /* companion.estimator.quaternion.SMALL_ANGLE_RAD */
 
@@ -1277,6 +1278,254 @@ static PyObject *leak_sums(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* Eigen-decomposition of the symmetric m×m matrix in V (row-major; overwritten by the eigenvectors,
+ * as columns), the eigenvalues into d, e scratch (m): Householder reduction to tridiagonal form and
+ * the QL algorithm with implicit shifts (EISPACK's tred2 and tql2, as JAMA writes them).  1 when
+ * every eigenvalue converged (within 60 iterations each), 0 otherwise. */
+static int symmetric_eigen(double *V, double *d, double *e, int n) {
+#define VV(i, j) V[(i) * n + (j)]
+    for (int j = 0; j < n; j++) d[j] = VV(n - 1, j);
+    for (int i = n - 1; i > 0; i--) {
+        double scale = 0.0, h = 0.0;
+        for (int k = 0; k < i; k++) scale += fabs(d[k]);
+        if (scale == 0.0) {
+            e[i] = d[i - 1];
+            for (int j = 0; j < i; j++) {
+                d[j] = VV(i - 1, j);
+                VV(i, j) = 0.0;
+                VV(j, i) = 0.0;
+            }
+        } else {
+            for (int k = 0; k < i; k++) {
+                d[k] /= scale;
+                h += d[k] * d[k];
+            }
+            double f = d[i - 1], g = sqrt(h);
+            if (f > 0) g = -g;
+            e[i] = scale * g;
+            h -= f * g;
+            d[i - 1] = f - g;
+            for (int j = 0; j < i; j++) e[j] = 0.0;
+            for (int j = 0; j < i; j++) {
+                f = d[j];
+                VV(j, i) = f;
+                g = e[j] + VV(j, j) * f;
+                for (int k = j + 1; k <= i - 1; k++) {
+                    g += VV(k, j) * d[k];
+                    e[k] += VV(k, j) * f;
+                }
+                e[j] = g;
+            }
+            f = 0.0;
+            for (int j = 0; j < i; j++) {
+                e[j] /= h;
+                f += e[j] * d[j];
+            }
+            double hh = f / (h + h);
+            for (int j = 0; j < i; j++) e[j] -= hh * d[j];
+            for (int j = 0; j < i; j++) {
+                f = d[j];
+                g = e[j];
+                for (int k = j; k <= i - 1; k++) VV(k, j) -= (f * e[k] + g * d[k]);
+                d[j] = VV(i - 1, j);
+                VV(i, j) = 0.0;
+            }
+        }
+        d[i] = h;
+    }
+    for (int i = 0; i < n - 1; i++) { /* accumulate the transformations */
+        VV(n - 1, i) = VV(i, i);
+        VV(i, i) = 1.0;
+        double h = d[i + 1];
+        if (h != 0.0) {
+            for (int k = 0; k <= i; k++) d[k] = VV(k, i + 1) / h;
+            for (int j = 0; j <= i; j++) {
+                double g = 0.0;
+                for (int k = 0; k <= i; k++) g += VV(k, i + 1) * VV(k, j);
+                for (int k = 0; k <= i; k++) VV(k, j) -= g * d[k];
+            }
+        }
+        for (int k = 0; k <= i; k++) VV(k, i + 1) = 0.0;
+    }
+    for (int j = 0; j < n; j++) {
+        d[j] = VV(n - 1, j);
+        VV(n - 1, j) = 0.0;
+    }
+    VV(n - 1, n - 1) = 1.0;
+    e[0] = 0.0;
+    /* tql2 */
+    for (int i = 1; i < n; i++) e[i - 1] = e[i];
+    e[n - 1] = 0.0;
+    double f = 0.0, tst1 = 0.0;
+    const double eps = 2.220446049250313e-16;
+    for (int l = 0; l < n; l++) {
+        tst1 = fmax(tst1, fabs(d[l]) + fabs(e[l]));
+        int m = l;
+        while (m < n - 1 && !(fabs(e[m]) <= eps * tst1)) m++;
+        if (m > l) {
+            int iter = 0;
+            do {
+                if (++iter > 60) return 0;
+                double g = d[l];
+                double p = (d[l + 1] - g) / (2.0 * e[l]);
+                double r = hypot(p, 1.0);
+                if (p < 0) r = -r;
+                d[l] = e[l] / (p + r);
+                d[l + 1] = e[l] * (p + r);
+                double dl1 = d[l + 1], h = g - d[l];
+                for (int i = l + 2; i < n; i++) d[i] -= h;
+                f += h;
+                p = d[m];
+                double c = 1.0, c2 = c, c3 = c, el1 = e[l + 1], s = 0.0, s2 = 0.0;
+                for (int i = m - 1; i >= l; i--) {
+                    c3 = c2;
+                    c2 = c;
+                    s2 = s;
+                    g = c * e[i];
+                    h = c * p;
+                    r = hypot(p, e[i]);
+                    e[i + 1] = s * r;
+                    s = e[i] / r;
+                    c = p / r;
+                    p = c * d[i] - s * g;
+                    d[i + 1] = h + s * (c * g + s * d[i]);
+                    for (int k = 0; k < n; k++) {
+                        h = VV(k, i + 1);
+                        VV(k, i + 1) = s * VV(k, i) + c * h;
+                        VV(k, i) = c * VV(k, i) - s * h;
+                    }
+                }
+                p = -s * s2 * c3 * el1 * e[l] / dl1;
+                e[l] = s * p;
+                d[l] = c * p;
+            } while (fabs(e[l]) > eps * tst1);
+        }
+        d[l] += f;
+        e[l] = 0.0;
+    }
+    return 1;
+#undef VV
+}
+
+/* leak_statistic(n, kk, floor, A0, A1, b0, b1) -> (chi2, dof) | None | False: LeakCheck._evaluate's
+ * score test on the span A = A1 − A0, b = b1 − b0 (n × n and n, n = kk + k): the c block
+ * eliminated (Cholesky of A_cc, which is Σ S⁻¹ over the accepted windows), Ã's eigen-decomposition
+ * (Householder and QL, as LAPACK's; numpy's eigh orders its rounding otherwise: equal to ~1e-10 of χ²), the directions
+ * above `floor` times the largest eigenvalue kept.  None: nothing to test (A not finite, no
+ * accepted window, no excited direction); False: A_cc not positive definite or no convergence
+ * (the numpy form then decides). */
+static PyObject *leak_statistic(PyObject *self, PyObject *args) {
+    (void)self;
+    int n, kk;
+    double floor_frac;
+    PyObject *obj[4];
+    if (!PyArg_ParseTuple(args, "iidOOOO", &n, &kk, &floor_frac, &obj[0], &obj[1], &obj[2], &obj[3])) return NULL;
+    if (kk < 1 || n <= kk || n > 256) {
+        PyErr_SetString(PyExc_ValueError, "leak_statistic: 1 ≤ kk < n ≤ 256");
+        return NULL;
+    }
+    static const char *names[4] = {"A0", "A1", "b0", "b1"};
+    const Py_ssize_t counts[4] = {(Py_ssize_t)n * n, (Py_ssize_t)n * n, n, n};
+    Buf bf[4];
+    int ok = 1;
+    for (int i = 0; i < 4; i++) bf[i].held = 0;
+    for (int i = 0; i < 4 && ok; i++)
+        if (take(obj[i], &bf[i], counts[i], (Py_ssize_t)sizeof(double), 0, names[i]) < 0) ok = 0;
+    int k = n - kk;
+    double *work = ok ? malloc(sizeof(double) * ((size_t)n * n + (size_t)n + (size_t)k * k + (size_t)k * (kk + 1) +
+                                                2 * (size_t)kk * kk + 3 * (size_t)kk))
+                      : NULL;
+    if (ok && work == NULL) {
+        PyErr_NoMemory();
+        ok = 0;
+    }
+    int verdict = 0; /* 1 tested, 2 nothing to test, 3 the numpy form decides */
+    double chi2 = 0.0;
+    int dof = 0;
+    if (ok) {
+        double *A = work, *b = A + (size_t)n * n, *L = b + n, *G = L + (size_t)k * k, *At = G + (size_t)k * (kk + 1);
+        double *V = At + (size_t)kk * kk, *bt = V + (size_t)kk * kk;
+        const double *A0 = bf[0].view.buf, *A1 = bf[1].view.buf, *b0 = bf[2].view.buf, *b1 = bf[3].view.buf;
+        Py_BEGIN_ALLOW_THREADS
+        int finite = 1;
+        for (int i = 0; i < n * n; i++) {
+            A[i] = A1[i] - A0[i];
+            if (!isfinite(A[i])) finite = 0;
+        }
+        for (int i = 0; i < n; i++) b[i] = b1[i] - b0[i];
+        double trace = 0.0;
+        for (int i = kk; i < n; i++) trace += A[i * n + i];
+        if (!(finite && trace > 0.0)) {
+            verdict = 2;
+        } else {
+            /* A_cc (k × k, the rows and columns from kk) = L Lᵀ; G = A_cc⁻¹ [A_cL, b_c] (k × (kk + 1)). */
+            double *Acc = At; /* scratch: At is free until Ã is formed */
+            for (int a = 0; a < k; a++)
+                for (int c = 0; c < k; c++) Acc[a * k + c] = A[(kk + a) * n + kk + c];
+            if (!cholesky_lower(Acc, L, k)) {
+                verdict = 3;
+            } else {
+                for (int col = 0; col <= kk; col++) {
+                    double y[256];
+                    for (int a = 0; a < k; a++) { /* L y = rhs */
+                        double v = col < kk ? A[(kk + a) * n + col] : b[kk + a];
+                        for (int e = 0; e < a; e++) v -= L[a * k + e] * y[e];
+                        y[a] = v / L[a * k + a];
+                    }
+                    for (int a = k - 1; a >= 0; a--) { /* Lᵀ g = y */
+                        double v = y[a];
+                        for (int e = a + 1; e < k; e++) v -= L[e * k + a] * G[e * (kk + 1) + col];
+                        G[a * (kk + 1) + col] = v / L[a * k + a];
+                    }
+                }
+                /* Ã = A_LL − A_Lc G_L (symmetrised), b̃ = b_L − A_Lc G_b. */
+                for (int a = 0; a < kk; a++) {
+                    for (int c = 0; c < kk; c++) {
+                        double v = A[a * n + c];
+                        for (int e = 0; e < k; e++) v -= A[a * n + kk + e] * G[e * (kk + 1) + c];
+                        At[a * kk + c] = v;
+                    }
+                    double v = b[a];
+                    for (int e = 0; e < k; e++) v -= A[a * n + kk + e] * G[e * (kk + 1) + kk];
+                    bt[a] = v;
+                }
+                for (int a = 0; a < kk; a++)
+                    for (int c = a + 1; c < kk; c++) {
+                        double m = 0.5 * (At[a * kk + c] + At[c * kk + a]);
+                        At[a * kk + c] = At[c * kk + a] = m;
+                    }
+                double *vals = bt + kk, *off = vals + kk;
+                for (int i = 0; i < kk * kk; i++) V[i] = At[i];
+                if (!isfinite(bt[0]) || !symmetric_eigen(V, vals, off, kk)) {
+                    verdict = 3;
+                } else {
+                    double top = -INFINITY;
+                    for (int a = 0; a < kk; a++)
+                        if (vals[a] > top) top = vals[a];
+                    double limit = floor_frac * (top > 0.0 ? top : 0.0);
+                    for (int a = 0; a < kk; a++) {
+                        double val = vals[a];
+                        if (!(val > limit)) continue;
+                        double proj = 0.0;
+                        for (int r = 0; r < kk; r++) proj += V[r * kk + a] * bt[r];
+                        chi2 += proj * proj / val;
+                        dof++;
+                    }
+                    verdict = dof > 0 ? 1 : 2;
+                }
+            }
+        }
+        Py_END_ALLOW_THREADS
+    }
+    free(work);
+    for (int i = 0; i < 4; i++)
+        if (bf[i].held) PyBuffer_Release(&bf[i].view);
+    if (!ok) return NULL;
+    if (verdict == 2) Py_RETURN_NONE;
+    if (verdict == 3) Py_RETURN_FALSE;
+    return Py_BuildValue("(di)", chi2, dof);
+}
+
 static PyMethodDef METHODS[] = {
     {"run_windows", run_windows, METH_VARARGS,
      "run_windows(n, d, nw, k, M, eb, er, ge, phi_per_window, has_earth, x, P, q_nb, decay, phi_rows, Qd0, T, "
@@ -1304,6 +1553,9 @@ static PyMethodDef METHODS[] = {
     {"leak_sums", leak_sums, METH_VARARGS,
      "leak_sums(nw, k, nseg, x, S_inv, u, bounds, out_A, out_b): LeakCheck.update's segment sums of "
      "(x xᵀ) ⊗ S⁻¹ and x ⊗ u, into out_A (nseg, 4k, 4k) and out_b (nseg, 4k)."},
+    {"leak_statistic", leak_statistic, METH_VARARGS,
+     "leak_statistic(n, kk, floor, A0, A1, b0, b1) -> (chi2, dof) | None | False: LeakCheck._evaluate's "
+     "test on the span's sums (None: nothing to test; False: the numpy form decides)."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_kernels",

@@ -130,6 +130,35 @@ def segment_sums(x: Array, S_inv: Array, u: Array, bounds: IntArray, *,
     return np.add.reduceat(A_w, bounds[:-1], axis=0), np.add.reduceat(b_w, bounds[:-1], axis=0)
 
 
+def span_statistic(A0: Array, A1: Array, b0: Array, b1: Array, kk: int, *,
+                   compiled: bool | None = None) -> tuple[float, int] | None:
+    """(χ², dof) of the score test on a span (the module docstring), from the cumulative sums at
+    its two ends: A = A1 − A0, b = b1 − b0, the first kk = 3k rows L's; None when there is nothing
+    to test (A not finite, no accepted window, no direction excited).  Compiled
+    (``_kernels.leak_statistic``: Cholesky for the c block, Jacobi for Ã) where built; this numpy
+    form where not, or where the compiled one cannot decide; `compiled` as in ``kernels.choose``."""
+    k_mod = kernels.choose(compiled)
+    if k_mod is not None:
+        got = k_mod.leak_statistic(A0.shape[0], kk, _EXCITATION_FLOOR, *(np.ascontiguousarray(a, dtype=float)
+                                                                          for a in (A0, A1, b0, b1)))
+        if got is None or isinstance(got, tuple):
+            return got
+    A, b = A1 - A0, b1 - b0
+    A_cc = A[kk:, kk:]
+    if not (np.all(np.isfinite(A)) and np.trace(A_cc) > 0.0):
+        return None
+    G = np.linalg.solve(A_cc, np.column_stack((A[kk:, :kk], b[kk:])))
+    A_t = A[:kk, :kk] - A[:kk, kk:] @ G[:, :kk]
+    b_t = b[:kk] - A[:kk, kk:] @ G[:, kk]
+    vals, vecs = np.linalg.eigh(0.5 * (A_t + A_t.T))
+    keep = vals > _EXCITATION_FLOOR * max(float(vals[-1]), 0.0)
+    dof = int(np.count_nonzero(keep))
+    if dof == 0:
+        return None
+    proj = vecs[:, keep].T @ b_t
+    return float(np.sum(proj * proj / vals[keep])), dof
+
+
 class LeakCheck:
     """The sliding χ² test of the module docstring, fed with every chunk of filtered windows."""
 
@@ -195,21 +224,10 @@ class LeakCheck:
 
     def _evaluate(self, window: int) -> None:
         (A0, b0), (A1, b1) = self._snapshots[0], self._snapshots[-1]
-        A, b = A1 - A0, b1 - b0
-        kk = 3 * self.rows
-        A_cc = A[kk:, kk:]
-        if not (np.all(np.isfinite(A)) and np.trace(A_cc) > 0.0):
-            return  # no accepted window in the span
-        G = np.linalg.solve(A_cc, np.column_stack((A[kk:, :kk], b[kk:])))
-        A_t = A[:kk, :kk] - A[:kk, kk:] @ G[:, :kk]
-        b_t = b[:kk] - A[:kk, kk:] @ G[:, kk]
-        vals, vecs = np.linalg.eigh(0.5 * (A_t + A_t.T))
-        keep = vals > _EXCITATION_FLOOR * max(float(vals[-1]), 0.0)
-        dof = int(np.count_nonzero(keep))
-        if dof == 0:
-            return
-        proj = vecs[:, keep].T @ b_t
-        chi2 = float(np.sum(proj * proj / vals[keep]))
+        found = span_statistic(A0, A1, b0, b1, 3 * self.rows)
+        if found is None:
+            return  # no accepted window in the span, or no excited direction
+        chi2, dof = found
         test = LeakTest(window, chi2, dof, self._threshold(dof))
         self.last = test
         self.tests += 1
