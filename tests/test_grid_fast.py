@@ -137,3 +137,45 @@ def test_checks_by_hand_and_bad_buffers_refused() -> None:
         gridfast.interp3(t, np.array([1.0]), np.ones(3), np.empty((3, 3)))
     with pytest.raises(ValueError, match="out"):
         gridfast.interp3(t, np.array([1.0, 2.0]), np.ones(6), np.empty((2, 3)))
+
+
+def test_map_pieces_is_the_numpy_map_to_the_bit() -> None:
+    """Grid µs to FC µs by the clock map's pieces: the compiled map against clocks.py's numpy form
+    (searchsorted, the piece's line, rint), with the unrounded newest conversion."""
+    rng = np.random.default_rng(4)
+    for trial in range(1000):
+        p = int(rng.integers(1, 40))
+        g0 = np.sort(rng.integers(0, 10**12, p)).astype(np.int64)
+        fc = rng.uniform(0.0, 1e12, p)
+        slope = rng.uniform(0.5, 2.0, p) if trial % 5 == 0 else 1.0 + rng.uniform(-2e-4, 2e-4, p)
+        n = int(rng.integers(1, 300))
+        t = rng.integers(int(g0[0]) - 10**6, int(g0[-1]) + 10**7, n).astype(np.int64)
+        out = np.empty(n, dtype=np.int64)
+        last = gridfast.map_pieces(t, g0, fc, slope, out)
+        i = np.maximum(g0.searchsorted(t, side="right") - 1, 0)
+        assert np.array_equal(out, np.rint(fc[i] + (t - g0[i]) * slope[i]).astype(np.int64))
+        assert last == float(fc[i][-1] + (t[-1] - g0[i][-1]) * slope[i][-1])
+    out = np.empty(1, dtype=np.int64)
+    assert gridfast.map_pieces(np.array([5]), np.array([3, 1]), np.ones(2), np.ones(2), out) is None  # not in order
+    with pytest.raises(ValueError, match="one length"):
+        gridfast.map_pieces(np.array([5]), np.array([1, 3]), np.ones(1), np.ones(2), out)
+
+
+def test_a_two_clock_replay_is_the_same_without_the_compiled_steps(tmp_path: Any,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A recording with real clocks (the board 2 s ahead, +150 ppm, ±40 µs of jitter) through the
+    service's whole input path and estimator: the same summary to the last bit with and without
+    the compiled grid steps and map."""
+    from companion.replay.tlog import replay_tlog
+    from companion.sim.record import record
+    from companion.sim.scenario import load_scenario
+
+    path = tmp_path / "clocks.tlog"
+    record("paper_clocks", str(path), seed=5, duration_s=25.0)
+    config = str(load_scenario("paper_clocks").config_path or "config/default.yaml")
+    volatile = ("wall_s", "peak_rss_mb", "startup_s")
+    fast = {k: v for k, v in replay_tlog(str(path), config, None, None, None).items() if k not in volatile}
+    monkeypatch.setattr(grid, "_fast", None)
+    plain = {k: v for k, v in replay_tlog(str(path), config, None, None, None).items() if k not in volatile}
+    assert fast == plain
+    assert fast["samples"] > 100_000 and fast["windows"] > 300

@@ -1,9 +1,10 @@
-/* The grid resampler's per-advance checks and its interpolation (companion/ingest/grid.py), compiled.
+/* The grid resampler's per-advance checks and its interpolation (companion/ingest/grid.py), and the
+ * map of its times to the flight controller's (companion/ingest/clocks.py), compiled.
  *
  * Every advance of the live loop puts a few milliseconds of samples on the grid: the gyro's and
  * the array's new samples are checked (finite, in order, after what came before) and the grid
  * times between the gyro samples are interpolated.  In numpy that is ~40 calls on arrays of a few
- * to a few hundred elements, a few µs each; here it is three calls.  Only the usual case is done
+ * to a few hundred elements, a few µs each; here it is three calls (and one for the map).  Only the usual case is done
  * here: each function says whether it applies, and grid.py does the rest (NaN rows, reordering,
  * duplicates, gaps, restarts) as before, so the two forms give the same blocks and counters
  * (tests/test_grid_fast.py runs both on the same streams).
@@ -186,12 +187,70 @@ static PyObject *interp3(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* map_pieces(t, g0, fc, slope, out) -> float | None: clocks.ClockModel.grid_to_fc_us's map of grid
+ * times t (int64) to FC µs, into out (int64): each t by the piece whose start g0[i] is the last at
+ * or before it (the first piece before them all), rint(fc[i] + float(t − g0[i]) · slope[i]) as
+ * numpy rounds it; returns that sum unrounded for the last t (the map's newest conversion).  None
+ * when the piece starts are not in increasing order (numpy's searchsorted then decides). */
+static PyObject *map_pieces(PyObject *self, PyObject *args) {
+    (void)self;
+    PyObject *obj[5];
+    if (!PyArg_ParseTuple(args, "OOOOO", &obj[0], &obj[1], &obj[2], &obj[3], &obj[4])) return NULL;
+    Buf bf[5];
+    for (int i = 0; i < 5; i++) bf[i].held = 0;
+    Py_ssize_t n, p, pf, ps, no;
+    if (take_any(obj[0], &bf[0], 'q', &n, "t") < 0 || take_any(obj[1], &bf[1], 'q', &p, "g0") < 0 ||
+        take_any(obj[2], &bf[2], 'd', &pf, "fc") < 0 || take_any(obj[3], &bf[3], 'd', &ps, "slope") < 0) {
+        release(bf, 5);
+        return NULL;
+    }
+    if (PyObject_GetBuffer(obj[4], &bf[4].view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT) < 0) {
+        release(bf, 5);
+        PyErr_SetString(PyExc_TypeError, "out: a C-contiguous writable buffer is needed");
+        return NULL;
+    }
+    bf[4].held = 1;
+    no = bf[4].view.len / 8;
+    if (p < 1 || pf != p || ps != p || bf[4].view.itemsize != 8 || no != n) {
+        release(bf, 5);
+        PyErr_SetString(PyExc_ValueError, "map_pieces: g0, fc, slope of one length ≥ 1; out as long as t");
+        return NULL;
+    }
+    const long long *t = (const long long *)bf[0].view.buf, *g0 = (const long long *)bf[1].view.buf;
+    const double *fc = (const double *)bf[2].view.buf, *slope = (const double *)bf[3].view.buf;
+    long long *out = (long long *)bf[4].view.buf;
+    for (Py_ssize_t i = 1; i < p; i++)
+        if (g0[i] < g0[i - 1]) {
+            release(bf, 5);
+            Py_RETURN_NONE;
+        }
+    double last = 0.0;
+    for (Py_ssize_t a = 0; a < n; a++) {
+        /* the number of piece starts at or before t, less one (searchsorted side="right"), at least 0 */
+        Py_ssize_t lo = 0, hi = p;
+        while (lo < hi) {
+            Py_ssize_t mid = lo + (hi - lo) / 2;
+            if (g0[mid] <= t[a]) lo = mid + 1;
+            else hi = mid;
+        }
+        Py_ssize_t i = lo > 0 ? lo - 1 : 0;
+        double v = fc[i] + (double)(t[a] - g0[i]) * slope[i];
+        last = v;
+        out[a] = (long long)rint(v);
+    }
+    release(bf, 5);
+    if (n == 0) Py_RETURN_NONE;
+    return PyFloat_FromDouble(last);
+}
+
 static PyMethodDef METHODS[] = {
     {"clean_after", clean_after, METH_VARARGS,
      "clean_after(t, v, width, after) -> bool: v finite, t strictly increasing and above `after` (None: any)."},
     {"regular", regular, METH_VARARGS, "regular(t, before, step) -> bool: every step of t (from `before`) is `step`."},
     {"interp3", interp3, METH_VARARGS,
      "interp3(t, gt, gw, out): np.interp of the three gyro axes gw (m, 3) at gt to the times t, into out (n, 3)."},
+    {"map_pieces", map_pieces, METH_VARARGS,
+     "map_pieces(t, g0, fc, slope, out) -> float | None: grid times to FC µs by the clock map's pieces, into out."},
     {NULL, NULL, 0, NULL}};
 
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_gridfast",

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from companion.estimator.delay import DelayEstimate, DelayTracker
 from companion.estimator.geometry import ArrayModel
+from companion.ingest import grid as grid_module
 from companion.ingest.grid import GridBlock
 from companion.timing.clockmap import ClockMap
 from companion.timing.counter import DEFAULT_MAX_PPM, Kind, PySampleCounter, SampleCounter, Verdict
@@ -373,6 +374,14 @@ class _Model:
         lo, hi = self._piece_lo, self._piece_hi
         if hi == lo or t_grid_us.size == 0:
             return t_grid_us
+        fast = grid_module._fast  # the same map compiled (_gridfast.map_pieces), where built
+        if fast is not None and t_grid_us.dtype == np.int64 and t_grid_us.flags.c_contiguous:
+            out = np.empty(t_grid_us.shape[0], dtype=np.int64)
+            last = fast.map_pieces(t_grid_us, self._piece_g0[lo:hi], self._piece_fc[lo:hi],
+                                   self._piece_slope[lo:hi], out)
+            if last is not None:
+                self._conv_fc_us = last
+                return out
         g0 = self._piece_g0[lo:hi]  # oldest first
         i = g0.searchsorted(t_grid_us, side="right") - 1
         np.maximum(i, 0, out=i)
