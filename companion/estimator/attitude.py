@@ -117,6 +117,12 @@ def window_rotation(inc: WindowIncrements, index: int, bias_b_rad_s: Array, dt_s
                      s[2] - M * bz + 0.5 * (X[2] + cu[2]) + (Y[2] + cv[2]) / 12.0))
 
 
+# [w]× row-major: entries 1, 2, 3, 5, 6, 7 are −w_z, w_y, w_z, −w_x, −w_y, w_x.
+_CROSS_AT = np.array([1, 2, 3, 5, 6, 7])
+_CROSS_OF = np.array([2, 1, 2, 0, 1, 0])
+_CROSS_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+
+
 def window_rotation_affine(inc: WindowIncrements) -> tuple[Array, Array]:
     """The rotation vector of every window as an affine function of its bias: φ_w = a_w + B_w β
     with β = b·dt (rad), a (W, 3), B (W, 3, 3) — window_rotation written as a map, so a loop over
@@ -127,12 +133,11 @@ def window_rotation_affine(inc: WindowIncrements) -> tuple[Array, Array]:
     a = inc.s + 0.5 * inc.X + inc.Y / 12.0
     w = 0.5 * inc.u + inc.v / 12.0
     nw = w.shape[0]
-    B = np.zeros((nw, 3, 3))
-    B[:, 0, 1], B[:, 0, 2] = -w[:, 2], w[:, 1]
-    B[:, 1, 0], B[:, 1, 2] = w[:, 2], -w[:, 0]
-    B[:, 2, 0], B[:, 2, 1] = -w[:, 1], w[:, 0]
-    B[:, 0, 0] = B[:, 1, 1] = B[:, 2, 2] = -float(inc.samples)
-    return np.asarray(a, dtype=float), B
+    B = np.empty((nw, 9))
+    # [w]× off the diagonal in three array operations (a sign is a product with ±1: exact).
+    B[:, _CROSS_AT] = w[:, _CROSS_OF] * _CROSS_SIGN
+    B[:, ::4] = -float(inc.samples)
+    return np.asarray(a, dtype=float), B.reshape(nw, 3, 3)
 
 
 def all_window_rotations(inc: WindowIncrements, bias_b_rad_s: Array, dt_s: float) -> Array:

@@ -29,7 +29,7 @@ r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop appl
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import ModuleType
 from typing import ClassVar, NamedTuple
 
@@ -63,6 +63,11 @@ Array = NDArray[np.float64]
 # The reduced state z = T x = [ε_c + ε_r, ∇_c + ∇_r, E] the array sees (StateLayout.reduction);
 # its first 3 + k entries match the columns [ω̂, r] of the per-sample moment rows in `accumulate`.
 Z_GYRO = slice(0, 3)
+# −I (3, 3) as (1, 3, 3, 1): each window's attitude-rows block −(I ⊗ ∫ω_g) of Φ is this times ∫ω_g.
+_MINUS_EYE_4D = -np.eye(3)[None, :, :, None]
+_MINUS_EYE_4D.flags.writeable = False
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -92,6 +97,10 @@ class EkfParams:
     # Φ0 has the block form the compiled loop relies on (attitude block I, zero below it,
     # diagonal elsewhere: the error-state model's); see _phi_block_form.
     phi_block_form: bool = False
+    # Derived once here, not on every chunk (the live loop filters one window a chunk):
+    # Φ0's diagonal (the Gauss–Markov decays) and S on the six distinct products ω̂_a ω̂_b (k, 6).
+    phi_decay: Array = field(default_factory=lambda: np.empty(0))
+    S6: Array = field(default_factory=lambda: np.empty((0, 6)))
 
     @property
     def window_s(self) -> float:
@@ -156,7 +165,7 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         channel_quad_t=np.ascontiguousarray(quadratic_form(model.positions_b_m, model.axes_b).reshape(m, 9).T),
         channel_c_t=np.ascontiguousarray(angular_acceleration_gain(model.positions_b_m, model.axes_b).T),
         force_pinv_t=np.ascontiguousarray(np.linalg.pinv(model.axes_b).T),
-        phi_block_form=_phi_block_form(Phi0, layout))
+        phi_block_form=_phi_block_form(Phi0, layout), phi_decay=np.diag(Phi0).copy(), S6=_six_products(S_flat))
 
 
 @dataclass(frozen=True, slots=True)
@@ -477,11 +486,15 @@ def information_factor(params: EkfParams, info: WindowInformation) -> tuple[Arra
 Moments = tuple[Array, Array, Array, Array, Array, Array | None]
 
 
+def _six_products(Sf: Array) -> Array:
+    """S (k, 9) on the six distinct products ω̂_a ω̂_b: (k, 6), S symmetric."""
+    S6 = np.stack((Sf[:, 0], Sf[:, 4], Sf[:, 8], Sf[:, 1] + Sf[:, 3], Sf[:, 2] + Sf[:, 6], Sf[:, 5] + Sf[:, 7]), axis=1)
+    return np.ascontiguousarray(S6)
+
+
 def _moment_inputs(params: EkfParams, z0: Array) -> tuple[Array, Array]:
     """S on the six distinct products ω̂_a ω̂_b (k, 6), and the residual's constant (k,)."""
-    Sf = params.S_flat
-    S6 = np.stack((Sf[:, 0], Sf[:, 4], Sf[:, 8], Sf[:, 1] + Sf[:, 3], Sf[:, 2] + Sf[:, 6], Sf[:, 5] + Sf[:, 7]), axis=1)
-    return np.ascontiguousarray(S6), np.asarray(params.noise_square_mean - z0[params.z_accel], dtype=float)
+    return params.S6, np.asarray(params.noise_square_mean - z0[params.z_accel], dtype=float)
 
 
 def _sample_moments_numpy(params: EkfParams, z0: Array, corr: Array, gyro_rad_s: Array, accel_rows_m_s2: Array,
@@ -631,7 +644,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
     x, P = state.x.copy(), state.P
     q_nb: quat.Quat = (float(state.q_nb[0]), float(state.q_nb[1]), float(state.q_nb[2]),
                        float(state.q_nb[3]))
-    decay = np.diag(params.Phi0).copy()
+    decay = params.phi_decay
     att_rows, rest = L.ATT, slice(L.ATT.stop, None)
     phi_ab = params.Phi0[att_rows, rest]  # attitude rows of Φ for C = I (the attitude block is I)
     eb, er = L.GYRO_BIAS_CONST, L.GYRO_BIAS_MARKOV
@@ -654,7 +667,7 @@ def run_windows(params: EkfParams, state: EkfState, info: WindowInformation,
         # each window's rows are then C times them.
         phi_rows = np.repeat(phi_ab[None], nw, axis=0)
         ge_cols = slice(ge.start - att_rows.stop, ge.stop - att_rows.stop)
-        phi_rows[:, :, ge_cols] = (-np.eye(3)[None, :, :, None] * inc.s[:, None, None, :]).reshape(nw, 3, 9)
+        phi_rows[:, :, ge_cols] = (_MINUS_EYE_4D * inc.s[:, None, None, :]).reshape(nw, 3, 9)
     else:
         phi_rows = np.broadcast_to(phi_ab, (nw, *phi_ab.shape))
     k_mod = kernels.choose(compiled)
@@ -1142,6 +1155,7 @@ class EkfEstimator:
         """
         M = self.params.samples_per_window
         params = self.params
+        z_gyro_error = params.z_gyro_error
         y = accel_m_s2 @ self.model.P.T
         nw = gyro_rad_s.shape[0] // M
         parts: list[Windows] = []
@@ -1166,14 +1180,13 @@ class EkfEstimator:
                                               None if omega_dot_rad_s2 is None else omega_dot_rad_s2[sl], M)
             checks.append(_CheckInputs(info.r_sum, info.w_sum, info.R, out.prior_dz, out.prior_cov_z, f_mean,
                                        out.accepted, info.G_mean))
-            self._chunk_moved = max(self._chunk_moved, float(np.max(np.abs(out.bias_state - z0[Z_GYRO]))))
+            self._chunk_moved = max(self._chunk_moved, float(np.abs(out.bias_state - z0[Z_GYRO]).max()))
             if params.gyro_errors:
                 # A move δE changes ω̂ by δE ω_g: counted at the chunk's largest window-mean rate.
                 # Both maxima are kept over the whole chunk (however the pushes cut it), so the
                 # decision is the same live and in a replay.
-                self._chunk_rate = max(self._chunk_rate, float(np.max(np.abs(info.w_sum))) / M)
-                self._chunk_e_moved = max(self._chunk_e_moved,
-                                          float(np.max(np.abs(out.gyro_error - z0[params.z_gyro_error]))))
+                self._chunk_rate = max(self._chunk_rate, float(np.abs(info.w_sum).max()) / M)
+                self._chunk_e_moved = max(self._chunk_e_moved, float(np.abs(out.gyro_error - z0[z_gyro_error]).max()))
             self._chunk_left -= c
             if self._chunk_left == 0:
                 if max(self._chunk_moved, self._chunk_e_moved * self._chunk_rate) < _RELINEARISE_RAD_S:
@@ -1183,7 +1196,7 @@ class EkfEstimator:
             self._rejected += int(out.accepted.size - np.count_nonzero(out.accepted))
             rate_end = gyro_rad_s[sl][M - 1::M] - out.gyro_bias_rad_s
             if params.gyro_errors:
-                rate_matrix = np.eye(3) - out.gyro_error.reshape(-1, 3, 3)
+                rate_matrix = _EYE3 - out.gyro_error.reshape(-1, 3, 3)
                 rate_end = np.einsum("wab,wb->wa", rate_matrix, rate_end)
             else:
                 rate_matrix = identity_matrices(c)
