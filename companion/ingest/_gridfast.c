@@ -41,6 +41,22 @@ static int take_any(PyObject *obj, Buf *b, char fmt, Py_ssize_t *n, const char *
     return 0;
 }
 
+/* A C-contiguous writable view of `obj` with 8-byte items (an output array), its length into *n. */
+static int take_out(PyObject *obj, Buf *b, Py_ssize_t *n, const char *name) {
+    b->held = 0;
+    if (PyObject_GetBuffer(obj, &b->view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT) < 0) {
+        PyErr_Format(PyExc_TypeError, "%s: a C-contiguous writable buffer is needed", name);
+        return -1;
+    }
+    b->held = 1;
+    if (b->view.itemsize != 8) {
+        PyErr_Format(PyExc_ValueError, "%s: 8-byte items are needed", name);
+        return -1;
+    }
+    *n = b->view.len / 8;
+    return 0;
+}
+
 static void release(Buf *bf, int n) {
     for (int i = 0; i < n; i++)
         if (bf[i].held) PyBuffer_Release(&bf[i].view);
@@ -137,14 +153,11 @@ static PyObject *interp3(PyObject *self, PyObject *args) {
         PyErr_Format(PyExc_ValueError, "gw: %zd values, expected %zd", nw, 3 * m);
         return NULL;
     }
-    if (PyObject_GetBuffer(obj[3], &bf[3].view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT) < 0) {
+    if (take_out(obj[3], &bf[3], &no, "out") < 0) {
         release(bf, 4);
-        PyErr_SetString(PyExc_TypeError, "out: a C-contiguous writable buffer is needed");
         return NULL;
     }
-    bf[3].held = 1;
-    no = bf[3].view.len / 8;
-    if (bf[3].view.itemsize != 8 || no != 3 * n) {
+    if (no != 3 * n) {
         release(bf, 4);
         PyErr_Format(PyExc_ValueError, "out: %zd values, expected %zd", no, 3 * n);
         return NULL;
@@ -204,14 +217,11 @@ static PyObject *map_pieces(PyObject *self, PyObject *args) {
         release(bf, 5);
         return NULL;
     }
-    if (PyObject_GetBuffer(obj[4], &bf[4].view, PyBUF_C_CONTIGUOUS | PyBUF_WRITABLE | PyBUF_FORMAT) < 0) {
+    if (take_out(obj[4], &bf[4], &no, "out") < 0) {
         release(bf, 5);
-        PyErr_SetString(PyExc_TypeError, "out: a C-contiguous writable buffer is needed");
         return NULL;
     }
-    bf[4].held = 1;
-    no = bf[4].view.len / 8;
-    if (p < 1 || pf != p || ps != p || bf[4].view.itemsize != 8 || no != n) {
+    if (p < 1 || pf != p || ps != p || no != n) {
         release(bf, 5);
         PyErr_SetString(PyExc_ValueError, "map_pieces: g0, fc, slope of one length ≥ 1; out as long as t");
         return NULL;
