@@ -1410,7 +1410,7 @@ static int symmetric_eigen(double *V, double *d, double *e, int n) {
 /* leak_statistic(n, kk, floor, A0, A1, b0, b1) -> (chi2, dof) | None | False: LeakCheck._evaluate's
  * score test on the span A = A1 − A0, b = b1 − b0 (n × n and n, n = kk + k): the c block
  * eliminated (Cholesky of A_cc, which is Σ S⁻¹ over the accepted windows), Ã's eigen-decomposition
- * (Householder and QL, as LAPACK's; numpy's eigh orders its rounding otherwise: equal to ~1e-10 of χ²), the directions
+ * (Householder and QL, EISPACK's tred2/tql2; numpy's eigh orders its rounding otherwise: equal to ~1e-10 of χ²), the directions
  * above `floor` times the largest eigenvalue kept.  None: nothing to test (A not finite, no
  * accepted window, no excited direction); False: A_cc not positive definite or no convergence
  * (the numpy form then decides). */

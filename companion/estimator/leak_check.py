@@ -135,8 +135,9 @@ def span_statistic(A0: Array, A1: Array, b0: Array, b1: Array, kk: int, *,
     """(χ², dof) of the score test on a span (the module docstring), from the cumulative sums at
     its two ends: A = A1 − A0, b = b1 − b0, the first kk = 3k rows L's; None when there is nothing
     to test (A not finite, no accepted window, no direction excited).  Compiled
-    (``_kernels.leak_statistic``: Cholesky for the c block, Jacobi for Ã) where built; this numpy
-    form where not, or where the compiled one cannot decide; `compiled` as in ``kernels.choose``."""
+    (``_kernels.leak_statistic``: Cholesky for the c block, Householder reduction and QL for Ã)
+    where built; this numpy form where not, or where the compiled one cannot decide; `compiled`
+    as in ``kernels.choose``."""
     k_mod = kernels.choose(compiled)
     if k_mod is not None:
         got = k_mod.leak_statistic(A0.shape[0], kk, _EXCITATION_FLOOR, *(np.ascontiguousarray(a, dtype=float)

@@ -633,10 +633,7 @@ class Link:
         """Send a received message on, byte for byte (its sender's ids and signature kept)."""
         data = bytes(msg.get_msgbuf())
         self._release()  # after what was sent before it
-        try:
-            self._conn.write(data)
-        except OSError as exc:
-            raise LinkError(f"{self.url}: send failed ({_one_line(exc)})") from None
+        self._write(data)
         self.packets_sent += 1
         if self._tlog is not None:
             self._tlog.write(_now_tlog_us(), data)
