@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import field, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +17,7 @@ import yaml
 
 from companion.errors import ConfigError
 from companion.estimator.methods import Method
+from companion.records import record
 
 GYRO_MESSAGES = ("HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
 ACCEL_MESSAGES = ("ACCEL_ARRAY", "HIGHRES_IMU", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2", "SCALED_IMU3")
@@ -30,7 +31,7 @@ ODOMETRY_MAX_RATE_HZ = 50.0
 # Dataclasses
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Accelerometer:
     """One single-axis accelerometer: where it is and what it senses (body FRD)."""
 
@@ -44,7 +45,7 @@ class Accelerometer:
     bias_m_s2: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ArrayConfig:
     accelerometers: tuple[Accelerometer, ...]
 
@@ -73,7 +74,7 @@ class ArrayConfig:
         return tuple(a.name for a in self.accelerometers)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class GyroModel:
     noise_density_rad_s_rthz: float
     bias_sigma_rad_s: float
@@ -90,7 +91,7 @@ class GyroModel:
     g_sensitivity_sigma_rad_s_per_m_s2: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AccelModel:
     noise_density_m_s2_rthz: float
     bias_sigma_m_s2: float
@@ -102,13 +103,13 @@ class AccelModel:
     misalignment_sigma_rad: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SensorsConfig:
     gyro: GyroModel
     accel: AccelModel
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class FilterConfig:
     method: Method = Method.EKF
     sample_rate_hz: float = 5000.0
@@ -131,7 +132,7 @@ class FilterConfig:
     self_calibration: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class NavigationConfig:
     # Latitude of the flight (deg, + north), for the Earth rate the strapdown removes
     # (7.3e-5 rad/s · (cos φ, 0, −sin φ) in NED).  A GLOBAL_POSITION_INT or GPS_RAW_INT fix from
@@ -145,7 +146,7 @@ class NavigationConfig:
     reference_yaw_sigma_deg: float = 3.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class LinkConfig:
     url: str = "udpin:0.0.0.0:14550"
     baud: int = 921600
@@ -161,7 +162,7 @@ class LinkConfig:
     gcs_system_ids: tuple[int, ...] = (255,)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class GyroSource:
     message: str = "HIGHRES_IMU"
     system_id: int = 1
@@ -169,7 +170,7 @@ class GyroSource:
     imu_id: int = 0  # HIGHRES_IMU `id` / RAW_IMU `id` extension
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ChannelSource:
     """One accelerometer channel read from one axis of a standard IMU message."""
 
@@ -178,7 +179,7 @@ class ChannelSource:
     field: str  # xacc | yacc | zacc
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AccelSource:
     message: str = "ACCEL_ARRAY"
     system_id: int = 1
@@ -191,13 +192,13 @@ class AccelSource:
     estimate_delay: bool = True
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class InputsConfig:
     gyro: GyroSource = field(default_factory=GyroSource)
     accel: AccelSource = field(default_factory=AccelSource)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class OutputsConfig:
     rate_hz: float = 50.0
     attitude_quaternion: bool = True
@@ -214,7 +215,7 @@ class OutputsConfig:
     autopilot: str = "ardupilot"
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ServiceConfig:
     tick_hz: float = 200.0
     # A stream silent for this long makes the service degraded (then failed after 10x).
@@ -251,7 +252,7 @@ class ServiceConfig:
     skip_idle_ticks: bool = True
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Config:
     array: ArrayConfig
     sensors: SensorsConfig

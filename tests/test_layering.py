@@ -45,7 +45,7 @@ def test_package_imports_only_the_layers_below(package: str) -> None:
     bad = []
     for module, names in _imports(package).items():
         for name in names:
-            if name == "companion":  # the conventions (standard gravity)
+            if name in ("companion", "companion.records"):  # the conventions; the slotted dataclasses
                 continue
             if not name.startswith(ALLOWED[package]):
                 bad.append(f"{module} imports {name}")

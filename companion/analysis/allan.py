@@ -28,12 +28,12 @@ InputDataError saying why.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import InputDataError
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -95,7 +95,7 @@ def base_block(sample_rate_hz: float) -> int:
     return max(1, math.floor(sample_rate_hz / BASE_RATE_HZ))
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AllanCurve:
     tau_s: Array  # (p,)
     adev: Array  # (p,) overlapping Allan deviation, units of y
@@ -133,7 +133,7 @@ def model_avar(tau_s: Array, density: float, sigma: float, tc_s: float, rrw: flo
     return np.asarray(density**2 / t + gauss_markov_avar(t, sigma, tc_s) + rrw**2 * t / 3.0, dtype=float)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class NoiseFit:
     density: float  # N, units/√Hz (= the slope −½ line at τ = 1 s)
     markov_sigma: float  # σ_m, units
@@ -227,7 +227,7 @@ def check_still(base_means: Array, base_rate_hz: float, max_spread: float, what:
             f"< {max_spread:.4g}); the recording moved (around t = {at} s), record it standing still")
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SensorFit:
     """Fits of every channel of one sensor and the figure for the config (median over channels)."""
 

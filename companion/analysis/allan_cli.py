@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import os
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -19,6 +18,7 @@ from numpy.typing import NDArray
 from companion.analysis import allan
 from companion.errors import InputDataError
 from companion.progress import Progress, progress_printer
+from companion.records import record
 
 Array = NDArray[np.float64]
 _CHUNK_ROWS = 200_000
@@ -28,7 +28,7 @@ _MAX_RATE_HZ = 1e6
 _TLOG_FLUSH = 20_000  # samples collected from messages before they are block-averaged
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class StillRecording:
     """Block means of a still recording: gyro (n, 3) rad/s and accelerometers (n', m) m/s²."""
 
@@ -184,7 +184,7 @@ def _rate_from_times(t_us: list[int], path: str) -> float:
     return float(1e6 / np.median(dt))
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AllanResult:
     recording: StillRecording
     gyro: allan.SensorFit

@@ -15,8 +15,6 @@ keeps the variance factor of the filter's own rate (see `bound_params`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
@@ -28,6 +26,7 @@ from companion.estimator.geometry import ArrayModel
 from companion.estimator.kalman import correct_information
 from companion.estimator.models import rotate_model
 from companion.progress import Progress
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -39,7 +38,7 @@ _LEAK_THRESHOLD_M = OMEGA_DOT_LEAK_THRESHOLD_M
 _CHUNK_WINDOWS = 512
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class NoiseFigures:
     """The sensor figures the filter is configured with (SI)."""
 
@@ -53,7 +52,7 @@ class NoiseFigures:
     accel_tau_s: float
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class FilterTiming:
     sample_rate_hz: float  # the filter's own rate
     window_s: float
@@ -78,7 +77,7 @@ def bound_params(model: ArrayModel, noise: NoiseFigures, timing: FilterTiming,
         use_omega_dot=model.omega_dot_leak > _LEAK_THRESHOLD_M)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Bound:
     """Predicted 1σ along the history, one row per filter window."""
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import math
 import os
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -23,6 +22,7 @@ from companion.config import Config, default_config_path, load_config
 from companion.errors import ConfigError, InputDataError, LayoutError
 from companion.estimator.geometry import ArrayModel, array_model, check_layout, radial_pairs
 from companion.progress import Progress, progress_printer, scaled
+from companion.records import record
 
 Array = NDArray[np.float64]
 AXES = ("x", "y", "z")
@@ -30,7 +30,7 @@ NED = ("north", "east", "down")
 DEFAULT_DURATION_S = 600.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Motion:
     label: str
     omega_b_rad_s: Array  # (n, 3) at lb.ANALYSIS_RATE_HZ

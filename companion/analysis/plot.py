@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,13 +19,14 @@ from numpy.typing import NDArray
 
 from companion.errors import InputDataError
 from companion.progress import Progress
+from companion.records import record
 
 Array = NDArray[np.float64]
 AXES = ("x", "y", "z")
 HEALTH_NAMES = ("ok", "aligning", "degraded", "failed")  # COMPANION_HEALTH 0..3
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Track:
     """One quantity sampled at its own times: t_s (n,), values (n, c)."""
 
@@ -42,7 +42,7 @@ class Track:
         return int(self.t_s.shape[0])
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class RunSeries:
     source: str
     bias_rad_s: Track  # (n, 3) drift estimate, body

@@ -15,7 +15,7 @@ same recorder from the link.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 from typing import Any
 
 import numpy as np
@@ -25,11 +25,12 @@ from companion.config import Config
 from companion.errors import InputDataError
 from companion.ingest.grid import GridBlock
 from companion.ingest.pipeline import IngestPipeline
+from companion.records import mutable_record
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
-@dataclass(slots=True)
+@mutable_record
 class _Part:
     """One continuous part of a recording: its grid blocks and the FC's accelerometer, in pieces."""
 

@@ -8,7 +8,6 @@ gyro bias, its covariance and the attitude covariance in the same units whatever
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import ClassVar, NamedTuple, Protocol
 
 import numpy as np
@@ -16,12 +15,13 @@ from numpy.typing import NDArray
 
 from companion.estimator.leak_check import LeakCheck
 from companion.estimator.methods import Method
+from companion.records import record
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class GyroNoise:
     """The flight controller's gyro as the filter models it (SI)."""
 
@@ -35,7 +35,7 @@ class GyroNoise:
     misalignment_sigma_rad: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AccelNoise:
     """Each accelerometer channel as the filter models it (SI)."""
 
@@ -48,7 +48,7 @@ class AccelNoise:
     misalignment_sigma_rad: float = 0.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class FilterSettings:
     """Numbers the estimators need, already in SI (built from the config by companion.ingest.build)."""
 

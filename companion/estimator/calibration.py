@@ -29,7 +29,6 @@ Pure functions of numpy arrays (no files, no config objects).
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,6 +36,7 @@ from numpy.typing import NDArray
 from companion import STANDARD_GRAVITY_M_S2 as G0_M_S2  # normalises the coverage figure
 from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -61,7 +61,7 @@ TURN_SUBSTEPS = 10
 GAUSS_NEWTON_PASSES = 3
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Noise:
     """A sensor's noise as the config gives it: white density and first-order Gauss–Markov drift."""
 
@@ -70,7 +70,7 @@ class Noise:
     markov_tau_s: float
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Segment:
     """One still stretch [start, stop) of the recording and its means."""
 
@@ -82,7 +82,7 @@ class Segment:
     gyro_rad_s: Array  # (3,) mean gyro
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Coverage:
     poses: int  # distinct gravity directions among the segments
     singular_values: Array  # (4,) of [f/g, 1]/√N, descending
@@ -94,7 +94,7 @@ class Coverage:
         return float(self.singular_values[-1])
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ChannelFit:
     axis_b: Array  # (3,) unit
     scale: float
@@ -106,7 +106,7 @@ class ChannelFit:
     chi2_per_dof: float  # whitened residuals: ≈ 1 when the noise model holds
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class GyroFit:
     error_matrix: Array  # (3, 3) K: scale errors on the diagonal, cross-axis terms off it
     error_matrix_sigma: Array  # (3, 3) 1σ of each entry

@@ -34,13 +34,13 @@ delays): within 0.3 ms, 1σ 0.06–0.23 ms depending on how hard the drawn profi
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import kernels
 from companion.estimator.geometry import ArrayModel
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -54,7 +54,7 @@ _LEAK_NEGLIGIBLE_M = 1e-9  # |c| below this: ω̇ does not enter y (radial pairs
 _ROUNDING = 1e-9
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class DelayEstimate:
     delay_s: float  # the array's samples are stamped this much later than they were taken
     std_s: float  # 1σ from the cost's curvature and the residual scatter

@@ -29,7 +29,7 @@ r(ẑ) = r(ẑ₀) − H (ẑ − ẑ₀), which the sequential window loop appl
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 from types import ModuleType
 from typing import ClassVar, NamedTuple
 
@@ -57,6 +57,7 @@ from companion.estimator.kalman import correct_information, symmetrise
 from companion.estimator.leak_check import LeakCheck, SpecificForce
 from companion.estimator.methods import Method
 from companion.estimator.models import StateLayout, ekf_discrete, rotate_model
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -70,7 +71,7 @@ _EYE3 = np.eye(3)
 _EYE3.flags.writeable = False
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EkfParams:
     model: ArrayModel
     layout: StateLayout
@@ -168,7 +169,7 @@ def make_params(model: ArrayModel, *, sample_rate_hz: float, samples_per_window:
         phi_block_form=_phi_block_form(Phi0, layout), phi_decay=np.diag(Phi0).copy(), S6=_six_products(S_flat))
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EkfState:
     x: Array  # (n,) see StateLayout
     P: Array  # (n, n)

@@ -17,12 +17,11 @@ variance σ² per channel stays σ² I in y.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import LayoutError
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -58,7 +57,7 @@ def specific_force_free_rows(axes_b: Array) -> Array:
     return np.asarray(P * signs[:, None], dtype=float)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ArrayModel:
     """Everything the estimators need from the layout, computed once."""
 
@@ -100,7 +99,7 @@ def array_model(positions_b_m: Array, axes_b: Array) -> ArrayModel:
     return ArrayModel(r, n, P, S, c, leak)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class LayoutReport:
     channels: int
     axes_rank: int
@@ -140,7 +139,7 @@ def check_layout(positions_b_m: Array, axes_b: Array, *, method: str = "ekf") ->
     return LayoutReport(m, axes_rank, model.rows, rate_rank, model.omega_dot_leak)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class RadialPair:
     """An opposite pair sensing along its baseline: the seed's building block."""
 

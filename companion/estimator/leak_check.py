@@ -30,7 +30,6 @@ second order.
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,6 +37,7 @@ from numpy.typing import NDArray
 from companion.estimator import kernels
 from companion.estimator.chi2 import chi2_quantile
 from companion.estimator.geometry import angular_acceleration_gain, quadratic_form
+from companion.records import record
 
 Array = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -48,7 +48,7 @@ IntArray = NDArray[np.int64]
 _EXCITATION_FLOOR = 1e-8
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class LeakCheckSettings:
     block_windows: int  # windows per evaluation (about 1 s)
     span_blocks: int  # blocks in the sliding span tested
@@ -95,7 +95,7 @@ class SpecificForce:
         return np.asarray(f_sum / M, dtype=float)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class LeakTest:
     window: int  # windows processed when the test was made
     chi2: float

@@ -12,12 +12,12 @@ spectral density 2σ²/τ.  Φ = expm(F T) and Q_d come from Van Loan; the seed'
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator.kalman import discretise
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -27,7 +27,7 @@ def markov_density(sigma: float, tau_s: float) -> float:
     return 2.0 * sigma * sigma / tau_s
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class StateLayout:
     """Named slices of the `ekf` state vector (never magic indices)."""
 
@@ -148,7 +148,7 @@ def rotate_model(layout: StateLayout, Phi0: Array, Qd0: Array, C_nb: Array) -> t
 # The seed's 9-state model (paper method).
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class PaperLayout:
     """State of the seed's filter, eq. (12) (which lists 10 entries by a typo; there are 9)."""
 

@@ -13,7 +13,6 @@ means (see `window_measurements` for why the square root is taken after averagin
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import ClassVar, NamedTuple
 
 import numpy as np
@@ -27,13 +26,14 @@ from companion.estimator.geometry import ArrayModel, RadialPair, radial_pairs
 from companion.estimator.kalman import correct, discretise, predict
 from companion.estimator.methods import Method
 from companion.estimator.models import PaperLayout, paper_continuous
+from companion.records import record
 
 Array = NDArray[np.float64]
 
 H_PAPER = np.hstack((np.eye(3), np.eye(3), -np.eye(3)))
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class PaperParams:
     pairs: tuple[RadialPair, RadialPair, RadialPair]  # along body x, y, z
     signs: Array  # (3,) sign of each pair's sensing axis along its baseline

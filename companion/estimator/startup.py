@@ -22,7 +22,6 @@ ODOMETRY's yaw variance and quality tell the autopilot the truth about a heading
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,6 +31,7 @@ from companion.estimator import attitude as att
 from companion.estimator.base import GyroNoise
 from companion.estimator.earth import earth_rate_b, remove_earth_turn
 from companion.estimator.geometry import ArrayModel
+from companion.records import record
 
 Array = NDArray[np.float64]
 
@@ -62,7 +62,7 @@ def given_attitude_sigma() -> Array:
     return np.full(3, GIVEN_ATTITUDE_SIGMA_RAD)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Alignment:
     """Where and how a filter starts."""
 

@@ -19,7 +19,6 @@ IMU messages) both streams share one clock and grid time is flight-controller ti
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
@@ -30,6 +29,7 @@ from companion.estimator.delay import DelayEstimate, DelayTracker
 from companion.estimator.geometry import ArrayModel
 from companion.ingest import grid as grid_module
 from companion.ingest.grid import GridBlock
+from companion.records import mutable_record
 from companion.timing.clockmap import ClockMap
 from companion.timing.counter import DEFAULT_MAX_PPM, Kind, PySampleCounter, SampleCounter, Verdict
 from companion.timing.median import median
@@ -62,7 +62,7 @@ _LEARN_LAG = 8
 _LEARNT_MAX_PPM = 20_000.0
 
 
-@dataclass(slots=True)
+@mutable_record
 class ClockCounters:
     array_batches_late: int = 0  # batches behind the grid (may still fill a gap)
     array_batches_duplicate: int = 0  # dropped

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass, fields, replace
+from dataclasses import fields, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -64,6 +64,7 @@ from companion.ingest.gyro_report import GyroErrorReporter
 from companion.ingest.phase import Phase
 from companion.ingest.state_file import SavedState, now_unix_s
 from companion.mavlink.messages import AttitudeSample
+from companion.records import mutable_record, record
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -83,7 +84,7 @@ _MIN_BIAS_VAR = 1e-12
 _LATITUDE_STEP_DEG = 0.1
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class EstimateView:
     """What GYRO_DRIFT_ESTIMATE reports."""
 
@@ -95,7 +96,7 @@ class EstimateView:
     attitude_cov: Array | None = None  # (3, 3) rad², NED small-rotation error of q_nb, when estimated
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class StartReport:
     t_us: int
     at_rest: bool
@@ -108,7 +109,7 @@ class StartReport:
         return f"aligned {how}, {src}" + (", resumed" if self.resumed else "")
 
 
-@dataclass(slots=True)
+@mutable_record
 class EngineCounters:
     alignments: int = 0
     restarts: int = 0  # alignments restarted by an input discontinuity

@@ -31,7 +31,7 @@ discontinuities are handled per gap, and they are rare).
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from types import ModuleType
 from typing import NamedTuple
 
@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.ingest.phase import FAIL_FACTOR
+from companion.records import mutable_record
 from companion.timing.median import median
 
 _gridfast: ModuleType | None
@@ -79,7 +80,7 @@ class GridBlock(NamedTuple):
     restart: bool  # True: not continuous with the previous block (or the first block)
 
 
-@dataclass(slots=True)
+@mutable_record
 class GridCounters:
     gyro_samples_in: int = 0
     accel_samples_in: int = 0

@@ -17,7 +17,7 @@ Sources (``inputs`` section of the config):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 from types import ModuleType
 from typing import TYPE_CHECKING
 
@@ -34,6 +34,7 @@ from companion.mavlink.messages import (
     ImuSample,
     PositionFix,
 )
+from companion.records import mutable_record, record
 from companion.timing.counter import Kind
 
 _clockfast: ModuleType | None
@@ -58,7 +59,7 @@ _MAX_ANNOUNCED = 16
 _FIELDS = {"xacc": 0, "yacc": 1, "zacc": 2}
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class TickInputs:
     """What arrived during one tick, as arrays in SI units."""
 
@@ -82,7 +83,7 @@ class TickInputs:
         return self.gyro_t_us[ok], self.fc_accel_m_s2[ok]
 
 
-@dataclass(slots=True)
+@mutable_record
 class RouterCounters:
     gyro_messages: int = 0
     accel_messages: int = 0

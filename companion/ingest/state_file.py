@@ -26,7 +26,6 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -34,6 +33,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.errors import ConfigError, InputDataError
+from companion.records import record
 
 if TYPE_CHECKING:
     from companion.config import Config
@@ -46,7 +46,7 @@ _FUTURE_TOLERANCE_S = 3600.0
 UNHEALTHY = ("degraded", "failed")
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SavedState:
     method: str
     x: Array  # filter state vector (method specific)

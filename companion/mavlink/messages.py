@@ -19,12 +19,12 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from typing import Any, NamedTuple
 
 from companion import STANDARD_GRAVITY_M_S2
 from companion.errors import CompanionError
 from companion.mavlink.dialect import companion as dialect
+from companion.records import record
 
 Vector3 = tuple[float, float, float]
 Quaternion = tuple[float, float, float, float]
@@ -97,7 +97,7 @@ class MalformedCounter:
 # Decoded samples (SI units)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ImuSample:
     """One 3-axis gyro + accelerometer sample of a standard IMU message."""
 
@@ -113,7 +113,7 @@ class ImuSample:
     accel_valid: bool = True
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AccelArrayBatch:
     """One ACCEL_ARRAY: ``samples_m_s2[s][c]`` is channel c at ``t_us + s*sample_interval_us``."""
 
@@ -132,7 +132,7 @@ class AccelArrayBatch:
         return len(self.samples_m_s2[0])
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AccelArrayFlat:
     """An ACCEL_ARRAY as one flat list (``decode_stream``): no tuple per sample, for hot loops.
 
@@ -148,7 +148,7 @@ class AccelArrayFlat:
     values_m_s2: list[float]  # channels*count values, sample-major
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class AttitudeSample:
     t_us: int
     q_nb: Quaternion  # unit, scalar first
@@ -156,7 +156,7 @@ class AttitudeSample:
     component_id: int = 0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class PositionFix:
     """The latitude of a GLOBAL_POSITION_INT or GPS_RAW_INT (for the Earth rate, nothing else).
 
@@ -170,7 +170,7 @@ class PositionFix:
     component_id: int = 0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class DriftEstimate:
     """A GYRO_DRIFT_ESTIMATE (what the companion publishes), decoded."""
 
@@ -188,7 +188,7 @@ class DriftEstimate:
 Decoded = ImuSample | AccelArrayBatch | AttitudeSample | PositionFix | DriftEstimate
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Heartbeat:
     system_id: int
     component_id: int
@@ -197,7 +197,7 @@ class Heartbeat:
     system_status: int  # MAV_STATE
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SysStatus:
     system_id: int
     component_id: int
@@ -208,7 +208,7 @@ class SysStatus:
     sensors_health: int  # MAV_SYS_STATUS_SENSOR bitmask
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class StatusText:
     system_id: int
     component_id: int
@@ -216,7 +216,7 @@ class StatusText:
     text: str
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ParamValue:
     system_id: int
     component_id: int
@@ -227,7 +227,7 @@ class ParamValue:
     param_type: int = dialect.MAV_PARAM_TYPE_REAL32
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ParamRequestList:
     system_id: int  # sender
     component_id: int
@@ -235,7 +235,7 @@ class ParamRequestList:
     target_component: int
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ParamRequestRead:
     system_id: int
     component_id: int
@@ -245,7 +245,7 @@ class ParamRequestRead:
     index: int
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ParamSet:
     system_id: int
     component_id: int
@@ -257,7 +257,7 @@ class ParamSet:
     signed: bool = False  # arrived with a valid MAVLink 2 signature
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Timesync:
     """A TIMESYNC: a request (tc1 = 0, the sender's clock in ts1) or an answer (tc1 = the
     answerer's clock, ts1 = the request's mirrored); both fields int64 ns."""
@@ -731,7 +731,7 @@ def decode_control(msg: Any) -> Control | None:
 # messages a second.
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Fields:
     """A message of our dialect as its generated class and its field values in the class's
     argument order (arrays as sequences), checked as ``encode_*`` checks them."""
@@ -747,7 +747,7 @@ class Fields:
 _HEADER_V2 = struct.Struct("<BBBBBBBHB")  # magic, len, incompat, compat, seq, sys, comp, msgid (24 bit)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class _Layout:
     payload: struct.Struct
     msg_id: int
@@ -933,7 +933,7 @@ def encode_sim_state(mav: Any, q_nb: Sequence[float], omega_b_rad_s: Sequence[fl
                                 0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SimState:
     """A SIM_STATE (the simulator's truth), decoded."""
 

@@ -19,7 +19,7 @@ The check reports the largest differences, the bias in units of its σ and the a
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 from typing import Any
 
 import numpy as np
@@ -29,6 +29,7 @@ from companion.estimator import attitude as att
 from companion.estimator import quaternion as quat
 from companion.estimator.base import Windows
 from companion.mavlink import messages as mm
+from companion.records import mutable_record
 
 Array = NDArray[np.float64]
 
@@ -36,7 +37,7 @@ Array = NDArray[np.float64]
 _FILTER_RUNNING = (mm.HEALTH_CODES["ok"], mm.HEALTH_CODES["degraded"])
 
 
-@dataclass(slots=True)
+@mutable_record
 class LiveOutputs:
     """The service's own outputs found in a recording."""
 
@@ -61,7 +62,7 @@ class LiveOutputs:
             self._imu_t_us = None
 
 
-@dataclass(slots=True)
+@mutable_record
 class GridRecord:
     """The grid samples the replay filtered (gyro only), for the head attitude at output times."""
 

@@ -53,7 +53,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -62,6 +62,7 @@ from companion.estimator.methods import Method
 from companion.ingest.phase import FAIL_FACTOR, Phase
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.messages import HEALTH_CODES
+from companion.records import record
 
 if TYPE_CHECKING:
     from companion.config import Config
@@ -100,7 +101,7 @@ _SEVERITY: dict[Health, int] = {Health.WAITING: dialect.MAV_SEVERITY_NOTICE, Hea
              Health.FAILED: dialect.MAV_SEVERITY_CRITICAL}
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class HealthInputs:
     now_s: float  # monotonic
     gyro_age_s: float  # since the newest gyro sample arrived (inf: never)
@@ -118,7 +119,7 @@ class HealthInputs:
     calibration_suspect: bool = False  # the array is not as configured (estimator.leak_check)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Transition:
     old: Health
     new: Health
@@ -127,7 +128,7 @@ class Transition:
     reacquire: bool = False
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Escalation:
     """When sustained trouble turns DEGRADED into FAILED (see the module docstring)."""
 

@@ -26,13 +26,13 @@ packs it.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion.config import Config
 from companion.estimator.euler import euler_covariance_one
+from companion.records import record
 from companion.service.health import Health
 
 Array = NDArray[np.float64]
@@ -74,7 +74,7 @@ def _angle_between_rad(q_a: Array, q_b: Array) -> float:
     return 2.0 * math.acos(min(1.0, dot / math.sqrt(float(q_a @ q_a) * float(q_b @ q_b))))
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class OdometryContent:
     t_us: int
     q_nb: tuple[float, float, float, float]

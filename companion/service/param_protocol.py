@@ -9,17 +9,17 @@ means for the running service is returned as an ``Effect`` for the loop to apply
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
 
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
+from companion.records import record
 from companion.service.params import Effect, ParamTable
 from companion.service.publisher import Publisher
 
 ParamRequest = mm.ParamRequestList | mm.ParamRequestRead | mm.ParamSet
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Address:
     system_id: int
     component_id: int

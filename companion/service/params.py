@@ -32,7 +32,7 @@ from __future__ import annotations
 import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -42,6 +42,7 @@ from companion.errors import ConfigError
 from companion.estimator.geometry import check_layout
 from companion.estimator.methods import Method
 from companion.mavlink.messages import ParamSet
+from companion.records import mutable_record, record
 
 LIST_RATE_PER_S = 0.2
 LIST_BURST = 3.0
@@ -56,7 +57,7 @@ class Effect(enum.Enum):
     SERVICE = "service"
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ParamSpec:
     name: str
     lo: float
@@ -204,7 +205,7 @@ class TokenBucket:
         return False
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class WritePolicy:
     """Who may change parameters (see the module docstring)."""
 
@@ -225,14 +226,14 @@ class WritePolicy:
         return None
 
 
-@dataclass(slots=True)
+@mutable_record
 class PolicyCounters:
     refused_writes: int = 0  # by WritePolicy (no reply)
     rate_limited_sets: int = 0
     rate_limited_lists: int = 0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SetResult:
     accepted: bool
     index: int

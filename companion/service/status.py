@@ -12,17 +12,18 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any
 
 from companion.ingest.pipeline import IngestPipeline
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.link import Link
+from companion.records import mutable_record
 from companion.service.health import Health, HealthMonitor
 from companion.service.publisher import Publisher
 
 
-@dataclass(slots=True)
+@mutable_record
 class LoopStats:
     ticks: int = 0
     overruns: int = 0  # ticks that ended after the next deadline

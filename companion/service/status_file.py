@@ -18,11 +18,11 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from companion.errors import InputDataError
+from companion.records import record
 
 if TYPE_CHECKING:
     from companion.service.health import Health
@@ -37,7 +37,7 @@ HEALTHY = frozenset({"waiting", "aligning", "running"})
 DEFAULT_MAX_AGE_S = 5.0
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Status:
     health: str  # a Health value (STATES)
     t_unix_s: float  # wall clock of the write

@@ -22,7 +22,6 @@ companion's outputs, stamped in the flight controller's time base, against the t
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -30,6 +29,7 @@ from numpy.typing import NDArray
 
 from companion.config import _mapping, _number, _unknown_keys
 from companion.errors import ConfigError
+from companion.records import record
 
 Array = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -40,7 +40,7 @@ ROUNDINGS = ("nearest", "floor")
 DEFAULT_REBOOT_OUTAGE_S = 0.5
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class DeviceClock:
     offset_s: float = 0.0
     drift_ppm: float = 0.0

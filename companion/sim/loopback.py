@@ -56,7 +56,7 @@ import sys
 import time
 from collections import Counter, defaultdict
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -70,6 +70,7 @@ from companion.estimator import quaternion as quat
 from companion.estimator.methods import Method
 from companion.mavlink import messages as mm
 from companion.mavlink.link import Link, open_link
+from companion.records import mutable_record, record
 from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock, relative
 from companion.sim.run import SimulatedRun, scenario_config, simulate_scenario
 from companion.sim.scenario import load_scenario
@@ -95,7 +96,7 @@ _TAIL_S = 5.0  # the final stretch over which output_rate_hz_last_5s is measured
 CLOCK_SEED = 0xC10C  # the clocks' jitter draws from its own generator: the sensors' stay as replay's
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Plan:
     """Everything to send, generated up front, and when (s from the start of playing)."""
 
@@ -124,7 +125,7 @@ class Plan:
     accel_board: bool = True  # play the accelerometer board (ACCEL_ARRAY)
 
 
-@dataclass(slots=True)
+@mutable_record
 class Received:
     """The companion's outputs as they arrived (times in s since the start of playing)."""
 

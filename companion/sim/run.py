@@ -8,7 +8,7 @@ key a scenario does not use leaves every other realisation unchanged.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
@@ -23,12 +23,13 @@ from companion.config import (
     read_yaml,
 )
 from companion.errors import ConfigError
+from companion.records import record
 from companion.sim.scenario import Scenario
 from companion.sim.sensors import Measurements, simulate
 from companion.sim.truth import Truth, make_truth
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SimulatedRun:
     scenario: Scenario
     truth: Truth

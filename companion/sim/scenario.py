@@ -26,7 +26,6 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -41,13 +40,14 @@ from companion.config import (
     read_yaml,
 )
 from companion.errors import ConfigError
+from companion.records import record
 from companion.sim.clocks import IDEAL_CLOCK, DeviceClock, parse_clock
 from companion.sim.truth import AIRSPEED_PROFILES, DEFAULT_AIRSPEED_M_S, POSE_HOLD_S, POSE_MOVE_S, PROFILES
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Scenario:
     name: str
     profile: str

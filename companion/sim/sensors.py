@@ -8,13 +8,13 @@ source off or on leaves the realisation of the others unchanged for the same see
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import lfilter
 
 from companion.config import AccelModel, GyroModel
+from companion.records import record
 from companion.sim.truth import Truth
 
 FloatArray = NDArray[np.float64]
@@ -22,7 +22,7 @@ FloatArray = NDArray[np.float64]
 _CHUNK = 1 << 15  # samples per vectorised chunk of the array equation (keeps temporaries small)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class SensorTruth:
     """The error realisations behind a Measurements set (what an estimator should recover)."""
 
@@ -38,7 +38,7 @@ class SensorTruth:
     gyro_g_sensitivity: FloatArray  # (3, 3) G, rad/s per m/s²
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Measurements:
     t_s: FloatArray  # (n,) the truth's grid
     gyro_rad_s: FloatArray  # (n, 3) flight-controller gyro

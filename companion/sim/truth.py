@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
 
 from companion import EARTH_RATE_RAD_S, STANDARD_GRAVITY_M_S2
+from companion.records import record
 
 FloatArray = NDArray[np.float64]
 
@@ -45,7 +45,7 @@ SPEED_RAMP_S = 5.0
 _CHUNK = 1 << 15  # samples per vectorised chunk
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Truth:
     """Sampled truth on the uniform grid ``t_s[k] = k / sample_rate_hz``."""
 
@@ -135,7 +135,7 @@ def _sin_cos_on_grid(w_rad_s: float, phase_rad: float, grid: _Grid) -> tuple[Flo
     return s, c
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class _Sines:
     """offset + slope·τ + Σ_j amp_j sin(w_j τ + phase_j): drawn once, evaluated on any grid."""
 
@@ -279,7 +279,7 @@ def _add_step(sig: _Signal, grid: _Grid, start_s: float, length_s: float, delta:
 # Profiles
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class _Spec:
     roll: tuple[_Band, ...]
     pitch: tuple[_Band, ...]
@@ -379,7 +379,7 @@ POSE_HOLD_S = (2.5, 3.5)  # still this long (uniform; a scenario's poses.hold_s)
 POSE_MOVE_S = (2.0, 3.0)  # the turn to the next pose takes this long (uniform; poses.move_s)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class _Profile:
     """One drawn realisation of a profile, evaluable on any grid of profile times τ."""
 

@@ -30,13 +30,13 @@ from __future__ import annotations
 
 import enum
 from collections import deque
-from dataclasses import dataclass
 from types import ModuleType
 from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.records import record
 from companion.timing.median import median
 
 _clockfast: ModuleType | None
@@ -61,7 +61,7 @@ class Source(enum.Enum):
     TIMESYNC = "timesync"
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class ClockFit:
     """local_us = local_c_us + rate · (source_us − source_c_us), with its uncertainty."""
 

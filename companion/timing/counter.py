@@ -30,9 +30,11 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from dataclasses import dataclass, fields
+from dataclasses import fields
 from types import ModuleType
 from typing import TYPE_CHECKING, NamedTuple
+
+from companion.records import mutable_record
 
 _clockfast: ModuleType | None
 try:
@@ -80,7 +82,7 @@ class Verdict(NamedTuple):
         return self.kind in (Kind.FIRST, Kind.NEXT, Kind.GAP, Kind.RESET)
 
 
-@dataclass(slots=True)
+@mutable_record
 class CounterStats:
     batches: int = 0
     samples: int = 0  # samples in accepted batches

@@ -25,13 +25,13 @@ IMPLAUSIBLE (refused by the clock model: the batch is to be dropped).)
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from companion.records import mutable_record, record
 from companion.timing.clockmap import ClockFit, ClockMap
 from companion.timing.counter import AnySampleCounter, Kind, SampleCounter, Verdict
 from companion.timing.timesync import RoundTrip
@@ -71,7 +71,7 @@ DEFAULT_RELEARN_SPAN_US = 10_000
 _ACCEPTED = tuple(k for k in Kind if Verdict(k, 0, 0, 0, 0.0).accepted)
 
 
-@dataclass(slots=True)
+@mutable_record
 class _Candidate:
     """Batches held until later ones confirm them (a jump, or a stale map): the batches, and where
     their continuation is expected."""
@@ -327,7 +327,7 @@ def _round(x: float | None) -> float | None:
     return None if x is None else round(x, 3)
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class Relation:
     """Array clock against the flight controller's: t_fc = fc_c_us + rate · (t_array − array_c_us)."""
 

@@ -22,7 +22,9 @@ recognised even if their times collide with ours.
 from __future__ import annotations
 
 from collections import OrderedDict
-from dataclasses import dataclass, fields
+from dataclasses import fields
+
+from companion.records import mutable_record, record
 
 DEFAULT_PERIOD_NS = 100_000_000  # 10 Hz: a few round trips per clock-map window
 DEFAULT_MAX_RTT_NS = 10_000_000
@@ -30,7 +32,7 @@ DEFAULT_OPEN_REQUESTS = 32  # requests kept open for answers (3.2 s at 10 Hz)
 _TAG_MODULUS = 1000  # the tag lives in the ns digits below the µs
 
 
-@dataclass(frozen=True, slots=True)
+@record
 class RoundTrip:
     """One answered request: local send/receive times and the peer's clock, ns."""
 
@@ -56,7 +58,7 @@ def answer(tc1_ns: int, ts1_ns: int, local_now_ns: int) -> tuple[int, int] | Non
     return (max(int(local_now_ns), 1), int(ts1_ns))
 
 
-@dataclass(slots=True)
+@mutable_record
 class RequesterStats:
     sent: int = 0
     answered: int = 0  # round trips accepted
