@@ -128,6 +128,7 @@ def _init_fn(cls: type, fields: tuple[Field[Any], ...], frozen: bool) -> Callabl
     exec(src, {}, ns)  # the text is built from the class's own field names only
     init: Callable[..., None] = ns["__create__"](**env)
     init.__qualname__ = f"{cls.__qualname__}.__init__"
+    init.__annotations__ = {**{f.name: f.type for f in fields}, "return": None}  # as dataclass's
     init.__module__ = cls.__module__
     return init
 

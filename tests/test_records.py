@@ -42,7 +42,8 @@ def test_the_same_class_as_dataclass(frozen: bool) -> None:
     assert [f.name for f in dataclasses.fields(x)] == [f.name for f in dataclasses.fields(y)]
     assert ours.__match_args__ == theirs.__match_args__ == ("a", "b", "c", "d", "e")
     assert ours.__slots__ == theirs.__slots__ and not hasattr(x, "__dict__")
-    assert str(inspect.signature(ours)).replace("<factory>", "F") == "(a, b=3, c=F, d='x', e=0.5)"
+    assert str(inspect.signature(ours)) == str(inspect.signature(theirs)).replace(
+        "_HAS_DEFAULT_FACTORY", "<factory>")  # (a: 'float', b: 'int' = 3, c: 'list[int]' = <factory>, …)
     assert x.c is not ours(2.0).c  # a fresh default per instance
     assert dataclasses.asdict(x) == dataclasses.asdict(y)
     assert dataclasses.replace(x, b=7) == ours(1.0, 7)
