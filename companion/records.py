@@ -10,17 +10,19 @@ ms of the ~250 ms that ``companion run`` spends in its own modules before the fi
 ``dataclass`` still lays out the fields, the slots and ``__match_args__``, so ``fields``,
 ``replace``, ``asdict`` and pattern matching see an ordinary dataclass; only ``__init__`` (every
 instance's path) is generated for the class.  Representation, equality, hashing, immutability and
-pickling are shared methods of a base class that read the class's field names, with the results
-of the generated ones (tests/test_records.py holds the two side by side):
+pickling are functions shared by every record class, set on it, that read the class's field
+names; their results are the generated methods' (tests/test_records.py holds the two side by side):
 
-* ``repr``: ``Name(a=1, b=2)`` over the fields with ``repr=True``;
+* ``repr``: ``Name(a=1, b=2)`` over the fields with ``repr=True`` (``...`` for a record met again
+  inside its own repr);
 * ``==``: only between instances of the same class, the tuples of the fields with
   ``compare=True``; a frozen record hashes that tuple, a mutable one is unhashable;
 * a frozen record refuses assignment and deletion (``FrozenInstanceError``), and pickles and
   copies through ``__getstate__``/``__setstate__`` like a frozen slotted dataclass.
 
-What it does not do (the decorator refuses them): ``InitVar``, ``kw_only`` and ``init=False``
-fields, ``order``, and inheriting from another dataclass.  The dataclass parameters recorded on
+What it does not do: the decorators take no parameters (no ``order``, ``unsafe_hash`` or
+``weakref_slot``), and they refuse ``InitVar``, ``kw_only`` and ``init=False`` fields and
+inheriting from another dataclass.  The dataclass parameters recorded on
 the class (``__dataclass_params__``) are those it was laid out with (no generated repr, eq or
 immutability), not the behaviour above.
 """
@@ -29,6 +31,7 @@ from __future__ import annotations
 
 import dataclasses
 import operator
+import reprlib
 from collections.abc import Callable
 from dataclasses import MISSING, Field, FrozenInstanceError
 from typing import Any, TypeVar, dataclass_transform
@@ -50,6 +53,7 @@ def _key(names: tuple[str, ...]) -> Callable[[Any], tuple[Any, ...]]:
 
 # The shared methods (set on each record class; they read its field names from class attributes).
 
+@reprlib.recursive_repr()
 def _repr(self: Any) -> str:
     cls = type(self)
     parts = [f"{name}={getattr(self, name)!r}" for name in cls._record_repr_names]

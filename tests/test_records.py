@@ -103,6 +103,14 @@ def test_repr_eq_hash_agree_with_dataclass(a: int, b: float, c: str, d: list[int
     assert (x == ours(a + 1, b, c, tuple(d))) is False
 
 
+def test_a_repr_that_meets_itself() -> None:
+    ours, theirs = _pair({}, {"items": "list[object]"}, frozen=False)
+    x, y = ours([1]), theirs([1])
+    x.items.append(x)
+    y.items.append(y)
+    assert repr(x) == repr(y) == "P(items=[1, ...])"
+
+
 def test_one_and_no_fields() -> None:
     one, one_dc = _pair({}, {"v": "int"}, frozen=True)
     assert hash(one(4)) == hash(one_dc(4)) and one(4) == one(4) and one(4) != one(5)
