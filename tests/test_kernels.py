@@ -189,3 +189,35 @@ def test_a_chunk_without_windows_gives_empty_outputs() -> None:
     new_state, out = ekf.run_windows(p, state, info, inc)
     assert out.q_nb.shape == (0, 4) and out.nis.shape == (0,)
     np.testing.assert_array_equal(new_state.x, state.x)
+
+
+@pytest.mark.parametrize("pushed", [1, 2, 37, 249, 250, 251, 613])
+def test_compiled_head_attitude_equals_the_numpy_form(pushed: int) -> None:
+    """The attitude carried over the pending samples (the service's per-output path) by the
+    compiled kernel and by window_increments + window_rotation + propagate, with a bias and a
+    rate matrix off identity (the gyro error states moved), over pending runs of every length."""
+    cfg = _config("layouts/misaligned.yaml", gyro_errors=True)
+    flt, gyro, accel, _ = short_run(cfg, 1000.0, 6.0, seed=17, real_gyro=True)
+    flt.push(gyro[:4000], accel[:4000])
+    est = ekf_of(flt)
+    assert np.any(est.gyro_rate_matrix != np.eye(3)) and np.any(est.gyro_bias_rad_s != 0.0)
+    flt.push(gyro[4000:4000 + pushed], accel[4000:4000 + pushed])
+    assert flt.pending_gyro().shape[0] > 0
+    fast, ref = flt.head_attitude(compiled=True), flt.head_attitude(compiled=False)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-15)
+    assert abs(float(fast @ fast) - 1.0) < 1e-15
+
+
+def test_head_attitude_buffers_of_the_wrong_size_are_refused() -> None:
+    k = kernels.require()
+    q, om, b, rm, out = np.array([1.0, 0, 0, 0]), np.zeros((5, 3)), np.zeros(3), np.eye(3), np.empty(4)
+    k.head_attitude(1e-3, q, om, b, rm, out)  # the right sizes run
+    np.testing.assert_array_equal(out, q)
+    with pytest.raises(ValueError, match="omega"):
+        k.head_attitude(1e-3, q, om[:0], b, rm, out)
+    with pytest.raises(ValueError, match="rate_matrix"):
+        k.head_attitude(1e-3, q, om, b, np.eye(2), out)
+    frozen = np.empty(4)
+    frozen.flags.writeable = False
+    with pytest.raises(TypeError, match="writable"):
+        k.head_attitude(1e-3, q, om, b, rm, frozen)

@@ -33,6 +33,7 @@
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
+#include <limits.h>
 #include <math.h>
 #include <string.h>
 #include <stdlib.h>
@@ -621,6 +622,34 @@ static PyObject *centred_slope(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+/* The sums of one window of M rates o (M×3): with a_k = ω_k dt, pre = Σ a_k, x = Σ_{j<k} a_j × a_k,
+ * u = Σ (2k − M + 1) a_k, y = Σ a_{k−1} × a_k (window_increments and head_attitude). */
+static void window_sums(const double *o, int M, double dt, double pre[3], double x[3], double u[3], double y[3]) {
+    double prev[3] = {0, 0, 0};
+    for (int i = 0; i < 3; i++) pre[i] = x[i] = u[i] = y[i] = 0.0;
+    for (int kk = 0; kk < M; kk++) {
+        const double a0 = o[3 * kk] * dt, a1 = o[3 * kk + 1] * dt, a2 = o[3 * kk + 2] * dt;
+        const double c = 2.0 * kk - M + 1.0;
+        x[0] += pre[1] * a2 - pre[2] * a1;
+        x[1] += pre[2] * a0 - pre[0] * a2;
+        x[2] += pre[0] * a1 - pre[1] * a0;
+        if (kk > 0) {
+            y[0] += prev[1] * a2 - prev[2] * a1;
+            y[1] += prev[2] * a0 - prev[0] * a2;
+            y[2] += prev[0] * a1 - prev[1] * a0;
+        }
+        u[0] += c * a0;
+        u[1] += c * a1;
+        u[2] += c * a2;
+        pre[0] += a0;
+        pre[1] += a1;
+        pre[2] += a2;
+        prev[0] = a0;
+        prev[1] = a1;
+        prev[2] = a2;
+    }
+}
+
 /* window_increments(M, dt, omega, s, X, u, Y, v): attitude.window_increments in one pass.
  * With a_k = ω_k dt over each window's M samples: s = Σ a_k, X = Σ_{j<k} a_j × a_k,
  * u = Σ (2k − M + 1) a_k, Y = Σ a_{k−1} × a_k, v = a_{M−1} − a_0, (W, 3) each. */
@@ -652,28 +681,8 @@ static PyObject *window_increments(PyObject *self, PyObject *args) {
         Py_BEGIN_ALLOW_THREADS
         for (Py_ssize_t w = 0; w < nw; w++) {
             const double *o = om + 3 * w * M;
-            double pre[3] = {0, 0, 0}, x[3] = {0, 0, 0}, u[3] = {0, 0, 0}, y[3] = {0, 0, 0}, prev[3];
-            for (int kk = 0; kk < M; kk++) {
-                const double a0 = o[3 * kk] * dt, a1 = o[3 * kk + 1] * dt, a2 = o[3 * kk + 2] * dt;
-                const double c = 2.0 * kk - M + 1.0;
-                x[0] += pre[1] * a2 - pre[2] * a1;
-                x[1] += pre[2] * a0 - pre[0] * a2;
-                x[2] += pre[0] * a1 - pre[1] * a0;
-                if (kk > 0) {
-                    y[0] += prev[1] * a2 - prev[2] * a1;
-                    y[1] += prev[2] * a0 - prev[0] * a2;
-                    y[2] += prev[0] * a1 - prev[1] * a0;
-                }
-                u[0] += c * a0;
-                u[1] += c * a1;
-                u[2] += c * a2;
-                pre[0] += a0;
-                pre[1] += a1;
-                pre[2] += a2;
-                prev[0] = a0;
-                prev[1] = a1;
-                prev[2] = a2;
-            }
+            double pre[3], x[3], u[3], y[3];
+            window_sums(o, M, dt, pre, x, u, y);
             for (int i = 0; i < 3; i++) {
                 S[3 * w + i] = pre[i];
                 X[3 * w + i] = x[i];
@@ -685,6 +694,58 @@ static PyObject *window_increments(PyObject *self, PyObject *args) {
         Py_END_ALLOW_THREADS
     }
     for (int i = 0; i < 6; i++)
+        if (b[i].held) PyBuffer_Release(&b[i].view);
+    if (!ok) return NULL;
+    Py_RETURN_NONE;
+}
+
+/* head_attitude(dt, q, omega, bias, rate_matrix, out): WindowDriver.head_attitude's arithmetic in
+ * one call, the service's per-output path: the n pending samples of omega (n×3) as one window
+ * (window_increments with M = n), that window's rotation vector with the rates corrected by the
+ * bias (attitude.window_rotation, its terms in the same order), mapped by the rate matrix
+ * (row-major 3×3), and q ⊗ exp(φ) renormalised (attitude.propagate), into out (4). */
+static PyObject *head_attitude(PyObject *self, PyObject *args) {
+    (void)self;
+    double dt;
+    PyObject *obj[5];
+    if (!PyArg_ParseTuple(args, "dOOOOO", &dt, &obj[0], &obj[1], &obj[2], &obj[3], &obj[4])) return NULL;
+    Buf b[5];
+    for (int i = 0; i < 5; i++) b[i].held = 0;
+    int ok = 1;
+    if (PyObject_GetBuffer(obj[1], &b[1].view, PyBUF_C_CONTIGUOUS) < 0) return NULL;
+    b[1].held = 1;
+    const Py_ssize_t n = b[1].view.len / (Py_ssize_t)(3 * sizeof(double));
+    if (n < 1 || n * 3 * (Py_ssize_t)sizeof(double) != b[1].view.len || n > INT_MAX) {
+        PyErr_SetString(PyExc_ValueError, "head_attitude: omega must be (n, 3) with n ≥ 1");
+        ok = 0;
+    }
+    static const char *names[5] = {"q", "omega", "bias", "rate_matrix", "out"};
+    static const Py_ssize_t counts[5] = {4, 0, 3, 9, 4};
+    for (int i = 0; i < 5 && ok; i++)
+        if (i != 1 && take(obj[i], &b[i], counts[i], (Py_ssize_t)sizeof(double), i == 4, names[i]) < 0) ok = 0;
+    if (ok) {
+        const double *om = (const double *)b[1].view.buf, *q = (const double *)b[0].view.buf;
+        const double *bias = (const double *)b[2].view.buf, *R = (const double *)b[3].view.buf;
+        double *out = (double *)b[4].view.buf;
+        const int M = (int)n;
+        double pre[3], X[3], u[3], Y[3];
+        window_sums(om, M, dt, pre, X, u, Y); /* window_increments', one window */
+        double v[3];
+        for (int i = 0; i < 3; i++) v[i] = om[3 * (M - 1) + i] * dt - om[i] * dt;
+        const double bx = bias[0] * dt, by = bias[1] * dt, bz = bias[2] * dt;
+        const double cu[3] = {u[1] * bz - u[2] * by, u[2] * bx - u[0] * bz, u[0] * by - u[1] * bx};
+        const double cv[3] = {v[1] * bz - v[2] * by, v[2] * bx - v[0] * bz, v[0] * by - v[1] * bx};
+        const double beta[3] = {bx, by, bz};
+        double phi[3], rot[3];
+        for (int i = 0; i < 3; i++)
+            phi[i] = pre[i] - (double)M * beta[i] + 0.5 * (X[i] + cu[i]) + (Y[i] + cv[i]) / 12.0;
+        for (int i = 0; i < 3; i++) rot[i] = R[3 * i] * phi[0] + R[3 * i + 1] * phi[1] + R[3 * i + 2] * phi[2];
+        double e[4], t[4];
+        quat_exp(rot[0], rot[1], rot[2], e);
+        quat_mul(q, e, t);
+        quat_unit(t, out);
+    }
+    for (int i = 0; i < 5; i++)
         if (b[i].held) PyBuffer_Release(&b[i].view);
     if (!ok) return NULL;
     Py_RETURN_NONE;
@@ -1538,6 +1599,9 @@ static PyMethodDef METHODS[] = {
      "centred_slope(K, dt, d, x, out): slope of the centred ±K least-squares line, into out."},
     {"window_increments", window_increments, METH_VARARGS,
      "window_increments(M, dt, omega, s, X, u, Y, v): attitude.window_increments, into the five (W, 3) buffers."},
+    {"head_attitude", head_attitude, METH_VARARGS,
+     "head_attitude(dt, q, omega, bias, rate_matrix, out): WindowDriver.head_attitude (the pending samples "
+     "as one window, bias-corrected, through the rate matrix, onto q), into out (4)."},
     {"compressed_information", compressed_information, METH_VARARGS,
      "compressed_information(nw, D, k, a0, M, Lam, eta, R, out_s, out_rank): ekf.compressed_information, "
      "into out_s (W,) and out_rank (W,) int64."},

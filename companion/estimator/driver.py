@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from companion.estimator import attitude as att
+from companion.estimator import kernels
 from companion.estimator import quaternion as quat
 from companion.estimator.base import Estimator, Windows, empty_windows
 from companion.estimator.calibration import correct_array
@@ -111,12 +112,21 @@ class WindowDriver:
             C @ self.estimator.gyro_bias_cov @ C.T)
         return np.asarray(cov + grow, dtype=float)
 
-    def head_attitude(self) -> Array:
-        """Attitude at the newest sample: the estimator's q carried over the pending samples."""
+    def head_attitude(self, *, compiled: bool | None = None) -> Array:
+        """Attitude at the newest sample: the estimator's q carried over the pending samples (as
+        one window, with the current bias and rate matrix).  Compiled (``_kernels.head_attitude``,
+        the same arithmetic in one call: it runs at the output rate) where the kernels are built."""
         q = self.estimator.q_nb
         pending = self.pending_gyro()
         if pending.shape[0] == 0:
             return q
-        inc = att.window_increments(pending, self.dt_s, pending.shape[0])
         est = self.estimator
+        k_mod = kernels.choose(compiled)
+        if k_mod is not None:
+            out = np.empty(4)
+            k_mod.head_attitude(self.dt_s, np.ascontiguousarray(q, dtype=float),
+                                np.ascontiguousarray(pending, dtype=float), est.gyro_bias_rad_s,
+                                np.ascontiguousarray(est.gyro_rate_matrix, dtype=float), out)
+            return out
+        inc = att.window_increments(pending, self.dt_s, pending.shape[0], compiled=False)
         return att.propagate(q, est.gyro_rate_matrix @ att.window_rotation(inc, 0, est.gyro_bias_rad_s, self.dt_s))
