@@ -246,6 +246,11 @@ class ServiceConfig:
     # drains only what came in since.  The output latency is the tick's own work after its newest
     # sample arrived; a drain of 20 ms of traffic was about 1 ms of it on the benchmark machine.
     early_drain_s: float = 0.002
+    # The early drain before every deadline (True), or only before those at which a filter window
+    # will be complete, forecast from the sample counts (False: ~30 wake-ups a second fewer, 0–1 %
+    # of a core on the benchmark machine, but the other ticks drain 20 ms of traffic cold on the
+    # latency path, about twice the median latency; docs/design.md §7.1).
+    early_drain_every_tick: bool = True
     # Skip the ticks at which nothing is due (no output, estimator update, heartbeat, status or
     # save): the loop then wakes ~60 times a second instead of tick_hz, on the same deadline grid
     # (not with drain_on_arrival, which waits on the link between deadlines anyway).

@@ -76,4 +76,5 @@ service:
   max_gap_fill_s: 0.02       # accel gaps up to this are bridged; longer: gyro only across them
   drain_on_arrival: false    # true: drain each datagram on arrival between ticks (more CPU)
   early_drain_s: 0.002       # s: also drain (and run a complete filter window) this long before each tick
+  early_drain_every_tick: true  # false: only before the ticks a filter window completes by (less CPU, more latency)
   skip_idle_ticks: true      # sleep through ticks at which nothing is due (less CPU)

@@ -316,6 +316,22 @@ def test_packets_sent_together_leave_in_one_datagram_in_order(udp_pair: tuple[Li
         assert sum(sizes) == 60 * one and peer.packets_sent == 63
         assert len(sizes) == -(-60 // (link_module._TOGETHER_MAX_BYTES // one))
         assert all(n <= link_module._TOGETHER_MAX_BYTES for n in sizes)
+        # send_held: what is held leaves at once, one datagram; what follows is held on to the end.
+        raw.settimeout(2.0)
+        hi = cm.highres_imu_fields(1_234_567, w, (0.1, 0.2, -9.8), 9)
+        with peer.together():
+            peer.send_fields(hi)
+            peer.send_fields(att)
+            peer.send_held()
+            assert len(raw.recv(65535)) == len(cm.pack_frame(hi, 0, 1, 191)) + len(cm.pack_frame(att, 0, 1, 191))
+            peer.send_held()  # nothing held: nothing sent
+            peer.send_fields(odo)
+            raw.settimeout(0.1)
+            with pytest.raises(TimeoutError):
+                raw.recv(65535)  # held until the end
+        raw.settimeout(2.0)
+        assert len(raw.recv(65535)) == one and peer.packets_sent == 66
+        peer.send_held()  # outside together: nothing held, no effect
     finally:
         raw.close()
         peer.close()

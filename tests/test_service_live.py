@@ -270,6 +270,63 @@ def test_loop_cost_plays_the_recording_through_the_same_loop(e2e: E2E) -> None:
         loop_cost.measure(str(e2e.tlog), str(e2e.config), skip_s=10 * E2E_DURATION_S)
 
 
+def test_the_loop_can_wake_early_only_before_the_ticks_a_window_completes_by(
+        e2e: E2E, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """With ``service.early_drain_every_tick`` false the early wake-up (``service.early_drain_s``)
+    comes before the ticks at which a filter window will be complete, and runs that window then;
+    the other ticks are not woken early.  On the recorded traffic through the loop (its clock the
+    recording's)."""
+    from companion.service import loop as loop_mod
+
+    doc = yaml.safe_load(e2e.config.read_text())
+    doc.setdefault("service", {})["early_drain_every_tick"] = False
+    config = tmp_path / "windows_only.yaml"
+    config.write_text(yaml.safe_dump(doc))
+
+    in_tick = False
+    ticks = early_drains = early_windows = tick_windows = 0
+    tick, drain, process = loop_mod.Service._tick, loop_mod.Service._drain, loop_mod.Service._process
+
+    def on_tick(self: loop_mod.Service, now: float) -> None:
+        nonlocal in_tick, ticks
+        in_tick, ticks = True, ticks + 1
+        try:
+            tick(self, now)
+        finally:
+            in_tick = False
+
+    def on_drain(self: loop_mod.Service, now: float) -> None:
+        nonlocal early_drains
+        early_drains += 0 if in_tick else 1
+        drain(self, now)
+
+    def on_process(self: loop_mod.Service, now: float) -> None:
+        nonlocal early_windows, tick_windows
+        before = self.engine.counters.windows
+        process(self, now)
+        new = self.engine.counters.windows - before
+        if in_tick:
+            tick_windows += new
+        else:
+            early_windows += new
+
+    monkeypatch.setattr(loop_mod.Service, "_tick", on_tick)
+    monkeypatch.setattr(loop_mod.Service, "_drain", on_drain)
+    monkeypatch.setattr(loop_mod.Service, "_process", on_process)
+    run = loop_cost.measure(str(e2e.tlog), str(config), seconds=6.0, skip_s=8.0)
+    assert run["health"] == "running" and run["samples_dropped"] == 0
+    windows = early_windows + tick_windows
+    assert windows > 8.0 * 20 and ticks > 2 * windows  # 50 Hz ticks, 20 Hz windows
+    # The loop woke early about once a window, not before every tick (every tick drains once more
+    # just before it runs: those are the `ticks` drains outside _tick) ...
+    woke_early = early_drains - ticks
+    assert 0.5 * windows <= woke_early <= 0.6 * ticks, (woke_early, windows, ticks)
+    # ... and those wake-ups ran windows.  How many of them depends on the recording's timing: a
+    # window whose last batch arrives after the early wake-up runs on the tick (on a quiet machine
+    # ~5 % of them; a recording made under load, with its batches late, left ~45 % to the tick).
+    assert early_windows >= 0.3 * windows, (early_windows, tick_windows, windows)
+
+
 def test_restart_resumes_the_saved_bias(e2e: E2E) -> None:
     saved = json.loads(e2e.state.read_text())
     assert saved["method"] == "ekf" and len(saved["x"]) == len(saved["P"])

@@ -65,6 +65,7 @@ class Harness:
         self.skip = skip or set()  # indices of events never delivered (lost packets)
         self.i = 0
         self.sent: list[Any] = []
+        self.tick_sent: list[Any] = []
 
     def run_until(self, t_s: float, deliver: bool = True) -> None:
         while self.now < t_s - 1e-9:
@@ -75,6 +76,7 @@ class Harness:
                 self.i += 1
             self.svc._drain(self.now)
             self.svc._tick(self.now)
+            self.tick_sent = list(self.link.outbox)  # the last tick's
             self.sent.extend(self.link.outbox)
             self.link.outbox.clear()
 
@@ -183,6 +185,25 @@ def test_odometry_by_default_and_off_with_autopilot_none(default_cfg: Config, pl
     h = Harness(replace(default_cfg, outputs=replace(default_cfg.outputs, autopilot="none")), plan)
     h.run_until(3.0)
     assert h.of("HIGHRES_IMU") and not h.of("ODOMETRY")
+
+
+def test_odometry_leaves_after_the_rates_and_the_attitude_of_its_tick(default_cfg: Config, plan: Plan) -> None:
+    """On an ODOMETRY tick the latency-critical outputs are released (``Link.send_held``) before
+    ODOMETRY is built: it is the last of them, and a release comes between."""
+    h = Harness(default_cfg, plan)
+    h.run_until(2.5)
+    odometry_ticks = 0
+    for _ in range(40):
+        h.link.released_at.clear()
+        h.run_until(h.now + TICK_S)
+        tick = [m.get_type() for m in h.tick_sent]
+        if "ODOMETRY" not in tick:
+            continue
+        odometry_ticks += 1
+        i = tick.index("ODOMETRY")
+        assert {"HIGHRES_IMU", "ATTITUDE_QUATERNION", "ATTITUDE"} <= set(tick[:i]), tick
+        assert any(r <= i for r in h.link.released_at) and h.link.released_at, (tick, h.link.released_at)
+    assert odometry_ticks >= 5
 
 
 def test_odometry_for_px4(default_cfg: Config, plan: Plan) -> None:

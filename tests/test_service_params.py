@@ -28,6 +28,7 @@ class FakeLink:
         self.packets_received = self.packets_sent = self.bad_packets = 0
         self.url = "fake"
         self.notices: list[str] = []  # problems that do not stop the link (as Link.notices)
+        self.released_at: list[int] = []  # len(outbox) at each send_held
 
     def send(self, msg: Any) -> None:
         msg.pack(self.mav)
@@ -38,6 +39,10 @@ class FakeLink:
 
     def together(self) -> contextlib.AbstractContextManager[None]:
         return contextlib.nullcontext()
+
+    def send_held(self) -> None:
+        """Nothing is held (``together`` holds nothing here): where it was called is noted."""
+        self.released_at.append(len(self.outbox))
 
     def dispatch(self, max_messages: int, on_message: Any, on_sample: Any = None, now_s: float = 0.0) -> int:
         out, self.inbox = self.inbox, []  # messages only

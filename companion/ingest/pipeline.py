@@ -7,6 +7,8 @@ the tlog replay every few records, so both filter the very same samples the same
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -165,11 +167,13 @@ class IngestPipeline:
         elif system_id == a.system_id and a.component_id in (None, component_id):
             self.clock.array.on_round_trip(rt)
 
-    def window_due(self) -> bool:
-        """Would an advance now complete a filter window (or the alignment)?  A forecast from the
-        sample counts (the samples the grid still holds back make it a little late at worst),
-        for the loop's early advance: it decides when the work is done, never what it computes."""
-        return self.engine.window_due(self.grid.pending_accel + self.router.accel_samples_routed)
+    def window_due(self, ahead_s: float = 0.0) -> bool:
+        """Would an advance now (or `ahead_s` later, with that many more samples at the filter's
+        rate) complete a filter window (or the alignment)?  A forecast from the sample counts (the
+        samples the grid still holds back make it a little late at worst), for the loop's early
+        advance: it decides when the work is done, never what it computes."""
+        expected = max(0, math.ceil(ahead_s * self.cfg.filter.sample_rate_hz))
+        return self.engine.window_due(self.grid.pending_accel + self.router.accel_samples_routed + expected)
 
     def advance(self) -> list[GridBlock]:
         """Put everything routed so far on the grid and feed it to the engine; returns the blocks

@@ -591,6 +591,11 @@ class Link:
             finally:
                 self._held = None
 
+    def send_held(self) -> None:
+        """Inside ``together``: the packets held so far leave now (one datagram), those sent
+        after them are held on until its end.  Outside it there is nothing held: no effect."""
+        self._release()
+
     def _release(self) -> None:
         """Write the packets held by ``together`` (one write)."""
         held = self._held

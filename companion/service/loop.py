@@ -17,8 +17,11 @@ through) the service
 
 Waiting for the next deadline: with ``service.drain_on_arrival`` the loop blocks in
 ``Link.wait_readable`` for the time left and drains each datagram as it arrives; by default it
-sleeps until ``service.early_drain_s`` before the deadline, drains, sleeps to the deadline and
-drains what came in since, so the tick's own drain (on the output latency path) is short.
+sleeps until ``service.early_drain_s`` before the deadline, drains, runs a filter window the
+samples then complete, sleeps to the deadline and drains what came in since, so the tick itself
+(on the output latency path) drains little and rarely runs a window.  With
+``service.early_drain_every_tick`` false the early wake-up comes only before the deadlines at
+which a window will be complete (a forecast from the sample counts): fewer wake-ups, longer ticks.
 Outputs are produced only on ticks, from everything received up to that tick, so the two give
 nearly the same output latency; draining on arrival costs a wake-up per datagram (the figures
 are in BENCHMARKS.md).
@@ -61,6 +64,9 @@ _HEARTBEAT_HZ = 1.0
 _STARTUP_GRACE_S = 1.0
 # Longest single sleep (s): how soon SIGTERM is acted on when skipping idle ticks.
 _MAX_SLEEP_S = 0.05
+# Added to the span up to the early wake-up over which its window is forecast (s): one array
+# batch at the default rates (a batch's samples arrive together, up to this much after the first).
+_EARLY_MARGIN_S = 0.002
 
 
 class Service:
@@ -151,9 +157,15 @@ class Service:
         on_arrival = self.cfg.service.drain_on_arrival
         skip_idle = self.cfg.service.skip_idle_ticks and not on_arrival
         early_s = self.cfg.service.early_drain_s
+        every_tick = self.cfg.service.early_drain_every_tick
         self.publisher.heartbeat(self.health)
         while not self._stop:
-            drained_early = on_arrival
+            # Without early_drain_every_tick, the early wake-up only when a filter window is
+            # forecast to be complete by then (with a margin for the forecast: the samples come in
+            # batches): on the other ticks the tick's own drain is 18 ms of traffic more, which
+            # costs less CPU than a wake-up but is on the latency path, cold.
+            drained_early = on_arrival or not (every_tick or self.pipe.window_due(
+                deadline - early_s - clock() + _EARLY_MARGIN_S))
             while not self._stop:
                 now = clock()
                 remaining = deadline - now

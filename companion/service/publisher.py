@@ -147,12 +147,6 @@ class Publisher:
         if t is None:
             self._odom_pending = False
             return
-        if not self._odometry_on() or health not in (Health.RUNNING, Health.DEGRADED, Health.FAILED):
-            self._odom_pending = False  # nothing to send: no retries
-        elif self._odom_pending or health is Health.FAILED:
-            # A failure is told at once (it may last one tick: the service re-aligns right after).
-            wait_us = self._publish_odometry(health, engine, t)
-            self._odom_retry_s = now_s + max(_ODOMETRY_RETRY_MIN_S, wait_us * 1e-6)
         o = self.outputs
         if health in (Health.RUNNING, Health.DEGRADED) and out_due and t != self._last_out_t:
             head, corrected = self._head(engine)
@@ -174,6 +168,16 @@ class Publisher:
         fresh = t != self._last_drift_t or health is not self._last_drift_health
         if o.drift_estimate and health is not Health.WAITING and drift_due and fresh:
             self.drift_estimate(health, engine)
+        if not self._odometry_on() or health not in (Health.RUNNING, Health.DEGRADED, Health.FAILED):
+            self._odom_pending = False  # nothing to send: no retries
+        elif self._odom_pending or health is Health.FAILED:
+            # The rates and the attitude above are on their consumers' latency path; ODOMETRY,
+            # for the autopilot, is built after they have left (its age on arrival is what the
+            # autopilot's VISO_DELAY_MS / EKF2_EV_DELAY is set to).  A failure is told at once
+            # (it may last one tick: the service re-aligns right after).
+            self.link.send_held()
+            wait_us = self._publish_odometry(health, engine, t)
+            self._odom_retry_s = now_s + max(_ODOMETRY_RETRY_MIN_S, wait_us * 1e-6)
 
     def drift_estimate(self, health: Health, engine: Engine) -> None:
         """Send GYRO_DRIFT_ESTIMATE now (also on stop, so the last one carries the final health)."""
