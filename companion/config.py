@@ -242,15 +242,18 @@ class ServiceConfig:
     # nearly the same; draining on arrival costs a wake-up per datagram (measured +5 % of a core
     # at 1.5 k datagrams/s on a 2-core VM).
     drain_on_arrival: bool = False
-    # Without drain_on_arrival: also drain this long before each deadline (s), so the tick itself
-    # drains only what came in since.  The output latency is the tick's own work after its newest
-    # sample arrived; a drain of 20 ms of traffic was about 1 ms of it on the benchmark machine.
-    early_drain_s: float = 0.002
-    # The early drain before every deadline (True), or only before those at which a filter window
-    # will be complete, forecast from the sample counts (False: ~30 wake-ups a second fewer, 0–1 %
-    # of a core on the benchmark machine, but the other ticks drain 20 ms of traffic cold on the
-    # latency path, about twice the median latency; docs/design.md §7.1).
+    # Without drain_on_arrival: also drain this long before each deadline (s; 0, the default: no
+    # early wake-up), and run a filter window the samples then complete, so the tick itself drains
+    # only what came in since.  Each early wake-up costs more CPU than its work on the benchmark
+    # machine (the caches are cold after a sleep); drain_before_outputs keeps the latency without it.
+    early_drain_s: float = 0.0
+    # With early_drain_s: the early drain before every deadline (True), or only before those at
+    # which a filter window will be complete, forecast from the sample counts (False).
     early_drain_every_tick: bool = True
+    # When a tick's advance ran a filter window: drain again and advance over what came in
+    # meanwhile, so that the outputs carry the samples that arrived while the window ran (the
+    # output latency is the tick's work after its newest sample arrived; docs/design.md §7.1).
+    drain_before_outputs: bool = True
     # Skip the ticks at which nothing is due (no output, estimator update, heartbeat, status or
     # save): the loop then wakes ~60 times a second instead of tick_hz, on the same deadline grid
     # (not with drain_on_arrival, which waits on the link between deadlines anyway).
@@ -346,8 +349,9 @@ def _dataclass_fields(cls: type) -> set[str]:
     return {f.name for f in fields(cls)}
 
 
-def _scalar_section(cls: type, raw: Any, key: str, base: Any = None) -> Any:
-    """Build a dataclass of scalar fields from a mapping, type-checking each against the default."""
+def _scalar_section(cls: type, raw: Any, key: str, base: Any = None, zero_ok: frozenset[str] = frozenset()) -> Any:
+    """Build a dataclass of scalar fields from a mapping, type-checking each against the default
+    (a number must be > 0, or >= 0 for the fields named in `zero_ok`)."""
     section = _mapping(raw, key)
     _unknown_keys(section, key, _dataclass_fields(cls))
     obj = base if base is not None else cls()
@@ -363,7 +367,7 @@ def _scalar_section(cls: type, raw: Any, key: str, base: Any = None) -> Any:
         elif isinstance(current, int) and not isinstance(current, bool):
             values[f.name] = _integer(value, sub, 0, 2**31)
         elif isinstance(current, float):
-            values[f.name] = _number(value, sub, minimum=0.0, strict=True)
+            values[f.name] = _number(value, sub, minimum=0.0, strict=f.name not in zero_ok)
         elif current is None or isinstance(current, str):
             if value is not None and not isinstance(value, str | int):
                 raise ConfigError(f"{sub}: must be a string, got {value!r}")
@@ -557,7 +561,7 @@ def parse_outputs(raw: Any, key: str = "outputs") -> OutputsConfig:
 
 
 def parse_service(raw: Any, key: str = "service") -> ServiceConfig:
-    cfg: ServiceConfig = _scalar_section(ServiceConfig, raw, key)
+    cfg: ServiceConfig = _scalar_section(ServiceConfig, raw, key, zero_ok=frozenset({"early_drain_s"}))
     for name in ("state_file", "status_file"):
         value = getattr(cfg, name)
         if value is not None and (not isinstance(value, str) or not value.strip()):

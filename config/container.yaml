@@ -75,6 +75,7 @@ service:
   max_drop_fraction: 0.05    # more than this of the last second's samples dropped: DEGRADED
   max_gap_fill_s: 0.02       # accel gaps up to this are bridged; longer: gyro only across them
   drain_on_arrival: false    # true: drain each datagram on arrival between ticks (more CPU)
-  early_drain_s: 0.002       # s: also drain (and run a complete filter window) this long before each tick
-  early_drain_every_tick: true  # false: only before the ticks a filter window completes by (less CPU, more latency)
+  drain_before_outputs: true # after a tick's filter window: drain again, so the outputs carry what came in meanwhile
+  early_drain_s: 0.0         # s: > 0 also drains (and runs a complete filter window) this long before each tick (more CPU)
+  early_drain_every_tick: true  # with early_drain_s: false only before the ticks a filter window completes by
   skip_idle_ticks: true      # sleep through ticks at which nothing is due (less CPU)

@@ -43,6 +43,14 @@ def test_three_sections_are_a_complete_config(tmp_path: Path) -> None:
     assert cfg.outputs.rate_hz == 50.0
 
 
+def test_early_drain_is_off_at_zero_and_the_drain_after_a_window_on(tmp_path: Path) -> None:
+    cfg = load_config(write(tmp_path, MINIMAL))
+    assert cfg.service.early_drain_s == 0.0 and cfg.service.drain_before_outputs
+    doc = {**MINIMAL, "service": {"early_drain_s": 0.002, "drain_before_outputs": False}}
+    cfg = load_config(write(tmp_path, doc))
+    assert cfg.service.early_drain_s == 0.002 and not cfg.service.drain_before_outputs
+
+
 def test_shipped_configs_load() -> None:
     for path in [ROOT / "config" / "default.yaml", *sorted((ROOT / "config" / "layouts").glob("*.yaml"))]:
         load_config(path)
@@ -71,6 +79,8 @@ def mutate(path: str, value: object) -> dict:  # type: ignore[type-arg]
     ("filter.windw_s", 0.01, "filter.windw_s: unknown key"),
     ("outputs", {"autopilot": "inav"}, "outputs.autopilot: must be one of ardupilot, px4, none"),
     ("outputs", {"odometry_rate_hz": 60.0}, "outputs.odometry_rate_hz: must be <= 50"),
+    ("service", {"early_drain_s": -0.001}, "service.early_drain_s: must be >= 0"),
+    ("service", {"tick_hz": 0.0}, "service.tick_hz: must be > 0"),
 ])
 def test_errors_name_the_key(tmp_path: Path, path: str, value: object, message: str) -> None:
     with pytest.raises(ConfigError) as info:

@@ -270,61 +270,99 @@ def test_loop_cost_plays_the_recording_through_the_same_loop(e2e: E2E) -> None:
         loop_cost.measure(str(e2e.tlog), str(e2e.config), skip_s=10 * E2E_DURATION_S)
 
 
-def test_the_loop_can_wake_early_only_before_the_ticks_a_window_completes_by(
-        e2e: E2E, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
-    """With ``service.early_drain_every_tick`` false the early wake-up (``service.early_drain_s``)
-    comes before the ticks at which a filter window will be complete, and runs that window then;
-    the other ticks are not woken early.  On the recorded traffic through the loop (its clock the
-    recording's)."""
+@dataclass
+class _LoopCounts:
+    """What the loop did on the recorded traffic: ticks, drains outside a tick (each tick's own,
+    in the loop, and any early one) and inside it, and the filter windows run outside a tick
+    (early) and in it, with the number of ticks whose advance ran one."""
+
+    ticks: int = 0
+    drains_outside: int = 0
+    drains_in_tick: int = 0
+    early_windows: int = 0
+    tick_windows: int = 0
+    window_ticks: int = 0
+
+
+def _loop_counts(e2e: E2E, tmp_path: Path, **service: Any) -> _LoopCounts:
+    """The e2e recording through the loop (its clock the recording's) with `service` keys set."""
     from companion.service import loop as loop_mod
 
     doc = yaml.safe_load(e2e.config.read_text())
-    doc.setdefault("service", {})["early_drain_every_tick"] = False
-    config = tmp_path / "windows_only.yaml"
+    doc.setdefault("service", {}).update(service)
+    config = tmp_path / "loop.yaml"
     config.write_text(yaml.safe_dump(doc))
 
+    counts = _LoopCounts()
     in_tick = False
-    ticks = early_drains = early_windows = tick_windows = 0
     tick, drain, process = loop_mod.Service._tick, loop_mod.Service._drain, loop_mod.Service._process
 
     def on_tick(self: loop_mod.Service, now: float) -> None:
-        nonlocal in_tick, ticks
-        in_tick, ticks = True, ticks + 1
+        nonlocal in_tick
+        counts.ticks += 1
+        in_tick = True
+        before = self.engine.counters.windows
         try:
             tick(self, now)
         finally:
             in_tick = False
+        counts.window_ticks += self.engine.counters.windows != before
 
     def on_drain(self: loop_mod.Service, now: float) -> None:
-        nonlocal early_drains
-        early_drains += 0 if in_tick else 1
+        if in_tick:
+            counts.drains_in_tick += 1
+        else:
+            counts.drains_outside += 1
         drain(self, now)
 
     def on_process(self: loop_mod.Service, now: float) -> None:
-        nonlocal early_windows, tick_windows
         before = self.engine.counters.windows
         process(self, now)
         new = self.engine.counters.windows - before
         if in_tick:
-            tick_windows += new
+            counts.tick_windows += new
         else:
-            early_windows += new
+            counts.early_windows += new
 
-    monkeypatch.setattr(loop_mod.Service, "_tick", on_tick)
-    monkeypatch.setattr(loop_mod.Service, "_drain", on_drain)
-    monkeypatch.setattr(loop_mod.Service, "_process", on_process)
-    run = loop_cost.measure(str(e2e.tlog), str(config), seconds=6.0, skip_s=8.0)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(loop_mod.Service, "_tick", on_tick)
+        mp.setattr(loop_mod.Service, "_drain", on_drain)
+        mp.setattr(loop_mod.Service, "_process", on_process)
+        run = loop_cost.measure(str(e2e.tlog), str(config), seconds=6.0, skip_s=8.0)
     assert run["health"] == "running" and run["samples_dropped"] == 0
-    windows = early_windows + tick_windows
-    assert windows > 8.0 * 20 and ticks > 2 * windows  # 50 Hz ticks, 20 Hz windows
+    return counts
+
+
+def test_by_default_the_loop_drains_again_after_a_window_not_before_the_tick(e2e: E2E, tmp_path: Path) -> None:
+    """The default loop (no ``service.early_drain_s``, ``service.drain_before_outputs``) wakes
+    once per tick it has work for, runs the windows on the tick, and drains again after every
+    tick's advance that ran one (and only then), before the outputs."""
+    c = _loop_counts(e2e, tmp_path)
+    windows = c.early_windows + c.tick_windows
+    assert windows > 8.0 * 20 and c.ticks > 2 * windows  # 50 Hz ticks, 20 Hz windows
+    assert c.early_windows == 0 and c.drains_outside == c.ticks  # no early wake-up
+    assert c.window_ticks >= 0.9 * windows  # one window a tick, nearly always
+    assert c.drains_in_tick == c.window_ticks
+    off = _loop_counts(e2e, tmp_path, drain_before_outputs=False)
+    assert off.drains_in_tick == 0 and off.drains_outside == off.ticks
+    assert (off.ticks, off.tick_windows) == (c.ticks, c.tick_windows)  # the same work, one drain less
+
+
+def test_the_loop_can_wake_early_only_before_the_ticks_a_window_completes_by(e2e: E2E, tmp_path: Path) -> None:
+    """With ``service.early_drain_s`` and ``service.early_drain_every_tick`` false the early
+    wake-up comes before the ticks at which a filter window will be complete, and runs that
+    window then; the other ticks are not woken early."""
+    c = _loop_counts(e2e, tmp_path, early_drain_s=0.002, early_drain_every_tick=False)
+    windows = c.early_windows + c.tick_windows
+    assert windows > 8.0 * 20 and c.ticks > 2 * windows  # 50 Hz ticks, 20 Hz windows
     # The loop woke early about once a window, not before every tick (every tick drains once more
     # just before it runs: those are the `ticks` drains outside _tick) ...
-    woke_early = early_drains - ticks
-    assert 0.5 * windows <= woke_early <= 0.6 * ticks, (woke_early, windows, ticks)
+    woke_early = c.drains_outside - c.ticks
+    assert 0.5 * windows <= woke_early <= 0.6 * c.ticks, (woke_early, windows, c.ticks)
     # ... and those wake-ups ran windows.  How many of them depends on the recording's timing: a
     # window whose last batch arrives after the early wake-up runs on the tick (on a quiet machine
     # ~5 % of them; a recording made under load, with its batches late, left ~45 % to the tick).
-    assert early_windows >= 0.3 * windows, (early_windows, tick_windows, windows)
+    assert c.early_windows >= 0.3 * windows, (c.early_windows, c.tick_windows, windows)
 
 
 def test_restart_resumes_the_saved_bias(e2e: E2E) -> None:

@@ -15,16 +15,17 @@ through) the service
 5. publishes what is due (``publisher``), HEARTBEAT and SYS_STATUS at 1 Hz (``status``), and
    saves the estimate every ``service.state_save_interval_s`` (``companion.ingest.state_file``).
 
-Waiting for the next deadline: with ``service.drain_on_arrival`` the loop blocks in
-``Link.wait_readable`` for the time left and drains each datagram as it arrives; by default it
-sleeps until ``service.early_drain_s`` before the deadline, drains, runs a filter window the
-samples then complete, sleeps to the deadline and drains what came in since, so the tick itself
-(on the output latency path) drains little and rarely runs a window.  With
-``service.early_drain_every_tick`` false the early wake-up comes only before the deadlines at
-which a window will be complete (a forecast from the sample counts): fewer wake-ups, longer ticks.
-Outputs are produced only on ticks, from everything received up to that tick, so the two give
-nearly the same output latency; draining on arrival costs a wake-up per datagram (the figures
-are in BENCHMARKS.md).
+Waiting for the next deadline: by default the loop sleeps to it.  When the tick's advance runs a
+filter window it drains again after it and advances over what came in meanwhile
+(``service.drain_before_outputs``), so the outputs carry the samples that arrived while the
+window ran and their latency is not the window's.  With ``service.early_drain_s`` it also wakes
+that long before the deadline, drains, runs a filter window the samples then complete, sleeps to
+the deadline and drains what came in since (with ``service.early_drain_every_tick`` false only
+before the deadlines at which a window will be complete, a forecast from the sample counts): the
+same latency for a wake-up more per tick, which costs CPU.  With ``service.drain_on_arrival`` the
+loop blocks in ``Link.wait_readable`` for the time left and drains each datagram as it arrives: a
+wake-up per datagram.  Outputs are produced only on ticks, from everything received up to that
+tick (the figures are in BENCHMARKS.md and docs/design.md §7.1).
 
 Before the first sample is accepted the configured estimator is built and run over a few
 synthetic windows (``ingest.build.warm_up``), so no import or first-use cost lands in a tick.
@@ -164,7 +165,7 @@ class Service:
             # forecast to be complete by then (with a margin for the forecast: the samples come in
             # batches): on the other ticks the tick's own drain is 18 ms of traffic more, which
             # costs less CPU than a wake-up but is on the latency path, cold.
-            drained_early = on_arrival or not (every_tick or self.pipe.window_due(
+            drained_early = on_arrival or early_s <= 0.0 or not (every_tick or self.pipe.window_due(
                 deadline - early_s - clock() + _EARLY_MARGIN_S))
             while not self._stop:
                 now = clock()
@@ -286,7 +287,16 @@ class Service:
 
     def _tick(self, now: float) -> None:
         if now >= self._next_process_s or self._requests:
+            windows = self.engine.counters.windows
             self._process(now)
+            if self.cfg.service.drain_before_outputs and self.engine.counters.windows != windows:
+                # What came in while the window ran (~1 ms, cold): the outputs then carry it,
+                # after this drain's short advance, instead of waiting out the window with the
+                # samples drained before it.
+                again = self.clock()
+                self._drain(again)
+                if self.pipe.router.accel_samples_routed:
+                    self._process(again)
         cpu0 = time.thread_time()
         try:
             with self.link.together():  # the tick's outputs in one datagram
