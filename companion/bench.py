@@ -293,6 +293,9 @@ def run_bench(*, quick: bool = False, live: bool = True, progress: bool = True) 
                             "note": "600 s of simulated data tiled 6 times"}
         long_path.unlink()
         _say(progress, "bench: start-up to the first sample …")
+        # The runs above wrote large files (the hour-long one 1.4 GB): their write-back would otherwise
+        # share the cores with the starts measured next.
+        os.sync()
         result["startup"] = startup_benchmark(Path(tmp))
     if live:
         from companion.live_bench import live_benchmark

@@ -2,9 +2,11 @@
 
 Both run as real processes.  The service's CPU time is sampled from /proc while the simulator
 plays, and the CPU fraction is taken over the steady middle of the run (after the first 10 s,
-before the last 5 s), so start-up and the simulator's data generation do not count.
+before the last 5 s), so start-up and the simulator's data generation do not count.  The run is
+made three times, one after the other: the speed of the host (a virtual machine) moves by more
+between minutes than most changes to the loop do, so one run's figure says little on its own.
 
-A second run of the service records its traffic (``link.tlog``), which is then played through the
+A further run of the service records its traffic (``link.tlog``), which is then played through the
 same loop in this process (``companion.loop_cost``), once back to back and once sleeping between ticks as the
 live loop does, with no simulator, no sockets and nothing else running: what the loop's own work
 costs, and what the same work costs when every tick starts from a sleep.
@@ -91,15 +93,29 @@ def _wake(w: dict[str, Any]) -> str:
             "a call)")
 
 
-def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict[str, Any]:
-    """The service (`config`, default config/default.yaml) fed by the simulator for `duration_s`;
-    then a second, recorded run, played through the loop in process both ways."""
+def _steady_cpu(samples: list[tuple[float, float]], duration_s: float) -> float:
+    """The service's CPU fraction over the steady part of a run: from 10 s after the simulator
+    started playing to 5 s before it stopped (``_play``'s samples)."""
+    t_end = samples[-1][0]
+    play_start = t_end - duration_s
+    window = [(t, c) for t, c in samples if play_start + 10.0 <= t <= t_end - 5.0]
+    (t0, c0), (t1, c1) = window[0], window[-1]
+    return (c1 - c0) / (t1 - t0)
+
+
+def live_benchmark(duration_s: float = 60.0, config: Path | None = None, runs: int = 3) -> dict[str, Any]:
+    """The service (`config`, default config/default.yaml) fed by the simulator for `duration_s`,
+    `runs` times (the host's speed moves between runs: the figures are the median run's, with the
+    spread); then a further, recorded run, played through the loop in process both ways."""
     config = config or default_config_path()
+    measured: list[tuple[float, dict[str, Any], dict[str, Any]]] = []
     with tempfile.TemporaryDirectory(prefix="companion-live-") as tmp_dir:
         tmp = Path(tmp_dir)
-        samples, stats, score = _play(config, duration_s, tmp, "live")
+        for k in range(max(1, runs)):
+            samples, stats, score = _play(config, duration_s, tmp, f"live{k}")
+            measured.append((_steady_cpu(samples, duration_s), stats, score))
         # The recording is a run of its own: a service writing a tlog takes the per-datagram
-        # receive path (the tlog gets every datagram), so the measured run above writes none.
+        # receive path (the tlog gets every datagram), so the measured runs above write none.
         skip_s = min(10.0, duration_s / 3)
         seconds = min(_IN_PROCESS_S, max(1.0, duration_s - skip_s))
         tlog_path = tmp / "run.tlog"
@@ -112,17 +128,22 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
                       for mode in ("back_to_back", "sleeping")}
     # What a sleep between ticks costs the work after it on this machine, by kind of work.
     wake = wake_cost(sleep_s=0.019, calls=150)
-    # Steady state: the window of the run where the simulator was playing, minus its edges.
-    t_end = samples[-1][0]
-    play_start = t_end - duration_s
-    window = [(t, c) for t, c in samples if play_start + 10.0 <= t <= t_end - 5.0]
-    (t0, c0), (t1, c1) = window[0], window[-1]
-    cpu_fraction = (c1 - c0) / (t1 - t0)
+    by_cpu = sorted(measured, key=lambda m: m[0])
+    cpu_fraction, stats, score = by_cpu[(len(by_cpu) - 1) // 2]  # the median run (the lower of two)
+    cpus = [m[0] for m in measured]
+    p99s = [m[2]["latency_ms"]["all"]["p99"] for m in measured]
+    ticks = sum(m[1]["ticks"] for m in measured)
+    overruns = sum(m[1]["overruns"] for m in measured)
+    dropped = sum(m[1]["samples_dropped"] for m in measured)
+    n_runs = len(measured)
+    of_runs = ("one run" if n_runs == 1 else f"the median of {n_runs} runs" if n_runs % 2
+               else f"the lower middle of {n_runs} runs")
     lat = score["latency_ms"]["all"]
     rates = score["output_rate_hz"]
     rows = [
-        {"figure": "service CPU, fraction of one core (steady state)", "target": "≤ 10 %",
-         "measured": f"{100 * cpu_fraction:.1f} %"},
+        {"figure": f"service CPU, fraction of one core (steady state; {of_runs}, and their range)",
+         "target": "≤ 10 %",
+         "measured": f"{100 * cpu_fraction:.1f} % [{100 * min(cpus):.1f}–{100 * max(cpus):.1f} %]"},
         {"figure": "service CPU over its whole life (incl. start-up, idle before and after)", "target": "",
          "measured": f"{100 * stats['cpu_fraction']:.1f} %"},
         {"figure": "of the service's CPU (its own per-thread count, whole life): receiving (reads, decoding, "
@@ -137,11 +158,13 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
                    "(`python -m companion.wake_cost`): arithmetic in the caches / reads across 32 MiB "
                    "(and that after-sleep CPU in 4 KiB pages → 2 MiB pages)",
          "target": "", "measured": _wake(wake)},
-        {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample)",
-         "target": "p99 ≤ 5 ms", "measured": f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms"},
-        {"figure": "tick overruns", "target": "≤ 0.1 %",
-         "measured": f"{stats['overruns']} of {stats['ticks']} ({100 * stats['overrun_fraction']:.3f} %)"},
-        {"figure": "samples dropped", "target": "0", "measured": str(stats["samples_dropped"])},
+        {"figure": "latency p50 / p99 / max (output arrival − send time of its newest sample; the median run's, "
+                   "and the p99 of every run)",
+         "target": "p99 ≤ 5 ms", "measured": (f"{lat['p50']:.2f} / {lat['p99']:.2f} / {lat['max']:.2f} ms "
+                                             f"(p99 {', '.join(f'{p:.2f}' for p in p99s)} ms)")},
+        {"figure": "tick overruns (all runs)", "target": "≤ 0.1 %",
+         "measured": f"{overruns} of {ticks} ({100 * overruns / max(1, ticks):.3f} %)"},
+        {"figure": "samples dropped (all runs)", "target": "0", "measured": str(dropped)},
         {"figure": "output rates (Hz)", "target": "50 ± 5 %",
          "measured": ", ".join(f"{k} {v:.2f}" for k, v in rates.items() if v is not None)},
     ]
@@ -149,7 +172,9 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None) -> dict
     return {
         "description": (f"`companion run --config {shown}` and `companion sim --scenario paper "
                         f"--duration {duration_s:g}` (gyro 1 kHz HIGHRES_IMU, array 5 kHz in ACCEL_ARRAY "
-                        "batches of 10) on loopback UDP, both on this machine's 2 cores."),
-        "rows": rows, "cpu_fraction_steady": cpu_fraction, "stats": stats, "in_process": in_process, "wake": wake,
+                        f"batches of 10) on loopback UDP, both on this machine's 2 cores; {len(measured)} runs "
+                        "one after the other, the figures the median run's (by its CPU) unless said."),
+        "rows": rows, "cpu_fraction_steady": cpu_fraction, "cpu_fraction_steady_runs": cpus,
+        "latency_p99_ms_runs": p99s, "stats": stats, "in_process": in_process, "wake": wake,
         "latency_ms": score["latency_ms"], "output_rate_hz": rates,
     }
