@@ -16,6 +16,7 @@ from typing import Any
 from companion import __version__
 from companion.errors import CompanionError
 from companion.estimator.methods import labels
+from companion.process import pause_gc, resume_gc
 from companion.progress import progress_printer
 
 EXIT_USER_ERROR = 2
@@ -206,7 +207,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    # `run` keeps the collector paused over its imports and start-up (the Service resumes it
+    # once it is ready for the first sample); every other command gets it back before it starts.
+    pause_gc()
+    try:
+        args = build_parser().parse_args(argv)
+    finally:
+        resume_gc()
+    if args.func is cmd_run:
+        pause_gc()
     try:
         code: int = args.func(args)
         return code
@@ -215,6 +224,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USER_ERROR
     except KeyboardInterrupt:
         return 130
+    finally:
+        resume_gc()
 
 
 if __name__ == "__main__":

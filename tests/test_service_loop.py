@@ -283,3 +283,48 @@ def test_rate_timers_keep_their_common_phase_through_a_stall() -> None:
         assert fast_due
         assert not slow_due or fast_due
     assert slow.next_s == pytest.approx(fast.next_s) or slow.next_s == pytest.approx(fast.next_s + 0.02)
+
+
+def test_the_collector_paused_for_start_up_runs_again_once_the_service_is_ready(default_cfg: Config) -> None:
+    """`companion run` pauses the cyclic collector over its imports and start-up (``pause_gc``);
+    the Service resumes it once it is built, so the loop collects as any process does.  A
+    collector disabled by someone else stays disabled."""
+    import gc
+
+    from companion.process import pause_gc, resume_gc
+
+    assert gc.isenabled()
+    try:
+        pause_gc()
+        assert not gc.isenabled()
+        Service(default_cfg, FakeLink(), log=lambda text: None)  # type: ignore[arg-type]
+        assert gc.isenabled()
+        resume_gc()  # nothing paused any more: no effect
+        assert gc.isenabled()
+        gc.disable()
+        pause_gc()
+        Service(default_cfg, FakeLink(), log=lambda text: None)  # type: ignore[arg-type]
+        assert not gc.isenabled()  # not ours to enable
+    finally:
+        gc.enable()
+
+
+def test_cli_gives_the_collector_back_to_every_command() -> None:
+    """Every command but `run` starts with the collector on; a bad command line leaves it on."""
+    import gc
+
+    from companion import cli
+
+    seen: list[bool] = []
+
+    def check(args: Any) -> int:
+        seen.append(gc.isenabled())
+        return 0
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(cli, "cmd_check", check)  # build_parser takes the handler then
+        assert cli.main(["check", "--config", "config/default.yaml"]) == 0
+    assert seen == [True] and gc.isenabled()
+    with pytest.raises(SystemExit):
+        cli.main(["no-such-command"])
+    assert gc.isenabled()

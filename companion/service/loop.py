@@ -48,7 +48,7 @@ from companion.ingest.state_file import SavedState, save_state
 from companion.mavlink import messages as mm
 from companion.mavlink.dialect import companion as dialect
 from companion.mavlink.link import Link, link_time_us
-from companion.process import process_age_s
+from companion.process import process_age_s, resume_gc
 from companion.service.health import Escalation, Health, HealthInputs, HealthMonitor, Transition, inflate_state
 from companion.service.param_protocol import Address, ParamProtocol, ParamRequest
 from companion.service.params import Effect, ParamTable
@@ -87,6 +87,7 @@ class Service:
         # benchmark machine, a tick's worth of output latency each time it ran.  (No collection
         # first: that would be those 7–9 ms of start-up, for a few start-up cycles kept.)
         gc.freeze()
+        resume_gc()  # paused by `companion run` over its imports and this start-up
         now = clock()
         self.params = ParamTable(cfg)
         self.pipe = IngestPipeline(cfg, resume=resume)
