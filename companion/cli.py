@@ -212,11 +212,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     pause_gc()
     try:
         args = build_parser().parse_args(argv)
-    finally:
-        resume_gc()
-    if args.func is cmd_run:
-        pause_gc()
-    try:
+        if args.func is not cmd_run:
+            resume_gc()
         code: int = args.func(args)
         return code
     except CompanionError as exc:

@@ -172,7 +172,7 @@ def live_benchmark(duration_s: float = 60.0, config: Path | None = None, runs: i
     return {
         "description": (f"`companion run --config {shown}` and `companion sim --scenario paper "
                         f"--duration {duration_s:g}` (gyro 1 kHz HIGHRES_IMU, array 5 kHz in ACCEL_ARRAY "
-                        f"batches of 10) on loopback UDP, both on this machine's 2 cores; {len(measured)} runs "
+                        f"batches of 10) on loopback UDP, both on this machine's 2 cores; {n_runs} runs "
                         "one after the other, the figures the median run's (by its CPU) unless said."),
         "rows": rows, "cpu_fraction_steady": cpu_fraction, "cpu_fraction_steady_runs": cpus,
         "latency_p99_ms_runs": p99s, "stats": stats, "in_process": in_process, "wake": wake,
